@@ -1,0 +1,284 @@
+"""The boundary of admissible velocities built from a scan (SPEC §2).
+
+A :class:`Boundary` holds the per-bearing signed bounds ``b_i`` as linear constraints
+``<v, eta_i> <= b_i`` (the halfspace shape) and as a lookup table over the whole circle or
+sphere of directions (the radial shape, Eq. 6 / Eq. 30). It is built from the bounds of single
+bearings and never from sums of them, so the same wall sampled finer or coarser gives the same
+boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ebsm.energy import potential_ratio, signed_bound
+from ebsm.geometry import TWO_PI, azimuth_elevation, eta
+from ebsm.params import EbsmParams
+from ebsm.scan import Scan, clean_ranges
+
+MAX_PIECE_RAD = math.pi / 2.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RadialTable:
+    """Bounds over every direction, for the radial shape.
+
+    Row ``j`` covers elevations ``el_edges[j]..el_edges[j+1]`` (a planar table has one row and
+    is looked up with the horizontal part of a direction); within a row, sector ``k`` spans
+    azimuths ``az_edges[j, k]..az_edges[j, k+1]`` (ascending, the row covers a full turn from
+    ``az_edges[j, 0]``) with bound ``bounds_mps[j, k]``.
+    """
+
+    az_edges: np.ndarray
+    bounds_mps: np.ndarray
+    el_edges: np.ndarray
+    planar: bool
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Boundary:
+    """Admissible velocities ``{v : <v, eta_i> <= b_i, |v| <= radius}`` plus the radial table.
+
+    ``normals`` (M, 3) are unit bearings, ``bounds_mps`` (M,) their signed bounds,
+    ``assumed`` (M,) marks constraints that stand for unknown bearings (they yield first when
+    the constraints conflict), ``lambda_m`` (M,) the clearances behind them. ``nearest_*``
+    describe the nearest measured return (the binding bearing of the energies, largest
+    ``E_p``), ``rejected`` counts invalid beams of the scan.
+    """
+
+    params: EbsmParams
+    normals: np.ndarray
+    bounds_mps: np.ndarray
+    assumed: np.ndarray
+    lambda_m: np.ndarray
+    radial: RadialTable
+    radius_mps: float
+    nearest_lambda_m: float = math.inf
+    nearest_bearing: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.array([1.0, 0.0, 0.0])
+    )
+    rejected: int = 0
+
+    @property
+    def nearest_bound_mps(self) -> float:
+        """Signed bound of the nearest measured return, m/s (``v_max`` when there is none)."""
+        return float(signed_bound(np.array(self.nearest_lambda_m), self.params))
+
+    def beta_m(self, k_s: float) -> np.ndarray:
+        """The E-DKB ``beta_i = k_s b_i`` of every constraint, metres (Eq. 29)."""
+        return k_s * self.bounds_mps
+
+    def radial_bound_mps(self, direction: np.ndarray) -> float:
+        """Bound ``b(u)`` of the bearing bin that holds unit direction ``u`` (Eq. 6), m/s."""
+        return float(
+            radial_bounds_mps(self.radial, np.asarray(direction)[None, :], self.radius_mps)[0]
+        )
+
+    @staticmethod
+    def free(params: EbsmParams) -> Boundary:
+        """No obstacle anywhere: only ``|v| <= v_max`` holds."""
+        return _boundary_from_rows(
+            params, [], math.inf, np.array([1.0, 0.0, 0.0]), 0, None, params.v_max
+        )
+
+    @staticmethod
+    def collapsed(params: EbsmParams) -> Boundary:
+        """The boundary shrunk to the origin (stale scan or fault): every set point is zero."""
+        return _boundary_from_rows(params, [], math.inf, np.array([1.0, 0.0, 0.0]), 0, None, 0.0)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Rows:
+    """A block of constraint rows before assembly."""
+
+    normals: np.ndarray
+    lambda_m: np.ndarray
+    assumed: bool
+
+
+def radial_bounds_mps(table: RadialTable, directions: np.ndarray, radius_mps: float) -> np.ndarray:
+    """Bounds ``b(u)`` for unit directions (K, 3); directions outside the elevation band of the
+    table are unconstrained by the scan (``radius_mps``)."""
+    az, el = azimuth_elevation(directions)
+    if table.planar:
+        row = np.zeros(az.shape, dtype=int)
+        inside = np.ones(az.shape, dtype=bool)
+    else:
+        row = np.clip(
+            np.searchsorted(table.el_edges, el, side="right") - 1, 0, table.el_edges.size - 2
+        )
+        inside = (el >= table.el_edges[0]) & (el <= table.el_edges[-1])
+    a0 = table.az_edges[row, 0]
+    rel = (az - a0) % TWO_PI
+    rel_edges = table.az_edges[row] - a0[:, None]
+    col = (rel[:, None] >= rel_edges[:, 1:]).sum(axis=1)
+    col = np.minimum(col, table.bounds_mps.shape[1] - 1)
+    b = table.bounds_mps[row, col]
+    return np.where(inside, np.minimum(b, radius_mps), radius_mps)
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) indices of the runs of True in a 1-D mask."""
+    padded = np.concatenate(([False], mask, [False])).astype(np.int8)
+    d = np.diff(padded)
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def _fill_narrow(lam: np.ndarray, unknown: np.ndarray, max_beams: float) -> np.ndarray:
+    """Unknown mask after runs shorter than ``max_beams`` took their smallest valid neighbour
+    (written into ``lam`` in place); one row, runs do not wrap."""
+    starts, ends = _runs(unknown)
+    if starts.size == 0:
+        return unknown
+    n = lam.size
+    left = np.where(starts > 0, lam[np.maximum(starts - 1, 0)], np.nan)
+    right = np.where(ends < n, lam[np.minimum(ends, n - 1)], np.nan)
+    fill = np.fmin(left, right)
+    narrow = ((ends - starts) < max_beams) & ~np.isnan(fill)
+    still = unknown.copy()
+    if narrow.any():
+        lengths = ends[narrow] - starts[narrow]
+        idx = np.repeat(starts[narrow], lengths) + (
+            np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+        )
+        lam[idx] = np.repeat(fill[narrow], lengths)
+        still[idx] = False
+    return still
+
+
+def _pieces(start_rad: float, width_rad: float) -> np.ndarray:
+    """Centre bearings of an unknown arc split into equal pieces no wider than 90 degrees."""
+    n = max(1, math.ceil(width_rad / MAX_PIECE_RAD - 1e-9))
+    return start_rad + (np.arange(n) + 0.5) * (width_rad / n)
+
+
+def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
+    """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
+    grid = scan.grid
+    clean = clean_ranges(scan, params.vehicle_radius)
+    lam = clean.lambda_m.copy()
+    unknown = clean.unknown.copy()
+    step = grid.azimuth_step_rad
+    fill_beams = math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0
+    rows_el = grid.elevation_rad
+    bearings = grid.bearings()
+    az = grid.azimuth_rad
+    edges = grid.azimuth_edges()
+    blind_start = edges[-1]
+    blind_width = 0.0 if grid.full_circle else TWO_PI - (edges[-1] - edges[0])
+    unknown_b = float(signed_bound(np.array(params.unknown_range), params))
+
+    blocks: list[_Rows] = []
+    table_bounds = []
+    table_edges = []
+    for j, el in enumerate(rows_el):
+        row_lam, row_unk = lam[j], unknown[j]
+        shift = 0
+        if grid.full_circle and row_unk.any() and not row_unk.all():
+            shift = int(np.flatnonzero(~row_unk)[0])
+            row_lam, row_unk = np.roll(row_lam, -shift), np.roll(row_unk, -shift)
+        row_unk = _fill_narrow(row_lam, row_unk, fill_beams)
+        row_lam, row_unk = np.roll(row_lam, shift), np.roll(row_unk, shift)
+        lam[j], unknown[j] = row_lam, row_unk
+
+        known = ~row_unk & np.isfinite(row_lam)
+        blocks.append(_Rows(bearings[j][known], row_lam[known], False))
+        beam_b = np.where(row_unk, np.nan, signed_bound(np.nan_to_num(row_lam, nan=np.inf), params))
+
+        centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
+        piece_w = blind_width / max(centres.size, 1)
+        blind_edges = blind_start + np.arange(centres.size + 1) * piece_w
+        if params.unknown == "free":
+            beam_b = np.where(row_unk, params.v_max, beam_b)
+            blind_b = np.full(centres.size, params.v_max)
+        elif params.unknown == "strict":
+            beam_b = np.where(row_unk, unknown_b, beam_b)
+            blocks.append(
+                _Rows(bearings[j][row_unk], np.full(row_unk.sum(), params.unknown_range), True)
+            )
+            if centres.size:
+                n = max(2, math.ceil(blind_width / step) + 1)
+                arc = blind_start + np.linspace(0.0, blind_width, n)
+                blocks.append(_Rows(eta(arc, el), np.full(n, params.unknown_range), True))
+            blind_b = np.full(centres.size, unknown_b)
+        else:
+            beam_b = _sector_runs(row_unk, az, step, el, params, unknown_b, beam_b, blocks)
+            if centres.size:
+                blocks.append(
+                    _Rows(eta(centres, el), np.full(centres.size, params.unknown_range), True)
+                )
+            blind_b = np.full(centres.size, unknown_b)
+        table_edges.append(np.concatenate((edges, blind_edges[1:])))
+        table_bounds.append(np.concatenate((beam_b, blind_b)))
+
+    known_all = ~unknown & np.isfinite(lam)
+    nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
+    if known_all.any():
+        flat = np.where(known_all, lam, np.inf).reshape(-1)
+        k = int(np.argmin(flat))
+        nearest_lambda = float(flat[k])
+        nearest_bearing = bearings.reshape(-1, 3)[k]
+    table = RadialTable(
+        np.array(table_edges), np.array(table_bounds), grid.elevation_edges(), grid.planar
+    )
+    return _boundary_from_rows(
+        params, blocks, nearest_lambda, nearest_bearing, clean.rejected, table, params.v_max
+    )
+
+
+def _sector_runs(
+    row_unk: np.ndarray,
+    az: np.ndarray,
+    step: float,
+    el: float,
+    params: EbsmParams,
+    unknown_b: float,
+    beam_b: np.ndarray,
+    blocks: list[_Rows],
+) -> np.ndarray:
+    """Policy "sector" inside the field of view: each wide unknown run is split into pieces no
+    wider than 90 degrees holding an obstacle at ``unknown_range`` on their centre bearings."""
+    starts, ends = _runs(row_unk)
+    for s, e in zip(starts, ends, strict=True):
+        centres = _pieces(az[s] - step / 2.0, (e - s) * step)
+        blocks.append(_Rows(eta(centres, el), np.full(centres.size, params.unknown_range), True))
+    return np.where(row_unk, unknown_b, beam_b)
+
+
+def _boundary_from_rows(
+    params: EbsmParams,
+    blocks: list[_Rows],
+    nearest_lambda: float,
+    nearest_bearing: np.ndarray,
+    rejected: int,
+    table: RadialTable | None,
+    radius_mps: float,
+) -> Boundary:
+    """Assemble constraint blocks, dropping rows the speed limit implies (``b >= v_max``)."""
+    if blocks:
+        normals = np.concatenate([b.normals.reshape(-1, 3) for b in blocks])
+        lam = np.concatenate([b.lambda_m for b in blocks])
+        assumed = np.concatenate([np.full(b.lambda_m.size, b.assumed) for b in blocks])
+    else:
+        normals, lam, assumed = np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool)
+    bounds = signed_bound(lam, params)
+    keep = potential_ratio(lam, params.d_sf) > 0.0
+    if table is None:
+        table = RadialTable(
+            np.array([[-math.pi, math.pi]]), np.array([[params.v_max]]), np.zeros(2), True
+        )
+    return Boundary(
+        params=params,
+        normals=np.ascontiguousarray(normals[keep]),
+        bounds_mps=bounds[keep],
+        assumed=assumed[keep],
+        lambda_m=lam[keep],
+        radial=table,
+        radius_mps=radius_mps,
+        nearest_lambda_m=nearest_lambda,
+        nearest_bearing=nearest_bearing,
+        rejected=rejected,
+    )

@@ -1,0 +1,145 @@
+"""Energy-based set point modulation (Algorithm 1) in both boundary shapes, and the projection
+``P_R`` of the joystick workspace onto the E-DKB region (Eq. 30).
+
+Vectors have 2 or 3 components (body frame, metres per second); 2-D vectors are treated as 3-D
+ones with zero z and returned with 2 components.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ebsm.boundary import Boundary
+from ebsm.energy import desired_energy, potential_ratio
+from ebsm.projection import FREE, PROJECTED, project_halfspace
+
+DISCHARGE = "discharge"
+INVALID = "invalid_input"
+ZERO_SPEED_MPS = 1e-9
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Modulation:
+    """The modulated set point ``v*`` with the energies of the binding bearing (SPEC §6).
+
+    ``status`` is ``"free"`` when ``v* = v_ref``; otherwise ``"projected"``, ``"yielded"``,
+    ``"infeasible"`` (halfspace fallbacks), ``"discharge"`` (radial, Eq. 6 second case or
+    zero command inside ``d_sf``) or ``"invalid_input"`` (a non-finite command, treated as 0).
+    ``active`` lists the boundary rows active at ``v*`` (halfspace).
+    """
+
+    v_star: np.ndarray
+    status: str
+    active: tuple[int, ...]
+    e_p: float
+    e_k_hat: float
+    e_d: float
+
+    @property
+    def modulated(self) -> bool:
+        """True when the boundary changed the command."""
+        return self.status != FREE
+
+
+def _as3(v: np.ndarray) -> tuple[np.ndarray, int]:
+    """A 3-vector from a 2- or 3-vector, and the original length."""
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.size == 3:
+        return a.copy(), 3
+    if a.size == 2:
+        return np.array([a[0], a[1], 0.0]), 2
+    raise ValueError(f"a velocity has 2 or 3 components, got {a.size}")
+
+
+def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
+    """``v`` scaled down to length ``radius`` if longer."""
+    n = math.sqrt(float(v @ v))
+    return v * (radius / n) if n > radius else v
+
+
+def modulate_halfspace(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str, tuple]:
+    """``v* = argmin_{v in V} |v - v_ref|`` over the admissible set (SPEC §2, halfspace)."""
+    p = project_halfspace(
+        v_ref, boundary.normals, boundary.bounds_mps, boundary.radius_mps, boundary.assumed
+    )
+    return p.point, p.status, p.active
+
+
+def modulate_radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str, tuple]:
+    """``v* = min(|v_ref|, b(u)) u`` with ``b(u)`` the bound of the bin holding ``u`` (Eq. 6).
+
+    A zero command inside ``d_sf`` discharges along the greatest potential gradient
+    (``v* = b_k eta_k``, ``k`` the nearest return). With a planar scan the horizontal part of
+    the command is modulated and the vertical part passes, then ``|v*| <= v_max``.
+    """
+    R = boundary.radius_mps
+    x = v_ref.copy()
+    planar = boundary.radial.planar
+    h = np.array([x[0], x[1], 0.0]) if planar else x
+    speed = math.sqrt(float(h @ h))
+    if speed <= ZERO_SPEED_MPS * max(R, 1.0):
+        b_k = boundary.nearest_bound_mps
+        if b_k < 0.0 and R > 0.0:
+            v = b_k * boundary.nearest_bearing
+            if planar:
+                v = np.array([v[0], v[1], x[2]])
+            return _clip_norm(v, R), DISCHARGE, ()
+        out = _clip_norm(x, R)
+        return out, (FREE if np.array_equal(out, x) else PROJECTED), ()
+    u = h / speed
+    b = boundary.radial_bound_mps(u)
+    v = min(speed, b) * u
+    if planar:
+        v[2] = x[2]
+    v = _clip_norm(v, R)
+    if b < 0.0:
+        return v, DISCHARGE, ()
+    return v, (FREE if np.array_equal(v, x) else PROJECTED), ()
+
+
+def modulate(v_ref: np.ndarray, boundary: Boundary) -> Modulation:
+    """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame)."""
+    x, n = _as3(v_ref)
+    status_override = None
+    if not np.all(np.isfinite(x)):
+        x = np.zeros(3)
+        status_override = INVALID
+    if boundary.params.shape == "radial":
+        v, status, active = modulate_radial(x, boundary)
+    else:
+        v, status, active = modulate_halfspace(x, boundary)
+    params = boundary.params
+    e_p = float(potential_ratio(np.array(boundary.nearest_lambda_m), params.d_sf)) * params.e_max
+    return Modulation(
+        v_star=v[:n],
+        status=status_override or status,
+        active=active,
+        e_p=e_p,
+        e_k_hat=abs(params.e_max - e_p),
+        e_d=desired_energy(x, params),
+    )
+
+
+def project_workspace(xi_m: np.ndarray, boundary: Boundary, k_s: float) -> np.ndarray:
+    """``P_R(xi)``: the handle position ``xi`` (metres) projected onto the E-DKB region
+    ``R = k_s V`` (Euclidean, halfspace) or the star ``rho <= beta(eta)`` (radial), Eq. 30.
+
+    It is Algorithm 1 in joystick units, ``P_R(xi) = k_s v*(xi / k_s)``, so the set point
+    ``P_R(xi) / k_s`` is exactly the modulation of ``v_ref = xi / k_s``.
+    """
+    return k_s * modulate(np.asarray(xi_m, dtype=float) / k_s, boundary).v_star
+
+
+__all__ = [
+    "DISCHARGE",
+    "INVALID",
+    "PROJECTED",
+    "Modulation",
+    "modulate",
+    "modulate_halfspace",
+    "modulate_radial",
+    "project_workspace",
+]

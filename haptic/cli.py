@@ -1,0 +1,112 @@
+"""The ``haptic`` command (SPEC §4): one entry point, subcommands, one-line user errors."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from haptic.config import ConfigError, load, render_defaults
+from haptic.errors import UserError
+from haptic.output import write_csv
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from haptic.scenario import offline_scenario
+    from sim_device.closed_loop import COLUMNS, run
+
+    cfg = load(args.scenario)
+    result = run(offline_scenario(cfg))
+    if args.out:
+        write_csv(Path(args.out), COLUMNS, result.trace)
+    if args.json:
+        print(json.dumps(result.summary))
+    else:
+        s = result.summary
+        md = s["min_distance"]
+        print(
+            f"{s['scenario']}: {s['steps']} steps, shape {s['shape']}, min distance "
+            f"{'n/a' if md is None else f'{md:.4f} m'} at t = {s['min_distance_time']:.3f} s, "
+            f"collision {'YES' if s['collision'] else 'no'}, final speed "
+            f"{s['final_speed']:.3f} m/s"
+        )
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from haptic.reproduce import reproduce
+
+    for line in reproduce(Path(args.out)):
+        print(line)
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from bench.harness import run_benchmarks
+
+    report = run_benchmarks(quick=args.quick, only=args.only, log=None if args.json else print)
+    if args.json:
+        print(json.dumps(report))
+    return 0
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    if args.action == "show":
+        sys.stdout.write(render_defaults())
+        return 0
+    if not args.file:
+        raise UserError("haptic config check: give the file to check")
+    cfg = load(args.file)
+    print(f"{cfg.source}: ok")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    p = argparse.ArgumentParser(
+        prog="haptic",
+        description="Energy-based haptic teleoperation "
+        "master: EBSM set point modulation and the E-DKB.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("simulate", help="offline closed-loop simulation of a scenario")
+    s.add_argument("scenario", help="scenario TOML file")
+    s.add_argument("--out", help="write the per-step trace to this CSV")
+    s.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    s.set_defaults(func=_cmd_simulate)
+
+    r = sub.add_parser("reproduce", help="regenerate the paper's Figs. 2-4 (PNG and CSV)")
+    r.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
+    r.set_defaults(func=_cmd_reproduce)
+
+    b = sub.add_parser("bench", help="run the benchmarks (SPEC §8)")
+    b.add_argument("--quick", action="store_true", help="short runs, for CI")
+    b.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    b.add_argument("--only", action="append", help="run only this benchmark (repeatable)")
+    b.set_defaults(func=_cmd_bench)
+
+    c = sub.add_parser("config", help="show the defaults or check a file")
+    c.add_argument("action", choices=("show", "check"))
+    c.add_argument("file", nargs="?", help="the file to check")
+    c.set_defaults(func=_cmd_config)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``haptic`` command; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, UserError) as exc:
+        print(f"haptic: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("haptic: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

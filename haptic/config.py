@@ -1,0 +1,276 @@
+"""The one config schema (SPEC §5): TOML files for the app and for scenarios.
+
+The schema is derived from the parameter dataclasses (``ebsm.params``, ``haptic.params``,
+``sim_device.params``): each section is one dataclass, each key one field made with
+``ebsm.params.param``. Validation errors are one line naming the file, section, key and reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ebsm.params import EbsmParams
+from haptic.params import HapticParams
+from sim_device.params import OperatorParams, ScannerParams, ScenarioParams, VehicleParams
+from sim_device.world import World, world_from_dicts
+
+SECTIONS: dict[str, type] = {
+    "ebsm": EbsmParams,
+    "haptic": HapticParams,
+    "scanner": ScannerParams,
+    "vehicle": VehicleParams,
+    "operator": OperatorParams,
+}
+SECTION_DOCS: dict[str, str] = {
+    "ebsm": "the method: energies, bounds and unknown bearings (SPEC §2)",
+    "haptic": "rendering the E-DKB on the joystick",
+    "scanner": "the simulated range sensor",
+    "vehicle": "the simulated vehicle (scenarios)",
+    "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
+    "world": "obstacles (scenarios): [[world.obstacles]] tables, see examples/scenarios",
+}
+OPERATOR_SCRIPTS = ("v_ref", "hand_force", "hand_target")
+
+
+class ConfigError(ValueError):
+    """A config or scenario problem, as one line: ``file: [section] key reason``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated config (and scenario, when it has one)."""
+
+    source: str
+    scenario: ScenarioParams
+    ebsm: EbsmParams
+    haptic: HapticParams
+    scanner: ScannerParams
+    vehicle: VehicleParams
+    operator: OperatorParams
+    world: World
+    has_scenario: bool
+
+    def vector3(self, values: list[float]) -> list[float]:
+        """A scenario vector padded to 3 components (z = 0 in 2-D)."""
+        return [float(v) for v in values] + [0.0] * (3 - len(values))
+
+
+def _where(source: str, section: str | None, key: str) -> str:
+    return f"{source}: [{section}] {key}" if section else f"{source}: {key}"
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _coerce(kind: str, value: Any, dims: int, choices: tuple | None) -> Any:
+    """The value converted for ``kind``; raises ValueError with the reason."""
+    if kind == "float":
+        if not _number(value):
+            raise ValueError(f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"must be finite, got {value!r}")
+        return float(value)
+    if kind == "int":
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ValueError(f"must be an integer, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"must be true or false, got {value!r}")
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ValueError(f"must be a string, got {value!r}")
+        if choices and value not in choices:
+            names = " | ".join(f'"{c}"' for c in choices)
+            raise ValueError(f"must be one of {names}, got {value!r}")
+        return value
+    if kind == "vector":
+        if not isinstance(value, list) or not all(_number(v) for v in value):
+            raise ValueError(f"must be a list of {dims} numbers, got {value!r}")
+        if len(value) != dims:
+            raise ValueError(f"must have {dims} components (dims = {dims}), got {len(value)}")
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError(f"must be finite, got {value!r}")
+        return [float(v) for v in value]
+    if kind == "rows":
+        if not isinstance(value, list) or not value:
+            raise ValueError(f"must be a non-empty list of rows [t, {dims} values], got {value!r}")
+        rows = []
+        for i, row in enumerate(value):
+            if not isinstance(row, list) or not all(_number(v) for v in row):
+                raise ValueError(f"row {i} must be a list of numbers, got {row!r}")
+            if len(row) != dims + 1:
+                raise ValueError(
+                    f"row {i} must have {dims + 1} numbers (t and {dims} "
+                    f"components), got {len(row)}"
+                )
+            if not all(math.isfinite(v) for v in row):
+                raise ValueError(f"row {i} must be finite, got {row!r}")
+            if rows and row[0] < rows[-1][0]:
+                raise ValueError(
+                    f"row {i}: times must not decrease, got {row[0]} after {rows[-1][0]}"
+                )
+            if row[0] < 0:
+                raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
+            rows.append([float(v) for v in row])
+        return rows
+    return value
+
+
+def _section(cls: type, table: dict, source: str, section: str | None, dims: int) -> Any:
+    """An instance of parameter dataclass ``cls`` from a TOML table, validated."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, raw in table.items():
+        where = _where(source, section, key)
+        if key not in fields:
+            raise ConfigError(f"{where} is not a known key (known: {', '.join(fields)})")
+        meta = fields[key].metadata
+        try:
+            value = _coerce(meta["kind"], raw, dims, meta.get("choices"))
+        except ValueError as exc:
+            raise ConfigError(f"{where} {exc}") from None
+        for check in meta["checks"]:
+            reason = check(value)
+            if reason:
+                raise ConfigError(f"{where} {reason}")
+        values[key] = value
+    for name, f in fields.items():
+        if name not in values and f.metadata["kind"] == "vector":
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else []
+            values[name] = [float(v) for v in default[:dims]]
+    return cls(**values)
+
+
+def parse(data: dict, source: str = "<config>") -> Config:
+    """A validated :class:`Config` from a decoded TOML document."""
+    top = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    known = set(SECTIONS) | {"world"}
+    for name in tables:
+        if name not in known:
+            raise ConfigError(
+                f"{source}: [{name}] is not a known section (known: {', '.join(sorted(known))})"
+            )
+    raw_dims = top.get("dims", 2)
+    dims = raw_dims if raw_dims in (2, 3) and not isinstance(raw_dims, bool) else 2
+    scenario = _section(ScenarioParams, top, source, None, dims)
+    sections = {
+        name: _section(cls, tables.get(name, {}), source, name, dims)
+        for name, cls in SECTIONS.items()
+    }
+    world_table = tables.get("world", {})
+    for key in world_table:
+        if key != "obstacles":
+            raise ConfigError(f"{source}: [world] {key} is not a known key (known: obstacles)")
+    obstacles = world_table.get("obstacles", [])
+    if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
+        raise ConfigError(f"{source}: [world] obstacles must be [[world.obstacles]] tables")
+    try:
+        world = world_from_dicts(obstacles, dims)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: [world] {exc}") from None
+    operator = sections["operator"]
+    given = [k for k in OPERATOR_SCRIPTS if getattr(operator, k) is not None]
+    if len(given) > 1:
+        raise ConfigError(
+            f"{source}: [operator] give exactly one of v_ref, hand_force, "
+            f"hand_target, got {', '.join(given)}"
+        )
+    ebsm = sections["ebsm"]
+    if ebsm.max_retreat_speed > ebsm.v_max:
+        raise ConfigError(
+            f"{source}: [ebsm] max_retreat_speed must be <= v_max "
+            f"({ebsm.v_max:g}), got {ebsm.max_retreat_speed:g}"
+        )
+    scanner = sections["scanner"]
+    if scanner.range_min >= scanner.range_max:
+        raise ConfigError(
+            f"{source}: [scanner] range_min must be < range_max, got "
+            f"{scanner.range_min:g} >= {scanner.range_max:g}"
+        )
+    if scanner.rows > 1 and scanner.fov_el_deg <= 0.0:
+        raise ConfigError(
+            f"{source}: [scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
+        )
+    has_scenario = bool(set(tables) & {"world", "vehicle", "operator"}) or "duration" in top
+    return Config(
+        source,
+        scenario,
+        ebsm,
+        sections["haptic"],
+        scanner,
+        sections["vehicle"],
+        operator,
+        world,
+        has_scenario,
+    )
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML config or scenario file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    return parse(data, str(p))
+
+
+def defaults() -> Config:
+    """The config with every default."""
+    return parse({}, "<defaults>")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return str(value)
+
+
+def render_defaults() -> str:
+    """Every section and key with its default and comment, as TOML (``haptic config show``)."""
+    lines = [
+        "# ebsm-haptics configuration: every key with its default.",
+        "# Scenario files use the same schema plus the top-level keys below, [vehicle],",
+        "# [operator] and [[world.obstacles]].",
+        "",
+    ]
+
+    def emit(cls: type, header: str | None) -> None:
+        if header:
+            lines.append(f"[{header}]  # {SECTION_DOCS[header]}")
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+            doc = f.metadata["doc"]
+            if default is None:
+                lines.append(f"# {f.name} = ...  # {doc}")
+            else:
+                lines.append(f"{f.name} = {_toml_value(default)}  # {doc}")
+        lines.append("")
+
+    emit(ScenarioParams, None)
+    for name, cls in SECTIONS.items():
+        emit(cls, name)
+    lines += [
+        f"# [[world.obstacles]]  # {SECTION_DOCS['world']}",
+        '# kind = "point" | "sphere" | "segment" | "box"; position, radius, start, end,',
+        "# min, max, velocity (m/s), move_after (s)",
+    ]
+    return "\n".join(lines) + "\n"

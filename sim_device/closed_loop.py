@@ -1,0 +1,175 @@
+"""Offline closed-loop simulation of vehicle + scanner + EBSM (``haptic simulate``).
+
+Deterministic and clock-free: the scanner samples the world at its rate, the boundary is rebuilt
+from each scan, Algorithm 1 modulates the scripted command every step, and the vehicle tracks
+the set point. The true clearance comes from the world's geometry, never from the scan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.modulation import Modulation, modulate
+from ebsm.params import EbsmParams
+from sim_device.params import ScannerParams, VehicleParams
+from sim_device.scanner import Scanner
+from sim_device.vehicle import Vehicle, yaw_matrix
+from sim_device.world import World
+
+COLUMNS = (
+    "t",
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "vref_x",
+    "vref_y",
+    "vref_z",
+    "vstar_x",
+    "vstar_y",
+    "vstar_z",
+    "min_range",
+    "E_p",
+    "E_k_hat",
+    "E_d",
+    "clearance",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Everything a closed-loop run needs; vectors are 3-D (z = 0 in 2-D scenes)."""
+
+    name: str
+    duration_s: float
+    dt_s: float
+    dims: int
+    ebsm: EbsmParams
+    scanner: ScannerParams
+    vehicle: VehicleParams
+    world: World
+    v_ref_rows: tuple[tuple[float, ...], ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """The trace of a run (one row per step, :data:`COLUMNS`) and its summary (SPEC §6)."""
+
+    trace: np.ndarray
+    summary: dict
+
+
+class Schedule:
+    """Piecewise-constant rows ``[t, values...]`` as 3-vectors, zero before the first row."""
+
+    def __init__(self, rows: tuple[tuple[float, ...], ...] | list, dims: int) -> None:
+        arr = np.asarray(rows, dtype=float).reshape(len(rows), -1) if rows else np.zeros((0, 1))
+        self.times = arr[:, 0]
+        self.values = np.zeros((arr.shape[0], 3))
+        self.values[:, :dims] = arr[:, 1 : dims + 1]
+
+    def at(self, t_s: float) -> np.ndarray:
+        """The value holding at time ``t_s``."""
+        k = int(np.searchsorted(self.times, t_s, side="right")) - 1
+        return self.values[k] if k >= 0 else np.zeros(3)
+
+
+def scan_grid(params: ScannerParams) -> ScanGrid:
+    """The beam grid of a scanner config."""
+    return ScanGrid.from_fov(params.fov_deg, params.beams, params.rows, params.fov_el_deg)
+
+
+Modulator = Callable[[np.ndarray, Boundary], Modulation]
+
+
+def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
+    """Simulate a scenario; returns its trace and summary.
+
+    ``modulator`` maps (body-frame ``v_ref``, boundary) to a :class:`Modulation`; the default
+    is Algorithm 1 (benchmarks pass baselines such as a linear CBF).
+    """
+    sc = scenario
+    steps = round(sc.duration_s / sc.dt_s)
+    scanner = Scanner(
+        scan_grid(sc.scanner),
+        sc.scanner.range_min,
+        sc.scanner.range_max,
+        sc.scanner.noise_std,
+        sc.scanner.seed,
+    )
+    pos = np.zeros(3)
+    pos[: sc.dims] = sc.vehicle.position[: sc.dims]
+    vel = np.zeros(3)
+    vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
+    vehicle = Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+    rot = yaw_matrix(math.radians(sc.vehicle.yaw_deg))
+    schedule = Schedule(sc.v_ref_rows, sc.dims)
+    scan_every = (
+        1 if sc.scanner.rate_hz <= 0 else max(1, round(1.0 / (sc.scanner.rate_hz * sc.dt_s)))
+    )
+    radius = sc.ebsm.vehicle_radius
+
+    trace = np.zeros((steps, len(COLUMNS)))
+    boundary: Boundary = Boundary.free(sc.ebsm)
+    min_range = math.inf
+    memo_key: tuple | None = None
+    mod: Modulation | None = None
+    clearance0 = sc.world.clearance(vehicle.position_m, 0.0) - radius
+    min_dist, min_time = clearance0, 0.0
+    path, max_speed = 0.0, 0.0
+    yaw = math.radians(sc.vehicle.yaw_deg)
+    for k in range(steps):
+        t = k * sc.dt_s
+        if k % scan_every == 0:
+            scan = scanner.scan(sc.world, t, vehicle.position_m, yaw)
+            boundary = build_boundary(scan, sc.ebsm)
+            finite = scan.ranges_m[~np.isnan(scan.ranges_m)]
+            min_range = float(finite.min()) if finite.size else math.inf
+            memo_key = None
+        v_ref_body = schedule.at(t)
+        key = (id(boundary), v_ref_body.tobytes())
+        if key != memo_key or mod is None:
+            mod = modulator(v_ref_body, boundary)
+            memo_key = key
+        v_star_world = rot @ mod.v_star
+        before = vehicle.position_m
+        trace[k, 0] = t
+        trace[k, 1:4] = before
+        vehicle.step(v_star_world, sc.dt_s)
+        trace[k, 4:7] = vehicle.velocity_mps
+        trace[k, 7:10] = rot @ v_ref_body
+        trace[k, 10:13] = v_star_world
+        trace[k, 13] = min_range
+        trace[k, 14:17] = (mod.e_p, mod.e_k_hat, mod.e_d)
+        clearance = sc.world.clearance(vehicle.position_m, t + sc.dt_s) - radius
+        trace[k, 17] = clearance
+        if clearance < min_dist:
+            min_dist, min_time = clearance, t + sc.dt_s
+        path += float(np.linalg.norm(vehicle.position_m - before))
+        max_speed = max(max_speed, float(np.linalg.norm(vehicle.velocity_mps)))
+    summary = {
+        "scenario": sc.name,
+        "shape": sc.ebsm.shape,
+        "steps": steps,
+        "min_distance": _finite_or_none(min_dist),
+        "min_distance_time": round(min_time, 9),
+        "collision": bool(min_dist <= 0.0),
+        "final_position": [float(v) for v in vehicle.position_m],
+        "final_speed": float(np.linalg.norm(vehicle.velocity_mps)),
+        "path_length": path,
+        "max_speed": max_speed,
+    }
+    return RunResult(trace, summary)
+
+
+def _finite_or_none(value: float) -> float | None:
+    """JSON has no infinity: an empty world reports ``null``."""
+    return float(value) if math.isfinite(value) else None
