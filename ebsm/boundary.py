@@ -10,12 +10,13 @@ boundary.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
 
-from ebsm.energy import potential_ratio, signed_bound
-from ebsm.geometry import TWO_PI, azimuth_elevation, eta
+from ebsm.energy import signed_bound
+from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan, clean_ranges
 
@@ -96,6 +97,7 @@ class _Rows:
 
     normals: np.ndarray
     lambda_m: np.ndarray
+    bounds_mps: np.ndarray
     assumed: bool
 
 
@@ -155,97 +157,116 @@ def _pieces(start_rad: float, width_rad: float) -> np.ndarray:
     return start_rad + (np.arange(n) + 0.5) * (width_rad / n)
 
 
-def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
-    """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
-    grid = scan.grid
-    clean = clean_ranges(scan, params.vehicle_radius)
-    lam = clean.lambda_m.copy()
-    unknown = clean.unknown.copy()
-    step = grid.azimuth_step_rad
-    fill_beams = math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0
-    rows_el = grid.elevation_rad
-    bearings = grid.bearings()
-    az = grid.azimuth_rad
-    edges = grid.azimuth_edges()
-    blind_start = edges[-1]
-    blind_width = 0.0 if grid.full_circle else TWO_PI - (edges[-1] - edges[0])
-    unknown_b = float(signed_bound(np.array(params.unknown_range), params))
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Layout:
+    """What a boundary needs of a grid and the parameters alone, computed once per pair."""
 
-    blocks: list[_Rows] = []
-    table_bounds = []
-    table_edges = []
-    for j, el in enumerate(rows_el):
+    fill_beams: float
+    unknown_b: float
+    blind_normals: np.ndarray
+    table_edges: np.ndarray
+    blind_bounds: np.ndarray
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
+    """The blind arc behind the field of view, split per policy, and the radial table's edges."""
+    step = grid.azimuth_step_rad
+    edges = grid.azimuth_edges()
+    blind_start = float(edges[-1])
+    blind_width = 0.0 if grid.full_circle else TWO_PI - float(edges[-1] - edges[0])
+    unknown_b = float(signed_bound(np.array(params.unknown_range), params))
+    centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
+    blind_edges = blind_start + np.arange(centres.size + 1) * (blind_width / max(centres.size, 1))
+    if params.unknown == "strict" and centres.size:
+        n = max(2, math.ceil(blind_width / step) + 1)
+        arc = blind_start + np.linspace(0.0, blind_width, n)
+    elif params.unknown == "sector":
+        arc = centres
+    else:
+        arc = np.zeros(0)
+    phi, theta = np.meshgrid(grid.elevation_rad, arc, indexing="ij")
+    blind_b = params.v_max if params.unknown == "free" else unknown_b
+    rows = grid.shape[0]
+    return _Layout(
+        fill_beams=math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0,
+        unknown_b=unknown_b,
+        blind_normals=eta(theta, phi).reshape(-1, 3),
+        table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
+        blind_bounds=np.full((rows, centres.size), blind_b),
+    )
+
+
+def _fill_rows(lam: np.ndarray, unknown: np.ndarray, grid: ScanGrid, fill_beams: float) -> None:
+    """Narrow unknown runs of every row take their smallest valid neighbour (in place); runs
+    wrap around a full circle."""
+    for j in np.flatnonzero(unknown.any(axis=1)):
         row_lam, row_unk = lam[j], unknown[j]
         shift = 0
-        if grid.full_circle and row_unk.any() and not row_unk.all():
+        if grid.full_circle and not row_unk.all():
             shift = int(np.flatnonzero(~row_unk)[0])
             row_lam, row_unk = np.roll(row_lam, -shift), np.roll(row_unk, -shift)
         row_unk = _fill_narrow(row_lam, row_unk, fill_beams)
-        row_lam, row_unk = np.roll(row_lam, shift), np.roll(row_unk, shift)
-        lam[j], unknown[j] = row_lam, row_unk
+        lam[j], unknown[j] = np.roll(row_lam, shift), np.roll(row_unk, shift)
 
-        known = ~row_unk & np.isfinite(row_lam)
-        blocks.append(_Rows(bearings[j][known], row_lam[known], False))
-        beam_b = np.where(row_unk, np.nan, signed_bound(np.nan_to_num(row_lam, nan=np.inf), params))
 
-        centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
-        piece_w = blind_width / max(centres.size, 1)
-        blind_edges = blind_start + np.arange(centres.size + 1) * piece_w
-        if params.unknown == "free":
-            beam_b = np.where(row_unk, params.v_max, beam_b)
-            blind_b = np.full(centres.size, params.v_max)
-        elif params.unknown == "strict":
-            beam_b = np.where(row_unk, unknown_b, beam_b)
-            blocks.append(
-                _Rows(bearings[j][row_unk], np.full(row_unk.sum(), params.unknown_range), True)
+def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
+    """Policy "sector" inside the field of view: each wide unknown run is split into pieces no
+    wider than 90 degrees holding an obstacle at ``unknown_range`` on their centre bearings."""
+    step = grid.azimuth_step_rad
+    az = grid.azimuth_rad
+    out = []
+    for j in np.flatnonzero(unknown.any(axis=1)):
+        starts, ends = _runs(unknown[j])
+        for s, e in zip(starts, ends, strict=True):
+            out.append(eta(_pieces(az[s] - step / 2.0, (e - s) * step), grid.elevation_rad[j]))
+    return np.concatenate(out).reshape(-1, 3) if out else np.zeros((0, 3))
+
+
+def _assumed(normals: np.ndarray, params: EbsmParams, unknown_b: float) -> _Rows:
+    """Rows standing for unknown bearings: an obstacle at ``unknown_range`` on each."""
+    n = normals.shape[0]
+    return _Rows(normals, np.full(n, params.unknown_range), np.full(n, unknown_b), True)
+
+
+def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
+    """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
+    grid = scan.grid
+    layout = _layout(grid, params)
+    clean = clean_ranges(scan, params.vehicle_radius)
+    lam, unknown = clean.lambda_m, clean.unknown
+    if unknown.any():
+        lam, unknown = lam.copy(), unknown.copy()
+        _fill_rows(lam, unknown, grid, layout.fill_beams)
+    bearings = grid.bearings()
+    beam_b = signed_bound(np.where(unknown, np.inf, lam), params)
+    known = ~unknown & np.isfinite(lam)
+    blocks = [_Rows(bearings[known], lam[known], beam_b[known], False)]
+    if params.unknown == "free":
+        beam_b = np.where(unknown, params.v_max, beam_b)
+    else:
+        if unknown.any():
+            beam_b = np.where(unknown, layout.unknown_b, beam_b)
+            in_fov = (
+                bearings[unknown] if params.unknown == "strict" else _sector_normals(unknown, grid)
             )
-            if centres.size:
-                n = max(2, math.ceil(blind_width / step) + 1)
-                arc = blind_start + np.linspace(0.0, blind_width, n)
-                blocks.append(_Rows(eta(arc, el), np.full(n, params.unknown_range), True))
-            blind_b = np.full(centres.size, unknown_b)
-        else:
-            beam_b = _sector_runs(row_unk, az, step, el, params, unknown_b, beam_b, blocks)
-            if centres.size:
-                blocks.append(
-                    _Rows(eta(centres, el), np.full(centres.size, params.unknown_range), True)
-                )
-            blind_b = np.full(centres.size, unknown_b)
-        table_edges.append(np.concatenate((edges, blind_edges[1:])))
-        table_bounds.append(np.concatenate((beam_b, blind_b)))
-
-    known_all = ~unknown & np.isfinite(lam)
+            blocks.append(_assumed(in_fov, params, layout.unknown_b))
+        blocks.append(_assumed(layout.blind_normals, params, layout.unknown_b))
     nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
-    if known_all.any():
-        flat = np.where(known_all, lam, np.inf).reshape(-1)
+    if known.any():
+        flat = np.where(known, lam, np.inf).reshape(-1)
         k = int(np.argmin(flat))
         nearest_lambda = float(flat[k])
         nearest_bearing = bearings.reshape(-1, 3)[k]
     table = RadialTable(
-        np.array(table_edges), np.array(table_bounds), grid.elevation_edges(), grid.planar
+        layout.table_edges,
+        np.concatenate((beam_b, layout.blind_bounds), axis=1),
+        grid.elevation_edges(),
+        grid.planar,
     )
     return _boundary_from_rows(
         params, blocks, nearest_lambda, nearest_bearing, clean.rejected, table, params.v_max
     )
-
-
-def _sector_runs(
-    row_unk: np.ndarray,
-    az: np.ndarray,
-    step: float,
-    el: float,
-    params: EbsmParams,
-    unknown_b: float,
-    beam_b: np.ndarray,
-    blocks: list[_Rows],
-) -> np.ndarray:
-    """Policy "sector" inside the field of view: each wide unknown run is split into pieces no
-    wider than 90 degrees holding an obstacle at ``unknown_range`` on their centre bearings."""
-    starts, ends = _runs(row_unk)
-    for s, e in zip(starts, ends, strict=True):
-        centres = _pieces(az[s] - step / 2.0, (e - s) * step)
-        blocks.append(_Rows(eta(centres, el), np.full(centres.size, params.unknown_range), True))
-    return np.where(row_unk, unknown_b, beam_b)
 
 
 def _boundary_from_rows(
@@ -257,15 +278,16 @@ def _boundary_from_rows(
     table: RadialTable | None,
     radius_mps: float,
 ) -> Boundary:
-    """Assemble constraint blocks, dropping rows the speed limit implies (``b >= v_max``)."""
+    """Assemble constraint blocks (free bearings, ``lambda = +inf``, never reach them)."""
     if blocks:
         normals = np.concatenate([b.normals.reshape(-1, 3) for b in blocks])
         lam = np.concatenate([b.lambda_m for b in blocks])
+        bounds = np.concatenate([b.bounds_mps for b in blocks])
         assumed = np.concatenate([np.full(b.lambda_m.size, b.assumed) for b in blocks])
     else:
-        normals, lam, assumed = np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool)
-    bounds = signed_bound(lam, params)
-    keep = potential_ratio(lam, params.d_sf) > 0.0
+        normals, lam, bounds = np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+        assumed = np.zeros(0, dtype=bool)
+    keep = np.isfinite(lam)
     if table is None:
         table = RadialTable(
             np.array([[-math.pi, math.pi]]), np.array([[params.v_max]]), np.zeros(2), True

@@ -13,8 +13,7 @@ def potential_ratio(lambda_m: np.ndarray, d_sf_m: float) -> np.ndarray:
     ``lambda = +inf`` (free) gives 0, ``lambda = 0`` gives the maximum 4.
     """
     lam = np.asarray(lambda_m, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return (2.0 * d_sf_m / (lam + d_sf_m)) ** 2
+    return np.square(2.0 * d_sf_m / (lam + d_sf_m))
 
 
 def potential_energy(lambda_m: np.ndarray, params: EbsmParams) -> np.ndarray:
@@ -41,9 +40,8 @@ def signed_bound(lambda_m: np.ndarray, params: EbsmParams) -> np.ndarray:
     away, Eq. 6 second case); ``|b_i| = sqrt(2 Ek_hat_i / m)``.
     """
     r = potential_ratio(lambda_m, params.d_sf)
-    outside = params.v_max * np.sqrt(np.clip(1.0 - r, 0.0, None))
-    inside = -np.minimum(params.v_max * np.sqrt(np.clip(r - 1.0, 0.0, None)), params.retreat_cap)
-    return np.where(r <= 1.0, outside, inside)
+    speed = params.v_max * np.sqrt(np.abs(1.0 - r))
+    return np.where(r <= 1.0, speed, -np.minimum(speed, params.retreat_cap))
 
 
 def edkb(bound_mps: np.ndarray, k_s_m_per_mps: float) -> np.ndarray:

@@ -45,14 +45,11 @@ class CleanRanges:
 def clean_ranges(scan: Scan, vehicle_radius_m: float = 0.0) -> CleanRanges:
     """Apply REP 117 and ``vehicle_radius`` to a scan's ranges (SPEC §2, invalid ranges)."""
     r = scan.ranges_m
-    with np.errstate(invalid="ignore"):
-        negative = np.isfinite(r) & (r < 0.0)
-        below = np.isfinite(r) & (r < scan.range_min_m) & ~negative
-    unknown = np.isnan(r) | negative | below
-    lam = np.where(unknown, np.nan, r)
-    lam = np.where(np.isneginf(lam), 0.0, lam)
-    with np.errstate(invalid="ignore"):
-        lam = np.where(np.isfinite(lam), np.maximum(lam - vehicle_radius_m, 0.0), lam)
+    finite = np.isfinite(r)
+    negative = finite & (r < 0.0)
+    unknown = np.isnan(r) | (finite & (r < scan.range_min_m)) | negative
+    lam = np.where(finite, np.maximum(r - vehicle_radius_m, 0.0), np.where(r < 0.0, 0.0, r))
+    lam[unknown] = np.nan
     return CleanRanges(lam, unknown, int(np.count_nonzero(negative)))
 
 
