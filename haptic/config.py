@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ebsm.params import EbsmParams
+from firmware_iface.params import DeviceParams
 from haptic.params import HapticParams
 from sim_device.params import OperatorParams, ScannerParams, ScenarioParams, VehicleParams
 from sim_device.world import World, world_from_dicts
@@ -21,6 +22,7 @@ from sim_device.world import World, world_from_dicts
 SECTIONS: dict[str, type] = {
     "ebsm": EbsmParams,
     "haptic": HapticParams,
+    "device": DeviceParams,
     "scanner": ScannerParams,
     "vehicle": VehicleParams,
     "operator": OperatorParams,
@@ -28,6 +30,7 @@ SECTIONS: dict[str, type] = {
 SECTION_DOCS: dict[str, str] = {
     "ebsm": "the method: energies, bounds and unknown bearings (SPEC §2)",
     "haptic": "rendering the E-DKB on the joystick",
+    "device": "the joystick: transport, node id, watchdogs, spec (preset or overrides)",
     "scanner": "the simulated range sensor",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
@@ -48,6 +51,7 @@ class Config:
     scenario: ScenarioParams
     ebsm: EbsmParams
     haptic: HapticParams
+    device: DeviceParams
     scanner: ScannerParams
     vehicle: VehicleParams
     operator: OperatorParams
@@ -120,6 +124,10 @@ def _coerce(kind: str, value: Any, dims: int, choices: tuple | None) -> Any:
                 raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
             rows.append([float(v) for v in row])
         return rows
+    if kind == "table":
+        if not isinstance(value, dict):
+            raise ValueError(f"must be a table, got {value!r}")
+        return value
     return value
 
 

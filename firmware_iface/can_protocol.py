@@ -1,0 +1,208 @@
+"""The joystick's CAN protocol (SPEC §7): typed messages and their hot-path codecs.
+
+Frame layouts come from the shipped DBC (``firmware_iface.dbc``); this module only gives them
+types and physical units. Frame id = the DBC's base id + node id (CANopen style: state
+``0x180``/``0x280``, command ``0x200``, heartbeat ``0x700``), so several joysticks share a bus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import struct
+
+from firmware_iface.dbc import load_layouts
+
+LAYOUTS = load_layouts()
+_POS = LAYOUTS["DEVICE_STATE_POS"]
+_FORCE = LAYOUTS["DEVICE_STATE_FORCE"]
+_CMD = LAYOUTS["MASTER_COMMAND"]
+_HB = LAYOUTS["DEVICE_HEARTBEAT"]
+
+STATE_POS_ID = _POS.base_id
+STATE_FORCE_ID = _FORCE.base_id
+COMMAND_ID = _CMD.base_id
+HEARTBEAT_ID = _HB.base_id
+MAX_NODE_ID = 0x7F
+PROTOCOL_VERSION = 1
+POSITION_LSB_M = _POS.signals[0].scale
+FORCE_LSB_N = _FORCE.signals[0].scale
+_RAW_MIN, _RAW_MAX = -32768, 32767
+
+
+class Mode(enum.IntEnum):
+    """What the device does with a command's three values."""
+
+    IDLE = 0
+    POSITION = 1
+    FORCE = 2
+
+
+class Status(enum.IntFlag):
+    """Status bits of the device state (DBC comment of ``status``)."""
+
+    MOTORS_ON = 1
+    ENGAGED = 2
+    WATCHDOG = 4
+    FAULT = 8
+    CALIBRATED = 16
+    ADMITTANCE = 32
+
+
+class Fault(enum.IntFlag):
+    """Fault flags of the heartbeat (DBC comment of ``fault_flags``)."""
+
+    WATCHDOG_TRIP = 1
+    STUCK_SENSOR = 2
+    FORCE_LIMIT = 4
+    WORKSPACE_LIMIT = 8
+    BAD_FRAMES = 16
+    OVER_TEMPERATURE = 32
+
+
+class NodeState(enum.IntEnum):
+    """The device's state in its heartbeat."""
+
+    BOOT = 0
+    IDLE = 1
+    ACTIVE = 2
+    FAULT = 3
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class StatePosition:
+    """``DEVICE_STATE_POS``: handle position (m, device frame), status bits, sample counter."""
+
+    position_m: tuple[float, float, float]
+    status: int
+    counter: int
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class StateForce:
+    """``DEVICE_STATE_FORCE``: sensed handle force (N), buttons, the same sample counter."""
+
+    force_n: tuple[float, float, float]
+    buttons: int
+    counter: int
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Command:
+    """``MASTER_COMMAND``: a mode and three values (m in POSITION mode, N in FORCE mode)."""
+
+    mode: Mode
+    values: tuple[float, float, float]
+    counter: int
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """``DEVICE_HEARTBEAT``: node state, protocol version, fault flags, uptime (ms)."""
+
+    node_state: NodeState
+    protocol_version: int
+    fault_flags: int
+    uptime_ms: int
+
+
+Message = StatePosition | StateForce | Command | Heartbeat
+
+
+class DecodeError(ValueError):
+    """A frame that is not a valid message of this protocol (counted and dropped)."""
+
+
+def _raw(value: float, lsb: float) -> int:
+    """A physical value as a saturated int16 raw value (NaN -> 0)."""
+    if not math.isfinite(value):
+        return 0 if math.isnan(value) else (_RAW_MAX if value > 0 else _RAW_MIN)
+    return max(_RAW_MIN, min(_RAW_MAX, round(value / lsb)))
+
+
+def command_lsb(mode: Mode) -> float:
+    """Units of a command's raw values: metres or newtons per bit (1 for IDLE)."""
+    return POSITION_LSB_M if mode == Mode.POSITION else FORCE_LSB_N if mode == Mode.FORCE else 1.0
+
+
+def frame_id(base_id: int, node_id: int) -> int:
+    """The CAN id of a message for a node."""
+    return base_id + node_id
+
+
+def encode(message: Message, node_id: int) -> tuple[int, bytes]:
+    """(CAN id, 8-byte payload) of a message for ``node_id``; values saturate at the range."""
+    if isinstance(message, StatePosition):
+        x, y, z = message.position_m
+        data = _POS.codec.pack(
+            _raw(x, POSITION_LSB_M),
+            _raw(y, POSITION_LSB_M),
+            _raw(z, POSITION_LSB_M),
+            message.status & 0xFF,
+            message.counter & 0xFF,
+        )
+        return STATE_POS_ID + node_id, data
+    if isinstance(message, StateForce):
+        x, y, z = message.force_n
+        data = _FORCE.codec.pack(
+            _raw(x, FORCE_LSB_N),
+            _raw(y, FORCE_LSB_N),
+            _raw(z, FORCE_LSB_N),
+            message.buttons & 0xFF,
+            message.counter & 0xFF,
+        )
+        return STATE_FORCE_ID + node_id, data
+    if isinstance(message, Command):
+        lsb = command_lsb(message.mode)
+        x, y, z = message.values
+        raw = (0, 0, 0) if message.mode == Mode.IDLE else (_raw(x, lsb), _raw(y, lsb), _raw(z, lsb))
+        data = _CMD.codec.pack(int(message.mode), message.counter & 0xFF, *raw)
+        return COMMAND_ID + node_id, data
+    if isinstance(message, Heartbeat):
+        data = _HB.codec.pack(
+            int(message.node_state),
+            message.protocol_version & 0xFF,
+            message.fault_flags & 0xFFFF,
+            message.uptime_ms & 0xFFFFFFFF,
+        )
+        return HEARTBEAT_ID + node_id, data
+    raise TypeError(f"not a protocol message: {message!r}")
+
+
+def decode(can_id: int, data: bytes, node_id: int) -> Message | None:
+    """The message of a frame addressed to/from ``node_id``; ``None`` for other ids (another
+    node's traffic); :class:`DecodeError` for a malformed frame of ours."""
+    base = can_id - node_id
+    try:
+        if base == STATE_POS_ID:
+            x, y, z, status, counter = _POS.codec.unpack(data)
+            return StatePosition(
+                (x * POSITION_LSB_M, y * POSITION_LSB_M, z * POSITION_LSB_M), status, counter
+            )
+        if base == STATE_FORCE_ID:
+            x, y, z, buttons, counter = _FORCE.codec.unpack(data)
+            return StateForce((x * FORCE_LSB_N, y * FORCE_LSB_N, z * FORCE_LSB_N), buttons, counter)
+        if base == COMMAND_ID:
+            mode, counter, x, y, z = _CMD.codec.unpack(data)
+            if mode > Mode.FORCE:
+                raise DecodeError(f"command mode {mode} is not IDLE, POSITION or FORCE")
+            lsb = command_lsb(Mode(mode))
+            return Command(Mode(mode), (x * lsb, y * lsb, z * lsb), counter)
+        if base == HEARTBEAT_ID:
+            state, version, faults, uptime = _HB.codec.unpack(data)
+            if state > NodeState.FAULT:
+                raise DecodeError(f"heartbeat node state {state} is unknown")
+            return Heartbeat(NodeState(state), version, faults, uptime)
+    except struct.error:
+        raise DecodeError(f"frame 0x{can_id:03X} has {len(data)} bytes, expected 8") from None
+    return None
+
+
+def counter_gap(previous: int | None, current: int) -> int:
+    """Frames missing between two counters (mod 256): 0 in order, > 0 lost, < 0 reordered or
+    repeated (a step back of up to 127)."""
+    if previous is None:
+        return 0
+    d = (current - previous - 1) % 256
+    return d if d < 128 else d - 256
