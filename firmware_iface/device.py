@@ -1,0 +1,303 @@
+"""The device interface the haptic loop uses for every joystick (SPEC §7).
+
+A :class:`Device` speaks the protocol of ``can_protocol`` over any :class:`FrameLink` (a
+python-can bus, a serial port, a recorded session). It never blocks the caller: ``poll`` drains
+what has arrived and returns the latest state, ``send`` writes one command or drops it. It runs
+the master watchdog (no state for ``master_watchdog_s`` -> fault), counts good, bad, lost and
+reordered frames, and when the link breaks it reconnects by itself from a background thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable
+
+from firmware_iface.can_protocol import (
+    Command,
+    DecodeError,
+    Fault,
+    Heartbeat,
+    Mode,
+    StateForce,
+    StatePosition,
+    Status,
+    counter_gap,
+    decode,
+    encode,
+)
+from firmware_iface.params import DeviceSpec
+
+
+class LinkLost(Exception):
+    """The transport under a link failed (port closed, adapter unplugged)."""
+
+
+class FrameLink(ABC):
+    """Raw frame I/O of one transport: CAN ids and 8-byte payloads, never blocking."""
+
+    bad_frames: int = 0
+
+    @abstractmethod
+    def open(self) -> None:
+        """Open the transport (may block briefly; called from the reconnect thread too)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Close the transport; safe to call twice."""
+
+    @abstractmethod
+    def read(self) -> Iterable[tuple[int, bytes]]:
+        """Every frame that has arrived, without waiting; :class:`LinkLost` if the link broke."""
+
+    @abstractmethod
+    def write(self, can_id: int, data: bytes) -> bool:
+        """Send one frame without waiting; False when it had to be dropped."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DeviceState:
+    """The joystick's latest state: handle position (m) and sensed force (N) in the device
+    frame, buttons, status bits, sample counter, and when it arrived (``received_s``, the
+    master's monotonic clock)."""
+
+    position_m: tuple[float, float, float]
+    force_n: tuple[float, float, float]
+    buttons: int
+    status: int
+    counter: int
+    received_s: float
+
+    @property
+    def engaged(self) -> bool:
+        """True when the device follows commands (motors on, not idled by its watchdog)."""
+        return bool(self.status & Status.ENGAGED)
+
+
+@dataclasses.dataclass
+class DeviceHealth:
+    """Counters of a device's link (SPEC §6 ``haptic device monitor``)."""
+
+    frames_ok: int = 0
+    frames_bad: int = 0
+    lost: int = 0
+    reordered: int = 0
+    reconnects: int = 0
+    watchdog_trips: int = 0
+    faults: int = 0
+    fault_flags: int = 0
+    commands_sent: int = 0
+    commands_dropped: int = 0
+    connected: bool = False
+    watchdog: bool = True
+
+    def as_dict(self) -> dict:
+        """The counters as a JSON-ready dict."""
+        return dataclasses.asdict(self)
+
+
+class Device:
+    """A joystick on a frame link: non-blocking state, commands, watchdog and reconnection."""
+
+    def __init__(
+        self,
+        link_factory: Callable[[], FrameLink],
+        spec: DeviceSpec,
+        node_id: int = 1,
+        master_watchdog_s: float = 0.004,
+        reconnect_s: float = 0.2,
+        clock: Callable[[], float] = time.monotonic,
+        on_frame: Callable[[int, bytes, bool], None] | None = None,
+    ) -> None:
+        self.spec = spec
+        self.node_id = node_id
+        self.master_watchdog_s = master_watchdog_s
+        self.reconnect_s = reconnect_s
+        self.health = DeviceHealth()
+        self.state: DeviceState | None = None
+        self.heartbeat: Heartbeat | None = None
+        self._factory = link_factory
+        self._clock = clock
+        self._on_frame = on_frame
+        self._link: FrameLink | None = None
+        self._pending: FrameLink | None = None
+        self._reconnecting: threading.Thread | None = None
+        self._closed = threading.Event()
+        self._pos: StatePosition | None = None
+        self._force: StateForce | None = None
+        self._last_rx_s: float | None = None
+        self._last_pos_counter: int | None = None
+        self._cmd_counter = 0
+        self._link_bad_seen = 0
+
+    def open(self) -> None:
+        """Open the link; if that fails, keep trying in the background (``poll`` reports it)."""
+        self._closed.clear()
+        try:
+            link = self._factory()
+            link.open()
+        except Exception:
+            self._start_reconnect()
+            return
+        self._attach(link)
+
+    def close(self) -> None:
+        """Stop reconnecting and close the link (send an IDLE command first when possible)."""
+        if self._link is not None:
+            try:
+                self.send(Mode.IDLE, (0.0, 0.0, 0.0))
+            except LinkLost:
+                pass
+        self._closed.set()
+        if self._reconnecting is not None:
+            self._reconnecting.join(timeout=2.0)
+        for link in (self._link, self._pending):
+            if link is not None:
+                link.close()
+        self._link = self._pending = None
+        self.health.connected = False
+
+    def __enter__(self) -> Device:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def ok(self) -> bool:
+        """True when connected and the state is fresh (the master watchdog is not tripped)."""
+        return self.health.connected and not self.health.watchdog
+
+    def poll(self, now_s: float | None = None) -> DeviceState | None:
+        """Drain the arrived frames and run the watchdog; the latest state (None before any)."""
+        now = self._clock() if now_s is None else now_s
+        if self._link is None and self._pending is not None:
+            self._attach(self._pending)
+            self._pending = None
+            self.health.reconnects += 1
+        link = self._link
+        if link is not None:
+            try:
+                for can_id, data in link.read():
+                    self._handle(can_id, data, now)
+            except LinkLost:
+                self._lose_link()
+            bad = link.bad_frames
+            if bad != self._link_bad_seen:
+                self.health.frames_bad += bad - self._link_bad_seen
+                self._link_bad_seen = bad
+        self._watchdog(now)
+        return self.state
+
+    def send(self, mode: Mode, values: tuple[float, float, float]) -> bool:
+        """Send one command (counter assigned here); False when it could not go out."""
+        link = self._link
+        if link is None:
+            self.health.commands_dropped += 1
+            return False
+        cmd = Command(mode, values, self._cmd_counter)
+        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        can_id, data = encode(cmd, self.node_id)
+        try:
+            sent = link.write(can_id, data)
+        except LinkLost:
+            self._lose_link()
+            sent = False
+        if sent:
+            self.health.commands_sent += 1
+            if self._on_frame is not None:
+                self._on_frame(can_id, data, False)
+        else:
+            self.health.commands_dropped += 1
+        return sent
+
+    def _handle(self, can_id: int, data: bytes, now: float) -> None:
+        try:
+            msg = decode(can_id, data, self.node_id)
+        except DecodeError:
+            self.health.frames_bad += 1
+            return
+        if msg is None or isinstance(msg, Command):
+            return
+        self.health.frames_ok += 1
+        if self._on_frame is not None:
+            self._on_frame(can_id, data, True)
+        self._last_rx_s = now
+        if isinstance(msg, Heartbeat):
+            if msg.fault_flags & ~self.health.fault_flags & ~Fault.WATCHDOG_TRIP:
+                self.health.faults += 1
+            self.health.fault_flags = msg.fault_flags
+            self.heartbeat = msg
+            return
+        if isinstance(msg, StatePosition):
+            gap = counter_gap(self._last_pos_counter, msg.counter)
+            if gap > 0:
+                self.health.lost += gap
+            elif gap < 0:
+                self.health.reordered += 1
+                return
+            self._last_pos_counter = msg.counter
+            self._pos = msg
+        else:
+            self._force = msg
+        pos = self._pos
+        if pos is None:
+            return
+        force = self._force
+        self.state = DeviceState(
+            pos.position_m,
+            force.force_n if force is not None and force.counter == pos.counter else (
+                self.state.force_n if self.state is not None else (0.0, 0.0, 0.0)
+            ),
+            force.buttons if force is not None else 0,
+            pos.status,
+            pos.counter,
+            now,
+        )
+
+    def _watchdog(self, now: float) -> None:
+        stale = self._last_rx_s is None or now - self._last_rx_s > self.master_watchdog_s
+        if stale and not self.health.watchdog:
+            self.health.watchdog_trips += 1
+            self.health.faults += 1
+        self.health.watchdog = stale
+
+    def _attach(self, link: FrameLink) -> None:
+        self._link = link
+        self._link_bad_seen = link.bad_frames
+        self._last_pos_counter = None
+        self.health.connected = True
+
+    def _lose_link(self) -> None:
+        link, self._link = self._link, None
+        self.health.connected = False
+        self.health.faults += 1
+        if link is not None:
+            try:
+                link.close()
+            except Exception:
+                pass
+        self._start_reconnect()
+
+    def _start_reconnect(self) -> None:
+        if self._closed.is_set() or (self._reconnecting and self._reconnecting.is_alive()):
+            return
+        self._reconnecting = threading.Thread(target=self._reconnect, name="device-reconnect",
+                                              daemon=True)
+        self._reconnecting.start()
+
+    def _reconnect(self) -> None:
+        while not self._closed.wait(self.reconnect_s):
+            try:
+                link = self._factory()
+                link.open()
+            except Exception:
+                continue
+            if self._closed.is_set():
+                link.close()
+                return
+            self._pending = link
+            return
