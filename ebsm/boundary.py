@@ -18,6 +18,7 @@ import numpy as np
 from ebsm.energy import signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
+from ebsm.projection import relax_soft
 from ebsm.scan import Scan, clean_ranges
 
 MAX_PIECE_RAD = math.pi / 2.0
@@ -45,7 +46,9 @@ class Boundary:
 
     ``normals`` (M, 3) are unit bearings, ``bounds_mps`` (M,) their signed bounds,
     ``assumed`` (M,) marks constraints that stand for unknown bearings (they yield first when
-    the constraints conflict), ``lambda_m`` (M,) the clearances behind them. ``nearest_*``
+    the constraints conflict), ``yielded`` (M,) those of them whose bound was raised because
+    the measured ones forbid it (``ebsm.projection.relax_soft``), ``lambda_m`` (M,) the
+    clearances behind them. ``nearest_*``
     describe the nearest measured return (the binding bearing of the energies, largest
     ``E_p``), ``rejected`` counts invalid beams of the scan.
     """
@@ -57,6 +60,7 @@ class Boundary:
     lambda_m: np.ndarray
     radial: RadialTable
     radius_mps: float
+    yielded: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
     nearest_lambda_m: float = math.inf
     nearest_bearing: np.ndarray = dataclasses.field(
         default_factory=lambda: np.array([1.0, 0.0, 0.0])
@@ -288,6 +292,11 @@ def _boundary_from_rows(
         normals, lam, bounds = np.zeros((0, 3)), np.zeros(0), np.zeros(0)
         assumed = np.zeros(0, dtype=bool)
     keep = np.isfinite(lam)
+    yielded = np.zeros(bounds.size, dtype=bool)
+    if assumed.any() and bounds.size and (bounds.min() < 0.0):
+        relaxed = relax_soft(normals, bounds, radius_mps, assumed)
+        yielded = relaxed > bounds
+        bounds = relaxed
     if table is None:
         table = RadialTable(
             np.array([[-math.pi, math.pi]]), np.array([[params.v_max]]), np.zeros(2), True
@@ -298,6 +307,7 @@ def _boundary_from_rows(
         bounds_mps=bounds[keep],
         assumed=assumed[keep],
         lambda_m=lam[keep],
+        yielded=yielded[keep],
         radial=table,
         radius_mps=radius_mps,
         nearest_lambda_m=nearest_lambda,

@@ -14,11 +14,12 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.energy import desired_energy, potential_ratio
-from ebsm.projection import FREE, PROJECTED, project_halfspace
+from ebsm.projection import FREE, PROJECTED, YIELDED, project_halfspace
 
 DISCHARGE = "discharge"
 INVALID = "invalid_input"
 ZERO_SPEED_MPS = 1e-9
+HUGE_MPS = 1e9
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -63,8 +64,18 @@ def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
 def modulate_halfspace(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str, tuple]:
     """``v* = argmin_{v in V} |v - v_ref|`` over the admissible set (SPEC §2, halfspace)."""
     p = project_halfspace(
-        v_ref, boundary.normals, boundary.bounds_mps, boundary.radius_mps, boundary.assumed
+        v_ref,
+        boundary.normals,
+        boundary.bounds_mps,
+        boundary.radius_mps,
+        boundary.assumed,
+        relaxed=True,
     )
+    if p.status == PROJECTED and boundary.yielded.any():
+        rows = np.flatnonzero(boundary.yielded)
+        tol = 1e-9 * max(1.0, boundary.radius_mps)
+        if np.any(boundary.normals[rows] @ p.point >= boundary.bounds_mps[rows] - tol):
+            return p.point, YIELDED, p.active
     return p.point, p.status, p.active
 
 
@@ -107,6 +118,9 @@ def modulate(v_ref: np.ndarray, boundary: Boundary) -> Modulation:
     if not np.all(np.isfinite(x)):
         x = np.zeros(3)
         status_override = INVALID
+    big = float(np.abs(x).max())
+    if big > HUGE_MPS:
+        x = x * (HUGE_MPS / big)
     if boundary.params.shape == "radial":
         v, status, active = modulate_radial(x, boundary)
     else:

@@ -33,53 +33,89 @@ class Projection:
     status: str
 
 
+def _dot(a: list[float], b: list[float]) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _gram_solve(normals: list[list[float]], a: list[float]) -> list[float] | None:
+    """``(N N')^{-1} N a`` for at most three active normals (rows of N), in plain floats."""
+    q = len(normals)
+    rhs = [_dot(n, a) for n in normals]
+    if q == 1:
+        g = _dot(normals[0], normals[0])
+        return [rhs[0] / g] if g > 0.0 else None
+    g = [[_dot(ni, nj) for nj in normals] for ni in normals]
+    if q == 2:
+        det = g[0][0] * g[1][1] - g[0][1] * g[1][0]
+        if abs(det) < 1e-300:
+            return None
+        return [
+            (rhs[0] * g[1][1] - g[0][1] * rhs[1]) / det,
+            (g[0][0] * rhs[1] - g[1][0] * rhs[0]) / det,
+        ]
+    c00 = g[1][1] * g[2][2] - g[1][2] * g[2][1]
+    c01 = g[1][2] * g[2][0] - g[1][0] * g[2][2]
+    c02 = g[1][0] * g[2][1] - g[1][1] * g[2][0]
+    det = g[0][0] * c00 + g[0][1] * c01 + g[0][2] * c02
+    if abs(det) < 1e-300:
+        return None
+    inv = [
+        [c00, g[0][2] * g[2][1] - g[0][1] * g[2][2], g[0][1] * g[1][2] - g[0][2] * g[1][1]],
+        [c01, g[0][0] * g[2][2] - g[0][2] * g[2][0], g[0][2] * g[1][0] - g[0][0] * g[1][2]],
+        [c02, g[0][1] * g[2][0] - g[0][0] * g[2][1], g[0][0] * g[1][1] - g[0][1] * g[1][0]],
+    ]
+    return [(inv[i][0] * rhs[0] + inv[i][1] * rhs[1] + inv[i][2] * rhs[2]) / det for i in range(3)]
+
+
 def _polytope(
     x: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float
 ) -> tuple[np.ndarray, list[int], bool]:
-    """``proj_P(x)`` for ``P = {v : A v <= b}``; returns (point, active rows, feasible)."""
-    v = x.copy()
-    act: list[int] = []
-    u = np.zeros(0)
+    """``proj_P(x)`` for ``P = {v : A v <= b}`` (3-vectors); returns (point, active rows,
+    feasible). One matrix-vector product per added constraint; the rest is plain floats."""
     if A.shape[0] == 0:
-        return v, act, True
+        return x.copy(), [], True
+    v = x.copy()
+    w = v.tolist()
+    act: list[int] = []
+    normals: list[list[float]] = []
+    u: list[float] = []
     for _ in range(_MAX_STEPS):
         viol = A @ v - b
-        p = int(np.argmax(viol))
+        p = int(viol.argmax())
         if viol[p] <= tol:
             return v, act, True
-        a = A[p]
+        a = A[p].tolist()
+        bp = float(b[p])
         u_p = 0.0
         while True:
-            if act:
-                N = A[act]
-                try:
-                    r = np.linalg.solve(N @ N.T, N @ a)
-                except np.linalg.LinAlgError:
-                    r = np.linalg.lstsq(N.T, a, rcond=None)[0]
-                z = a - N.T @ r
+            if normals:
+                r = _gram_solve(normals, a)
+                if r is None:
+                    return v, act, False
+                z = [a[k] - sum(r[j] * normals[j][k] for j in range(len(r))) for k in range(3)]
             else:
-                r = np.zeros(0)
+                r = []
                 z = a
-            zz = float(z @ z)
-            t_full = (float(a @ v) - b[p]) / zz if zz > 1e-18 else math.inf
-            pos = r > 1e-15
+            zz = _dot(z, z)
+            t_full = (_dot(a, w) - bp) / zz if zz > 1e-18 else math.inf
             t_drop, j_drop = math.inf, -1
-            if pos.any():
-                ratios = np.where(pos, u / np.where(pos, r, 1.0), math.inf)
-                j_drop = int(np.argmin(ratios))
-                t_drop = float(ratios[j_drop])
+            for j, rj in enumerate(r):
+                if rj > 1e-15 and u[j] / rj < t_drop:
+                    t_drop, j_drop = u[j] / rj, j
             if math.isinf(t_full) and math.isinf(t_drop):
                 return v, act, False
             if t_full <= t_drop:
-                v = v - t_full * z
-                u = np.append(u - t_full * r, u_p + t_full)
+                w = [w[k] - t_full * z[k] for k in range(3)]
+                u = [uj - t_full * rj for uj, rj in zip(u, r, strict=True)] + [u_p + t_full]
                 act.append(p)
+                normals.append(a)
                 break
             if zz > 1e-18:
-                v = v - t_drop * z
-            u = np.delete(u - t_drop * r, j_drop)
+                w = [w[k] - t_drop * z[k] for k in range(3)]
+            u = [uj - t_drop * rj for uj, rj in zip(u, r, strict=True)]
             u_p += t_drop
-            del act[j_drop]
+            del u[j_drop], act[j_drop], normals[j_drop]
+        v = np.array(w)
     return v, act, False
 
 
@@ -107,6 +143,20 @@ def _affine_root(
     return s if lo - 1e-12 <= s <= hi + 1e-12 else None
 
 
+def _as3(x: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Problems in 1 to 3 dimensions padded to 3 (the solver's inner algebra is 3-D)."""
+    d = x.size
+    if d == 3:
+        return np.asarray(x, dtype=float), np.asarray(A, dtype=float).reshape(-1, 3), 3
+    if d > 3:
+        raise ValueError(f"projection problems have at most 3 dimensions, got {d}")
+    x3 = np.zeros(3)
+    x3[:d] = x
+    A3 = np.zeros((A.shape[0], 3))
+    A3[:, :d] = np.asarray(A, dtype=float).reshape(-1, d)
+    return x3, A3, d
+
+
 def project_polytope_ball(
     x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float
 ) -> tuple[np.ndarray, list[int], bool]:
@@ -114,6 +164,14 @@ def project_polytope_ball(
 
     Infeasible problems return ``feasible = False`` and a point of no meaning.
     """
+    x, A, d = _as3(np.asarray(x, dtype=float).reshape(-1), np.asarray(A, dtype=float))
+    v, act, ok = _project_polytope_ball(x, A, np.asarray(b, dtype=float), R)
+    return v[:d], act, ok
+
+
+def _project_polytope_ball(
+    x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float
+) -> tuple[np.ndarray, list[int], bool]:
     tol = 1e-12 * max(1.0, R)
     v, act, ok = _polytope(x, A, b, tol)
     if not ok:
@@ -123,23 +181,24 @@ def project_polytope_ball(
     v0, _, _ = _polytope(np.zeros_like(x), A, b, tol)
     if float(v0 @ v0) > R * R * (1.0 + 1e-9):
         return v0, [], False
-    lo, hi, cur = 0.0, 1.0, act
-    best = v0
+    lo, hi = 0.0, 1.0
+    best, best_act = v0, []
+    s = min(1.0, R / math.sqrt(float(x @ x)))
     for _ in range(80):
-        s = _affine_root(x, A, b, cur, R, lo, hi)
-        if s is not None:
-            vs, act_s, _ = _polytope(s * x, A, b, tol)
-            if abs(math.sqrt(float(vs @ vs)) - R) <= 1e-10 * R:
-                return _into_ball(vs, R), act_s, True
-        mid = 0.5 * (lo + hi)
-        vm, cur, _ = _polytope(mid * x, A, b, tol)
-        if float(vm @ vm) > R * R:
-            hi = mid
+        vs, act_s, _ = _polytope(s * x, A, b, tol)
+        n = math.sqrt(float(vs @ vs))
+        if abs(n - R) <= 1e-10 * R:
+            return _into_ball(vs, R), act_s, True
+        if n > R:
+            hi = min(hi, s)
         else:
-            lo, best = mid, vm
+            lo = max(lo, s)
+            best, best_act = vs, act_s
         if hi - lo < 1e-15:
             break
-    return _into_ball(best, R), cur, True
+        root = _affine_root(x, A, b, act_s, R, lo, hi)
+        s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
+    return _into_ball(best, R), best_act, True
 
 
 def _into_ball(v: np.ndarray, R: float) -> np.ndarray:
@@ -201,38 +260,81 @@ def _ball_solve(H: np.ndarray, g: np.ndarray, R: float) -> np.ndarray:
     return _into_ball(Q @ (q / (lam + hi)), R)
 
 
+def relax_soft(A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray) -> np.ndarray:
+    """Bounds where each ``soft`` row that conflicts with the hard rows (within ``|v| <= R``)
+    is raised to the least value they allow: ``max(b_i, min over hard ∩ ball of <a_i, v>)``.
+
+    This is how assumptions about unknown bearings yield to measurements (SPEC §2): a retreat
+    may back into a blind sector at the retreat speed and no faster. It depends on the
+    boundary alone, so it is done once per scan, not once per tick.
+    """
+    b = np.asarray(b, dtype=float)
+    soft_idx = np.flatnonzero(soft)
+    if soft_idx.size == 0:
+        return b
+    x, A3, _ = _as3(np.zeros(np.asarray(A).shape[1]), np.asarray(A, dtype=float))
+    hard_idx = np.flatnonzero(~soft)
+    A_h, b_h = A3[hard_idx], b[hard_idx]
+    v0, _, ok = _project_polytope_ball(x, A_h, b_h, R)
+    if not ok:
+        return b
+    out = b.copy()
+    far = 1e6 * R
+    for i in soft_idx[(A3[soft_idx] @ v0) > b[soft_idx] + 1e-12 * max(1.0, R)]:
+        extreme, _, ok_i = _project_polytope_ball(-far * A3[i], A_h, b_h, R)
+        if ok_i:
+            out[i] = max(b[i], float(A3[i] @ extreme))
+    return out
+
+
 def project_halfspace(
-    x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray | None = None
+    x: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    R: float,
+    soft: np.ndarray | None = None,
+    relaxed: bool = False,
 ) -> Projection:
     """Nearest point to ``x`` in ``{A v <= b, |v| <= R}``, with the fallbacks of SPEC §2.
 
-    When the set is empty, ``soft`` rows (assumptions about unknown bearings) yield first: each
-    conflicting one is relaxed to the least value the hard rows allow (a retreat may back into
-    a blind sector at the retreat speed and no faster). If the hard rows alone conflict, the
-    result minimises their total squared violation, never approaching the nearest return.
+    When the set is empty, ``soft`` rows (assumptions about unknown bearings) yield first:
+    each conflicting one is raised to the least value the hard rows allow (:func:`relax_soft`;
+    pass ``relaxed=True`` when ``b`` already went through it, as a Boundary's bounds do); if
+    they still conflict they are dropped; if the hard rows alone conflict, the result minimises
+    their total squared violation within the ball, never approaching the nearest return.
     """
-    x = np.asarray(x, dtype=float)
+    x0 = np.asarray(x, dtype=float).reshape(-1)
+    x, A, d = _as3(x0, np.asarray(A, dtype=float))
+    b = np.asarray(b, dtype=float)
+    p = _project_halfspace(x, A, b, R, soft, relaxed)
+    return Projection(p.point[:d], p.active, p.status)
+
+
+def _project_halfspace(
+    x: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    R: float,
+    soft: np.ndarray | None,
+    relaxed: bool,
+) -> Projection:
     if R <= 0.0:
         return Projection(np.zeros_like(x), (), PROJECTED)
-    v, act, ok = project_polytope_ball(x, A, b, R)
+    v, act, ok = _project_polytope_ball(x, A, b, R)
     if ok:
         free = not act and float(x @ x) <= R * R * (1.0 + 1e-12)
         return Projection(x.copy() if free else v, tuple(act), FREE if free else PROJECTED)
     soft = np.zeros(A.shape[0], dtype=bool) if soft is None else soft
+    if soft.any() and not relaxed:
+        v, act, ok = _project_polytope_ball(x, A, relax_soft(A, b, R, soft), R)
+        if ok:
+            return Projection(v, tuple(act), YIELDED)
     hard_idx = np.flatnonzero(~soft)
     A_h, b_h = A[hard_idx], b[hard_idx]
-    v_h, act_h, ok_h = project_polytope_ball(x, A_h, b_h, R)
-    if ok_h:
-        soft_idx = np.flatnonzero(soft)
-        b_relaxed = b.copy()
-        far = 1e6 * R
-        for i in soft_idx[(A[soft_idx] @ v_h) > b[soft_idx]]:
-            extreme, _, _ = project_polytope_ball(-far * A[i], A_h, b_h, R)
-            b_relaxed[i] = max(b[i], float(A[i] @ extreme))
-        v2, act2, ok2 = project_polytope_ball(x, A, b_relaxed, R)
-        if ok2:
-            return Projection(v2, tuple(act2), YIELDED)
-        return Projection(v_h, tuple(int(hard_idx[k]) for k in act_h), YIELDED)
+    if soft.any():
+        v_h, act_h, ok_h = _project_polytope_ball(x, A_h, b_h, R)
+        if ok_h:
+            return Projection(v_h, tuple(int(hard_idx[k]) for k in act_h), YIELDED)
     v = least_violation(x, A_h, b_h, R)
     k = int(np.argmin(b_h))
     excess = float(A_h[k] @ v) - max(float(b_h[k]), 0.0)

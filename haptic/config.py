@@ -213,6 +213,7 @@ def parse(data: dict, source: str = "<config>") -> Config:
         scenario,
         ebsm,
         sections["haptic"],
+        sections["device"],
         scanner,
         sections["vehicle"],
         operator,
