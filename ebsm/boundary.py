@@ -85,24 +85,12 @@ class Boundary:
     @staticmethod
     def free(params: EbsmParams) -> Boundary:
         """No obstacle anywhere: only ``|v| <= v_max`` holds."""
-        return _boundary_from_rows(
-            params, [], math.inf, np.array([1.0, 0.0, 0.0]), 0, None, params.v_max
-        )
+        return _empty(params, params.v_max)
 
     @staticmethod
     def collapsed(params: EbsmParams) -> Boundary:
         """The boundary shrunk to the origin (stale scan or fault): every set point is zero."""
-        return _boundary_from_rows(params, [], math.inf, np.array([1.0, 0.0, 0.0]), 0, None, 0.0)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Rows:
-    """A block of constraint rows before assembly."""
-
-    normals: np.ndarray
-    lambda_m: np.ndarray
-    bounds_mps: np.ndarray
-    assumed: bool
+        return _empty(params, 0.0)
 
 
 def radial_bounds_mps(table: RadialTable, directions: np.ndarray, radius_mps: float) -> np.ndarray:
@@ -170,6 +158,7 @@ class _Layout:
     blind_normals: np.ndarray
     table_edges: np.ndarray
     blind_bounds: np.ndarray
+    el_edges: np.ndarray
 
 
 @functools.lru_cache(maxsize=64)
@@ -179,7 +168,7 @@ def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
     edges = grid.azimuth_edges()
     blind_start = float(edges[-1])
     blind_width = 0.0 if grid.full_circle else TWO_PI - float(edges[-1] - edges[0])
-    unknown_b = float(signed_bound(np.array(params.unknown_range), params))
+    unknown_b = float(signed_bound(np.array(params.unknown_range_m), params))
     centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
     blind_edges = blind_start + np.arange(centres.size + 1) * (blind_width / max(centres.size, 1))
     if params.unknown == "strict" and centres.size:
@@ -198,6 +187,7 @@ def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
         blind_normals=eta(theta, phi).reshape(-1, 3),
         table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
         blind_bounds=np.full((rows, centres.size), blind_b),
+        el_edges=grid.elevation_edges(),
     )
 
 
@@ -206,12 +196,13 @@ def _fill_rows(lam: np.ndarray, unknown: np.ndarray, grid: ScanGrid, fill_beams:
     wrap around a full circle."""
     for j in np.flatnonzero(unknown.any(axis=1)):
         row_lam, row_unk = lam[j], unknown[j]
-        shift = 0
-        if grid.full_circle and not row_unk.all():
+        if grid.full_circle and not row_unk.all() and row_unk[0]:
             shift = int(np.flatnonzero(~row_unk)[0])
-            row_lam, row_unk = np.roll(row_lam, -shift), np.roll(row_unk, -shift)
-        row_unk = _fill_narrow(row_lam, row_unk, fill_beams)
-        lam[j], unknown[j] = np.roll(row_lam, shift), np.roll(row_unk, shift)
+            rolled_lam, rolled_unk = np.roll(row_lam, -shift), np.roll(row_unk, -shift)
+            rolled_unk = _fill_narrow(rolled_lam, rolled_unk, fill_beams)
+            lam[j], unknown[j] = np.roll(rolled_lam, shift), np.roll(rolled_unk, shift)
+        else:
+            unknown[j] = _fill_narrow(row_lam, row_unk, fill_beams)
 
 
 def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
@@ -227,12 +218,6 @@ def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
     return np.concatenate(out).reshape(-1, 3) if out else np.zeros((0, 3))
 
 
-def _assumed(normals: np.ndarray, params: EbsmParams, unknown_b: float) -> _Rows:
-    """Rows standing for unknown bearings: an obstacle at ``unknown_range`` on each."""
-    n = normals.shape[0]
-    return _Rows(normals, np.full(n, params.unknown_range), np.full(n, unknown_b), True)
-
-
 def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
     """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
     grid = scan.grid
@@ -242,75 +227,74 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
     if unknown.any():
         lam, unknown = lam.copy(), unknown.copy()
         _fill_rows(lam, unknown, grid, layout.fill_beams)
+    has_unknown = bool(unknown.any())
     bearings = grid.bearings()
-    beam_b = signed_bound(np.where(unknown, np.inf, lam), params)
-    known = ~unknown & np.isfinite(lam)
-    blocks = [_Rows(bearings[known], lam[known], beam_b[known], False)]
+    beam_b = signed_bound(lam, params)
+    masked = np.where(unknown, np.inf, lam)
+    known = masked < np.inf
+    normals = [bearings[known]]
+    lams = [lam[known]]
+    bounds = [beam_b[known]]
+    n_measured = lams[0].size
     if params.unknown == "free":
-        beam_b = np.where(unknown, params.v_max, beam_b)
+        if has_unknown:
+            beam_b = np.where(unknown, params.v_max, beam_b)
     else:
-        if unknown.any():
+        if has_unknown:
             beam_b = np.where(unknown, layout.unknown_b, beam_b)
-            in_fov = (
+            normals.append(
                 bearings[unknown] if params.unknown == "strict" else _sector_normals(unknown, grid)
             )
-            blocks.append(_assumed(in_fov, params, layout.unknown_b))
-        blocks.append(_assumed(layout.blind_normals, params, layout.unknown_b))
+        normals.append(layout.blind_normals)
+        n_assumed = sum(n.shape[0] for n in normals[1:])
+        lams.append(np.full(n_assumed, params.unknown_range_m))
+        bounds.append(np.full(n_assumed, layout.unknown_b))
     nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
-    if known.any():
-        flat = np.where(known, lam, np.inf).reshape(-1)
-        k = int(np.argmin(flat))
-        nearest_lambda = float(flat[k])
+    if n_measured:
+        k = int(np.argmin(masked))
+        nearest_lambda = float(masked.flat[k])
         nearest_bearing = bearings.reshape(-1, 3)[k]
+    normals_all = np.concatenate(normals) if len(normals) > 1 else normals[0]
+    bounds_all = np.concatenate(bounds) if len(bounds) > 1 else bounds[0]
+    assumed = np.zeros(bounds_all.size, dtype=bool)
+    assumed[n_measured:] = True
+    yielded = np.zeros(bounds_all.size, dtype=bool)
+    if n_measured < bounds_all.size and bounds_all.min() < 0.0:
+        relaxed = relax_soft(normals_all, bounds_all, params.v_max, assumed)
+        yielded = relaxed > bounds_all
+        bounds_all = relaxed
     table = RadialTable(
         layout.table_edges,
         np.concatenate((beam_b, layout.blind_bounds), axis=1),
-        grid.elevation_edges(),
+        layout.el_edges,
         grid.planar,
     )
-    return _boundary_from_rows(
-        params, blocks, nearest_lambda, nearest_bearing, clean.rejected, table, params.v_max
+    return Boundary(
+        params=params,
+        normals=normals_all,
+        bounds_mps=bounds_all,
+        assumed=assumed,
+        lambda_m=np.concatenate(lams) if len(lams) > 1 else lams[0],
+        radial=table,
+        radius_mps=params.v_max,
+        yielded=yielded,
+        nearest_lambda_m=nearest_lambda,
+        nearest_bearing=nearest_bearing,
+        rejected=clean.rejected,
     )
 
 
-def _boundary_from_rows(
-    params: EbsmParams,
-    blocks: list[_Rows],
-    nearest_lambda: float,
-    nearest_bearing: np.ndarray,
-    rejected: int,
-    table: RadialTable | None,
-    radius_mps: float,
-) -> Boundary:
-    """Assemble constraint blocks (free bearings, ``lambda = +inf``, never reach them)."""
-    if blocks:
-        normals = np.concatenate([b.normals.reshape(-1, 3) for b in blocks])
-        lam = np.concatenate([b.lambda_m for b in blocks])
-        bounds = np.concatenate([b.bounds_mps for b in blocks])
-        assumed = np.concatenate([np.full(b.lambda_m.size, b.assumed) for b in blocks])
-    else:
-        normals, lam, bounds = np.zeros((0, 3)), np.zeros(0), np.zeros(0)
-        assumed = np.zeros(0, dtype=bool)
-    keep = np.isfinite(lam)
-    yielded = np.zeros(bounds.size, dtype=bool)
-    if assumed.any() and bounds.size and (bounds.min() < 0.0):
-        relaxed = relax_soft(normals, bounds, radius_mps, assumed)
-        yielded = relaxed > bounds
-        bounds = relaxed
-    if table is None:
-        table = RadialTable(
-            np.array([[-math.pi, math.pi]]), np.array([[params.v_max]]), np.zeros(2), True
-        )
+def _empty(params: EbsmParams, radius_mps: float) -> Boundary:
+    """A boundary without constraint rows: only ``|v| <= radius_mps`` holds."""
+    table = RadialTable(
+        np.array([[-math.pi, math.pi]]), np.array([[params.v_max]]), np.zeros(2), True
+    )
     return Boundary(
-        params=params,
-        normals=np.ascontiguousarray(normals[keep]),
-        bounds_mps=bounds[keep],
-        assumed=assumed[keep],
-        lambda_m=lam[keep],
-        yielded=yielded[keep],
-        radial=table,
-        radius_mps=radius_mps,
-        nearest_lambda_m=nearest_lambda,
-        nearest_bearing=nearest_bearing,
-        rejected=rejected,
+        params,
+        np.zeros((0, 3)),
+        np.zeros(0),
+        np.zeros(0, dtype=bool),
+        np.zeros(0),
+        table,
+        radius_mps,
     )

@@ -84,12 +84,15 @@ class EbsmParams:
         'centre) | "strict" (every unknown bearing does) | "free"',
         choices=("sector", "strict", "free"),
     )
-    unknown_range: float = param(0.8, "m, range assumed for unknown bearings", non_negative)
+    unknown_range: float = param(
+        0.0, "m, range assumed for unknown bearings (0 = d_sf)", non_negative
+    )
     unknown_fill_deg: float = param(
         5.0, "deg, unknown runs narrower than this take the smallest valid neighbour", non_negative
     )
     max_retreat_speed: float = param(
-        0.5, "m/s, cap on the retreat speed inside d_sf (never above v_max)", positive
+        0.0, "m/s, cap on the retreat speed inside d_sf (0 = v_max; never above v_max)",
+        non_negative,
     )
     vehicle_radius: float = param(0.0, "m, subtracted from every range", non_negative)
     scan_timeout: float = param(0.2, "s, a scan older than this is stale", positive)
@@ -97,7 +100,12 @@ class EbsmParams:
     @property
     def retreat_cap(self) -> float:
         """m/s, the effective retreat speed limit: ``min(max_retreat_speed, v_max)``."""
-        return min(self.max_retreat_speed, self.v_max)
+        return min(self.max_retreat_speed or self.v_max, self.v_max)
+
+    @property
+    def unknown_range_m(self) -> float:
+        """m, the range assumed on unknown bearings: ``unknown_range``, or ``d_sf`` when 0."""
+        return self.unknown_range or self.d_sf
 
     @property
     def e_max(self) -> float:

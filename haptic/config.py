@@ -152,7 +152,7 @@ def _section(cls: type, table: dict, source: str, section: str | None, dims: int
     for name, f in fields.items():
         if name not in values and f.metadata["kind"] == "vector":
             default = f.default_factory() if f.default_factory is not dataclasses.MISSING else []
-            values[name] = [float(v) for v in default[:dims]]
+            values[name] = [float(v) for v in ([*default, 0.0, 0.0, 0.0])[:dims]]
     return cls(**values)
 
 
@@ -229,6 +229,8 @@ def load(path: str | Path) -> Config:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: cannot read: not UTF-8 text") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

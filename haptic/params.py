@@ -4,20 +4,72 @@ from __future__ import annotations
 
 import dataclasses
 
-from ebsm.params import non_negative, param, positive
+from ebsm.params import at_least, at_most, non_negative, param, positive
+
+TUNABLES = ("k_s", "stiffness", "damping")
 
 
 @dataclasses.dataclass(frozen=True)
 class HapticParams:
-    """How the E-DKB is rendered on the joystick."""
+    """How the E-DKB is rendered on the joystick and how the loop runs."""
 
     mode: str = param(
         "admittance",
-        'rendering: "admittance" (force-sensing, position-'
-        'controlled) | "impedance" (position-sensing, force-controlled)',
+        'rendering: "admittance" (force-sensing, position-controlled) | "impedance" '
+        "(position-sensing, force-controlled, god-object proxy)",
         choices=("admittance", "impedance"),
     )
     k_s: float = param(0.1, "m of joystick deflection per m/s of velocity (Eq. 29)", positive)
-    rate_hz: float = param(1000.0, "Hz, rate of the haptic loop", positive)
-    stiffness: float = param(1000.0, "N/m, boundary wall stiffness (impedance)", positive)
-    damping: float = param(2.0, "N s/m, damping along the boundary normal in contact", non_negative)
+    rate_hz: float = param(1000.0, "Hz, rate of the haptic loop", positive, at_most(10000.0))
+    stiffness: float = param(1000.0, "N/m, boundary wall stiffness K (impedance)", positive)
+    damping: float = param(
+        2.0,
+        "N s/m, damping B along the boundary normal, in contact only (impedance)",
+        non_negative,
+    )
+    centering: float = param(
+        80.0,
+        "N/m, weak centering spring K_c (admittance: force per deflection; impedance: a "
+        "spring to centre)",
+        non_negative,
+    )
+    virtual_mass: float = param(0.5, "kg, admittance virtual mass M_v", positive)
+    virtual_damping: float = param(10.0, "N s/m, admittance virtual damping B_v", non_negative)
+    force_cutoff_hz: float = param(
+        30.0, "Hz, low-pass filter on force readings (admittance)", positive
+    )
+    deadband: float = param(
+        0.3, "N, force readings below this read zero (admittance)", non_negative
+    )
+    max_force: float = param(0.0, "N, force limit; 0 = the device's max force", non_negative)
+    force_slew: float = param(
+        200.0,
+        "N/s, largest change of the commanded force (a scan update never jolts the hand)",
+        positive,
+    )
+    position_slew: float = param(
+        0.5, "m/s, largest speed of the commanded position reference (admittance)", positive
+    )
+    engage_ramp_s: float = param(
+        2.0, "s, forces ramp in over this time after engaging", non_negative
+    )
+    param_ramp_s: float = param(
+        0.5, "s, live changes of k_s, stiffness, damping ramp over this", non_negative
+    )
+    proxy_epsilon: float = param(1e-4, "m, contact tolerance of the proxy", positive)
+    strict_passivity: bool = param(
+        False, "refuse (instead of warn) stiffness/damping that break Colgate's condition"
+    )
+    degraded_hz: float = param(
+        400.0, "Hz, below this loop rate the loop reports degraded", positive
+    )
+    spin_us: float = param(
+        300.0,
+        "us, the scheduler busy-waits this long before each deadline",
+        non_negative,
+        at_most(5000.0),
+    )
+    rt_priority: int = param(
+        0, "SCHED_FIFO priority to ask for (0 = don't)", at_least(0), at_most(99)
+    )
+    cpu: int = param(-1, "pin the loop to this CPU (-1 = don't)", at_least(-1))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from ebsm.params import at_least, at_most, non_negative, param, positive
 
@@ -37,8 +38,8 @@ class ScannerParams:
 class VehicleParams:
     """The simulated vehicle (SPEC §5 ``[vehicle]``); vectors are in the world frame."""
 
-    position: list = param([0.0, 0.0, 0.0], "m, start position (world frame)", kind="vector")
-    velocity: list = param([0.0, 0.0, 0.0], "m/s, start velocity (world frame)", kind="vector")
+    position: list = param([0.0, 0.0], "m, start position (world frame)", kind="vector")
+    velocity: list = param([0.0, 0.0], "m/s, start velocity (world frame)", kind="vector")
     yaw_deg: float = param(0.0, "deg, fixed heading: body x points this way in the world")
     tracking: str = param(
         "perfect",
@@ -76,4 +77,63 @@ class ScenarioParams:
     dt: float = param(0.001, "s, integration step", positive, at_most(1.0))
     dims: int = param(
         2, "2 or 3: vectors of the scenario have this many components", at_least(2), at_most(3)
+    )
+
+
+def _finite(value: float) -> str | None:
+    return None if math.isfinite(value) else f"must be finite, got {value!r}"
+
+
+def _probability(value: float) -> str | None:
+    ok = math.isfinite(value) and 0.0 <= value <= 1.0
+    return None if ok else f"must be a probability in [0, 1], got {value!r}"
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultParams:
+    """Faults injected on the simulated joystick's wire (SPEC §4 ``[faults]``); all off by
+    default. Times are seconds of the firmware's run time; a negative time means never."""
+
+    drop: float = param(0.0, "probability that a frame is lost (each direction)", _probability)
+    corrupt: float = param(
+        0.0,
+        "probability that a frame gets a flipped bit (each direction): the serial CRC catches "
+        "it; CAN and slcan deliver it truncated, so the receiver counts it as bad",
+        _probability,
+    )
+    delay_ms: float = param(0.0, "ms, extra latency of every frame (each direction)",
+                            non_negative)
+    stall_at: float = param(-1.0, "s, the firmware stops answering at this time (< 0 never)",
+                            _finite)
+    stall_s: float = param(1.0, "s, how long a stall lasts", non_negative)
+    disconnect_at: float = param(-1.0, "s, the port closes at this time (< 0 never)", _finite)
+    reconnect_after: float = param(1.0, "s, the port comes back this long after it closed",
+                                   non_negative)
+    stuck_sensor_at: float = param(
+        -1.0, "s, the sensor readings freeze from this time on (< 0 never)", _finite
+    )
+    seed: int = param(0, "seed of the drop and corrupt draws", at_least(0))
+
+
+@dataclasses.dataclass(frozen=True)
+class JoystickParams:
+    """Mechanics and sensors of the simulated joystick firmware (``sim_device.joystick``)."""
+
+    mass: float = param(0.15, "kg, moving mass of the handle", positive)
+    position_kp: float = param(
+        4000.0, "N/m, stiffness of the admittance device's inner position controller", positive
+    )
+    position_kd: float = param(
+        44.0,
+        "N s/m, damping of the inner position controller (about critical with 0.15 kg and "
+        "5 N s/m physical damping)",
+        non_negative,
+    )
+    position_noise: float = param(0.0, "m, std of the Gaussian position sensor noise",
+                                  non_negative)
+    force_noise: float = param(0.01, "N, std of the Gaussian force sensor noise (admittance)",
+                               non_negative)
+    seed: int = param(0, "seed of the sensor noise", at_least(0))
+    max_substep: float = param(
+        0.0005, "s, longest integration substep of the handle mechanics", positive
     )

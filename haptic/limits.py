@@ -1,0 +1,76 @@
+"""Device limits that every clamp derives from, checked against the config (SPEC §2, §7)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ebsm.params import EbsmParams
+from firmware_iface.params import DeviceSpec
+from haptic.params import HapticParams
+
+
+@dataclasses.dataclass(frozen=True)
+class LimitReport:
+    """Problems of a config against its device: ``errors`` refuse it, ``warnings`` are told."""
+
+    errors: tuple[str, ...]
+    warnings: tuple[str, ...]
+
+
+def passivity_margin(
+    spec: DeviceSpec, stiffness_npm: float, damping_nspm: float, rate_hz: float
+) -> float:
+    """Colgate's condition ``b_device > K T / 2 + |B|`` as a margin in N s/m (> 0 passes)."""
+    return spec.physical_damping_nspm - (stiffness_npm / (2.0 * rate_hz) + abs(damping_nspm))
+
+
+def force_limit_n(haptic: HapticParams, spec: DeviceSpec) -> float:
+    """The force clamp: the configured limit, never above the device's max force (N)."""
+    return min(haptic.max_force, spec.max_force_n) if haptic.max_force > 0 else spec.max_force_n
+
+
+def check_limits(haptic: HapticParams, ebsm: EbsmParams, spec: DeviceSpec) -> LimitReport:
+    """Refuse what the device cannot render and warn about what it renders badly.
+
+    Messages read ``[section] key reason`` so a caller can prefix the file name.
+    """
+    errors: list[str] = []
+    warnings: list[str] = []
+    if haptic.stiffness > spec.max_stiffness_npm:
+        errors.append(
+            f"[haptic] stiffness must be <= {spec.max_stiffness_npm:g} N/m (the "
+            f"device's max at 1 kHz), got {haptic.stiffness:g}"
+        )
+    if haptic.damping > spec.max_damping_nspm:
+        errors.append(
+            f"[haptic] damping must be <= {spec.max_damping_nspm:g} N s/m (the "
+            f"device's max), got {haptic.damping:g}"
+        )
+    if haptic.max_force > spec.max_force_n:
+        errors.append(
+            f"[haptic] max_force must be <= {spec.max_force_n:g} N (the device's "
+            f"max), got {haptic.max_force:g}"
+        )
+    reach = haptic.k_s * ebsm.v_max
+    if reach > spec.workspace_radius_m:
+        errors.append(
+            f"[haptic] k_s must be <= {spec.workspace_radius_m / ebsm.v_max:g} so that "
+            f"k_s v_max fits the {spec.workspace_radius_m:g} m workspace, got "
+            f"{haptic.k_s:g} ({reach:g} m)"
+        )
+    if haptic.mode == "impedance":
+        margin = passivity_margin(spec, haptic.stiffness, haptic.damping, haptic.rate_hz)
+        if margin <= 0:
+            msg = (
+                f"[haptic] stiffness {haptic.stiffness:g} N/m and damping "
+                f"{haptic.damping:g} N s/m break Colgate's passivity condition "
+                f"b_device > K T/2 + |B| ({spec.physical_damping_nspm:g} <= "
+                f"{spec.physical_damping_nspm - margin:g} N s/m at {haptic.rate_hz:g} Hz)"
+            )
+            (errors if haptic.strict_passivity else warnings).append(msg)
+    if haptic.mode != spec.kind:
+        warnings.append(
+            f"[haptic] mode {haptic.mode!r} on an {spec.kind} device: the device "
+            f"must support {haptic.mode} commands"
+        )
+    return LimitReport(tuple(errors), tuple(warnings))

@@ -1,0 +1,250 @@
+"""The master's real-time loop: device state in, E-DKB rendered, command out (SPEC §2, §3).
+
+:class:`HapticLoop` owns the device. Each :meth:`HapticLoop.tick` polls the device (never
+blocking), takes the newest boundary snapshot from a :class:`BoundaryMailbox` (never waiting),
+renders it, sends the command and hands the set point to a sink. Stale scans, device faults and
+exceptions all end in a zero set point and the boundary collapsed to the origin; everything
+recovers by itself, re-engaging the forces safely.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ebsm.boundary import Boundary
+from ebsm.params import EbsmParams
+from firmware_iface.can_protocol import Mode
+from firmware_iface.device import Device, DeviceState
+from haptic.filters import Ramp
+from haptic.params import HapticParams
+from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered
+from haptic.scheduler import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
+
+
+class LoopState(enum.Enum):
+    """What the loop is doing this tick."""
+
+    OK = "ok"
+    STALE_SCAN = "stale_scan"
+    DEVICE_FAULT = "device_fault"
+    EXCEPTION = "exception"
+    ESTOP = "estop"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Setpoint:
+    """The set point of one tick (body frame, m/s) with its flags (SPEC §7)."""
+
+    stamp_s: float
+    v_star: np.ndarray
+    v_ref: np.ndarray
+    state: LoopState
+    modulated: bool
+
+    @property
+    def stale(self) -> bool:
+        """True when the scan was stale."""
+        return self.state is LoopState.STALE_SCAN
+
+
+class BoundaryMailbox:
+    """The newest boundary and the local time it was received; written by any thread, read
+    by the loop without locks (one tuple swapped atomically)."""
+
+    def __init__(self) -> None:
+        self._latest: tuple[Boundary, float] | None = None
+
+    def publish(self, boundary: Boundary, received_s: float) -> None:
+        """Offer a new boundary (``received_s`` on the loop's clock)."""
+        self._latest = (boundary, received_s)
+
+    def latest(self) -> tuple[Boundary, float] | None:
+        """The newest (boundary, received time), or None before the first."""
+        return self._latest
+
+
+@dataclasses.dataclass
+class LoopCounters:
+    """Event counts of a run."""
+
+    ticks: int = 0
+    stale_ticks: int = 0
+    stale_events: int = 0
+    device_fault_ticks: int = 0
+    exceptions: int = 0
+    max_force_n: float = 0.0
+    max_penetration_m: float = 0.0
+
+
+class HapticLoop:
+    """One device, one renderer, one boundary mailbox; ``tick(now)`` runs a cycle."""
+
+    def __init__(
+        self,
+        haptic: HapticParams,
+        ebsm: EbsmParams,
+        device: Device,
+        mailbox: BoundaryMailbox,
+        dims: int = 3,
+        on_setpoint: Callable[[Setpoint], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.haptic = haptic
+        self.ebsm = ebsm
+        self.device = device
+        self.mailbox = mailbox
+        self.dims = dims
+        self.on_setpoint = on_setpoint
+        self.clock = clock
+        self.collapsed = Boundary.collapsed(ebsm)
+        self.counters = LoopCounters()
+        self.state = LoopState.DEVICE_FAULT
+        self.last: Rendered | None = None
+        self.setpoint: Setpoint | None = None
+        self.stats = TickStats(1.0 / haptic.rate_hz)
+        self._ramps = {
+            k: Ramp(getattr(haptic, k), haptic.param_ramp_s)
+            for k in ("k_s", "stiffness", "damping")
+        }
+        self._estop = False
+        self._stop = threading.Event()
+        self._needs_reset = True
+        self._tare_request = True
+        self.mode = haptic.mode
+        self.renderer = self._renderer(self.mode)
+
+    def _renderer(self, mode: str) -> AdmittanceRenderer | GodObjectRenderer:
+        cls = AdmittanceRenderer if mode == "admittance" else GodObjectRenderer
+        return cls(self.haptic, self.device.spec, self.dims)
+
+    def set_mode(self, mode: str) -> None:
+        """Switch between admittance and impedance; forces re-engage safely."""
+        self.mode = mode
+        self.renderer = self._renderer(mode)
+        self._needs_reset = True
+
+    def set_gain(self, name: str, value: float) -> None:
+        """Ramp a tunable (``k_s``, ``stiffness``, ``damping``) to a new value (validated by
+        the caller against the device limits)."""
+        self._ramps[name].set(value)
+
+    def gains(self) -> Gains:
+        """The tunables as they stand this tick."""
+        r = self._ramps
+        return Gains(r["k_s"].value, r["stiffness"].value, r["damping"].value)
+
+    def estop(self, engaged: bool = True) -> None:
+        """Emergency stop: zero set point, forces off until released."""
+        self._estop = engaged
+        if not engaged:
+            self._needs_reset = True
+
+    def tare(self) -> None:
+        """Zero the force sensor at the next tick (admittance)."""
+        self._tare_request = True
+
+    def tick(self, now_s: float | None = None) -> Setpoint:
+        """One cycle of the loop."""
+        now = self.clock() if now_s is None else now_s
+        dt = 1.0 / self.haptic.rate_hz
+        self.counters.ticks += 1
+        state = self.device.poll(now)
+        for r in self._ramps.values():
+            r.step(dt)
+        if self._estop:
+            return self._safe(now, LoopState.ESTOP)
+        if state is None or not self.device.ok:
+            self.counters.device_fault_ticks += 1
+            self._needs_reset = True
+            return self._safe(now, LoopState.DEVICE_FAULT)
+        latest = self.mailbox.latest()
+        fresh = latest is not None and now - latest[1] < self.ebsm.scan_timeout
+        boundary = latest[0] if fresh and latest is not None else self.collapsed
+        loop_state = LoopState.OK if fresh else LoopState.STALE_SCAN
+        if not fresh:
+            self.counters.stale_ticks += 1
+            if self.state is not LoopState.STALE_SCAN:
+                self.counters.stale_events += 1
+        try:
+            rendered = self._render(state, boundary)
+        except Exception:
+            self.counters.exceptions += 1
+            self._needs_reset = True
+            return self._safe(now, LoopState.EXCEPTION)
+        self.device.send(rendered.mode, tuple(rendered.command))
+        self.last = rendered
+        self.counters.max_penetration_m = max(
+            self.counters.max_penetration_m, rendered.penetration_m
+        )
+        if rendered.mode is Mode.FORCE:
+            self.counters.max_force_n = max(
+                self.counters.max_force_n, float(np.linalg.norm(rendered.command))
+            )
+        v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else np.zeros(3)
+        return self._emit(
+            now, v_star, rendered.v_ref_mps, loop_state, rendered.modulation.modulated
+        )
+
+    def _render(self, state: DeviceState, boundary: Boundary) -> Rendered:
+        handle = np.asarray(state.position_m, dtype=float)
+        renderer = self.renderer
+        if self._needs_reset:
+            renderer.reset(handle)
+            self._needs_reset = False
+        gains = self.gains()
+        if isinstance(renderer, AdmittanceRenderer):
+            force = np.asarray(state.force_n, dtype=float)
+            if self._tare_request:
+                renderer.tare(force)
+                self._tare_request = False
+            return renderer.step(handle, force, boundary, gains)
+        return renderer.step(handle, boundary, gains)
+
+    def _safe(self, now: float, state: LoopState) -> Setpoint:
+        """Forces off and a zero set point."""
+        self.device.send(Mode.IDLE, (0.0, 0.0, 0.0))
+        return self._emit(now, np.zeros(3), np.zeros(3), state, False)
+
+    def _emit(
+        self, now: float, v_star: np.ndarray, v_ref: np.ndarray, state: LoopState, modulated: bool
+    ) -> Setpoint:
+        self.state = state
+        sp = Setpoint(now, v_star, v_ref, state, modulated)
+        self.setpoint = sp
+        if self.on_setpoint is not None:
+            self.on_setpoint(sp)
+        return sp
+
+    @property
+    def degraded(self) -> bool:
+        """True when the loop runs below ``degraded_hz``."""
+        rate = self.stats.recent_rate_hz()
+        return self.stats.count >= 2 and rate < self.haptic.degraded_hz
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return after the current tick."""
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> TickStats:
+        """Run at ``rate_hz`` until :meth:`stop`, ``duration_s`` or Ctrl-C; always ends with a
+        zero set point and forces off."""
+        self._stop.clear()
+        try:
+            with realtime(self.haptic.rt_priority, self.haptic.cpu), gc_out_of_ticks():
+                run_fixed_rate(
+                    lambda t: self.tick(self.clock()),
+                    self.haptic.rate_hz,
+                    self._stop.is_set,
+                    self.haptic.spin_us * 1e-6,
+                    duration_s,
+                    self.stats,
+                )
+        finally:
+            self._safe(self.clock(), LoopState.ESTOP if self._estop else self.state)
+        return self.stats

@@ -1,0 +1,181 @@
+"""The fixed-rate scheduler of the haptic loop and its timing statistics (SPEC §8 ``loop``).
+
+Each tick sleeps until shortly before its deadline, then spins to it; the garbage collector
+is kept out of the ticks (disabled during the run, young generations collected only in slack
+time); real-time priority and CPU affinity are asked for when configured and silently skipped
+where the OS refuses. Deadlines advance by whole periods, so a late tick never causes a burst.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import gc
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+GC_SLACK_S = 0.0005
+GC_EVERY_TICKS = 500
+
+
+@dataclasses.dataclass(frozen=True)
+class TimingReport:
+    """Timing of a run: achieved rate, period error (start lateness) percentiles in us,
+    overruns (ticks started more than one period late), tick cost percentiles in us."""
+
+    ticks: int
+    rate_hz: float
+    period_error_us: dict
+    overruns: int
+    tick_us: dict
+    missed_ticks: int
+
+    def as_dict(self) -> dict:
+        """JSON-ready form."""
+        return dataclasses.asdict(self)
+
+
+class TickStats:
+    """Per-tick lateness and cost in preallocated rings; percentiles on demand."""
+
+    def __init__(self, period_s: float, capacity: int = 600_000) -> None:
+        self.period_s = period_s
+        self.lateness = np.zeros(capacity)
+        self.cost = np.zeros(capacity)
+        self.count = 0
+        self.overruns = 0
+        self.missed = 0
+        self.first_s: float | None = None
+        self.last_s: float | None = None
+        self._recent = np.zeros(64)
+
+    def record(self, start_s: float, lateness_s: float, cost_s: float) -> None:
+        """Log one tick."""
+        i = self.count % self.lateness.size
+        self.lateness[i] = lateness_s
+        self.cost[i] = cost_s
+        self._recent[self.count % self._recent.size] = start_s
+        self.count += 1
+        if lateness_s > self.period_s:
+            self.overruns += 1
+        if self.first_s is None:
+            self.first_s = start_s
+        self.last_s = start_s
+
+    def recent_rate_hz(self) -> float:
+        """Rate over the last 64 ticks (the full rate until that many have run)."""
+        n = min(self.count, self._recent.size)
+        if n < 2:
+            return 0.0
+        newest = self._recent[(self.count - 1) % self._recent.size]
+        oldest = self._recent[(self.count - n) % self._recent.size]
+        return (n - 1) / (newest - oldest) if newest > oldest else math.inf
+
+    def report(self) -> TimingReport:
+        """Percentiles over the ticks kept in the ring."""
+        n = min(self.count, self.lateness.size)
+        lat = self.lateness[:n] * 1e6
+        cost = self.cost[:n] * 1e6
+
+        def pct(a: np.ndarray, qs: tuple[float, ...]) -> dict:
+            if a.size == 0:
+                return {f"p{_name(q)}": 0.0 for q in qs} | {"max": 0.0}
+            vals = np.percentile(a, qs)
+            return {f"p{_name(q)}": float(v) for q, v in zip(qs, vals, strict=True)} | {
+                "max": float(a.max())
+            }
+
+        span = (self.last_s - self.first_s) if self.count > 1 else 0.0
+        rate = (self.count - 1) / span if span > 0 else 0.0
+        return TimingReport(
+            self.count,
+            rate,
+            pct(lat, (50, 99, 99.9)),
+            self.overruns,
+            pct(cost, (50, 99)),
+            self.missed,
+        )
+
+
+def _name(q: float) -> str:
+    return str(q).replace(".", "") if q != int(q) else str(int(q))
+
+
+@contextlib.contextmanager
+def realtime(priority: int, cpu: int) -> Iterator[None]:
+    """Ask for SCHED_FIFO ``priority`` (0: don't) and pin to ``cpu`` (-1: don't); restores both
+    on exit, and silently skips what the OS refuses."""
+    old_policy = old_param = old_affinity = None
+    try:
+        if priority > 0 and hasattr(os, "sched_setscheduler"):
+            with contextlib.suppress(OSError):
+                old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        if cpu >= 0 and hasattr(os, "sched_setaffinity"):
+            with contextlib.suppress(OSError):
+                old_affinity = os.sched_getaffinity(0)
+                os.sched_setaffinity(0, {cpu})
+        yield
+    finally:
+        if old_policy is not None and old_param is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, old_policy, old_param)
+        if old_affinity is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, old_affinity)
+
+
+@contextlib.contextmanager
+def gc_out_of_ticks() -> Iterator[None]:
+    """Disable automatic collection (and freeze what exists) for the duration of a run."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+
+
+def run_fixed_rate(
+    tick: Callable[[float], None],
+    rate_hz: float,
+    should_stop: Callable[[], bool],
+    spin_s: float = 0.0003,
+    duration_s: float | None = None,
+    stats: TickStats | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> TickStats:
+    """Call ``tick(now_s)`` at ``rate_hz`` until ``should_stop()`` or ``duration_s`` elapsed."""
+    period = 1.0 / rate_hz
+    stats = stats or TickStats(period)
+    start = clock()
+    deadline = start + period
+    end = None if duration_s is None else start + duration_s
+    while not should_stop():
+        remaining = deadline - clock() - spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        while clock() < deadline:
+            pass
+        t0 = clock()
+        if end is not None and t0 > end:
+            break
+        tick(t0)
+        t1 = clock()
+        stats.record(t0, t0 - deadline, t1 - t0)
+        deadline += period
+        if t1 > deadline:
+            skipped = math.floor((t1 - deadline) / period)
+            deadline += skipped * period
+            stats.missed += skipped
+        if stats.count % GC_EVERY_TICKS == 0 and deadline - clock() > GC_SLACK_S:
+            gc.collect(0)
+    return stats
