@@ -178,12 +178,11 @@ def _project_polytope_ball(
         return v, act, False
     if float(v @ v) <= R * R * (1.0 + 1e-12):
         return v, act, True
-    v0, _, _ = _polytope(np.zeros_like(x), A, b, tol)
-    if float(v0 @ v0) > R * R * (1.0 + 1e-9):
-        return v0, [], False
     lo, hi = 0.0, 1.0
-    best, best_act = v0, []
-    s = min(1.0, R / math.sqrt(float(x @ x)))
+    best: np.ndarray | None = None
+    best_act: list[int] = []
+    root = _affine_root(x, A, b, act, R, lo, hi)
+    s = root if root is not None and lo < root < hi else 0.5
     for _ in range(80):
         vs, act_s, _ = _polytope(s * x, A, b, tol)
         n = math.sqrt(float(vs @ vs))
@@ -198,6 +197,11 @@ def _project_polytope_ball(
             break
         root = _affine_root(x, A, b, act_s, R, lo, hi)
         s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
+    if best is None:
+        v0, act0, _ = _polytope(np.zeros_like(x), A, b, tol)
+        if float(v0 @ v0) > R * R * (1.0 + 1e-9):
+            return v0, [], False
+        best, best_act = v0, act0
     return _into_ball(best, R), best_act, True
 
 

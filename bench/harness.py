@@ -1,0 +1,154 @@
+"""The benchmark harness behind ``haptic bench`` (SPEC §8): a registry of named benchmarks
+and one JSON-ready report.
+
+A benchmark is a function ``(quick: bool) -> dict``; add one with :func:`register`. Inside a
+benchmark, :func:`bench.timing.size` tells the run size (``"tiny"`` in tests, ``"quick"``,
+``"full"``). The report has one key per benchmark run plus ``"meta"``.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from collections.abc import Callable, Iterable
+from importlib.metadata import PackageNotFoundError, version
+
+import numpy as np
+
+from bench import micro, safety
+from bench.timing import available_cpus, clean, tiny_mode
+from haptic.errors import UserError
+
+Benchmark = Callable[[bool], dict]
+Summary = Callable[[dict], str]
+
+BENCHMARKS: dict[str, Benchmark] = {}
+SUMMARIES: dict[str, Summary] = {}
+
+
+class UnknownBenchmarkError(ValueError, UserError):
+    """A name in ``only`` that no benchmark has (the ``haptic`` command prints it as one line)."""
+
+
+def register(name: str, fn: Benchmark, summary: Summary | None = None) -> None:
+    """Add benchmark ``name``; ``summary`` turns its result into the one line logged for it."""
+    if name == "meta":
+        raise ValueError('"meta" is reserved for the report header')
+    BENCHMARKS[name] = fn
+    if summary is not None:
+        SUMMARIES[name] = summary
+
+
+def _boundary_line(r: dict) -> str:
+    """The log line of ``boundary_us``."""
+    return (f"1081 bearings p50 {r['1081']['p50']:.0f} us p99 {r['1081']['p99']:.0f} us "
+            f"(target {r['target_us']:g}: {'met' if r['meets_target'] else 'MISSED'}), "
+            f"65536 p50 {r['65536']['p50']:.0f} us, ratio 65536/1081 "
+            f"{r['ratio_65536_to_1081']:.1f} (linear {r['ratio_if_linear']:.1f})")
+
+
+def _projection_line(r: dict) -> str:
+    """The log line of ``projection_us``."""
+    return (f"{r['count']} problems, ours p50 {r['ours_us']['p50']:.1f} us p99 "
+            f"{r['ours_us']['p99']:.1f} us, quadprog p50 {r['reference_us']['p50']:.1f} us, "
+            f"speedup {r['speedup']:.2f}x (target {r['target_speedup']:g}x), "
+            f"max |diff| {r['max_abs_diff']:.1e} -> {'met' if r['meets_target'] else 'MISSED'}")
+
+
+def _safety_line(r: dict) -> str:
+    """The log line of ``safety``."""
+    parts = [
+        f"{m}: min {r[m]['min_clearance_m']:.3f} m, {r[m]['collisions']} collisions, "
+        f"{r[m]['violations']} violations, progress {r[m]['mean_progress']:.2f}"
+        for m in safety.METHODS
+    ]
+    return f"{r['scenes']} scenes; " + "; ".join(parts)
+
+
+def _default_line(r: dict) -> str:
+    """The scalar entries of a result, for benchmarks registered without a summary."""
+    items = [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+             for k, v in r.items() if isinstance(v, int | float | bool)]
+    return ", ".join(items) or "done"
+
+
+def _line(name: str, result: dict) -> str:
+    """The log line of a result; the generic one when its summary cannot format it (a value
+    came back null, say)."""
+    try:
+        return SUMMARIES.get(name, _default_line)(result)
+    except (KeyError, TypeError, ValueError):
+        return _default_line(result)
+
+
+register("boundary_us", micro.boundary_us, _boundary_line)
+register("projection_us", micro.projection_us, _projection_line)
+register("safety", safety.safety, _safety_line)
+
+
+def _selection(only: Iterable[str] | None) -> list[str]:
+    """The benchmark names to run, in registry order; ``ValueError`` for an unknown name."""
+    if only is None:
+        return list(BENCHMARKS)
+    wanted = list(dict.fromkeys(only))
+    unknown = [n for n in wanted if n not in BENCHMARKS]
+    if unknown:
+        raise UnknownBenchmarkError(f"unknown benchmark {', '.join(map(repr, unknown))} "
+                                    f"(known: {', '.join(BENCHMARKS)})")
+    return [n for n in BENCHMARKS if n in wanted]
+
+
+def _version(package: str) -> str | None:
+    """The installed version of ``package``, None when it is not installed."""
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return None
+
+
+def _meta(quick: bool, tiny: bool) -> dict:
+    """Where and how the report was made."""
+    return {
+        "python": platform.python_version(),
+        "implementation": sys.implementation.name,
+        "numpy": np.__version__,
+        "quadprog": _version("quadprog"),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "platform": platform.platform(),
+        "cpus": available_cpus(),
+        "quick": quick,
+        "tiny": tiny,
+    }
+
+
+def run_benchmarks(
+    quick: bool = False,
+    only: list[str] | None = None,
+    log: Callable[[str], None] | None = None,
+    *,
+    tiny: bool = False,
+) -> dict:
+    """Run the selected benchmarks (all by default) and return ``{name: result, "meta": ...}``.
+
+    ``quick`` shortens every run (CI); ``tiny`` (tests) shrinks them further, to check the
+    structure only. ``log`` receives one line per benchmark. Unknown names in ``only`` raise
+    :class:`UnknownBenchmarkError` (a ``ValueError``) listing the known ones. The report is
+    strict JSON (non-finite -> null).
+    """
+    names = _selection(only)
+    report: dict = {}
+    walls: dict[str, float] = {}
+    t_start = time.perf_counter()
+    with tiny_mode(tiny):
+        for name in names:
+            t0 = time.perf_counter()
+            result = clean(BENCHMARKS[name](quick or tiny))
+            walls[name] = time.perf_counter() - t0
+            report[name] = result
+            if log is not None:
+                log(f"{name}: {_line(name, result)} [{walls[name]:.1f} s]")
+    report["meta"] = {**_meta(quick, tiny), "wall_s": time.perf_counter() - t_start,
+                      "benchmark_wall_s": walls}
+    return report

@@ -1,0 +1,94 @@
+"""Timing helpers shared by the benchmarks: gc-quiet timed blocks, percentiles, run sizes."""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import gc
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+TINY, QUICK, FULL = "tiny", "quick", "full"
+_TINY_MODE: contextvars.ContextVar[bool] = contextvars.ContextVar("bench_tiny", default=False)
+
+
+def available_cpus() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def size(quick: bool) -> str:
+    """The run size a benchmark should use: ``"tiny"`` (tests), ``"quick"`` or ``"full"``."""
+    if _TINY_MODE.get():
+        return TINY
+    return QUICK if quick else FULL
+
+
+@contextlib.contextmanager
+def tiny_mode(enabled: bool = True) -> Iterator[None]:
+    """Within this block :func:`size` answers ``"tiny"``: the smallest runs that still check
+    structure and correctness (for tests)."""
+    token = _TINY_MODE.set(enabled)
+    try:
+        yield
+    finally:
+        _TINY_MODE.reset(token)
+
+
+@contextlib.contextmanager
+def quiet_gc() -> Iterator[None]:
+    """A timed block: garbage collected before, the collector disabled inside, restored after."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def time_calls_ns(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> np.ndarray:
+    """Durations (ns) of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones, gc quiet."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(repeats, dtype=np.int64)
+    clock = time.perf_counter_ns
+    with quiet_gc():
+        for k in range(repeats):
+            t0 = clock()
+            fn()
+            out[k] = clock() - t0
+    return out
+
+
+def percentiles_us(samples_ns: Sequence[int] | np.ndarray, qs: Sequence[float] = (50, 99)) -> dict:
+    """Percentiles ``p50``, ``p99``... of durations given in ns, in microseconds."""
+    a = np.asarray(samples_ns, dtype=float) / 1e3
+    return {f"p{q:g}".replace(".", ""): float(np.percentile(a, q)) for q in qs}
+
+
+def clean(value: Any) -> Any:
+    """``value`` made strict-JSON safe: numpy scalars and arrays to Python, non-finite to None."""
+    if isinstance(value, dict):
+        return {str(k): clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return clean(value.tolist())
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating | float):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value

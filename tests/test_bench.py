@@ -1,0 +1,140 @@
+"""Tests of the benchmark harness (``haptic bench``): structure and correctness, never timing."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bench import harness
+from bench.baselines import default_alpha_per_s, linear_cbf, modulate_linear_cbf
+from bench.harness import run_benchmarks
+from bench.safety import METHODS
+from bench.scenes import goal_scene
+from ebsm.boundary import build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.modulation import Modulation
+from ebsm.params import EbsmParams
+from haptic.cli import main
+from sim_device.scanner import Scanner
+from sim_device.world import Point, World
+
+
+def strict_json(report: dict) -> dict:
+    """The report after a strict JSON round trip (no NaN or infinity allowed)."""
+    return json.loads(json.dumps(report, allow_nan=False))
+
+
+def test_unknown_benchmark_raises_and_lists_the_known_ones() -> None:
+    with pytest.raises(ValueError, match=r"known: .*boundary_us.*projection_us.*safety"):
+        run_benchmarks(quick=True, only=["boundary_us", "nope"], tiny=True)
+
+
+def test_boundary_us_structure() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["boundary_us"], tiny=True))
+    assert set(r) == {"boundary_us", "meta"}
+    b = r["boundary_us"]
+    for n in ("72", "1081", "16384", "65536"):
+        assert {"p50", "p99", "ns_per_bearing", "constraints"} <= set(b[n])
+        assert 0 < b[n]["p50"] <= b[n]["p99"]
+    assert b["target_us"] == 100
+    assert isinstance(b["meets_target"], bool)
+    assert b["ratio_65536_to_1081"] > 0
+    assert b["65536"]["constraints"] > b["1081"]["constraints"] > b["72"]["constraints"]
+
+
+def test_projection_us_matches_the_reference() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["projection_us"], tiny=True))
+    p = r["projection_us"]
+    assert p["problems"] == "random feasible scenes, ball inactive at the reference"
+    assert p["count"] > 0
+    assert p["max_abs_diff"] <= 1e-9
+    assert {"p50", "p99"} <= set(p["ours_us"]) and {"p50", "p99"} <= set(p["reference_us"])
+    assert p["speedup"] > 0
+    assert p["target_speedup"] == 5
+    assert isinstance(p["meets_target"], bool)
+
+
+def test_safety_halfspace_never_collides_on_the_fixed_scenes() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["safety"], tiny=True))
+    s = r["safety"]
+    for m in METHODS:
+        assert {"min_clearance_m", "collisions", "violations", "mean_progress"} <= set(s[m])
+        assert 0.0 <= s[m]["mean_progress"] <= 1.0
+    assert s["ebsm_halfspace"]["collisions"] == 0
+    assert s["ebsm_halfspace"]["violations"] == 0
+    assert s["ebsm_halfspace"]["min_clearance_m"] >= s["violation_threshold_m"]
+    assert s["linear_cbf_alpha_per_s"] == pytest.approx(s["v_max_mps"] / s["d_sf_m"])
+
+
+def test_meta_and_one_log_line_per_benchmark() -> None:
+    lines: list[str] = []
+    r = run_benchmarks(quick=True, only=["projection_us", "boundary_us"], log=lines.append,
+                       tiny=True)
+    assert list(r) == ["boundary_us", "projection_us", "meta"]
+    assert [line.split(":")[0] for line in lines] == ["boundary_us", "projection_us"]
+    meta = r["meta"]
+    assert {"python", "numpy", "machine", "quick", "wall_s"} <= set(meta)
+    assert meta["quick"] is True
+    assert meta["wall_s"] > 0
+
+
+def test_registered_benchmark_runs_and_logs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(harness.BENCHMARKS, "dummy", lambda quick: {"quick": quick, "x": math.inf})
+    lines: list[str] = []
+    r = strict_json(run_benchmarks(quick=False, only=["dummy"], log=lines.append))
+    assert r["dummy"] == {"quick": False, "x": None}
+    assert lines and lines[0].startswith("dummy: ")
+    with pytest.raises(ValueError, match="reserved"):
+        harness.register("meta", lambda quick: {})
+
+
+def test_cli_bench_prints_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--quick", "--json", "--only", "boundary_us"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert {"boundary_us", "meta"} == set(report)
+
+
+def test_cli_unknown_benchmark_is_a_one_line_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--only", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "known: boundary_us" in err
+
+
+def ahead_boundary(distance_m: float) -> tuple:
+    """The boundary of a ring scan with one point ``distance_m`` straight ahead, and params."""
+    params = EbsmParams()
+    world = World((Point((distance_m, 0.0)),), dims=2)
+    scan = Scanner(ScanGrid.from_fov(360.0, 360)).scan(world, 0.0, (0.0, 0.0), 0.0)
+    return build_boundary(scan, params), params
+
+
+@pytest.mark.parametrize("distance_m", [0.4, 1.0, 1.3, 5.0])
+def test_linear_cbf_bound_straight_ahead(distance_m: float) -> None:
+    boundary, params = ahead_boundary(distance_m)
+    alpha = default_alpha_per_s(params.v_max, params.d_sf)
+    m = modulate_linear_cbf(np.array([params.v_max, 0.0, 0.0]), boundary, alpha)
+    assert isinstance(m, Modulation)
+    expected = min(params.v_max, alpha * (distance_m - params.d_sf))
+    assert m.v_star[0] == pytest.approx(expected, abs=1e-12)
+    assert np.linalg.norm(m.v_star) <= params.v_max + 1e-12
+
+
+def test_linear_cbf_leaves_free_commands_alone() -> None:
+    boundary, params = ahead_boundary(5.0)
+    v = np.array([-0.3, 0.2, 0.1])
+    m = linear_cbf(default_alpha_per_s(params.v_max, params.d_sf))(v, boundary)
+    assert np.array_equal(m.v_star, v)
+    assert not m.modulated
+
+
+def test_goal_scenes_are_fixed_and_start_clear() -> None:
+    a, b = goal_scene(3, 0.8), goal_scene(3, 0.8)
+    assert a.goal_m == b.goal_m and a.world.obstacles == b.world.obstacles
+    for seed in range(20):
+        scene = goal_scene(seed, 0.8)
+        assert 6.0 <= math.hypot(*scene.goal_m) <= 10.0
+        assert scene.world.clearance((0.0, 0.0), 0.0) >= 1.3
+        assert scene.world.clearance(scene.goal_m, 0.0) >= 1.0
