@@ -66,6 +66,107 @@ def at_least(limit: float) -> Check:
     return check
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def coerce(kind: str, value: Any, dims: int = 2, choices: tuple | None = None) -> Any:
+    """A config value converted for its ``kind`` (see :func:`param`); ValueError says why not.
+
+    ``dims`` is the length of vectors (and rows less their time column).
+    """
+    if kind == "float":
+        if not _is_number(value):
+            raise ValueError(f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"must be finite, got {value!r}")
+        return float(value)
+    if kind == "int":
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ValueError(f"must be an integer, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"must be true or false, got {value!r}")
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ValueError(f"must be a string, got {value!r}")
+        if choices and value not in choices:
+            names = " | ".join(f'"{c}"' for c in choices)
+            raise ValueError(f"must be one of {names}, got {value!r}")
+        return value
+    if kind == "vector":
+        if not isinstance(value, list) or not all(_is_number(v) for v in value):
+            raise ValueError(f"must be a list of {dims} numbers, got {value!r}")
+        if len(value) != dims:
+            raise ValueError(f"must have {dims} components (dims = {dims}), got {len(value)}")
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError(f"must be finite, got {value!r}")
+        return [float(v) for v in value]
+    if kind == "rows":
+        if not isinstance(value, list) or not value:
+            raise ValueError(f"must be a non-empty list of rows [t, {dims} values], got {value!r}")
+        rows = []
+        for i, row in enumerate(value):
+            if not isinstance(row, list) or not all(_is_number(v) for v in row):
+                raise ValueError(f"row {i} must be a list of numbers, got {row!r}")
+            if len(row) != dims + 1:
+                raise ValueError(
+                    f"row {i} must have {dims + 1} numbers (t and {dims} "
+                    f"components), got {len(row)}"
+                )
+            if not all(math.isfinite(v) for v in row):
+                raise ValueError(f"row {i} must be finite, got {row!r}")
+            if rows and row[0] < rows[-1][0]:
+                raise ValueError(
+                    f"row {i}: times must not decrease, got {row[0]} after {rows[-1][0]}"
+                )
+            if row[0] < 0:
+                raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
+            rows.append([float(v) for v in row])
+        return rows
+    if kind == "table":
+        if not isinstance(value, dict):
+            raise ValueError(f"must be a table, got {value!r}")
+        return value
+    return value
+
+
+class ParamError(ValueError):
+    """A bad value for ``key``: ``reason`` reads like "must be > 0, got -1"."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        super().__init__(f"{key} {reason}")
+        self.key = key
+        self.reason = reason
+
+
+def from_table(cls: type, table: dict, dims: int = 2) -> Any:
+    """An instance of parameter dataclass ``cls`` from a config table, every value coerced and
+    checked; unknown keys refused; vectors left out take their default padded to ``dims``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, raw in table.items():
+        if key not in fields:
+            raise ParamError(key, f"is not a known key (known: {', '.join(fields)})")
+        meta = fields[key].metadata
+        try:
+            value = coerce(meta["kind"], raw, dims, meta.get("choices"))
+        except ValueError as exc:
+            raise ParamError(key, str(exc)) from None
+        for check in meta["checks"]:
+            reason = check(value)
+            if reason:
+                raise ParamError(key, reason)
+        values[key] = value
+    for name, f in fields.items():
+        if name not in values and f.metadata["kind"] == "vector":
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else []
+            values[name] = [float(v) for v in ([*default, 0.0, 0.0, 0.0])[:dims]]
+    return cls(**values)
+
+
 @dataclasses.dataclass(frozen=True)
 class EbsmParams:
     """The method's parameters (SPEC §2, §5 ``[ebsm]``)."""

@@ -8,12 +8,11 @@ The schema is derived from the parameter dataclasses (``ebsm.params``, ``haptic.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from ebsm.params import EbsmParams
+from ebsm.params import EbsmParams, ParamError, from_table
 from firmware_iface.params import DeviceParams
 from haptic.params import HapticParams
 from sim_device.params import OperatorParams, ScannerParams, ScenarioParams, VehicleParams
@@ -67,93 +66,12 @@ def _where(source: str, section: str | None, key: str) -> str:
     return f"{source}: [{section}] {key}" if section else f"{source}: {key}"
 
 
-def _number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _coerce(kind: str, value: Any, dims: int, choices: tuple | None) -> Any:
-    """The value converted for ``kind``; raises ValueError with the reason."""
-    if kind == "float":
-        if not _number(value):
-            raise ValueError(f"must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"must be finite, got {value!r}")
-        return float(value)
-    if kind == "int":
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise ValueError(f"must be an integer, got {value!r}")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise ValueError(f"must be true or false, got {value!r}")
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise ValueError(f"must be a string, got {value!r}")
-        if choices and value not in choices:
-            names = " | ".join(f'"{c}"' for c in choices)
-            raise ValueError(f"must be one of {names}, got {value!r}")
-        return value
-    if kind == "vector":
-        if not isinstance(value, list) or not all(_number(v) for v in value):
-            raise ValueError(f"must be a list of {dims} numbers, got {value!r}")
-        if len(value) != dims:
-            raise ValueError(f"must have {dims} components (dims = {dims}), got {len(value)}")
-        if not all(math.isfinite(v) for v in value):
-            raise ValueError(f"must be finite, got {value!r}")
-        return [float(v) for v in value]
-    if kind == "rows":
-        if not isinstance(value, list) or not value:
-            raise ValueError(f"must be a non-empty list of rows [t, {dims} values], got {value!r}")
-        rows = []
-        for i, row in enumerate(value):
-            if not isinstance(row, list) or not all(_number(v) for v in row):
-                raise ValueError(f"row {i} must be a list of numbers, got {row!r}")
-            if len(row) != dims + 1:
-                raise ValueError(
-                    f"row {i} must have {dims + 1} numbers (t and {dims} "
-                    f"components), got {len(row)}"
-                )
-            if not all(math.isfinite(v) for v in row):
-                raise ValueError(f"row {i} must be finite, got {row!r}")
-            if rows and row[0] < rows[-1][0]:
-                raise ValueError(
-                    f"row {i}: times must not decrease, got {row[0]} after {rows[-1][0]}"
-                )
-            if row[0] < 0:
-                raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
-            rows.append([float(v) for v in row])
-        return rows
-    if kind == "table":
-        if not isinstance(value, dict):
-            raise ValueError(f"must be a table, got {value!r}")
-        return value
-    return value
-
-
 def _section(cls: type, table: dict, source: str, section: str | None, dims: int) -> Any:
     """An instance of parameter dataclass ``cls`` from a TOML table, validated."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    values: dict[str, Any] = {}
-    for key, raw in table.items():
-        where = _where(source, section, key)
-        if key not in fields:
-            raise ConfigError(f"{where} is not a known key (known: {', '.join(fields)})")
-        meta = fields[key].metadata
-        try:
-            value = _coerce(meta["kind"], raw, dims, meta.get("choices"))
-        except ValueError as exc:
-            raise ConfigError(f"{where} {exc}") from None
-        for check in meta["checks"]:
-            reason = check(value)
-            if reason:
-                raise ConfigError(f"{where} {reason}")
-        values[key] = value
-    for name, f in fields.items():
-        if name not in values and f.metadata["kind"] == "vector":
-            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else []
-            values[name] = [float(v) for v in ([*default, 0.0, 0.0, 0.0])[:dims]]
-    return cls(**values)
+    try:
+        return from_table(cls, table, dims)
+    except ParamError as exc:
+        raise ConfigError(f"{_where(source, section, exc.key)} {exc.reason}") from None
 
 
 def parse(data: dict, source: str = "<config>") -> Config:
