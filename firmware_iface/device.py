@@ -9,6 +9,7 @@ reordered frames, and when the link breaks it reconnects by itself from a backgr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
@@ -31,7 +32,7 @@ from firmware_iface.can_protocol import (
 from firmware_iface.params import DeviceSpec
 
 
-class LinkLost(Exception):
+class LinkLost(Exception):  # noqa: N818 (public name, used by every transport)
     """The transport under a link failed (port closed, adapter unplugged)."""
 
 
@@ -146,10 +147,8 @@ class Device:
     def close(self) -> None:
         """Stop reconnecting and close the link (send an IDLE command first when possible)."""
         if self._link is not None:
-            try:
+            with contextlib.suppress(LinkLost):
                 self.send(Mode.IDLE, (0.0, 0.0, 0.0))
-            except LinkLost:
-                pass
         self._closed.set()
         if self._reconnecting is not None:
             self._reconnecting.join(timeout=2.0)
@@ -225,13 +224,13 @@ class Device:
         self.health.frames_ok += 1
         if self._on_frame is not None:
             self._on_frame(can_id, data, True)
-        self._last_rx_s = now
         if isinstance(msg, Heartbeat):
             if msg.fault_flags & ~self.health.fault_flags & ~Fault.WATCHDOG_TRIP:
                 self.health.faults += 1
             self.health.fault_flags = msg.fault_flags
             self.heartbeat = msg
             return
+        self._last_rx_s = now
         if isinstance(msg, StatePosition):
             gap = counter_gap(self._last_pos_counter, msg.counter)
             if gap > 0:
@@ -276,10 +275,8 @@ class Device:
         self.health.connected = False
         self.health.faults += 1
         if link is not None:
-            try:
+            with contextlib.suppress(Exception):
                 link.close()
-            except Exception:
-                pass
         self._start_reconnect()
 
     def _start_reconnect(self) -> None:

@@ -1,0 +1,211 @@
+"""A :class:`FrameLink` over any python-can bus (SPEC §7): ``virtual``, ``slcan``, ``socketcan``...
+
+The bus comes from config: ``can.Bus(interface=..., channel=..., bitrate=..., **options)``, the
+``[device] can_options`` table passed through as ``options``. Reading drains ``recv(timeout=0)``
+and never waits; writing sends with a zero timeout and drops the frame when the transmit queue is
+full. What python-can's interfaces do with that, and what this module does about it:
+
+- ``virtual``: a zero timeout never waits (unbounded queues never fill).
+- ``socketcan``: python-can polls the socket for writability (zero timeout); a full transmit
+  queue (``ENOBUFS``, "Transmit buffer full") is a dropped frame, an interface gone down
+  (``ENETDOWN``, ``ENODEV``) is :class:`LinkLost`.
+- ``slcan`` (a serial adapter speaking the Lawicel ASCII protocol):
+
+  * ``open()`` sleeps ``sleep_after_open`` (python-can's default 2 s, for adapters that reset
+    when the port opens); set ``can_options = {sleep_after_open = 0}`` for adapters that do not
+    (``haptic device emulate --transport slcan``). The sleep happens in whichever thread opens
+    the link: the caller of ``Device.open`` or the reconnection thread.
+  * python-can's serial read timeout (its ``timeout`` option, default 1 ms) would make every
+    idle ``recv(timeout=0)`` wait that long, so this link defaults it to 0 (override with
+    ``can_options``).
+  * python-can passes the send timeout to pyserial as ``write_timeout``, and pyserial's
+    ``write_timeout = 0`` neither raises nor waits on a full buffer: it writes what fits and
+    spins while nothing fits. The link therefore polls the serial port for writability first and
+    drops the frame when it is not writable. python-can's ``send`` then drains the port
+    (``tcdrain``): immediate on a pseudo-terminal, about the frame's USB transfer time on a USB
+    adapter, about 2 ms per frame on a real 115200-baud UART.
+  * python-can's parser raises ``ValueError`` on a garbled line (bad hex, short line): counted
+    in ``bad_frames``, and reading goes on. A non-UTF-8 byte makes python-can 4.6 raise
+    ``CanOperationError`` and keep the byte in its line buffer, which would fail every later
+    read: the link counts the line and clears that buffer.
+  * acknowledgements (``\\r``, ``z\\r``) make ``recv`` return None with more frames waiting: the
+    link keeps reading while the port has bytes waiting.
+
+Frames of the wrong length are passed up (the :class:`Device` counts them bad); error frames,
+remote frames and extended ids are not part of the protocol: dropped and counted here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import logging
+import select
+from collections.abc import Mapping
+from typing import Any
+
+import can
+import serial
+
+from firmware_iface.device import FrameLink, LinkLost
+
+log = logging.getLogger(__name__)
+
+MAX_FRAMES_PER_READ = 256
+_FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
+_GONE_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EIO, errno.EBADF,
+                          errno.EPIPE, errno.ENOENT, errno.ESHUTDOWN, errno.ENOTCONN})
+
+
+def _chain(exc: BaseException) -> list[BaseException]:
+    """An exception and its causes, outermost first."""
+    out: list[BaseException] = []
+    cur: BaseException | None = exc
+    while cur is not None and cur not in out:
+        out.append(cur)
+        cur = cur.__cause__ or cur.__context__
+    return out
+
+
+def send_failure_is_fatal(exc: BaseException) -> bool:
+    """True when a failed send means the port or interface is gone (LinkLost), False when the
+    frame was merely dropped (transmit buffer full, write timeout, unknown transient error)."""
+    for e in _chain(exc):
+        if isinstance(e, serial.SerialTimeoutException):
+            return False
+        if isinstance(e, OSError) and e.errno in _FULL_ERRNOS:
+            return False
+        if isinstance(e, serial.SerialException | OSError):
+            return True
+        if isinstance(e, can.CanOperationError) and e.error_code is not None:
+            if e.error_code in _FULL_ERRNOS:
+                return False
+            if e.error_code in _GONE_ERRNOS:
+                return True
+    return False
+
+
+def _is_garbled(exc: BaseException) -> bool:
+    """True when a receive error means one malformed frame rather than a broken port."""
+    if isinstance(exc, ValueError | IndexError):
+        return True
+    return isinstance(exc, can.CanOperationError) and isinstance(exc.__cause__,
+                                                                 UnicodeDecodeError)
+
+
+def _writable(fd: int) -> bool:
+    """True when ``fd`` can take more bytes now (zero-timeout poll)."""
+    return bool(select.select([], [fd], [], 0.0)[1])
+
+
+class CanLink(FrameLink):
+    """Frames on a python-can bus: ``interface`` and ``channel`` as python-can names them,
+    ``bitrate`` in bit/s (None leaves it to the interface), ``options`` passed to ``can.Bus``."""
+
+    def __init__(
+        self,
+        interface: str,
+        channel: str,
+        bitrate: int | None = None,
+        options: Mapping[str, Any] | None = None,
+        send_timeout_s: float = 0.0,
+        max_frames_per_read: int = MAX_FRAMES_PER_READ,
+    ) -> None:
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.options = dict(options or {})
+        if interface == "slcan":
+            self.options.setdefault("timeout", 0.0)
+        self.send_timeout_s = send_timeout_s
+        self.max_frames_per_read = max_frames_per_read
+        self.bad_frames = 0
+        self.bus: can.BusABC | None = None
+        self._fd: int | None = None
+
+    def open(self) -> None:
+        """Create the bus (may block: slcan sleeps ``sleep_after_open``); raises on failure."""
+        self.close()
+        kwargs = dict(self.options)
+        if self.bitrate is not None:
+            kwargs["bitrate"] = self.bitrate
+        bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+        port = getattr(bus, "serialPortOrig", None)
+        try:
+            self._fd = port.fileno() if port is not None else None
+        except Exception:
+            self._fd = None
+        self.bus = bus
+
+    def close(self) -> None:
+        """Shut the bus down; a bus whose port already vanished is closed as far as possible."""
+        bus, self.bus, self._fd = self.bus, None, None
+        if bus is None:
+            return
+        try:
+            bus.shutdown()
+        except Exception as exc:
+            log.debug("shutting down %s %s: %s", self.interface, self.channel, exc)
+            port = getattr(bus, "serialPortOrig", None)
+            if port is not None:
+                with contextlib.suppress(Exception):
+                    port.close()
+
+    def read(self) -> list[tuple[int, bytes]]:
+        """Up to ``max_frames_per_read`` frames that have arrived, as (CAN id, payload)."""
+        bus = self.bus
+        if bus is None:
+            raise LinkLost(f"{self.interface} {self.channel} is not open")
+        frames: list[tuple[int, bytes]] = []
+        for _ in range(self.max_frames_per_read):
+            try:
+                msg = bus.recv(timeout=0.0)
+            except Exception as exc:
+                if _is_garbled(exc):
+                    self.bad_frames += 1
+                    self._reset_parser(bus)
+                    continue
+                raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
+            if msg is None:
+                if self._bytes_waiting(bus):
+                    continue
+                break
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                self.bad_frames += 1
+                continue
+            frames.append((msg.arbitration_id, bytes(msg.data)))
+        return frames
+
+    def write(self, can_id: int, data: bytes) -> bool:
+        """Send one standard-id frame without waiting; False when it had to be dropped."""
+        bus = self.bus
+        if bus is None:
+            raise LinkLost(f"{self.interface} {self.channel} is not open")
+        try:
+            if self._fd is not None and not _writable(self._fd):
+                return False
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
+                     timeout=self.send_timeout_s)
+        except Exception as exc:
+            if send_failure_is_fatal(exc):
+                raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
+            log.debug("frame 0x%03X dropped: %s", can_id, exc)
+            return False
+        return True
+
+    def _bytes_waiting(self, bus: can.BusABC) -> bool:
+        """True when a serial adapter (slcan) still has bytes in its port after a None."""
+        port = getattr(bus, "serialPortOrig", None)
+        if port is None:
+            return False
+        try:
+            return port.in_waiting > 0
+        except Exception as exc:
+            raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
+
+    @staticmethod
+    def _reset_parser(bus: can.BusABC) -> None:
+        """Forget a partial line the slcan parser kept after a decoding error."""
+        buffer = getattr(bus, "_buffer", None)
+        if isinstance(buffer, bytearray):
+            buffer.clear()

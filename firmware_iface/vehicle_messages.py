@@ -1,0 +1,245 @@
+"""Vehicle messages over zenoh (SPEC §7): versioned little-endian binary formats and key
+expressions. ``docs/wire.md`` shows the layouts byte by byte.
+
+Every message starts with the same 20-byte header: magic ``b"EBSM"``, version (1), kind, flags,
+the sender's stamp (ns) and a sequence number. Decoders never raise: a malformed message comes
+back as a :class:`Rejected` with its reason, which the receiver counts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import math
+import struct
+
+import numpy as np
+
+from ebsm.geometry import ScanGrid
+from ebsm.scan import Scan
+
+MAGIC = b"EBSM"
+VERSION = 1
+HEADER = struct.Struct("<4sBBHQI")
+SCAN_META = struct.Struct("<HHffffff")
+SETPOINT_BODY = struct.Struct("<Q3f3f")
+STATE_BODY = struct.Struct("<3f3ff")
+MAX_BEAMS = 1 << 20
+MAX_SPEED_MPS = 100.0
+
+
+class Kind(enum.IntEnum):
+    """What a message carries."""
+
+    SCAN = 1
+    SETPOINT = 2
+    STATE = 3
+
+
+class SetpointFlag(enum.IntFlag):
+    """Flags of a set point."""
+
+    STALE = 1
+    ESTOP = 2
+    MODULATED = 4
+    DEVICE_FAULT = 8
+    DEGRADED = 16
+
+
+class StateFlag(enum.IntFlag):
+    """Flags of a vehicle state."""
+
+    HAS_POSITION = 1
+    HOVERING = 2
+    HAS_CLEARANCE = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanMessage:
+    """A scan summary: the scan (ranges float32 with REP 117 values) and its stamp/sequence."""
+
+    stamp_ns: int
+    seq: int
+    scan: Scan
+
+
+@dataclasses.dataclass(frozen=True)
+class SetpointMessage:
+    """A velocity set point from the master: ``v_star`` (sent to the controller) and the
+    pilot's ``v_ref``, body frame, m/s; ``master_id`` names the master that sent it."""
+
+    stamp_ns: int
+    seq: int
+    master_id: int
+    v_star: tuple[float, float, float]
+    v_ref: tuple[float, float, float]
+    flags: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class StateMessage:
+    """The vehicle's state: velocity (body frame, m/s), position (world frame, m, when
+    ``HAS_POSITION``) and the true clearance (m, simulated vehicles, when ``HAS_CLEARANCE``)."""
+
+    stamp_ns: int
+    seq: int
+    velocity: tuple[float, float, float]
+    position: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    clearance_m: float = math.nan
+    flags: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Rejected:
+    """A message that failed to decode, and why (one short reason per kind of failure)."""
+
+    reason: str
+
+
+Message = ScanMessage | SetpointMessage | StateMessage
+
+
+def _header(kind: Kind, flags: int, stamp_ns: int, seq: int) -> bytes:
+    return HEADER.pack(MAGIC, VERSION, int(kind), flags & 0xFFFF, stamp_ns & (2**64 - 1),
+                       seq & 0xFFFFFFFF)
+
+
+def uniform_axis(angles: np.ndarray) -> tuple[float, float]:
+    """(first angle, step) of evenly spaced angles; ValueError when they are not evenly spaced."""
+    if angles.size == 1:
+        return float(angles[0]), 0.0
+    step = float((angles[-1] - angles[0]) / (angles.size - 1))
+    if not np.allclose(np.diff(angles), step, rtol=1e-6, atol=1e-9):
+        raise ValueError("scan grids on the wire must be evenly spaced")
+    return float(angles[0]), step
+
+
+def encode_scan(msg: ScanMessage) -> bytes:
+    """Wire bytes of a scan summary."""
+    grid = msg.scan.grid
+    az0, daz = uniform_axis(grid.azimuth_rad)
+    el0, de = uniform_axis(grid.elevation_rad)
+    rows, beams = grid.shape
+    meta = SCAN_META.pack(beams, rows, az0, daz, el0, de, msg.scan.range_min_m,
+                          min(msg.scan.range_max_m, 3.0e38))
+    ranges = np.ascontiguousarray(msg.scan.ranges_m, dtype="<f4").tobytes()
+    return _header(Kind.SCAN, 0, msg.stamp_ns, msg.seq) + meta + ranges
+
+
+def encode_setpoint(msg: SetpointMessage) -> bytes:
+    """Wire bytes of a set point."""
+    body = SETPOINT_BODY.pack(msg.master_id & (2**64 - 1), *msg.v_star, *msg.v_ref)
+    return _header(Kind.SETPOINT, msg.flags, msg.stamp_ns, msg.seq) + body
+
+
+def encode_state(msg: StateMessage) -> bytes:
+    """Wire bytes of a vehicle state."""
+    body = STATE_BODY.pack(*msg.velocity, *msg.position, msg.clearance_m)
+    return _header(Kind.STATE, msg.flags, msg.stamp_ns, msg.seq) + body
+
+
+@functools.lru_cache(maxsize=32)
+def wire_grid(beams: int, rows: int, az0: float, daz: float, el0: float, de: float) -> ScanGrid:
+    """The grid of a scan on the wire, one object per distinct layout (so its cached bearings
+    are built once, not per message)."""
+    az = az0 + daz * np.arange(beams)
+    el = el0 + de * np.arange(rows)
+    return ScanGrid(az.astype(float), el.astype(float))
+
+
+def decode(data: bytes | bytearray | memoryview, expect: Kind | None = None) -> Message | Rejected:
+    """The message in ``data``, or :class:`Rejected` with the reason; never raises."""
+    buf = bytes(data)
+    if len(buf) < HEADER.size:
+        return Rejected("truncated header")
+    magic, version, kind, flags, stamp, seq = HEADER.unpack_from(buf)
+    if magic != MAGIC:
+        return Rejected("bad magic")
+    if version != VERSION:
+        return Rejected(f"version {version} (expected {VERSION})")
+    if kind not in Kind._value2member_map_:
+        return Rejected(f"unknown kind {kind}")
+    if expect is not None and kind != expect:
+        return Rejected(f"kind {Kind(kind).name} where {expect.name} was expected")
+    body = buf[HEADER.size :]
+    if kind == Kind.SCAN:
+        return _decode_scan(body, stamp, seq)
+    if kind == Kind.SETPOINT:
+        if len(body) != SETPOINT_BODY.size:
+            return Rejected("setpoint length")
+        master, *vals = SETPOINT_BODY.unpack(body)
+        if not all(math.isfinite(v) and abs(v) <= MAX_SPEED_MPS for v in vals):
+            return Rejected("setpoint values not finite or absurd")
+        return SetpointMessage(stamp, seq, master, tuple(vals[:3]), tuple(vals[3:]), flags)
+    if len(body) != STATE_BODY.size:
+        return Rejected("state length")
+    vals = STATE_BODY.unpack(body)
+    if not all(math.isfinite(v) for v in vals[:3]):
+        return Rejected("state velocity not finite")
+    return StateMessage(stamp, seq, tuple(vals[:3]), tuple(vals[3:6]), vals[6], flags)
+
+
+def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
+    if len(body) < SCAN_META.size:
+        return Rejected("truncated scan header")
+    beams, rows, az0, daz, el0, de, rmin, rmax = SCAN_META.unpack_from(body)
+    n = beams * rows
+    if n == 0 or n > MAX_BEAMS:
+        return Rejected("scan size")
+    if len(body) != SCAN_META.size + 4 * n:
+        return Rejected("scan length")
+    if not all(math.isfinite(v) for v in (az0, daz, el0, de, rmin, rmax)):
+        return Rejected("scan grid not finite")
+    if daz < 0 or de < 0 or beams * daz > 2 * math.pi + 1e-3 or rmin < 0 or rmax <= rmin:
+        return Rejected("scan grid absurd")
+    ranges = np.frombuffer(body, dtype="<f4", offset=SCAN_META.size).astype(float)
+    grid = wire_grid(beams, rows, az0, daz, el0, de)
+    return ScanMessage(stamp, seq, Scan(grid, ranges.reshape(rows, beams), rmin, rmax))
+
+
+@dataclasses.dataclass(frozen=True)
+class Keys:
+    """The key expressions of one vehicle under a prefix (SPEC §7)."""
+
+    prefix: str
+    vehicle: str
+
+    @property
+    def base(self) -> str:
+        """``{prefix}/{vehicle}``."""
+        return f"{self.prefix}/{self.vehicle}"
+
+    @property
+    def scan(self) -> str:
+        """Scan summaries, vehicle -> master."""
+        return f"{self.base}/scan"
+
+    @property
+    def setpoint(self) -> str:
+        """Set points, master -> vehicle."""
+        return f"{self.base}/setpoint"
+
+    @property
+    def state(self) -> str:
+        """Vehicle state, vehicle -> master."""
+        return f"{self.base}/state"
+
+    @property
+    def control(self) -> str:
+        """The vehicle's control queryable: a master asks for control here."""
+        return f"{self.base}/control"
+
+    @property
+    def params(self) -> str:
+        """The master's parameter queryable (read and set tunables)."""
+        return f"{self.base}/params"
+
+    @property
+    def telemetry(self) -> str:
+        """Master telemetry for the console."""
+        return f"{self.base}/telemetry"
+
+    def alive(self, role: str, ident: str = "") -> str:
+        """Liveliness token of a ``role`` ("master" or "vehicle")."""
+        return f"{self.base}/alive/{role}" + (f"/{ident}" if ident else "")
