@@ -101,8 +101,9 @@ Message = ScanMessage | SetpointMessage | StateMessage
 
 
 def _header(kind: Kind, flags: int, stamp_ns: int, seq: int) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, int(kind), flags & 0xFFFF, stamp_ns & (2**64 - 1),
-                       seq & 0xFFFFFFFF)
+    return HEADER.pack(
+        MAGIC, VERSION, int(kind), flags & 0xFFFF, stamp_ns & (2**64 - 1), seq & 0xFFFFFFFF
+    )
 
 
 def uniform_axis(angles: np.ndarray) -> tuple[float, float]:
@@ -121,8 +122,9 @@ def encode_scan(msg: ScanMessage) -> bytes:
     az0, daz = uniform_axis(grid.azimuth_rad)
     el0, de = uniform_axis(grid.elevation_rad)
     rows, beams = grid.shape
-    meta = SCAN_META.pack(beams, rows, az0, daz, el0, de, msg.scan.range_min_m,
-                          min(msg.scan.range_max_m, 3.0e38))
+    meta = SCAN_META.pack(
+        beams, rows, az0, daz, el0, de, msg.scan.range_min_m, min(msg.scan.range_max_m, 3.0e38)
+    )
     ranges = np.ascontiguousarray(msg.scan.ranges_m, dtype="<f4").tobytes()
     return _header(Kind.SCAN, 0, msg.stamp_ns, msg.seq) + meta + ranges
 

@@ -1,0 +1,136 @@
+"""Vehicle messages: round trips, REP 117 values on the wire, and counted rejections."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ebsm.geometry import ScanGrid
+from ebsm.scan import Scan
+from firmware_iface import vehicle_messages as vm
+
+
+def _scan(rows: int = 1, beams: int = 1081) -> Scan:
+    grid = ScanGrid.from_fov(270.0, beams, rows, 30.0 if rows > 1 else 0.0)
+    rng = np.random.default_rng(3)
+    r = rng.uniform(0.2, 20.0, grid.shape)
+    r.flat[::97] = np.nan
+    r.flat[5] = np.inf
+    r.flat[6] = -np.inf
+    return Scan(grid, r, 0.05, 30.0)
+
+
+@pytest.mark.parametrize("rows", [1, 8])
+def test_scan_round_trip_keeps_rep117_values_and_the_grid(rows: int) -> None:
+    scan = _scan(rows, 361)
+    wire = vm.encode_scan(vm.ScanMessage(123456789, 42, scan))
+    assert len(wire) == vm.HEADER.size + vm.SCAN_META.size + 4 * scan.grid.size
+    msg = vm.decode(wire, vm.Kind.SCAN)
+    assert isinstance(msg, vm.ScanMessage)
+    assert (msg.stamp_ns, msg.seq) == (123456789, 42)
+    got, want = msg.scan.ranges_m, scan.ranges_m.astype(np.float32).astype(float)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_array_equal(got[~np.isnan(got)], want[~np.isnan(want)])
+    np.testing.assert_allclose(msg.scan.grid.azimuth_rad, scan.grid.azimuth_rad, atol=1e-6)
+    np.testing.assert_allclose(msg.scan.grid.elevation_rad, scan.grid.elevation_rad, atol=1e-6)
+    assert msg.scan.range_min_m == pytest.approx(0.05)
+    assert msg.scan.range_max_m == pytest.approx(30.0)
+
+
+def test_decoded_scans_share_one_grid_object_per_layout() -> None:
+    wire = vm.encode_scan(vm.ScanMessage(0, 0, _scan()))
+    a, b = vm.decode(wire), vm.decode(wire)
+    assert a.scan.grid is b.scan.grid
+
+
+def test_setpoint_and_state_round_trip() -> None:
+    sp = vm.SetpointMessage(
+        5, 6, 0xDEADBEEF, (0.1, -0.2, 0.0), (0.5, 0.0, 0.0), int(vm.SetpointFlag.MODULATED)
+    )
+    back = vm.decode(vm.encode_setpoint(sp), vm.Kind.SETPOINT)
+    assert back.master_id == sp.master_id and back.flags == sp.flags
+    assert back.v_star == pytest.approx(sp.v_star) and back.v_ref == pytest.approx(sp.v_ref)
+    st_msg = vm.StateMessage(
+        7,
+        8,
+        (0.1, 0.0, 0.0),
+        (1.0, 2.0, 0.0),
+        0.8,
+        int(vm.StateFlag.HAS_POSITION | vm.StateFlag.HAS_CLEARANCE),
+    )
+    back = vm.decode(vm.encode_state(st_msg), vm.Kind.STATE)
+    assert back.position == pytest.approx((1.0, 2.0, 0.0)) and back.clearance_m == pytest.approx(
+        0.8
+    )
+
+
+def _header(kind: int = 2, version: int = 1, magic: bytes = b"EBSM") -> bytes:
+    return struct.pack("<4sBBHQI", magic, version, kind, 0, 1, 1)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"", "truncated header"),
+        (b"EBSM\x01", "truncated header"),
+        (_header(magic=b"XXXX") + bytes(32), "bad magic"),
+        (_header(version=2) + bytes(32), "version 2 (expected 1)"),
+        (_header(kind=9) + bytes(32), "unknown kind 9"),
+        (_header(kind=2) + bytes(31), "setpoint length"),
+        (_header(kind=2) + struct.pack("<Q3f3f", 1, math.nan, 0, 0, 0, 0, 0), "setpoint values"),
+        (_header(kind=2) + struct.pack("<Q3f3f", 1, 1e6, 0, 0, 0, 0, 0), "setpoint values"),
+        (_header(kind=3) + bytes(3), "state length"),
+        (_header(kind=1) + bytes(5), "truncated scan header"),
+        (_header(kind=1) + struct.pack("<HHffffff", 0, 1, 0, 0, 0, 0, 0, 30), "scan size"),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 4, 1, 0, 0.1, 0, 0, 0, 30) + bytes(12),
+            "scan length",
+        ),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 1, 1, math.nan, 0, 0, 0, 0, 30) + bytes(4),
+            "scan grid not finite",
+        ),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 1, 1, 0, -1, 0, 0, 0, 30) + bytes(4),
+            "scan grid absurd",
+        ),
+    ],
+)
+def test_malformed_messages_are_rejected_with_a_reason(data: bytes, reason: str) -> None:
+    got = vm.decode(data)
+    assert isinstance(got, vm.Rejected)
+    assert got.reason.startswith(reason)
+
+
+def test_wrong_kind_for_the_key_is_rejected() -> None:
+    wire = vm.encode_state(vm.StateMessage(0, 0, (0.0, 0.0, 0.0)))
+    assert isinstance(vm.decode(wire, vm.Kind.SCAN), vm.Rejected)
+
+
+@settings(max_examples=400, derandomize=True, deadline=None)
+@given(st.binary(max_size=200))
+def test_decode_never_raises(data: bytes) -> None:
+    vm.decode(data)
+    vm.decode(b"EBSM\x01" + data)
+
+
+def test_uneven_grids_are_refused_on_encode() -> None:
+    grid = ScanGrid(np.array([0.0, 0.1, 0.3]), np.zeros(1))
+    with pytest.raises(ValueError, match="evenly spaced"):
+        vm.encode_scan(vm.ScanMessage(0, 0, Scan(grid, np.ones((1, 3)))))
+
+
+def test_key_expressions() -> None:
+    k = vm.Keys("ebsm", "uav1")
+    assert (k.scan, k.setpoint, k.state) == (
+        "ebsm/uav1/scan",
+        "ebsm/uav1/setpoint",
+        "ebsm/uav1/state",
+    )
+    assert k.alive("master", "m1") == "ebsm/uav1/alive/master/m1"
+    assert k.control == "ebsm/uav1/control" and k.params == "ebsm/uav1/params"
