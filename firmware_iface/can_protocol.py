@@ -121,6 +121,17 @@ def _raw(value: float, lsb: float) -> int:
     return max(_RAW_MIN, min(_RAW_MAX, round(value / lsb)))
 
 
+def _fit_vector(values: tuple[float, float, float], lsb: float) -> tuple[float, float, float]:
+    """A command vector scaled as a whole into the int16 range, so saturation keeps its
+    direction (non-finite components are left to :func:`_raw`)."""
+    limit = _RAW_MAX * lsb
+    big = max((abs(v) for v in values if math.isfinite(v)), default=0.0)
+    if big <= limit:
+        return values
+    k = limit / big
+    return (values[0] * k, values[1] * k, values[2] * k)
+
+
 def command_lsb(mode: Mode) -> float:
     """Units of a command's raw values: metres or newtons per bit (1 for IDLE)."""
     return POSITION_LSB_M if mode == Mode.POSITION else FORCE_LSB_N if mode == Mode.FORCE else 1.0
@@ -155,7 +166,7 @@ def encode(message: Message, node_id: int) -> tuple[int, bytes]:
         return STATE_FORCE_ID + node_id, data
     if isinstance(message, Command):
         lsb = command_lsb(message.mode)
-        x, y, z = message.values
+        x, y, z = _fit_vector(message.values, lsb)
         raw = (0, 0, 0) if message.mode == Mode.IDLE else (_raw(x, lsb), _raw(y, lsb), _raw(z, lsb))
         data = _CMD.codec.pack(int(message.mode), message.counter & 0xFF, *raw)
         return COMMAND_ID + node_id, data

@@ -31,6 +31,10 @@ from firmware_iface.can_protocol import (
 )
 from firmware_iface.params import DeviceSpec
 
+SERIOUS_FAULTS = Fault.STUCK_SENSOR | Fault.OVER_TEMPERATURE
+"""Heartbeat flags counted as faults; the watchdog trip is counted by the master's own
+watchdog, and force, workspace and bad-frame flags are informational."""
+
 
 class LinkLost(Exception):  # noqa: N818 (public name, used by every transport)
     """The transport under a link failed (port closed, adapter unplugged)."""
@@ -225,7 +229,7 @@ class Device:
         if self._on_frame is not None:
             self._on_frame(can_id, data, True)
         if isinstance(msg, Heartbeat):
-            if msg.fault_flags & ~self.health.fault_flags & ~Fault.WATCHDOG_TRIP:
+            if msg.fault_flags & ~self.health.fault_flags & SERIOUS_FAULTS:
                 self.health.faults += 1
             self.health.fault_flags = msg.fault_flags
             self.heartbeat = msg

@@ -15,13 +15,22 @@ from typing import Any
 from ebsm.params import EbsmParams, ParamError, from_table
 from firmware_iface.params import DeviceParams
 from haptic.params import HapticParams
-from sim_device.params import OperatorParams, ScannerParams, ScenarioParams, VehicleParams
+from sim_device.params import (
+    FaultParams,
+    JoystickParams,
+    OperatorParams,
+    ScannerParams,
+    ScenarioParams,
+    VehicleParams,
+)
 from sim_device.world import World, world_from_dicts
 
 SECTIONS: dict[str, type] = {
     "ebsm": EbsmParams,
     "haptic": HapticParams,
     "device": DeviceParams,
+    "faults": FaultParams,
+    "joystick": JoystickParams,
     "scanner": ScannerParams,
     "vehicle": VehicleParams,
     "operator": OperatorParams,
@@ -30,6 +39,8 @@ SECTION_DOCS: dict[str, str] = {
     "ebsm": "the method: energies, bounds and unknown bearings (SPEC §2)",
     "haptic": "rendering the E-DKB on the joystick",
     "device": "the joystick: transport, node id, watchdogs, spec (preset or overrides)",
+    "faults": "faults injected on the simulated joystick's wire (haptic sim, device emulate)",
+    "joystick": "mechanics and sensors of the simulated joystick",
     "scanner": "the simulated range sensor",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
@@ -51,6 +62,8 @@ class Config:
     ebsm: EbsmParams
     haptic: HapticParams
     device: DeviceParams
+    faults: FaultParams
+    joystick: JoystickParams
     scanner: ScannerParams
     vehicle: VehicleParams
     operator: OperatorParams
@@ -132,6 +145,8 @@ def parse(data: dict, source: str = "<config>") -> Config:
         ebsm,
         sections["haptic"],
         sections["device"],
+        sections["faults"],
+        sections["joystick"],
         scanner,
         sections["vehicle"],
         operator,

@@ -21,10 +21,10 @@ from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device, DeviceState
+from firmware_iface.realtime import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
 from haptic.filters import Ramp
 from haptic.params import HapticParams
 from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered
-from haptic.scheduler import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
 
 
 class LoopState(enum.Enum):
@@ -238,7 +238,7 @@ class HapticLoop:
         try:
             with realtime(self.haptic.rt_priority, self.haptic.cpu), gc_out_of_ticks():
                 run_fixed_rate(
-                    lambda t: self.tick(self.clock()),
+                    lambda _t, _dt: self.tick(self.clock()),
                     self.haptic.rate_hz,
                     self._stop.is_set,
                     self.haptic.spin_us * 1e-6,

@@ -80,10 +80,6 @@ class ScenarioParams:
     )
 
 
-def _finite(value: float) -> str | None:
-    return None if math.isfinite(value) else f"must be finite, got {value!r}"
-
-
 def _probability(value: float) -> str | None:
     ok = math.isfinite(value) and 0.0 <= value <= 1.0
     return None if ok else f"must be a probability in [0, 1], got {value!r}"
@@ -101,16 +97,15 @@ class FaultParams:
         "it; CAN and slcan deliver it truncated, so the receiver counts it as bad",
         _probability,
     )
-    delay_ms: float = param(0.0, "ms, extra latency of every frame (each direction)",
-                            non_negative)
-    stall_at: float = param(-1.0, "s, the firmware stops answering at this time (< 0 never)",
-                            _finite)
+    delay_ms: float = param(0.0, "ms, extra latency of every frame (each direction)", non_negative)
+    stall_at: float = param(-1.0, "s, the firmware stops answering at this time (< 0 never)")
     stall_s: float = param(1.0, "s, how long a stall lasts", non_negative)
-    disconnect_at: float = param(-1.0, "s, the port closes at this time (< 0 never)", _finite)
-    reconnect_after: float = param(1.0, "s, the port comes back this long after it closed",
-                                   non_negative)
+    disconnect_at: float = param(-1.0, "s, the port closes at this time (< 0 never)")
+    reconnect_after: float = param(
+        1.0, "s, the port comes back this long after it closed", non_negative
+    )
     stuck_sensor_at: float = param(
-        -1.0, "s, the sensor readings freeze from this time on (< 0 never)", _finite
+        -1.0, "s, the sensor readings freeze from this time on (< 0 never)"
     )
     seed: int = param(0, "seed of the drop and corrupt draws", at_least(0))
 
@@ -129,10 +124,10 @@ class JoystickParams:
         "5 N s/m physical damping)",
         non_negative,
     )
-    position_noise: float = param(0.0, "m, std of the Gaussian position sensor noise",
-                                  non_negative)
-    force_noise: float = param(0.01, "N, std of the Gaussian force sensor noise (admittance)",
-                               non_negative)
+    position_noise: float = param(0.0, "m, std of the Gaussian position sensor noise", non_negative)
+    force_noise: float = param(
+        0.01, "N, std of the Gaussian force sensor noise (admittance)", non_negative
+    )
     seed: int = param(0, "seed of the sensor noise", at_least(0))
     max_substep: float = param(
         0.0005, "s, longest integration substep of the handle mechanics", positive

@@ -1,9 +1,12 @@
-"""The fixed-rate scheduler of the haptic loop and its timing statistics (SPEC §8 ``loop``).
+"""Fixed-rate scheduling and its timing statistics, shared by the master's haptic loop and
+the simulated devices (SPEC §8 ``loop``).
 
-Each tick sleeps until shortly before its deadline, then spins to it; the garbage collector
-is kept out of the ticks (disabled during the run, young generations collected only in slack
-time); real-time priority and CPU affinity are asked for when configured and silently skipped
-where the OS refuses. Deadlines advance by whole periods, so a late tick never causes a burst.
+Each tick sleeps until shortly before its deadline, then spins to it, on a fixed grid of
+deadlines (no drift). The garbage collector is kept out of the ticks (disabled during the run,
+young generations collected only in slack time); real-time priority and CPU affinity are asked
+for when configured and silently skipped where the OS refuses. A late master skips the missed
+deadlines (no burst); a simulated device catches up on up to ``max_catchup`` of them, as a real
+device's buffered frames would arrive.
 """
 
 from __future__ import annotations
@@ -145,21 +148,28 @@ def gc_out_of_ticks() -> Iterator[None]:
 
 
 def run_fixed_rate(
-    tick: Callable[[float], None],
+    tick: Callable[[float, float], None],
     rate_hz: float,
     should_stop: Callable[[], bool],
     spin_s: float = 0.0003,
     duration_s: float | None = None,
     stats: TickStats | None = None,
+    max_catchup: int = 0,
     clock: Callable[[], float] = time.perf_counter,
 ) -> TickStats:
-    """Call ``tick(now_s)`` at ``rate_hz`` until ``should_stop()`` or ``duration_s`` elapsed."""
+    """Call ``tick(now_s, dt_s)`` at ``rate_hz`` until ``should_stop()`` or ``duration_s``.
+
+    ``dt_s`` is one period, except after more than ``max_catchup`` missed deadlines, when the
+    skipped ones are stepped over in one longer tick (a master passes 0: it never catches up,
+    and its tick ignores ``dt_s``).
+    """
     period = 1.0 / rate_hz
     stats = stats or TickStats(period)
     start = clock()
-    deadline = start + period
+    k = 1
     end = None if duration_s is None else start + duration_s
     while not should_stop():
+        deadline = start + k * period
         remaining = deadline - clock() - spin_s
         if remaining > 0:
             time.sleep(remaining)
@@ -168,14 +178,18 @@ def run_fixed_rate(
         t0 = clock()
         if end is not None and t0 > end:
             break
-        tick(t0)
+        dt = period
+        behind = math.floor((t0 - deadline) / period)
+        if behind > max_catchup:
+            skipped = behind - max_catchup
+            stats.missed += skipped
+            k += skipped
+            if max_catchup > 0:
+                dt = (skipped + 1) * period
+        tick(t0, dt)
         t1 = clock()
         stats.record(t0, t0 - deadline, t1 - t0)
-        deadline += period
-        if t1 > deadline:
-            skipped = math.floor((t1 - deadline) / period)
-            deadline += skipped * period
-            stats.missed += skipped
-        if stats.count % GC_EVERY_TICKS == 0 and deadline - clock() > GC_SLACK_S:
+        k += 1
+        if stats.count % GC_EVERY_TICKS == 0 and start + k * period - clock() > GC_SLACK_S:
             gc.collect(0)
     return stats

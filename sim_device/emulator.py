@@ -1,0 +1,319 @@
+"""Running the simulated joystick: lockstep, in a thread on a virtual bus, or as its own process
+behind a pseudo-terminal (``haptic device emulate``, ``python -m sim_device.emulator``).
+
+:class:`FirmwareHost` couples a :class:`~sim_device.joystick.JoystickFirmware` to an
+:class:`~sim_device.endpoints.Endpoint` and plays the disconnect fault; :class:`LockstepJoystick`
+is one on a python-can virtual bus that a test steps by hand (deterministic);
+:class:`VirtualJoystick` runs one in a thread in real time; :func:`run_emulator` serves the
+serial protocol or an slcan adapter on a pty, printing the port's path on its first line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import signal
+import sys
+import threading
+import tomllib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from firmware_iface.params import DeviceParams
+from firmware_iface.realtime import TickStats, run_fixed_rate
+from sim_device.endpoints import (
+    Endpoint,
+    PtyPort,
+    SerialPtyEndpoint,
+    SlcanPtyEndpoint,
+    VirtualCanEndpoint,
+)
+from sim_device.faults import FaultError, FaultSchedule, build_params, parse_fault_args
+from sim_device.hand import hand_from_operator
+from sim_device.joystick import HandModel, JoystickFirmware
+from sim_device.params import FaultParams, JoystickParams, OperatorParams
+
+TRANSPORTS = ("serial", "slcan")
+DEFAULT_SPIN_S = 0.0002
+
+
+class FirmwareHost:
+    """A firmware on an endpoint: each :meth:`tick` moves the received frames in, steps the
+    firmware and puts its frames out, and closes / reopens the endpoint on the disconnect
+    fault."""
+
+    def __init__(self, firmware: JoystickFirmware, endpoint: Endpoint,
+                 faults: FaultParams | None = None) -> None:
+        self.firmware = firmware
+        self.endpoint = endpoint
+        self.schedule = FaultSchedule(faults or FaultParams())
+        self.disconnects = 0
+
+    @property
+    def time_s(self) -> float:
+        """The firmware's clock (s since start)."""
+        return self.firmware.time_s
+
+    def open(self) -> None:
+        """Bring the endpoint up."""
+        self.endpoint.open()
+
+    def close(self) -> None:
+        """Take the endpoint down."""
+        self.endpoint.close()
+
+    def tick(self, dt_s: float) -> None:
+        """One firmware tick of ``dt_s`` (s)."""
+        fw, ep = self.firmware, self.endpoint
+        t = fw.time_s
+        down = self.schedule.disconnected(t)
+        if down and ep.is_open:
+            ep.close()
+            self.disconnects += 1
+        elif not down and not ep.is_open:
+            ep.open()
+        rx = ep.receive(t) if ep.is_open else []
+        bad = ep.take_bad()
+        if bad:
+            fw.note_bad_frames(bad)
+        tx = fw.step(dt_s, rx)
+        if ep.is_open:
+            ep.send(fw.time_s, tx)
+
+    def __enter__(self) -> FirmwareHost:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class LockstepJoystick(FirmwareHost):
+    """A simulated joystick on the python-can virtual bus ``channel``, stepped by the caller
+    (``tick(dt_s)``) for deterministic tests; the master side opens the same channel."""
+
+    def __init__(
+        self,
+        channel: str,
+        device: DeviceParams | None = None,
+        faults: FaultParams | None = None,
+        hand: HandModel | None = None,
+        joystick: JoystickParams | None = None,
+    ) -> None:
+        firmware = JoystickFirmware(device, joystick, hand, faults)
+        super().__init__(firmware, VirtualCanEndpoint(channel, faults), faults)
+
+
+def realtime_loop(
+    tick: Callable[[float], None],
+    rate_hz: float,
+    stop: threading.Event,
+    spin_s: float = DEFAULT_SPIN_S,
+    max_catchup: int = 50,
+) -> TickStats:
+    """Call ``tick(dt_s)`` at ``rate_hz`` until ``stop`` is set, on the shared fixed-rate
+    scheduler; late ticks run back to back to catch up (up to ``max_catchup``), as a real
+    device's buffered frames would arrive."""
+    return run_fixed_rate(lambda _now, dt: tick(dt), rate_hz, stop.is_set, spin_s,
+                          max_catchup=max_catchup)
+
+
+class VirtualJoystick:
+    """A simulated joystick on the python-can virtual bus ``channel``, running in its own
+    thread at ``rate_hz`` (sleeping to each deadline, no spinning, to leave the GIL to the
+    master loop); ``start``/``stop`` or a ``with`` block. An exception that ends the thread is
+    kept in ``error``."""
+
+    def __init__(
+        self,
+        channel: str,
+        device: DeviceParams | None = None,
+        faults: FaultParams | None = None,
+        hand: HandModel | None = None,
+        rate_hz: float = 1000.0,
+        joystick: JoystickParams | None = None,
+    ) -> None:
+        self.host = LockstepJoystick(channel, device, faults, hand, joystick)
+        self.firmware = self.host.firmware
+        self.rate_hz = rate_hz
+        self.stats: TickStats | None = None
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> VirtualJoystick:
+        """Open the bus and start the firmware thread."""
+        if self._thread is not None:
+            return self
+        self._stop.clear()
+        self.host.open()
+        self._thread = threading.Thread(target=self._run, name="virtual-joystick", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and close the bus."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.host.close()
+
+    def _run(self) -> None:
+        try:
+            self.stats = realtime_loop(self.host.tick, self.rate_hz, self._stop, spin_s=0.0)
+        except Exception as exc:
+            self.error = exc
+            raise
+
+    def __enter__(self) -> VirtualJoystick:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def run_emulator(
+    device: DeviceParams,
+    transport: str = "serial",
+    faults: FaultParams | None = None,
+    operator: OperatorParams | None = None,
+    k_s: float = 0.1,
+    rate_hz: float = 1000.0,
+    link_path: str | None = None,
+    print_fn: Callable[[str], object] = print,
+    stop_event: threading.Event | None = None,
+    hand: HandModel | None = None,
+    joystick: JoystickParams | None = None,
+    spin_s: float = DEFAULT_SPIN_S,
+) -> TickStats:
+    """Serve the simulated joystick on a new pty until SIGINT/SIGTERM or ``stop_event``.
+
+    ``transport`` is ``"serial"`` (the serial protocol) or ``"slcan"`` (an slcan adapter on a
+    CAN bus at ``device.bitrate``). The first line printed is the port's path (a symlink that
+    survives simulated disconnects: ``link_path`` or one in a temporary directory). The hand is
+    ``hand``, else the one of ``operator`` (``v_ref`` rows scaled by ``k_s``, m per m/s).
+    Returns the loop's timing.
+    """
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+    faults = faults or FaultParams()
+    if hand is None and operator is not None:
+        hand = hand_from_operator(operator, k_s)
+    stop = stop_event or threading.Event()
+    port = PtyPort(link_path)
+    endpoint: Endpoint = (
+        SerialPtyEndpoint(port, faults) if transport == "serial"
+        else SlcanPtyEndpoint(port, faults, device.bitrate)
+    )
+    host = FirmwareHost(JoystickFirmware(device, joystick, hand, faults), endpoint, faults)
+    previous: dict[int, object] = {}
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    try:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, on_signal)
+        host.open()
+        print_fn(port.path)
+        sys.stdout.flush()
+        return realtime_loop(host.tick, rate_hz, stop, spin_s)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+        port.cleanup()
+
+
+@dataclasses.dataclass(frozen=True)
+class EmulatorConfig:
+    """What the emulator takes from a config file: ``[device]``, ``[faults]``, ``[operator]``
+    and ``[haptic] k_s``."""
+
+    device: DeviceParams = dataclasses.field(default_factory=DeviceParams)
+    faults: FaultParams = dataclasses.field(default_factory=FaultParams)
+    operator: OperatorParams = dataclasses.field(default_factory=OperatorParams)
+    k_s: float = 0.1
+
+
+def load_config(path: str | Path) -> EmulatorConfig:
+    """The emulator's part of a TOML config, lightly validated through the parameter
+    dataclasses; :class:`FaultError` with one line ``file: [section] key reason``."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FaultError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise FaultError(f"{p}: invalid TOML: {exc}") from None
+
+    def table(name: str) -> dict:
+        value = data.get(name, {})
+        if not isinstance(value, dict):
+            raise FaultError(f"{p}: [{name}] must be a table")
+        return value
+
+    dims = data.get("dims", 2)
+    if dims not in (2, 3) or isinstance(dims, bool):
+        raise FaultError(f"{p}: dims must be 2 or 3, got {dims!r}")
+    device = build_params(DeviceParams, table("device"), f"{p}: [device]")
+    faults = build_params(FaultParams, table("faults"), f"{p}: [faults]")
+    operator = build_params(OperatorParams, table("operator"), f"{p}: [operator]", dims)
+    scripts = [k for k in ("v_ref", "hand_force", "hand_target") if getattr(operator, k)]
+    if len(scripts) > 1:
+        raise FaultError(f"{p}: [operator] give exactly one of v_ref, hand_force, hand_target, "
+                         f"got {', '.join(scripts)}")
+    try:
+        hand_from_operator(operator, 1.0)
+    except ValueError as exc:
+        raise FaultError(f"{p}: [operator] {exc}") from None
+    k_s = table("haptic").get("k_s", 0.1)
+    if not isinstance(k_s, int | float) or isinstance(k_s, bool) or not (
+        math.isfinite(k_s) and k_s > 0
+    ):
+        raise FaultError(f"{p}: [haptic] k_s must be > 0, got {k_s!r}")
+    return EmulatorConfig(device, faults, operator, float(k_s))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim_device.emulator [--config F] [--transport serial|slcan] [--fault K=V ...]
+    [--link PATH]``: the exit status (0 after a clean stop, 2 for a bad argument or file)."""
+    ap = argparse.ArgumentParser(
+        prog="python -m sim_device.emulator",
+        description="Simulated haptic joystick firmware on a new pseudo-terminal; prints the "
+        "port's path on its first line.",
+    )
+    ap.add_argument("--config", metavar="F", help="TOML config: [device], [faults], "
+                    "[operator] and [haptic] k_s are used")
+    ap.add_argument("--transport", choices=TRANSPORTS, default="serial",
+                    help="serial protocol, or CAN through an slcan adapter (default serial)")
+    ap.add_argument("--fault", metavar="K=V", action="append", default=[],
+                    help="inject a fault, e.g. drop=0.01, corrupt=0.001, delay_ms=2, "
+                    "stall_at=3 stall_s=0.5, disconnect_at=2 reconnect_after=1, "
+                    "stuck_sensor_at=5 (repeatable)")
+    ap.add_argument("--link", metavar="PATH", help="make the port's symlink here")
+    ap.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
+                    help="firmware tick rate (default 1000)")
+    ap.add_argument("--stats", action="store_true",
+                    help="print the loop timing as JSON on stderr at exit")
+    args = ap.parse_args(argv)
+    try:
+        config = load_config(args.config) if args.config else EmulatorConfig()
+        faults = parse_fault_args(args.fault, config.faults)
+        if not (math.isfinite(args.rate) and args.rate > 0):
+            raise FaultError(f"--rate must be > 0, got {args.rate!r}")
+        stats = run_emulator(config.device, args.transport, faults, config.operator,
+                             config.k_s, args.rate, args.link)
+    except (FaultError, FileExistsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.stats:
+        print(json.dumps(stats.report().as_dict()), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Operator hand models: what the simulated pilot's hand does to the joystick handle.
+
+A hand maps (time s, handle position m, handle velocity m/s) to the force (N) it applies to the
+handle. :class:`ForceScript` plays rows ``[t, fx, fy(, fz)]``; :class:`TargetHand` pulls the
+handle toward rows ``[t, x, y(, z)]`` with a hand stiffness and damping; :func:`hand_from_operator`
+builds either from a scenario's ``[operator]`` section (SPEC §5: a ``v_ref`` script becomes
+``hand_target = k_s v_ref``). Rows are piecewise constant, zero before the first row; 2-D rows
+get z = 0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from sim_device.params import OperatorParams
+
+
+class Rows:
+    """Piecewise-constant rows ``[t, a, b(, c)]`` as 3-vectors (zero before the first row)."""
+
+    def __init__(self, rows: Sequence[Sequence[float]]) -> None:
+        arr = [list(map(float, r)) for r in rows]
+        widths = {len(r) for r in arr}
+        if not arr or not widths <= {3, 4} or len(widths) != 1:
+            raise ValueError("rows must all be [t, x, y] or all [t, x, y, z]")
+        data = np.asarray(arr)
+        if np.any(np.diff(data[:, 0]) < 0):
+            raise ValueError("row times must not decrease")
+        self.times = data[:, 0].copy()
+        self.values = np.zeros((len(arr), 3))
+        self.values[:, : data.shape[1] - 1] = data[:, 1:]
+        self._zero = np.zeros(3)
+
+    def at(self, t_s: float) -> np.ndarray:
+        """The row value holding at ``t_s`` (s)."""
+        k = int(np.searchsorted(self.times, t_s, side="right")) - 1
+        return self.values[k] if k >= 0 else self._zero
+
+    def scaled(self, factor: float) -> Rows:
+        """The same rows with every value multiplied by ``factor``."""
+        out = Rows.__new__(Rows)
+        out.times, out.values, out._zero = self.times, self.values * factor, self._zero
+        return out
+
+
+class ForceScript:
+    """A hand applying scripted forces (rows ``[t, fx, fy(, fz)]``, N), whatever the handle
+    does."""
+
+    def __init__(self, rows: Sequence[Sequence[float]] | Rows) -> None:
+        self.rows = rows if isinstance(rows, Rows) else Rows(rows)
+
+    def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
+        """The scripted force (N) at ``t_s``."""
+        return self.rows.at(t_s)
+
+
+class TargetHand:
+    """A hand pulling the handle toward scripted targets (rows ``[t, x, y(, z)]``, m) like a
+    spring-damper: ``f = K (target - x) - B v``, optionally capped at ``max_force_n``."""
+
+    def __init__(
+        self,
+        rows: Sequence[Sequence[float]] | Rows,
+        stiffness_npm: float = 200.0,
+        damping_nspm: float = 5.0,
+        max_force_n: float = math.inf,
+    ) -> None:
+        self.rows = rows if isinstance(rows, Rows) else Rows(rows)
+        self.stiffness = stiffness_npm
+        self.damping = damping_nspm
+        self.max_force_n = max_force_n
+
+    def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
+        """The hand's force (N) on the handle at ``position_m``, ``velocity_mps``."""
+        f = self.stiffness * (self.rows.at(t_s) - position_m) - self.damping * velocity_mps
+        if math.isfinite(self.max_force_n):
+            n2 = float(f @ f)
+            if n2 > self.max_force_n**2:
+                f = f * (self.max_force_n / math.sqrt(n2))
+        return f
+
+
+def hand_from_operator(operator: OperatorParams, k_s: float) -> ForceScript | TargetHand | None:
+    """The hand of a scenario's ``[operator]`` section (SPEC §5), or None when it gives no
+    script: ``hand_force`` rows as a :class:`ForceScript`; ``hand_target`` rows, or ``v_ref``
+    rows mapped to ``hand_target = k_s v_ref`` (``k_s`` in m per m/s), as a :class:`TargetHand`
+    with the section's hand stiffness and damping."""
+    if operator.hand_force is not None:
+        return ForceScript(operator.hand_force)
+    if operator.hand_target is not None:
+        rows = Rows(operator.hand_target)
+    elif operator.v_ref is not None:
+        rows = Rows(operator.v_ref).scaled(k_s)
+    else:
+        return None
+    return TargetHand(rows, operator.hand_stiffness, operator.hand_damping)
