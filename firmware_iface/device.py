@@ -87,6 +87,7 @@ class DeviceHealth:
 
     frames_ok: int = 0
     frames_bad: int = 0
+    states: int = 0
     lost: int = 0
     reordered: int = 0
     reconnects: int = 0
@@ -244,6 +245,7 @@ class Device:
                 return
             self._last_pos_counter = msg.counter
             self._pos = msg
+            self.health.states += 1
         else:
             self._force = msg
         pos = self._pos

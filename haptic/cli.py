@@ -8,8 +8,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from haptic.config import ConfigError, load, render_defaults
+from haptic.config import Config, ConfigError, defaults, load, render_defaults
 from haptic.errors import UserError
+from haptic.limits import check_limits, device_warnings
 from haptic.output import write_csv
 
 
@@ -52,14 +53,49 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_or_defaults(path: str | None) -> Config:
+    return load(path) if path else defaults()
+
+
+def checked(cfg: Config) -> Config:
+    """The config if the device can render it (errors refuse it, warnings go to stderr)."""
+    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device.spec)
+    for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
+        print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
+    if report.errors:
+        raise UserError(f"{cfg.source}: {report.errors[0]}")
+    return cfg
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     if args.action == "show":
         sys.stdout.write(render_defaults())
         return 0
     if not args.file:
         raise UserError("haptic config check: give the file to check")
-    cfg = load(args.file)
+    cfg = checked(load(args.file))
     print(f"{cfg.source}: ok")
+    return 0
+
+
+def _cmd_device(args: argparse.Namespace) -> int:
+    cfg = _load_or_defaults(args.config)
+    if args.action == "monitor":
+        from haptic.devices import monitor
+
+        report = monitor(cfg, args.seconds, live=not args.json)
+        if args.json:
+            print(json.dumps(report))
+        return 0
+    from sim_device.emulator import run_emulator
+    from sim_device.faults import FaultError, parse_fault_args
+
+    try:
+        faults = parse_fault_args(args.fault or [], cfg.faults)
+    except FaultError as exc:
+        raise UserError(str(exc)) from None
+    run_emulator(cfg.device, args.transport, faults, cfg.operator, cfg.haptic.k_s,
+                 cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick)
     return 0
 
 
@@ -87,6 +123,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print the report as one JSON object")
     b.add_argument("--only", action="append", help="run only this benchmark (repeatable)")
     b.set_defaults(func=_cmd_bench)
+
+    d = sub.add_parser("device", help="monitor the configured joystick, or emulate one")
+    d.add_argument("action", choices=("monitor", "emulate"))
+    d.add_argument("--config", help="config TOML file (default: the defaults)")
+    d.add_argument("--seconds", type=float, help="monitor: stop after this long")
+    d.add_argument("--json", action="store_true", help="monitor: print the stats as JSON")
+    d.add_argument("--transport", choices=("serial", "slcan"), default="serial",
+                   help="emulate: the protocol served on the pseudo-terminal")
+    d.add_argument("--fault", action="append", metavar="K=V",
+                   help="emulate: inject a fault (drop, corrupt, delay_ms, stall_at, stall_s, "
+                   "disconnect_at, reconnect_after, stuck_sensor_at); repeatable")
+    d.add_argument("--link", help="emulate: keep the port reachable at this path")
+    d.set_defaults(func=_cmd_device)
 
     c = sub.add_parser("config", help="show the defaults or check a file")
     c.add_argument("action", choices=("show", "check"))

@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 from ebsm.params import EbsmParams
-from firmware_iface.params import DeviceSpec
+from firmware_iface.params import DeviceParams, DeviceSpec
+from firmware_iface.transports import can_bus_load, serial_budget_warning
 from haptic.params import HapticParams
 
 
@@ -27,6 +28,20 @@ def passivity_margin(
 def force_limit_n(haptic: HapticParams, spec: DeviceSpec) -> float:
     """The force clamp: the configured limit, never above the device's max force (N)."""
     return min(haptic.max_force, spec.max_force_n) if haptic.max_force > 0 else spec.max_force_n
+
+
+def device_warnings(params: DeviceParams, rate_hz: float) -> list[str]:
+    """What the link to the device cannot carry at the loop rate (SPEC §7 budget)."""
+    out = []
+    serial = serial_budget_warning(params, rate_hz)
+    if serial:
+        out.append(serial)
+    if params.transport == "can":
+        load = can_bus_load(rate_hz, params.bitrate)
+        if load > 0.8:
+            out.append(f"[device] bitrate = {params.bitrate} puts a {rate_hz:g} Hz loop at "
+                       f"{load:.0%} of the CAN bus; use 1 Mbit/s or lower [haptic] rate_hz")
+    return out
 
 
 def check_limits(haptic: HapticParams, ebsm: EbsmParams, spec: DeviceSpec) -> LimitReport:

@@ -1,5 +1,5 @@
 """Running the simulated joystick: lockstep, in a thread on a virtual bus, or as its own process
-behind a pseudo-terminal (``haptic device emulate``, ``python -m sim_device.emulator``).
+behind a pseudo-terminal (``haptic device emulate``).
 
 :class:`FirmwareHost` couples a :class:`~sim_device.joystick.JoystickFirmware` to an
 :class:`~sim_device.endpoints.Endpoint` and plays the disconnect fault; :class:`LockstepJoystick`
@@ -10,16 +10,10 @@ serial protocol or an slcan adapter on a pty, printing the port's path on its fi
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
-import math
 import signal
 import sys
 import threading
-import tomllib
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Callable
 
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats, run_fixed_rate
@@ -30,7 +24,7 @@ from sim_device.endpoints import (
     SlcanPtyEndpoint,
     VirtualCanEndpoint,
 )
-from sim_device.faults import FaultError, FaultSchedule, build_params, parse_fault_args
+from sim_device.faults import FaultSchedule
 from sim_device.hand import hand_from_operator
 from sim_device.joystick import HandModel, JoystickFirmware
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
@@ -226,94 +220,3 @@ def run_emulator(
         for sig, handler in previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
         port.cleanup()
-
-
-@dataclasses.dataclass(frozen=True)
-class EmulatorConfig:
-    """What the emulator takes from a config file: ``[device]``, ``[faults]``, ``[operator]``
-    and ``[haptic] k_s``."""
-
-    device: DeviceParams = dataclasses.field(default_factory=DeviceParams)
-    faults: FaultParams = dataclasses.field(default_factory=FaultParams)
-    operator: OperatorParams = dataclasses.field(default_factory=OperatorParams)
-    k_s: float = 0.1
-
-
-def load_config(path: str | Path) -> EmulatorConfig:
-    """The emulator's part of a TOML config, lightly validated through the parameter
-    dataclasses; :class:`FaultError` with one line ``file: [section] key reason``."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FaultError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FaultError(f"{p}: invalid TOML: {exc}") from None
-
-    def table(name: str) -> dict:
-        value = data.get(name, {})
-        if not isinstance(value, dict):
-            raise FaultError(f"{p}: [{name}] must be a table")
-        return value
-
-    dims = data.get("dims", 2)
-    if dims not in (2, 3) or isinstance(dims, bool):
-        raise FaultError(f"{p}: dims must be 2 or 3, got {dims!r}")
-    device = build_params(DeviceParams, table("device"), f"{p}: [device]")
-    faults = build_params(FaultParams, table("faults"), f"{p}: [faults]")
-    operator = build_params(OperatorParams, table("operator"), f"{p}: [operator]", dims)
-    scripts = [k for k in ("v_ref", "hand_force", "hand_target") if getattr(operator, k)]
-    if len(scripts) > 1:
-        raise FaultError(f"{p}: [operator] give exactly one of v_ref, hand_force, hand_target, "
-                         f"got {', '.join(scripts)}")
-    try:
-        hand_from_operator(operator, 1.0)
-    except ValueError as exc:
-        raise FaultError(f"{p}: [operator] {exc}") from None
-    k_s = table("haptic").get("k_s", 0.1)
-    if not isinstance(k_s, int | float) or isinstance(k_s, bool) or not (
-        math.isfinite(k_s) and k_s > 0
-    ):
-        raise FaultError(f"{p}: [haptic] k_s must be > 0, got {k_s!r}")
-    return EmulatorConfig(device, faults, operator, float(k_s))
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m sim_device.emulator [--config F] [--transport serial|slcan] [--fault K=V ...]
-    [--link PATH]``: the exit status (0 after a clean stop, 2 for a bad argument or file)."""
-    ap = argparse.ArgumentParser(
-        prog="python -m sim_device.emulator",
-        description="Simulated haptic joystick firmware on a new pseudo-terminal; prints the "
-        "port's path on its first line.",
-    )
-    ap.add_argument("--config", metavar="F", help="TOML config: [device], [faults], "
-                    "[operator] and [haptic] k_s are used")
-    ap.add_argument("--transport", choices=TRANSPORTS, default="serial",
-                    help="serial protocol, or CAN through an slcan adapter (default serial)")
-    ap.add_argument("--fault", metavar="K=V", action="append", default=[],
-                    help="inject a fault, e.g. drop=0.01, corrupt=0.001, delay_ms=2, "
-                    "stall_at=3 stall_s=0.5, disconnect_at=2 reconnect_after=1, "
-                    "stuck_sensor_at=5 (repeatable)")
-    ap.add_argument("--link", metavar="PATH", help="make the port's symlink here")
-    ap.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
-                    help="firmware tick rate (default 1000)")
-    ap.add_argument("--stats", action="store_true",
-                    help="print the loop timing as JSON on stderr at exit")
-    args = ap.parse_args(argv)
-    try:
-        config = load_config(args.config) if args.config else EmulatorConfig()
-        faults = parse_fault_args(args.fault, config.faults)
-        if not (math.isfinite(args.rate) and args.rate > 0):
-            raise FaultError(f"--rate must be > 0, got {args.rate!r}")
-        stats = run_emulator(config.device, args.transport, faults, config.operator,
-                             config.k_s, args.rate, args.link)
-    except (FaultError, FileExistsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if args.stats:
-        print(json.dumps(stats.report().as_dict()), file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -69,6 +69,15 @@ def test_safety_halfspace_never_collides_on_the_fixed_scenes() -> None:
     assert s["linear_cbf_alpha_per_s"] == pytest.approx(s["v_max_mps"] / s["d_sf_m"])
 
 
+def test_can_reports_throughput_and_the_link_budgets() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["can"], tiny=True))["can"]
+    assert r["virtual_bus"]["frames"] == r["serial_pty"]["frames"] > 0
+    assert r["virtual_bus"]["frames_bad"] == r["serial_pty"]["frames_bad"] == 0
+    assert r["bus_load_1khz_at_1mbit"] == pytest.approx(0.405)
+    assert r["serial_bits_per_s_needed_1khz"] == 420_000
+    assert not r["serial_115200_fits_1khz"] and r["serial_fits_1khz"]
+
+
 def test_meta_and_one_log_line_per_benchmark() -> None:
     lines: list[str] = []
     r = run_benchmarks(quick=True, only=["projection_us", "boundary_us"], log=lines.append,

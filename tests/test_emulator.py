@@ -27,8 +27,7 @@ from firmware_iface.device import Device, FrameLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats
 from firmware_iface.serial_link import SerialLink
-from sim_device.emulator import load_config, run_emulator
-from sim_device.faults import FaultError
+from sim_device.emulator import run_emulator
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="pseudo-terminals as on Linux")
 
@@ -42,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def emulator(*args: str) -> Iterator[tuple[subprocess.Popen, str]]:
     """A running emulator process and the path it printed first; ended by the test."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_device.emulator", *args],
+        [sys.executable, "-m", "haptic.cli", "device", "emulate", *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
     try:
@@ -154,37 +153,12 @@ def test_disconnect_closes_the_port_and_it_comes_back(tmp_path: Path) -> None:
 
 def test_bad_fault_argument_is_one_line_and_exit_2() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "sim_device.emulator", "--fault", "bogus=1"],
+        [sys.executable, "-m", "haptic.cli", "device", "emulate", "--fault", "bogus=1"],
         capture_output=True, text=True, timeout=30, cwd=ROOT,
     )
     assert proc.returncode == 2 and proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "bogus is not a known key" in lines[0]
-
-
-def test_config_sections_are_validated(tmp_path: Path) -> None:
-    good = tmp_path / "good.toml"
-    good.write_text(
-        "[device]\npreset = 'omega'\nnode_id = 3\n[faults]\ndrop = 0.01\n"
-        "[operator]\nv_ref = [[0.0, 0.2, 0.0]]\n[haptic]\nk_s = 0.05\nmode = 'impedance'\n"
-    )
-    cfg = load_config(good)
-    assert cfg.device.spec.kind == "impedance" and cfg.device.node_id == 3
-    assert cfg.faults.drop == 0.01 and cfg.k_s == 0.05
-    assert cfg.operator.v_ref == [[0.0, 0.2, 0.0]]
-    bad = {
-        "[faults]\ndorp = 0.1\n": "[faults] dorp is not a known key",
-        "[faults]\ndrop = 2.0\n": "[faults] drop must be a probability",
-        "[device]\nnode_id = 300\n": "[device] node_id must be <= 127",
-        "[haptic]\nk_s = -1\n": "[haptic] k_s must be > 0",
-        "[operator]\nv_ref = [[0.0, 1.0]]\n": "[operator]",
-    }
-    for text, reason in bad.items():
-        f = tmp_path / "bad.toml"
-        f.write_text(text)
-        with pytest.raises(FaultError) as err:
-            load_config(f)
-        assert reason in str(err.value) and str(f) in str(err.value)
 
 
 def test_run_emulator_in_a_thread_answers_slcan_commands_and_stops() -> None:

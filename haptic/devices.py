@@ -1,0 +1,121 @@
+"""Opening the configured joystick, simulated or real, and ``haptic device monitor``."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+from firmware_iface.can_protocol import Mode
+from firmware_iface.device import Device
+from firmware_iface.realtime import run_fixed_rate
+from firmware_iface.transports import device_from_params
+from haptic.config import Config
+from haptic.errors import UserError
+from haptic.limits import device_warnings
+from sim_device.emulator import VirtualJoystick
+from sim_device.hand import hand_from_operator
+from sim_device.joystick import HandModel
+
+_SIM_CHANNELS = itertools.count()
+
+
+@contextlib.contextmanager
+def open_device(
+    cfg: Config, clock: Callable[[], float] = time.monotonic, hand: HandModel | None = None
+) -> Iterator[tuple[Device, VirtualJoystick | None]]:
+    """The configured device, opened; with ``transport = "sim"`` the simulated joystick runs
+    in a thread on a private virtual CAN bus (its hand from ``[operator]`` unless ``hand`` is
+    given). Everything is closed on exit."""
+    params = cfg.device
+    joystick: VirtualJoystick | None = None
+    if params.transport == "sim":
+        channel = f"haptic-sim-{os.getpid()}-{next(_SIM_CHANNELS)}"
+        if hand is None:
+            hand = hand_from_operator(cfg.operator, cfg.haptic.k_s)
+        joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
+                                   cfg.joystick)
+        params = dataclasses.replace(params, transport="can", interface="virtual",
+                                     channel=channel)
+    try:
+        device = device_from_params(params, clock)
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
+    try:
+        if joystick is not None:
+            joystick.start()
+        device.open()
+        yield device, joystick
+    finally:
+        device.close()
+        if joystick is not None:
+            joystick.stop()
+
+
+def monitor(cfg: Config, seconds: float | None, live: bool,
+            stop: threading.Event | None = None) -> dict:
+    """Poll the device at the loop rate (sending IDLE commands so its watchdog stays quiet),
+    show a live status line when ``live``, and return the stats of SPEC §6."""
+    stop = stop or threading.Event()
+    for warning in device_warnings(cfg.device, cfg.haptic.rate_hz):
+        print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
+    with open_device(cfg) as (device, _):
+        start = time.monotonic()
+        shown = [start]
+
+        def tick(_now: float, _dt: float) -> None:
+            now = time.monotonic()
+            device.poll(now)
+            device.send(Mode.IDLE, (0.0, 0.0, 0.0))
+            if live and now - shown[0] >= 0.2:
+                shown[0] = now
+                print("\r" + status_line(device, now - start), end="", file=sys.stderr,
+                      flush=True)
+
+        with contextlib.suppress(KeyboardInterrupt):
+            run_fixed_rate(tick, cfg.haptic.rate_hz, stop.is_set, duration_s=seconds)
+        elapsed = time.monotonic() - start
+        if live:
+            print(file=sys.stderr)
+        return monitor_report(device, elapsed)
+
+
+def status_line(device: Device, elapsed_s: float) -> str:
+    """One line: connection, rate, counters, the handle."""
+    h = device.health
+    s = device.state
+    pos = "-" if s is None else " ".join(f"{v * 1000:+7.2f}" for v in s.position_m)
+    force = "-" if s is None else " ".join(f"{v:+6.2f}" for v in s.force_n)
+    state = "ok" if device.ok else ("STALE" if h.connected else "DISCONNECTED")
+    rate = h.states / elapsed_s if elapsed_s > 0 else 0.0
+    return (f"{state:12s} {rate:7.1f} Hz  ok {h.frames_ok} bad {h.frames_bad} lost {h.lost} "
+            f"faults {h.faults} reconnects {h.reconnects}  pos mm [{pos}]  force N [{force}]")
+
+
+def monitor_report(device: Device, elapsed_s: float) -> dict:
+    """``haptic device monitor --json``: rate_hz, frames_ok, frames_bad, faults, reconnects,
+    last_state, and the other counters."""
+    h = device.health
+    s = device.state
+    last = None if s is None else {
+        "position_m": list(s.position_m), "force_n": list(s.force_n), "buttons": s.buttons,
+        "status": s.status, "counter": s.counter,
+    }
+    return {
+        "rate_hz": h.states / elapsed_s if elapsed_s > 0 else 0.0,
+        "frames_ok": h.frames_ok,
+        "frames_bad": h.frames_bad,
+        "faults": h.faults,
+        "reconnects": h.reconnects,
+        "last_state": last,
+        "lost": h.lost,
+        "reordered": h.reordered,
+        "watchdog_trips": h.watchdog_trips,
+        "fault_flags": h.fault_flags,
+        "seconds": elapsed_s,
+    }
