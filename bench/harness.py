@@ -16,7 +16,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
-from bench import device_bench, micro, safety
+from bench import device_bench, loop_bench, micro, safety
 from bench.timing import available_cpus, clean, tiny_mode
 from haptic.errors import UserError
 
@@ -86,6 +86,8 @@ register("boundary_us", micro.boundary_us, _boundary_line)
 register("projection_us", micro.projection_us, _projection_line)
 register("safety", safety.safety, _safety_line)
 register("can", device_bench.can_benchmark, device_bench.can_line)
+register("tick_us", loop_bench.tick_us_benchmark, loop_bench.tick_line)
+register("loop", loop_bench.loop_benchmark, loop_bench.loop_line)
 
 
 def _selection(only: Iterable[str] | None) -> list[str]:

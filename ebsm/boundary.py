@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from ebsm.energy import signed_bound
+from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
 from ebsm.projection import relax_soft
@@ -50,7 +50,9 @@ class Boundary:
     the measured ones forbid it (``ebsm.projection.relax_soft``), ``lambda_m`` (M,) the
     clearances behind them. ``nearest_*``
     describe the nearest measured return (the binding bearing of the energies, largest
-    ``E_p``), ``rejected`` counts invalid beams of the scan.
+    ``E_p``), ``rejected`` counts invalid beams of the scan; ``hint`` remembers the active
+    rows of the last projection onto this boundary, a warm start for the next (the loop projects
+    nearby commands 1000 times a second).
     """
 
     params: EbsmParams
@@ -61,11 +63,19 @@ class Boundary:
     radial: RadialTable
     radius_mps: float
     yielded: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
+    hint: list = dataclasses.field(default_factory=list)
     nearest_lambda_m: float = math.inf
     nearest_bearing: np.ndarray = dataclasses.field(
         default_factory=lambda: np.array([1.0, 0.0, 0.0])
     )
     rejected: int = 0
+
+    @functools.cached_property
+    def nearest_e_p(self) -> float:
+        """``E_p`` of the nearest measured return (the binding bearing), J (Eq. 2)."""
+        return float(potential_ratio(np.array(self.nearest_lambda_m), self.params.d_sf)) * (
+            self.params.e_max
+        )
 
     @property
     def nearest_bound_mps(self) -> float:

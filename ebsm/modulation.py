@@ -13,7 +13,6 @@ import math
 import numpy as np
 
 from ebsm.boundary import Boundary
-from ebsm.energy import desired_energy, potential_ratio
 from ebsm.projection import FREE, PROJECTED, YIELDED, project_halfspace
 
 DISCHARGE = "discharge"
@@ -70,7 +69,9 @@ def modulate_halfspace(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarra
         boundary.radius_mps,
         boundary.assumed,
         relaxed=True,
+        hint=boundary.hint,
     )
+    boundary.hint[:] = p.active
     if p.status == PROJECTED and boundary.yielded.any():
         rows = np.flatnonzero(boundary.yielded)
         tol = 1e-9 * max(1.0, boundary.radius_mps)
@@ -115,25 +116,25 @@ def modulate(v_ref: np.ndarray, boundary: Boundary) -> Modulation:
     """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame)."""
     x, n = _as3(v_ref)
     status_override = None
-    if not np.all(np.isfinite(x)):
+    big = float(np.abs(x).max())
+    if not math.isfinite(big):
         x = np.zeros(3)
         status_override = INVALID
-    big = float(np.abs(x).max())
-    if big > HUGE_MPS:
+    elif big > HUGE_MPS:
         x = x * (HUGE_MPS / big)
     if boundary.params.shape == "radial":
         v, status, active = modulate_radial(x, boundary)
     else:
         v, status, active = modulate_halfspace(x, boundary)
     params = boundary.params
-    e_p = float(potential_ratio(np.array(boundary.nearest_lambda_m), params.d_sf)) * params.e_max
+    e_p = boundary.nearest_e_p
     return Modulation(
         v_star=v[:n],
         status=status_override or status,
         active=active,
         e_p=e_p,
         e_k_hat=abs(params.e_max - e_p),
-        e_d=desired_energy(x, params),
+        e_d=0.5 * params.mass * float(x @ x),
     )
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -39,8 +40,13 @@ def _dot(a: list[float], b: list[float]) -> float:
 
 def _gram_solve(normals: list[list[float]], a: list[float]) -> list[float] | None:
     """``(N N')^{-1} N a`` for at most three active normals (rows of N), in plain floats."""
+    return _gram_apply(normals, [_dot(n, a) for n in normals])
+
+
+def _gram_apply(normals: list[list[float]], rhs: list[float]) -> list[float] | None:
+    """``(N N')^{-1} rhs`` for at most three normals (rows of N), in plain floats; None when
+    they are dependent."""
     q = len(normals)
-    rhs = [_dot(n, a) for n in normals]
     if q == 1:
         g = _dot(normals[0], normals[0])
         return [rhs[0] / g] if g > 0.0 else None
@@ -67,13 +73,34 @@ def _gram_solve(normals: list[list[float]], a: list[float]) -> list[float] | Non
     return [(inv[i][0] * rhs[0] + inv[i][1] * rhs[1] + inv[i][2] * rhs[2]) / det for i in range(3)]
 
 
+def _verify(x: np.ndarray, A: np.ndarray, b: np.ndarray, rows: Sequence[int],
+            tol: float) -> np.ndarray | None:
+    """The projection of ``x`` if ``rows`` is its active set (KKT: on their planes, multipliers
+    >= 0, every row satisfied), else None: one matrix-vector product for a good guess."""
+    if not rows or len(rows) > 3 or max(rows) >= A.shape[0]:
+        return None
+    w = x.tolist()
+    normals = [A[i].tolist() for i in rows]
+    u = _gram_apply(normals, [_dot(n, w) - float(b[i]) for n, i in zip(normals, rows,
+                                                                     strict=True)])
+    if u is None or min(u) < -1e-12:
+        return None
+    v = np.array([w[k] - sum(u[j] * normals[j][k] for j in range(len(u))) for k in range(3)])
+    return v if float((A @ v - b).max()) <= tol else None
+
+
 def _polytope(
-    x: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float
+    x: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float, hint: Sequence[int] = ()
 ) -> tuple[np.ndarray, list[int], bool]:
     """``proj_P(x)`` for ``P = {v : A v <= b}`` (3-vectors); returns (point, active rows,
-    feasible). One matrix-vector product per added constraint; the rest is plain floats."""
+    feasible). A ``hint`` (the active set of a nearby problem) is checked first; otherwise one
+    matrix-vector product per added constraint, the rest in plain floats."""
     if A.shape[0] == 0:
         return x.copy(), [], True
+    if hint:
+        warm = _verify(x, A, b, hint, tol)
+        if warm is not None:
+            return warm, list(hint), True
     v = x.copy()
     w = v.tolist()
     act: list[int] = []
@@ -170,10 +197,10 @@ def project_polytope_ball(
 
 
 def _project_polytope_ball(
-    x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float
+    x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float, hint: Sequence[int] = ()
 ) -> tuple[np.ndarray, list[int], bool]:
     tol = 1e-12 * max(1.0, R)
-    v, act, ok = _polytope(x, A, b, tol)
+    v, act, ok = _polytope(x, A, b, tol, hint)
     if not ok:
         return v, act, False
     if float(v @ v) <= R * R * (1.0 + 1e-12):
@@ -184,7 +211,7 @@ def _project_polytope_ball(
     root = _affine_root(x, A, b, act, R, lo, hi)
     s = root if root is not None and lo < root < hi else 0.5
     for _ in range(80):
-        vs, act_s, _ = _polytope(s * x, A, b, tol)
+        vs, act_s, _ = _polytope(s * x, A, b, tol, act)
         n = math.sqrt(float(vs @ vs))
         if abs(n - R) <= 1e-10 * R:
             return _into_ball(vs, R), act_s, True
@@ -195,6 +222,7 @@ def _project_polytope_ball(
             best, best_act = vs, act_s
         if hi - lo < 1e-15:
             break
+        act = act_s
         root = _affine_root(x, A, b, act_s, R, lo, hi)
         s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
     if best is None:
@@ -298,9 +326,11 @@ def project_halfspace(
     R: float,
     soft: np.ndarray | None = None,
     relaxed: bool = False,
+    hint: Sequence[int] = (),
 ) -> Projection:
     """Nearest point to ``x`` in ``{A v <= b, |v| <= R}``, with the fallbacks of SPEC §2.
 
+    ``hint``, the active rows of a nearby earlier problem (the previous tick), is tried first.
     When the set is empty, ``soft`` rows (assumptions about unknown bearings) yield first:
     each conflicting one is raised to the least value the hard rows allow (:func:`relax_soft`;
     pass ``relaxed=True`` when ``b`` already went through it, as a Boundary's bounds do); if
@@ -310,7 +340,7 @@ def project_halfspace(
     x0 = np.asarray(x, dtype=float).reshape(-1)
     x, A, d = _as3(x0, np.asarray(A, dtype=float))
     b = np.asarray(b, dtype=float)
-    p = _project_halfspace(x, A, b, R, soft, relaxed)
+    p = _project_halfspace(x, A, b, R, soft, relaxed, hint)
     return Projection(p.point[:d], p.active, p.status)
 
 
@@ -321,10 +351,11 @@ def _project_halfspace(
     R: float,
     soft: np.ndarray | None,
     relaxed: bool,
+    hint: Sequence[int] = (),
 ) -> Projection:
     if R <= 0.0:
         return Projection(np.zeros_like(x), (), PROJECTED)
-    v, act, ok = _project_polytope_ball(x, A, b, R)
+    v, act, ok = _project_polytope_ball(x, A, b, R, hint)
     if ok:
         free = not act and float(x @ x) <= R * R * (1.0 + 1e-12)
         return Projection(x.copy() if free else v, tuple(act), FREE if free else PROJECTED)

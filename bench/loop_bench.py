@@ -1,0 +1,183 @@
+"""The haptic loop benchmarks (SPEC §8): ``loop`` (the 1 kHz loop paced for real against the
+simulated joystick in its own process) and ``tick_us`` (the cost of one full tick)."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+
+from bench.timing import FULL, QUICK, TINY, percentiles_us, size
+from ebsm.boundary import build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.params import EbsmParams
+from ebsm.scan import Scan
+from firmware_iface.can_link import CanLink
+from firmware_iface.device import Device
+from firmware_iface.params import DeviceParams
+from firmware_iface.transports import device_from_params
+from haptic.loop import BoundaryMailbox, HapticLoop
+from haptic.params import HapticParams
+from sim_device.emulator import LockstepJoystick
+from sim_device.hand import ForceScript, TargetHand
+
+DURATION_S = {TINY: 0.5, QUICK: 5.0, FULL: 60.0}
+TICKS = {TINY: 300, QUICK: 5000, FULL: 30000}
+SCAN_RATE_HZ = 40.0
+TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0}
+_CHANNELS = itertools.count()
+
+
+def _scene_scan() -> Scan:
+    """A 1081-beam 270-degree scan with a wall 1.2 m ahead and a post to the left."""
+    grid = ScanGrid.from_fov(270.0, 1081)
+    c = np.cos(grid.azimuth_rad)
+    r = np.where(c > 1e-9, 1.2 / np.where(c > 1e-9, c, 1.0), np.inf)
+    r[int(np.argmin(np.abs(grid.azimuth_rad - 1.2)))] = 0.9
+    return Scan(grid, r[None, :], 0.05, 30.0)
+
+
+@contextlib.contextmanager
+def _emulator(transport: str) -> Iterator[str]:
+    """``haptic device emulate`` in its own process; yields the port path, ends the process."""
+    link = os.path.join(tempfile.mkdtemp(prefix="ebsm-bench-"), "joystick")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", transport,
+         "--link", link],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 20.0)
+        if not ready:
+            raise RuntimeError("the joystick emulator did not start")
+        yield proc.stdout.readline().strip()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=3.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+
+
+def _scan_publisher(mailbox: BoundaryMailbox, ebsm: EbsmParams, stop: threading.Event) -> None:
+    """Rebuild and publish the boundary at the scan rate, as the link's receiver does."""
+    scan = _scene_scan()
+    while not stop.wait(1.0 / SCAN_RATE_HZ):
+        mailbox.publish(build_boundary(scan, ebsm), time.monotonic())
+
+
+def loop_benchmark(quick: bool) -> dict:
+    """``loop``: the master loop at 1 kHz for ``duration_s`` against ``haptic device emulate``
+    (serial protocol on a pseudo-terminal), boundary rebuilt at 40 Hz in another thread."""
+    duration = DURATION_S[size(quick)]
+    ebsm = EbsmParams()
+    haptic = HapticParams()
+    with _emulator("serial") as path:
+        params = DeviceParams(transport="serial", url=path, master_watchdog_ms=20.0)
+        device = device_from_params(params)
+        mailbox = BoundaryMailbox()
+        mailbox.publish(build_boundary(_scene_scan(), ebsm), time.monotonic())
+        stop = threading.Event()
+        publisher = threading.Thread(target=_scan_publisher, args=(mailbox, ebsm, stop),
+                                     daemon=True)
+        device.open()
+        publisher.start()
+        try:
+            loop = HapticLoop(haptic, ebsm, device, mailbox, dims=2)
+            stats = loop.run(duration)
+        finally:
+            stop.set()
+            publisher.join(timeout=2.0)
+            device.close()
+    report = stats.report()
+    err = report.period_error_us
+    return {
+        "duration_s": duration,
+        "rate_hz": report.rate_hz,
+        "period_error_us": err,
+        "overruns": report.overruns,
+        "missed_ticks": report.missed_ticks,
+        "tick_us": report.tick_us,
+        "device": {"frames_ok": device.health.frames_ok, "frames_bad": device.health.frames_bad,
+                   "watchdog_trips": device.health.watchdog_trips},
+        "setup": "admittance, serial emulator process on a pty, 1081-beam boundary at 40 Hz",
+        "targets": TARGETS,
+        "meets_target": bool(err["p99"] <= TARGETS["p99_us"] and err["p999"] <= TARGETS["p999_us"]
+                             and report.overruns == 0),
+    }
+
+
+def _lockstep_costs(mode: str, ticks: int) -> np.ndarray:
+    """Cost (ns) of ``HapticLoop.tick`` in contact with the boundary, lockstep joystick."""
+    ebsm = EbsmParams()
+    kind = "admittance" if mode == "admittance" else "impedance"
+    dev_params = DeviceParams(kind=kind)
+    channel = f"bench-loop-{os.getpid()}-{next(_CHANNELS)}"
+    hand = (ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 6.0, 1.0, 0.0]]) if kind == "admittance"
+            else TargetHand([[0.0, 0.0, 0.0, 0.0], [0.3, 0.06, 0.01, 0.0]], 600.0, 8.0))
+    joystick = LockstepJoystick(channel, dev_params, hand=hand)
+    joystick.open()
+    now = [0.0]
+    device = Device(lambda: CanLink("virtual", channel, 1_000_000), dev_params.spec,
+                    dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
+    device.open()
+    mailbox = BoundaryMailbox()
+    boundary = build_boundary(_scene_scan(), ebsm)
+    loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1), ebsm, device, mailbox,
+                      dims=2, clock=lambda: now[0])
+    costs = np.zeros(ticks)
+    try:
+        for k in range(600 + ticks):
+            now[0] += 1e-3
+            mailbox.publish(boundary, now[0])
+            joystick.tick(1e-3)
+            t0 = time.perf_counter_ns()
+            loop.tick(now[0])
+            if k >= 600:
+                costs[k - 600] = time.perf_counter_ns() - t0
+    finally:
+        device.close()
+        joystick.close()
+    return costs
+
+
+def tick_us_benchmark(quick: bool) -> dict:
+    """``tick_us``: one full tick (read device, render, write command), p50/p99, both modes."""
+    ticks = TICKS[size(quick)]
+    out: dict = {"target_p99_us": TARGETS["tick_p99_us"],
+                 "setup": "in contact with a 1081-beam boundary, virtual CAN, lockstep"}
+    ok = True
+    for mode in ("admittance", "impedance"):
+        stats = percentiles_us(_lockstep_costs(mode, ticks), (50, 99))
+        out[mode] = stats
+        ok = ok and stats["p99"] <= TARGETS["tick_p99_us"]
+    out["meets_target"] = ok
+    return out
+
+
+def loop_line(r: dict) -> str:
+    """One line for the report."""
+    e = r["period_error_us"]
+    return (f"{r['rate_hz']:.1f} Hz for {r['duration_s']:g} s: period error p50 {e['p50']:.0f} "
+            f"p99 {e['p99']:.0f} p999 {e['p999']:.0f} max {e['max']:.0f} us, overruns "
+            f"{r['overruns']} (target p99 <= 50, p999 <= 250, 0)")
+
+
+def tick_line(r: dict) -> str:
+    """One line for the report."""
+    a, i = r["admittance"], r["impedance"]
+    return (f"admittance p50 {a['p50']:.0f} p99 {a['p99']:.0f} us, impedance p50 "
+            f"{i['p50']:.0f} p99 {i['p99']:.0f} us (target p99 <= 100)")
+

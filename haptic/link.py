@@ -1,0 +1,431 @@
+"""The master's vehicle link over zenoh (SPEC §3, §7): a thin I/O shell around the loop.
+
+Nothing here blocks the 1 kHz loop. :meth:`MasterLink.offer` stores the tick's set point (one
+attribute write); a sender thread puts the newest one at ``setpoint_rate_hz``, each offered set
+point at most once, so when the loop stops offering the vehicle's own timeout takes over. The
+scan callback only swaps the payload into a one-slot mailbox (ring of 1, overwrites are counted
+as ``dropped``); a worker thread decodes it, builds the boundary and publishes it to the loop's
+:class:`~haptic.loop.BoundaryMailbox`, stamped with the local receive time, so staleness is
+judged on the master's clock.
+
+Control arbitration: the master asks the vehicle's control queryable for control with its
+``master_id`` (and renews the grant every second). Until granted it puts no set point; a
+refusal is final (``control_refused_reason`` says why) until :meth:`MasterLink.request_control`.
+
+Latency (``latency_us``) is the scan's CLOCK_MONOTONIC stamp against the receive time, counted
+only when the vehicle reported the same clock (same kernel boot id, in its control reply):
+stamps of two machines' monotonic clocks do not compare.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from ebsm.boundary import build_boundary
+from ebsm.params import EbsmParams
+from firmware_iface import vehicle_messages as vm
+from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
+from haptic.loop import BoundaryMailbox, LoopState, Setpoint
+
+CONTROL_RENEW_S = 1.0
+CONTROL_TIMEOUT_S = 0.5
+LATENCY_SAMPLES = 8192
+_FLAGS = {
+    LoopState.STALE_SCAN: vm.SetpointFlag.STALE,
+    LoopState.ESTOP: vm.SetpointFlag.ESTOP,
+    LoopState.DEVICE_FAULT: vm.SetpointFlag.DEVICE_FAULT,
+    LoopState.EXCEPTION: vm.SetpointFlag.DEVICE_FAULT,
+}
+
+
+class Control(enum.Enum):
+    """Where the master stands with the vehicle's control arbitration."""
+
+    PENDING = "pending"
+    GRANTED = "granted"
+    REFUSED = "refused"
+
+
+@dataclasses.dataclass
+class LinkCounters:
+    """Event counts of the master's link."""
+
+    setpoints_sent: int = 0
+    scans: int = 0
+    states: int = 0
+    dropped: int = 0
+    stale_events: int = 0
+    rejected: dict[str, int] = dataclasses.field(default_factory=dict)
+
+
+def setpoint_flags(sp: Setpoint) -> int:
+    """Wire flags of a loop set point."""
+    flags = int(_FLAGS.get(sp.state, 0))
+    return flags | (int(vm.SetpointFlag.MODULATED) if sp.modulated else 0)
+
+
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    a = np.zeros(3)
+    flat = np.asarray(v, dtype=float).reshape(-1)[:3]
+    a[: flat.size] = flat
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+Tunables = Callable[[], dict[str, Any]]
+OnSet = Callable[[str, Any], str | None]
+
+
+class MasterLink:
+    """The master's end of the vehicle link; use as a context manager (or ``start``/``close``).
+
+    ``ebsm`` builds the boundaries; ``tunables`` (current values) and ``on_set`` (apply one,
+    returning an error or None) serve the parameter queryable, declared when ``tunables`` is
+    given. ``clock`` (s) stamps received scans for the loop's staleness check.
+    """
+
+    def __init__(
+        self,
+        params: LinkParams,
+        master_id: int,
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        ebsm: EbsmParams | None = None,
+        mailbox: BoundaryMailbox | None = None,
+        tunables: Tunables | None = None,
+        on_set: OnSet | None = None,
+    ) -> None:
+        self.params = params
+        self.master_id = int(master_id)
+        self.clock = clock
+        self.ebsm = ebsm or EbsmParams()
+        self.mailbox = mailbox or BoundaryMailbox()
+        self.keys = params.keys
+        self.counters = LinkCounters()
+        self._tunables = tunables
+        self._on_set = on_set
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._scan_ready = threading.Event()
+        self._scan_slot: tuple[bytes, float, int] | None = None
+        self._latency_us: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self._clock_id = clock_id()
+        self._same_clock = False
+        self._offered: Setpoint | None = None
+        self._sent: Setpoint | None = None
+        self._seq = 0
+        self._state: tuple[vm.StateMessage, float] | None = None
+        self._last_rx = -math.inf
+        self._last_scan_rx = -math.inf
+        self._scan_stale = True
+        self._vehicle_alive = False
+        self._control = Control.PENDING
+        self._refused: str | None = None
+        self._ask_at = 0.0
+        self._asked_at = -math.inf
+        self._session: zenoh.Session | None = None
+        self._session_cm: Any = None
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._publisher: Any = None
+
+    def __enter__(self) -> MasterLink:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        """Open the session, declare everything, start the threads and ask for control."""
+        cm = open_session(self.params)
+        self._session = session = cm.__enter__()
+        self._session_cm = cm
+        try:
+            k = self.keys
+            self._publisher = session.declare_publisher(
+                k.setpoint,
+                express=True,
+                priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            live = session.liveliness()
+            self._entities = [
+                self._publisher,
+                session.declare_subscriber(k.scan, self._on_scan),
+                session.declare_subscriber(k.state, self._on_state),
+                live.declare_token(k.alive("master", str(self.master_id))),
+                live.declare_subscriber(k.alive("vehicle"), self._on_vehicle_alive, history=True),
+            ]
+            if self._tunables is not None:
+                self._entities.append(session.declare_queryable(k.params, self._on_params))
+            self._stop.clear()
+            self._threads = [
+                threading.Thread(target=self._scan_worker, name="link-scan", daemon=True),
+                threading.Thread(target=self._sender, name="link-send", daemon=True),
+            ]
+            for t in self._threads:
+                t.start()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Send a zero set point, give control back, stop the threads and close the session."""
+        self._stop.set()
+        self._scan_ready.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        session, cm = self._session, self._session_cm
+        self._session = self._session_cm = None
+        if session is None:
+            return
+        try:
+            if self._control is Control.GRANTED:
+                self._put(np.zeros(3), np.zeros(3), int(vm.SetpointFlag.ESTOP))
+                self._ask(session, "release", blocking=True)
+            for e in reversed(self._entities):
+                e.undeclare()
+        except zenoh.ZError:
+            pass
+        finally:
+            self._entities = []
+            self._publisher = None
+            cm.__exit__(None, None, None)
+
+    def offer(self, setpoint: Setpoint) -> None:
+        """Hand over this tick's set point; cheap enough for every tick (one attribute write)."""
+        self._offered = setpoint
+
+    def request_control(self) -> None:
+        """Ask the vehicle for control again (after a refusal)."""
+        with self._lock:
+            self._control = Control.PENDING
+            self._refused = None
+            self._ask_at = 0.0
+
+    @property
+    def control(self) -> Control:
+        """Pending, granted or refused."""
+        return self._control
+
+    @property
+    def has_control(self) -> bool:
+        """True when the vehicle granted this master control."""
+        return self._control is Control.GRANTED
+
+    @property
+    def control_refused_reason(self) -> str | None:
+        """Why the vehicle refused control, or None."""
+        return self._refused
+
+    @property
+    def vehicle_alive(self) -> bool:
+        """True while the vehicle's liveliness token is seen."""
+        return self._vehicle_alive
+
+    @property
+    def link_up(self) -> bool:
+        """True when a scan or a state arrived within ``link_timeout_s``."""
+        return self.clock() - self._last_rx < self.params.link_timeout_s
+
+    def latest_state(self) -> tuple[vm.StateMessage, float] | None:
+        """The newest vehicle state and its local receive time (s), or None."""
+        return self._state
+
+    def stats(self) -> dict[str, Any]:
+        """The link's counters (SPEC §6 ``link`` keys plus states, rejections and control)."""
+        c = self.counters
+        lat = np.array(self._latency_us) if self._latency_us else None
+        with self._lock:
+            rejected = dict(c.rejected)
+        return {
+            "setpoints": c.setpoints_sent,
+            "scans": c.scans,
+            "states": c.states,
+            "dropped": c.dropped,
+            "rejected": rejected,
+            "latency_us": {
+                "p50": None if lat is None else float(np.percentile(lat, 50)),
+                "p99": None if lat is None else float(np.percentile(lat, 99)),
+            },
+            "stale_events": c.stale_events,
+            "control": self._control.value,
+            "control_refused_reason": self._refused,
+            "vehicle_alive": self._vehicle_alive,
+            "link_up": self.link_up,
+        }
+
+    def _reject(self, reason: str) -> None:
+        with self._lock:
+            self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + 1
+
+    def _on_scan(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        item = (data, self.clock(), time.monotonic_ns())
+        with self._lock:
+            if self._scan_slot is not None:
+                self.counters.dropped += 1
+            self._scan_slot = item
+        self._scan_ready.set()
+
+    def _scan_worker(self) -> None:
+        while not self._stop.is_set():
+            self._scan_ready.wait(0.1)
+            self._scan_ready.clear()
+            with self._lock:
+                item, self._scan_slot = self._scan_slot, None
+            if item is not None:
+                self._handle_scan(*item)
+
+    def _handle_scan(self, data: bytes, received_s: float, received_ns: int) -> None:
+        msg = vm.decode(data, vm.Kind.SCAN)
+        if isinstance(msg, vm.Rejected):
+            self._reject(msg.reason)
+            return
+        try:
+            boundary = build_boundary(msg.scan, self.ebsm)
+        except Exception as exc:
+            self._reject(f"boundary: {type(exc).__name__}")
+            return
+        self.mailbox.publish(boundary, received_s)
+        if self._same_clock and 0 <= received_ns - msg.stamp_ns < 10**10:
+            self._latency_us.append((received_ns - msg.stamp_ns) / 1e3)
+        self.counters.scans += 1
+        self._last_scan_rx = received_s
+        self._last_rx = max(self._last_rx, received_s)
+        self._scan_stale = False
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        now = self.clock()
+        msg = vm.decode(sample.payload.to_bytes(), vm.Kind.STATE)
+        if isinstance(msg, vm.Rejected):
+            self._reject(msg.reason)
+            return
+        self._state = (msg, now)
+        self.counters.states += 1
+        self._last_rx = max(self._last_rx, now)
+
+    def _on_vehicle_alive(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if alive and not self._vehicle_alive:
+            with self._lock:
+                self._ask_at = 0.0
+        self._vehicle_alive = alive
+
+    def _sender(self) -> None:
+        period = 1.0 / self.params.setpoint_rate_hz
+        deadline = time.monotonic()
+        while not self._stop.wait(max(0.0, deadline - time.monotonic())):
+            deadline += period
+            now = time.monotonic()
+            if deadline < now:
+                deadline = now + period
+            sp = self._offered
+            if sp is not None and sp is not self._sent and self._control is Control.GRANTED:
+                self._sent = sp
+                self._put(sp.v_star, sp.v_ref, setpoint_flags(sp))
+            self._housekeeping()
+
+    def _put(self, v_star: np.ndarray, v_ref: np.ndarray, flags: int) -> None:
+        msg = vm.SetpointMessage(
+            time.monotonic_ns(), self._seq, self.master_id, _vec3(v_star), _vec3(v_ref), flags
+        )
+        self._seq += 1
+        try:
+            self._publisher.put(vm.encode_setpoint(msg))
+        except zenoh.ZError:
+            self._reject("setpoint put failed")
+            return
+        self.counters.setpoints_sent += 1
+
+    def _housekeeping(self) -> None:
+        now = self.clock()
+        if not self._scan_stale and now - self._last_scan_rx >= self.ebsm.scan_timeout:
+            self._scan_stale = True
+            self.counters.stale_events += 1
+        mono = time.monotonic()
+        session = self._session
+        if session is None or self._control is Control.REFUSED:
+            return
+        if mono >= self._ask_at and mono - self._asked_at >= CONTROL_TIMEOUT_S:
+            self._asked_at = mono
+            self._ask(session, "acquire")
+
+    def _ask(self, session: zenoh.Session, action: str, blocking: bool = False) -> None:
+        """Query the vehicle's control queryable; replies arrive in :meth:`_on_control_reply`."""
+        payload = json.dumps({"master_id": self.master_id, "action": action}).encode()
+        if blocking:
+            for reply in session.get(self.keys.control, payload=payload, timeout=0.3):
+                self._on_control_reply(reply, action)
+            return
+        session.get(
+            self.keys.control,
+            lambda reply: self._on_control_reply(reply, action),
+            payload=payload,
+            timeout=CONTROL_TIMEOUT_S,
+        )
+
+    def _on_control_reply(self, reply: zenoh.Reply, action: str) -> None:
+        if reply.ok is None:
+            self._reject("control reply error")
+            return
+        try:
+            answer = json.loads(reply.ok.payload.to_bytes())
+            granted = answer["granted"]
+            if not isinstance(granted, bool):
+                raise TypeError("granted")
+        except (ValueError, KeyError, TypeError):
+            self._reject("control reply malformed")
+            return
+        if action != "acquire":
+            return
+        self._same_clock = answer.get("clock_id") == self._clock_id
+        with self._lock:
+            self._asked_at = -math.inf
+            if self._control is Control.REFUSED:
+                return
+            if granted:
+                self._control = Control.GRANTED
+                self._ask_at = time.monotonic() + CONTROL_RENEW_S
+            else:
+                self._control = Control.REFUSED
+                self._refused = str(answer.get("reason") or "refused by the vehicle")
+
+    def _on_params(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            answer = self._params_answer(payload)
+        except Exception as exc:
+            answer = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        query.reply(query.key_expr, json.dumps(answer).encode())
+
+    def _params_answer(self, payload: bytes) -> dict[str, Any]:
+        if not payload.strip():
+            assert self._tunables is not None
+            return dict(self._tunables())
+        try:
+            request = json.loads(payload)
+        except ValueError:
+            return {"ok": False, "error": "payload is not JSON"}
+        if not isinstance(request, dict) or not request:
+            return {"ok": False, "error": 'payload must be a JSON object like {"k_s": 0.08}'}
+        if self._on_set is None:
+            return {"ok": False, "error": "parameters are read-only here"}
+        errors = []
+        for name, value in request.items():
+            err = self._on_set(str(name), value)
+            if err:
+                errors.append(f"{name} {err}")
+        return {"ok": True} if not errors else {"ok": False, "error": "; ".join(errors)}
