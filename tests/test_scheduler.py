@@ -1,0 +1,114 @@
+"""The fixed-rate scheduler, the loop's timing report, the degraded state and the clean stop."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ebsm.boundary import Boundary
+from ebsm.params import EbsmParams
+from firmware_iface.can_link import CanLink
+from firmware_iface.can_protocol import Mode
+from firmware_iface.device import Device
+from firmware_iface.params import DeviceParams
+from firmware_iface.realtime import TickStats, run_fixed_rate
+from haptic.loop import BoundaryMailbox, HapticLoop
+from haptic.params import HapticParams
+from sim_device.emulator import VirtualJoystick
+
+_CHANNELS = itertools.count()
+
+
+def test_run_fixed_rate_keeps_the_rate_and_reports_it() -> None:
+    seen: list[float] = []
+    stats = run_fixed_rate(lambda now, dt: seen.append(dt), 500.0, lambda: False,
+                           duration_s=0.2)
+    report = stats.report()
+    assert report.ticks == len(seen) == pytest.approx(100, abs=6)
+    assert report.rate_hz == pytest.approx(500.0, rel=0.05)
+    assert set(report.period_error_us) == {"p50", "p99", "p999", "max"}
+    assert set(report.tick_us) == {"p50", "p99", "max"}
+    assert all(dt == pytest.approx(1 / 500.0) for dt in seen)
+
+
+def test_a_late_master_skips_missed_deadlines_and_a_device_catches_up() -> None:
+    def slow_once(now: float, dt: float, done=[False]) -> None:  # noqa: B006
+        if not done[0]:
+            done[0] = True
+            time.sleep(0.01)
+
+    master = run_fixed_rate(slow_once, 1000.0, lambda: False, duration_s=0.05)
+    assert master.missed >= 5 and master.overruns <= 2
+    dts: list[float] = []
+
+    def slow_then_record(now: float, dt: float, done=[False]) -> None:  # noqa: B006
+        dts.append(dt)
+        if not done[0]:
+            done[0] = True
+            time.sleep(0.01)
+
+    run_fixed_rate(slow_then_record, 1000.0, lambda: False, duration_s=0.05, max_catchup=3)
+    assert max(dts) > 1.5e-3  # the skipped deadlines are stepped over in one longer tick
+
+
+def test_tick_stats_percentiles_and_recent_rate() -> None:
+    stats = TickStats(1e-3)
+    for k in range(100):
+        stats.record(k * 0.004, 0.002 if k == 50 else 0.0, 1e-5)
+    assert stats.overruns == 1
+    assert stats.recent_rate_hz() == pytest.approx(250.0)
+    assert stats.report().period_error_us["max"] == pytest.approx(2000.0)
+
+
+def _loop_on_virtual_joystick(rate_hz: float = 1000.0) -> tuple[HapticLoop, VirtualJoystick]:
+    channel = f"sched-{next(_CHANNELS)}"
+    dev_params = DeviceParams()
+    joystick = VirtualJoystick(channel, dev_params).start()
+    device = Device(lambda: CanLink("virtual", channel, 1_000_000), dev_params.spec,
+                    dev_params.node_id, master_watchdog_s=0.05)
+    device.open()
+    mailbox = BoundaryMailbox()
+    ebsm = EbsmParams()
+    mailbox.publish(Boundary.free(ebsm), time.monotonic() + 3600.0)
+    return HapticLoop(HapticParams(rate_hz=rate_hz), ebsm, device, mailbox, dims=2), joystick
+
+
+def test_the_loop_reports_degraded_below_400_hz() -> None:
+    loop, joystick = _loop_on_virtual_joystick(rate_hz=200.0)
+    try:
+        loop.run(0.4)
+        assert loop.stats.count > 40 and loop.degraded
+        fast, joystick2 = _loop_on_virtual_joystick(rate_hz=1000.0)
+        try:
+            fast.run(0.3)
+            assert not fast.degraded
+        finally:
+            fast.device.close()
+            joystick2.stop()
+    finally:
+        loop.device.close()
+        joystick.stop()
+
+
+def test_stop_ends_with_forces_off_and_a_zero_set_point() -> None:
+    loop, joystick = _loop_on_virtual_joystick()
+    try:
+        worker = threading.Thread(target=loop.run)
+        worker.start()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not (loop.last and loop.last.gain > 0):
+            time.sleep(0.01)
+        assert loop.last is not None and loop.last.mode is Mode.POSITION
+        loop.stop()
+        worker.join(timeout=2.0)
+        assert not worker.is_alive()
+        assert np.all(loop.setpoint.v_star == 0.0)
+        time.sleep(0.02)
+        assert joystick.firmware.mode is Mode.IDLE and not joystick.firmware.motors_on
+    finally:
+        loop.device.close()
+        joystick.stop()
