@@ -141,7 +141,7 @@ def _fill_narrow(lam: np.ndarray, unknown: np.ndarray, max_beams: float) -> np.n
     left = np.where(starts > 0, lam[np.maximum(starts - 1, 0)], np.nan)
     right = np.where(ends < n, lam[np.minimum(ends, n - 1)], np.nan)
     fill = np.fmin(left, right)
-    narrow = ((ends - starts) < max_beams) & ~np.isnan(fill)
+    narrow = ((ends - starts) < max_beams * (1.0 - 1e-9)) & ~np.isnan(fill)
     still = unknown.copy()
     if narrow.any():
         lengths = ends[narrow] - starts[narrow]
@@ -206,11 +206,14 @@ def _fill_rows(lam: np.ndarray, unknown: np.ndarray, grid: ScanGrid, fill_beams:
     wrap around a full circle."""
     for j in np.flatnonzero(unknown.any(axis=1)):
         row_lam, row_unk = lam[j], unknown[j]
-        if grid.full_circle and not row_unk.all() and row_unk[0]:
+        if grid.full_circle and not row_unk.all() and (row_unk[0] or row_unk[-1]):
             shift = int(np.flatnonzero(~row_unk)[0])
-            rolled_lam, rolled_unk = np.roll(row_lam, -shift), np.roll(row_unk, -shift)
-            rolled_unk = _fill_narrow(rolled_lam, rolled_unk, fill_beams)
-            lam[j], unknown[j] = np.roll(rolled_lam, shift), np.roll(rolled_unk, shift)
+            ext_lam = np.roll(row_lam, -shift)
+            ext_unk = np.roll(row_unk, -shift)
+            ext_lam = np.append(ext_lam, ext_lam[0])
+            ext_unk = _fill_narrow(ext_lam, np.append(ext_unk, False), fill_beams)
+            lam[j] = np.roll(ext_lam[:-1], shift)
+            unknown[j] = np.roll(ext_unk[:-1], shift)
         else:
             unknown[j] = _fill_narrow(row_lam, row_unk, fill_beams)
 

@@ -88,7 +88,7 @@ def modulate_radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, 
     the command is modulated and the vertical part passes, then ``|v*| <= v_max``.
     """
     R = boundary.radius_mps
-    x = v_ref.copy()
+    x = _clip_norm(v_ref.copy(), R)
     planar = boundary.radial.planar
     h = np.array([x[0], x[1], 0.0]) if planar else x
     speed = math.sqrt(float(h @ h))

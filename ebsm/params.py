@@ -192,7 +192,8 @@ class EbsmParams:
         5.0, "deg, unknown runs narrower than this take the smallest valid neighbour", non_negative
     )
     max_retreat_speed: float = param(
-        0.0, "m/s, cap on the retreat speed inside d_sf (0 = v_max; never above v_max)",
+        0.0,
+        "m/s, cap on the retreat speed inside d_sf (0 = v_max; never above v_max)",
         non_negative,
     )
     vehicle_radius: float = param(0.0, "m, subtracted from every range", non_negative)

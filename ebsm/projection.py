@@ -73,16 +73,16 @@ def _gram_apply(normals: list[list[float]], rhs: list[float]) -> list[float] | N
     return [(inv[i][0] * rhs[0] + inv[i][1] * rhs[1] + inv[i][2] * rhs[2]) / det for i in range(3)]
 
 
-def _verify(x: np.ndarray, A: np.ndarray, b: np.ndarray, rows: Sequence[int],
-            tol: float) -> np.ndarray | None:
+def _verify(
+    x: np.ndarray, A: np.ndarray, b: np.ndarray, rows: Sequence[int], tol: float
+) -> np.ndarray | None:
     """The projection of ``x`` if ``rows`` is its active set (KKT: on their planes, multipliers
     >= 0, every row satisfied), else None: one matrix-vector product for a good guess."""
     if not rows or len(rows) > 3 or max(rows) >= A.shape[0]:
         return None
     w = x.tolist()
     normals = [A[i].tolist() for i in rows]
-    u = _gram_apply(normals, [_dot(n, w) - float(b[i]) for n, i in zip(normals, rows,
-                                                                     strict=True)])
+    u = _gram_apply(normals, [_dot(n, w) - float(b[i]) for n, i in zip(normals, rows, strict=True)])
     if u is None or min(u) < -1e-12:
         return None
     v = np.array([w[k] - sum(u[j] * normals[j][k] for j in range(len(u))) for k in range(3)])
@@ -119,7 +119,11 @@ def _polytope(
                 r = _gram_solve(normals, a)
                 if r is None:
                     return v, act, False
-                z = [a[k] - sum(r[j] * normals[j][k] for j in range(len(r))) for k in range(3)]
+                z = (
+                    [0.0, 0.0, 0.0]
+                    if len(normals) == 3
+                    else [a[k] - sum(r[j] * normals[j][k] for j in range(len(r))) for k in range(3)]
+                )
             else:
                 r = []
                 z = a

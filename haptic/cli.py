@@ -59,7 +59,7 @@ def _load_or_defaults(path: str | None) -> Config:
 
 def checked(cfg: Config) -> Config:
     """The config if the device can render it (errors refuse it, warnings go to stderr)."""
-    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device.spec)
+    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
     for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
         print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
     if report.errors:

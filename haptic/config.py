@@ -70,6 +70,15 @@ class Config:
     world: World
     has_scenario: bool
 
+    @property
+    def device_params(self) -> DeviceParams:
+        """``[device]`` as used: a simulated joystick is of the kind ``[haptic] mode`` renders
+        for unless ``[device] kind`` says otherwise."""
+        d = self.device
+        if d.transport == "sim" and not d.kind:
+            return dataclasses.replace(d, kind=self.haptic.mode)
+        return d
+
     def vector3(self, values: list[float]) -> list[float]:
         """A scenario vector padded to 3 components (z = 0 in 2-D)."""
         return [float(v) for v in values] + [0.0] * (3 - len(values))

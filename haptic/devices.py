@@ -32,7 +32,7 @@ def open_device(
     """The configured device, opened; with ``transport = "sim"`` the simulated joystick runs
     in a thread on a private virtual CAN bus (its hand from ``[operator]`` unless ``hand`` is
     given). Everything is closed on exit."""
-    params = cfg.device
+    params = cfg.device_params
     joystick: VirtualJoystick | None = None
     if params.transport == "sim":
         channel = f"haptic-sim-{os.getpid()}-{next(_SIM_CHANNELS)}"

@@ -84,8 +84,8 @@ def check_limits(haptic: HapticParams, ebsm: EbsmParams, spec: DeviceSpec) -> Li
             )
             (errors if haptic.strict_passivity else warnings).append(msg)
     if haptic.mode != spec.kind:
-        warnings.append(
-            f"[haptic] mode {haptic.mode!r} on an {spec.kind} device: the device "
-            f"must support {haptic.mode} commands"
+        errors.append(
+            f"[haptic] mode {haptic.mode!r} needs an {haptic.mode} device, the [device] is an "
+            f"{spec.kind} one (set [device] kind or preset)"
         )
     return LimitReport(tuple(errors), tuple(warnings))

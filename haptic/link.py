@@ -9,7 +9,8 @@ as ``dropped``); a worker thread decodes it, builds the boundary and publishes i
 judged on the master's clock.
 
 Control arbitration: the master asks the vehicle's control queryable for control with its
-``master_id`` (and renews the grant every second). Until granted it puts no set point; a
+``master_id`` (every 0.5 s until it gets an answer, then renewing the grant every second and
+at once when the vehicle's liveliness token appears). Until granted it puts no set point; a
 refusal is final (``control_refused_reason`` says why) until :meth:`MasterLink.request_control`.
 
 Latency (``latency_us``) is the scan's CLOCK_MONOTONIC stamp against the receive time, counted
@@ -20,6 +21,7 @@ stamps of two machines' monotonic clocks do not compare.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import enum
 import json
@@ -59,7 +61,8 @@ class Control(enum.Enum):
 
 @dataclasses.dataclass
 class LinkCounters:
-    """Event counts of the master's link."""
+    """Event counts of the master's link; ``rejected`` maps "stream: reason" to a count
+    (``dropped``: scans overwritten in the one-slot mailbox before their boundary was built)."""
 
     setpoints_sent: int = 0
     scans: int = 0
@@ -105,6 +108,8 @@ class MasterLink:
         tunables: Tunables | None = None,
         on_set: OnSet | None = None,
     ) -> None:
+        if not 0 <= int(master_id) < 2**63:
+            raise ValueError(f"master_id must be in [0, 2**63), got {master_id}")
         self.params = params
         self.master_id = int(master_id)
         self.clock = clock
@@ -134,7 +139,7 @@ class MasterLink:
         self._ask_at = 0.0
         self._asked_at = -math.inf
         self._session: zenoh.Session | None = None
-        self._session_cm: Any = None
+        self._closing = contextlib.ExitStack()
         self._entities: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._publisher: Any = None
@@ -148,9 +153,8 @@ class MasterLink:
 
     def start(self) -> None:
         """Open the session, declare everything, start the threads and ask for control."""
-        cm = open_session(self.params)
-        self._session = session = cm.__enter__()
-        self._session_cm = cm
+        self._closing = contextlib.ExitStack()
+        self._session = session = self._closing.enter_context(open_session(self.params))
         try:
             k = self.keys
             self._publisher = session.declare_publisher(
@@ -187,8 +191,7 @@ class MasterLink:
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
-        session, cm = self._session, self._session_cm
-        self._session = self._session_cm = None
+        session, self._session = self._session, None
         if session is None:
             return
         try:
@@ -202,7 +205,9 @@ class MasterLink:
         finally:
             self._entities = []
             self._publisher = None
-            cm.__exit__(None, None, None)
+            if self._control is Control.GRANTED:
+                self._control = Control.PENDING
+            self._closing.close()
 
     def offer(self, setpoint: Setpoint) -> None:
         """Hand over this tick's set point; cheap enough for every tick (one attribute write)."""
@@ -292,12 +297,12 @@ class MasterLink:
     def _handle_scan(self, data: bytes, received_s: float, received_ns: int) -> None:
         msg = vm.decode(data, vm.Kind.SCAN)
         if isinstance(msg, vm.Rejected):
-            self._reject(msg.reason)
+            self._reject(f"scan: {msg.reason}")
             return
         try:
             boundary = build_boundary(msg.scan, self.ebsm)
         except Exception as exc:
-            self._reject(f"boundary: {type(exc).__name__}")
+            self._reject(f"scan: boundary failed ({type(exc).__name__})")
             return
         self.mailbox.publish(boundary, received_s)
         if self._same_clock and 0 <= received_ns - msg.stamp_ns < 10**10:
@@ -311,7 +316,7 @@ class MasterLink:
         now = self.clock()
         msg = vm.decode(sample.payload.to_bytes(), vm.Kind.STATE)
         if isinstance(msg, vm.Rejected):
-            self._reject(msg.reason)
+            self._reject(f"state: {msg.reason}")
             return
         self._state = (msg, now)
         self.counters.states += 1
@@ -346,7 +351,7 @@ class MasterLink:
         try:
             self._publisher.put(vm.encode_setpoint(msg))
         except zenoh.ZError:
-            self._reject("setpoint put failed")
+            self._reject("setpoint: put failed")
             return
         self.counters.setpoints_sent += 1
 
@@ -379,7 +384,7 @@ class MasterLink:
 
     def _on_control_reply(self, reply: zenoh.Reply, action: str) -> None:
         if reply.ok is None:
-            self._reject("control reply error")
+            self._reject("control: reply error")
             return
         try:
             answer = json.loads(reply.ok.payload.to_bytes())
@@ -387,7 +392,7 @@ class MasterLink:
             if not isinstance(granted, bool):
                 raise TypeError("granted")
         except (ValueError, KeyError, TypeError):
-            self._reject("control reply malformed")
+            self._reject("control: reply malformed")
             return
         if action != "acquire":
             return

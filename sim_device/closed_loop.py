@@ -71,7 +71,7 @@ class Schedule:
     """Piecewise-constant rows ``[t, values...]`` as 3-vectors, zero before the first row."""
 
     def __init__(self, rows: tuple[tuple[float, ...], ...] | list, dims: int) -> None:
-        arr = np.asarray(rows, dtype=float).reshape(len(rows), -1) if rows else np.zeros((0, 1))
+        arr = np.asarray(rows, dtype=float).reshape(len(rows), -1) if rows else np.zeros((0, 4))
         self.times = arr[:, 0]
         self.values = np.zeros((arr.shape[0], 3))
         self.values[:, :dims] = arr[:, 1 : dims + 1]
