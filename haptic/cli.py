@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from haptic.config import Config, ConfigError, defaults, load, render_defaults
+from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
 from haptic.output import write_csv
@@ -99,6 +99,64 @@ def _cmd_device(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_SIM_SCENARIO = "paper_static.toml"
+
+
+def _files(args: argparse.Namespace, default_scenario: str | None = None) -> list[str]:
+    files = list(args.config or [])
+    scenario = getattr(args, "scenario", None)
+    if scenario:
+        files.append(scenario)
+    elif default_scenario is not None:
+        from haptic.reproduce import scenario_path
+
+        files.append(str(scenario_path(default_scenario)))
+    return files
+
+
+def _cmd_vehicle_sim(args: argparse.Namespace) -> int:
+    from haptic.app import run_vehicle
+
+    cfg = load_all(_files(args))
+    summary = run_vehicle(cfg, args.duration, args.listen, quiet=False)
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(_summary_line(summary))
+    return 0
+
+
+def _cmd_console(args: argparse.Namespace) -> int:
+    from haptic.app import run_master
+
+    cfg = checked(load_all(_files(args)))
+    summary = run_master(cfg, args.duration, live=not args.json, connect=args.connect)
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from haptic.app import run_sim
+
+    files = _files(args, DEFAULT_SIM_SCENARIO)
+    cfg = checked(load_all(files))
+    summary = run_sim(cfg, files, args.duration, live=not args.json)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_summary_line(summary))
+    return 0
+
+
+def _summary_line(s: dict) -> str:
+    md = s.get("min_distance")
+    dist = "n/a" if md is None else f"{md:.4f} m"
+    return (f"{s['scenario']}: min distance {dist} at t = {s['min_distance_time']:.3f} s, "
+            f"collision {'YES' if s['collision'] else 'no'}, final speed "
+            f"{s['final_speed']:.3f} m/s")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     p = argparse.ArgumentParser(
@@ -113,6 +171,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="write the per-step trace to this CSV")
     s.add_argument("--json", action="store_true", help="print the run summary as JSON")
     s.set_defaults(func=_cmd_simulate)
+
+    sm = sub.add_parser("sim", help="the whole system on one machine (the newcomer's demo)")
+    sm.add_argument("--config", action="append", help="config TOML file (repeatable)")
+    sm.add_argument("--scenario", help=f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
+    sm.add_argument("--headless", action="store_true",
+                    help="no console: the scenario's scripted pilot flies")
+    sm.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    sm.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    sm.set_defaults(func=_cmd_sim)
+
+    co = sub.add_parser("console", help="the master loop and console against the configured "
+                        "device and vehicle")
+    co.add_argument("--config", action="append", help="config TOML file (repeatable)")
+    co.add_argument("--scenario", help="scenario: the scripted pilot of a simulated device")
+    co.add_argument("--headless", action="store_true", help="no console UI, a status line")
+    co.add_argument("--duration", type=float, help="stop after this many seconds")
+    co.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
+    co.set_defaults(func=_cmd_console)
+
+    vs = sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh node")
+    vs.add_argument("--config", action="append", help="config TOML file (repeatable)")
+    vs.add_argument("--scenario", help="scenario TOML file: world, vehicle, scanner")
+    vs.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    vs.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
+    vs.set_defaults(func=_cmd_vehicle_sim)
 
     r = sub.add_parser("reproduce", help="regenerate the paper's Figs. 2-4 (PNG and CSV)")
     r.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")

@@ -14,6 +14,7 @@ from typing import Any
 
 from ebsm.params import EbsmParams, ParamError, from_table
 from firmware_iface.params import DeviceParams
+from firmware_iface.zenoh_session import LinkParams
 from haptic.params import HapticParams
 from sim_device.params import (
     FaultParams,
@@ -21,6 +22,7 @@ from sim_device.params import (
     OperatorParams,
     ScannerParams,
     ScenarioParams,
+    VehicleNodeParams,
     VehicleParams,
 )
 from sim_device.world import World, world_from_dicts
@@ -31,8 +33,10 @@ SECTIONS: dict[str, type] = {
     "device": DeviceParams,
     "faults": FaultParams,
     "joystick": JoystickParams,
+    "link": LinkParams,
     "scanner": ScannerParams,
     "vehicle": VehicleParams,
+    "vehicle_node": VehicleNodeParams,
     "operator": OperatorParams,
 }
 SECTION_DOCS: dict[str, str] = {
@@ -41,7 +45,9 @@ SECTION_DOCS: dict[str, str] = {
     "device": "the joystick: transport, node id, watchdogs, spec (preset or overrides)",
     "faults": "faults injected on the simulated joystick's wire (haptic sim, device emulate)",
     "joystick": "mechanics and sensors of the simulated joystick",
+    "link": "the vehicle link over zenoh: endpoints, keys, rates, TLS",
     "scanner": "the simulated range sensor",
+    "vehicle_node": "the simulated vehicle as a zenoh node (haptic vehicle-sim, haptic sim)",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
     "world": "obstacles (scenarios): [[world.obstacles]] tables, see examples/scenarios",
@@ -64,8 +70,10 @@ class Config:
     device: DeviceParams
     faults: FaultParams
     joystick: JoystickParams
+    link: LinkParams
     scanner: ScannerParams
     vehicle: VehicleParams
+    vehicle_node: VehicleNodeParams
     operator: OperatorParams
     world: World
     has_scenario: bool
@@ -156,8 +164,10 @@ def parse(data: dict, source: str = "<config>") -> Config:
         sections["device"],
         sections["faults"],
         sections["joystick"],
+        sections["link"],
         scanner,
         sections["vehicle"],
+        sections["vehicle_node"],
         operator,
         world,
         has_scenario,
@@ -178,6 +188,28 @@ def load(path: str | Path) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     return parse(data, str(p))
+
+
+def _merge(base: dict, top: dict) -> dict:
+    """``top`` over ``base``, tables merged key by key."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_all(paths: list[str | Path]) -> Config:
+    """A config from several files (a config and a scenario), later files overriding earlier
+    ones table by table; each file is validated on its own first, so errors name their file."""
+    if not paths:
+        return defaults()
+    merged: dict = {}
+    for path in paths:
+        cfg = load(path)
+        merged = _merge(merged, tomllib.loads(Path(path).read_text(encoding="utf-8")))
+        if len(paths) == 1:
+            return cfg
+    return parse(merged, " + ".join(str(p) for p in paths))
 
 
 def defaults() -> Config:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -25,6 +26,10 @@ from firmware_iface.realtime import TickStats, gc_out_of_ticks, realtime, run_fi
 from haptic.filters import Ramp
 from haptic.params import HapticParams
 from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered
+
+GIL_SWITCH_S = 0.0002
+"""While the loop runs, another Python thread holding the GIL must yield it within this (the
+default 5 ms would make a woken loop wait that long behind a busy link or joystick thread)."""
 
 
 class LoopState(enum.Enum):
@@ -235,6 +240,8 @@ class HapticLoop:
         """Run at ``rate_hz`` until :meth:`stop`, ``duration_s`` or Ctrl-C; always ends with a
         zero set point and forces off."""
         self._stop.clear()
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_S)
         try:
             with realtime(self.haptic.rt_priority, self.haptic.cpu), gc_out_of_ticks():
                 run_fixed_rate(
@@ -246,5 +253,6 @@ class HapticLoop:
                     self.stats,
                 )
         finally:
+            sys.setswitchinterval(switch)
             self._safe(self.clock(), LoopState.ESTOP if self._estop else self.state)
         return self.stats

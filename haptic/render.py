@@ -71,7 +71,9 @@ class AdmittanceRenderer:
     The pilot's force ``f_h`` (low-pass, tare, deadband) drives virtual dynamics
     ``M_v xi'' = f_h - B_v xi' - K_c xi`` (semi-implicit Euler). The device is sent
     ``xi_ref = P_R(xi)``; when clamped the virtual handle is put on the boundary and its outward
-    velocity removed (no wind-up).
+    velocity removed (no wind-up). The position controller engages once the hand's force has
+    stayed below 0.2 N (nobody is pushing), from where the handle is, then the command ramps
+    to ``xi_ref``: a handle held beyond the boundary at start is brought back gently.
     """
 
     def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
@@ -125,11 +127,7 @@ class AdmittanceRenderer:
             self.xi_dot = self.xi_dot - max(0.0, float(self.xi_dot @ n)) * n
             self.xi = xi_ref.copy()
         handle = np.array(handle_m, dtype=float)
-        gap = xi_ref - handle
-        requested = float(np.linalg.norm(f_h)) + self.spec.max_stiffness_npm * math.sqrt(
-            float(gap @ gap)
-        )
-        gain = self.engage.update(requested, dt)
+        gain = self.engage.update(math.sqrt(float(f_h @ f_h)), dt)
         target = handle + gain * (xi_ref - handle)
         self.command = slew(self.command, target, p.position_slew * dt)
         mode = Mode.POSITION if gain > 0.0 else Mode.IDLE

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from sim_device.joystick import HandModel
 from sim_device.params import OperatorParams
 
 
@@ -82,6 +83,21 @@ class TargetHand:
             if n2 > self.max_force_n**2:
                 f = f * (self.max_force_n / math.sqrt(n2))
         return f
+
+
+class Delayed:
+    """A hand that keeps off the handle for ``delay_s`` seconds, then acts as ``hand`` with its
+    clock starting then (so the master's tare and safe engage see a hands-off start)."""
+
+    def __init__(self, hand: HandModel, delay_s: float) -> None:
+        self.hand = hand
+        self.delay_s = delay_s
+
+    def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
+        """The delayed hand's force (N)."""
+        if t_s < self.delay_s:
+            return np.zeros(3)
+        return self.hand.force(t_s - self.delay_s, position_m, velocity_mps)
 
 
 def hand_from_operator(operator: OperatorParams, k_s: float) -> ForceScript | TargetHand | None:

@@ -1,0 +1,304 @@
+"""The whole system: ``haptic console`` (master loop + link), ``haptic vehicle-sim`` (the
+simulated vehicle as its own zenoh node) and ``haptic sim`` (both on one machine).
+
+Process architecture (SPEC §3): the 1 kHz loop owns the device in its own thread; the zenoh
+link does its decoding and boundary building in its own threads and hands boundaries over
+through a lock-free mailbox; the simulated vehicle always runs in another process; the live
+status line is printed from a slow (2 Hz) thread that only reads snapshots.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from firmware_iface import vehicle_messages as vm
+from firmware_iface.zenoh_session import LinkParams
+from haptic.config import Config
+from haptic.devices import open_device
+from haptic.errors import UserError
+from haptic.link import MasterLink
+from haptic.loop import HapticLoop
+from haptic.params import TUNABLES
+from haptic.scenario import offline_scenario
+from sim_device.vehicle_node import VehicleNode
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+STATUS_PERIOD_S = 0.5
+
+
+def vehicle_link(link: LinkParams, listen: str | None = None) -> LinkParams:
+    """The vehicle's ``[link]``: listen on ``listen`` when given, else on the loopback default
+    when neither side is configured."""
+    if listen is not None:
+        return dataclasses.replace(link, listen=listen, connect="")
+    if not link.listen and not link.connect:
+        return dataclasses.replace(link, listen=DEFAULT_ENDPOINT)
+    return link
+
+
+def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
+    """The master's ``[link]``: connect to ``connect`` when given, else to the loopback default
+    when neither side is configured."""
+    if connect is not None:
+        return dataclasses.replace(link, connect=connect, listen="")
+    if not link.listen and not link.connect:
+        return dataclasses.replace(link, connect=DEFAULT_ENDPOINT)
+    return link
+
+
+@contextlib.contextmanager
+def _signals_stop(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` (main thread only) for the duration of the block."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run_vehicle(cfg: Config, duration_s: float | None, listen: str | None = None,
+                quiet: bool = False) -> dict:
+    """``haptic vehicle-sim``: serve the scenario's vehicle until ``duration_s`` or a signal;
+    the run summary (SPEC §6)."""
+    link = vehicle_link(cfg.link, listen)
+    node = VehicleNode(link, offline_scenario(cfg), cfg.vehicle_node)
+    stop = threading.Event()
+    with _signals_stop(stop):
+        watcher = threading.Thread(target=lambda: (stop.wait(), node.stop()), daemon=True)
+        watcher.start()
+        announcer = threading.Thread(target=_announce_ready, args=(node, link, quiet),
+                                     daemon=True)
+        announcer.start()
+        try:
+            return node.run(duration_s)
+        finally:
+            stop.set()
+
+
+def _announce_ready(node: VehicleNode, link: LinkParams, quiet: bool) -> None:
+    if node.ready.wait(30.0) and not quiet:
+        print(f"vehicle-sim: ready, {link.keys.base} on {link.listen or link.connect}",
+              file=sys.stderr, flush=True)
+
+
+def _status_line(loop: HapticLoop, link: MasterLink) -> str:
+    sp = loop.setpoint
+    stats = loop.stats
+    rate = stats.recent_rate_hz()
+    v = "-" if sp is None else " ".join(f"{x:+.2f}" for x in sp.v_star)
+    state = "-" if sp is None else sp.state.value
+    dev = loop.device.health
+    flag = " DEGRADED" if loop.degraded else ""
+    return (f"{state:12s}{flag} loop {rate:6.0f} Hz  v* [{v}] m/s  device ok {dev.frames_ok} "
+            f"bad {dev.frames_bad}  link {'up' if link.link_up else 'DOWN'} control "
+            f"{link.control.value}  scans {link.counters.scans}")
+
+
+@dataclasses.dataclass
+class VehicleView:
+    """What the master has seen of the vehicle's own state messages (simulated vehicles send
+    their true clearance and world position)."""
+
+    min_clearance_m: float = math.inf
+    position: tuple[float, float, float] | None = None
+    states: int = 0
+
+    def update(self, link: MasterLink) -> None:
+        """Fold in the newest state."""
+        latest = link.latest_state()
+        if latest is None:
+            return
+        state, _ = latest
+        if state.seq == self.states:
+            return
+        self.states = state.seq
+        if state.flags & vm.StateFlag.HAS_CLEARANCE and math.isfinite(state.clearance_m):
+            self.min_clearance_m = min(self.min_clearance_m, state.clearance_m)
+        if state.flags & vm.StateFlag.HAS_POSITION:
+            self.position = state.position
+
+    def as_dict(self) -> dict:
+        """JSON-ready form."""
+        clearance = self.min_clearance_m if math.isfinite(self.min_clearance_m) else None
+        return {"min_clearance_m": clearance,
+                "position": None if self.position is None else list(self.position)}
+
+
+@contextlib.contextmanager
+def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop, MasterLink]]:
+    """The master's parts, opened: device (simulated or real), zenoh link, and the loop that
+    joins them (not yet running); everything is closed on exit, forces off."""
+    link_params = master_link(cfg.link, connect)
+    master_id = random.SystemRandom().getrandbits(62)
+    with open_device(cfg) as (device, _joystick):
+        loop_box: list[HapticLoop] = []
+
+        def tunables() -> dict:
+            g = loop_box[0].gains() if loop_box else cfg.haptic
+            return {k: getattr(g, k) for k in TUNABLES}
+
+        def on_set(name: str, value: Any) -> str | None:
+            return _set_tunable(cfg, loop_box[0] if loop_box else None, name, value)
+
+        with MasterLink(link_params, master_id, ebsm=cfg.ebsm, tunables=tunables,
+                        on_set=on_set) as link:
+            loop = HapticLoop(cfg.haptic, cfg.ebsm, device, link.mailbox,
+                              dims=cfg.scenario.dims, on_setpoint=link.offer)
+            loop_box.append(loop)
+            yield loop, link
+
+
+def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
+           stop: threading.Event) -> None:
+    """The slow side of the master: the vehicle view at 20 Hz and the status line at 2 Hz."""
+    k = 0
+    while not stop.wait(0.05):
+        view.update(link)
+        k += 1
+        if live and k % round(STATUS_PERIOD_S / 0.05) == 0:
+            print("\r" + _status_line(loop, link), end="", file=sys.stderr, flush=True)
+
+
+def run_master(cfg: Config, duration_s: float | None, live: bool,
+               connect: str | None = None) -> dict:
+    """``haptic console --headless``: the master loop against the configured device and
+    vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 (loop, device,
+    link, haptic) and what it saw of the vehicle."""
+    stop = threading.Event()
+    view = VehicleView()
+    with _signals_stop(stop), master(cfg, connect) as (loop, link):
+        watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop),
+                                   daemon=True)
+        watcher.start()
+        stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)
+        stopper.start()
+        try:
+            loop.run(duration_s)
+        finally:
+            stop.set()
+            watcher.join(timeout=1.0)
+            if live:
+                print(file=sys.stderr)
+        view.update(link)
+        return master_summary(loop, link) | {"vehicle": view.as_dict()}
+
+
+def _set_tunable(cfg: Config, loop: HapticLoop | None, name: str, value: Any) -> str | None:
+    """Validate and ramp one tunable; the error text, or None when accepted."""
+    from ebsm.params import ParamError, from_table
+    from haptic.limits import check_limits
+    from haptic.params import HapticParams
+
+    if name not in TUNABLES:
+        return f"{name} is not a tunable (tunables: {', '.join(TUNABLES)})"
+    current = loop.gains() if loop is not None else cfg.haptic
+    values = {k: getattr(current, k) for k in TUNABLES} | {name: value}
+    try:
+        candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values)
+    except ParamError as exc:
+        return f"[haptic] {exc}"
+    errors = check_limits(candidate, cfg.ebsm, cfg.device_params.spec).errors
+    if errors:
+        return errors[0]
+    if loop is not None:
+        loop.set_gain(name, float(getattr(candidate, name)))
+    return None
+
+
+def master_summary(loop: HapticLoop, link: MasterLink) -> dict:
+    """``loop``, ``device``, ``link`` and ``haptic`` of a master run (SPEC §6)."""
+    r = loop.stats.report()
+    h = loop.device.health
+    link_stats = link.stats()
+    return {
+        "loop": {"rate_hz": r.rate_hz, "period_error_us": r.period_error_us,
+                 "overruns": r.overruns, "tick_us": r.tick_us, "missed_ticks": r.missed_ticks},
+        "device": {"frames_ok": h.frames_ok, "frames_bad": h.frames_bad, "faults": h.faults,
+                   "lost": h.lost, "watchdog_trips": h.watchdog_trips,
+                   "reconnects": h.reconnects},
+        "link": link_stats | {"stale_events": loop.counters.stale_events},
+        "haptic": {"max_force_n": loop.counters.max_force_n,
+                   "max_penetration_m": loop.counters.max_penetration_m,
+                   "stale_ticks": loop.counters.stale_ticks,
+                   "device_fault_ticks": loop.counters.device_fault_ticks,
+                   "exceptions": loop.counters.exceptions},
+    }
+
+
+def free_tcp_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def vehicle_process(files: list[str], listen: str, duration_s: float) -> Iterator[
+    subprocess.Popen
+]:
+    """``haptic vehicle-sim`` as a child process, ready to serve; always ended and reaped."""
+    args = [sys.executable, "-m", "haptic.cli", "vehicle-sim", "--listen", listen,
+            "--duration", str(duration_s), "--json"]
+    for f in files:
+        args += ["--config", f]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 30.0
+        line = ""
+        while time.monotonic() < deadline and "ready" not in line:
+            ready, _, _ = select.select([proc.stderr], [], [], 0.5)
+            if ready:
+                line = proc.stderr.readline()
+                if not line:
+                    break
+            if proc.poll() is not None:
+                break
+        if "ready" not in line:
+            err = (line + (proc.stderr.read() if proc.poll() is not None else "")).strip()
+            raise UserError(f"the simulated vehicle did not start: {err.splitlines()[-1:]}")
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool) -> dict:
+    """``haptic sim``: the simulated vehicle in its own process, the master here with the
+    simulated joystick and the scenario's scripted hand, zenoh on a free loopback port."""
+    if cfg.device.transport != "sim":
+        cfg = dataclasses.replace(cfg, device=dataclasses.replace(cfg.device, transport="sim"))
+    duration = cfg.scenario.duration if duration_s is None else duration_s
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with vehicle_process(files, endpoint, duration + 30.0) as proc:
+        master = run_master(cfg, duration, live, connect=endpoint)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10.0)
+    try:
+        vehicle = json.loads(out.strip().splitlines()[-1])
+    except (json.JSONDecodeError, IndexError):
+        raise UserError(f"the simulated vehicle gave no summary: {err.strip()[-200:]}") from None
+    return vehicle | master | {"vehicle_link": vehicle.get("link", {})}
