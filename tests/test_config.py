@@ -248,6 +248,7 @@ def test_the_spec_example_message() -> None:
 _CANDIDATES = {
     "float": [-1e9, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 5.0, 181.0, 361.0, 1e9],
     "int": [-5, -1, 0, 1, 2, 3, 4, 10**6],
+    "str": ["", "two words", "a/*", "a//b", "nonsense-endpoint"],
 }
 
 
