@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -147,3 +148,19 @@ def test_goal_scenes_are_fixed_and_start_clear() -> None:
         assert 6.0 <= math.hypot(*scene.goal_m) <= 10.0
         assert scene.world.clearance((0.0, 0.0), 0.0) >= 1.3
         assert scene.world.clearance(scene.goal_m, 0.0) >= 1.0
+
+
+def test_link_reports_zenoh_beside_udp_and_cleans_up() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["link"], tiny=True))["link"]
+    for name in ("zenoh_setpoint", "zenoh_scan", "udp_setpoint", "udp_scan"):
+        s = r[name]
+        assert {"p50", "p99", "max", "count"} <= set(s)
+        assert 0 < s["count"] <= 50
+        assert 0 < s["p50"] <= s["p99"] <= s["max"]
+    assert r["ratio_p50_setpoint"] > 0
+    assert r["target_p99_us"] == 1000
+    assert r["meets_target"] == (r["zenoh_setpoint"]["p99"] <= 1000)
+    assert 40 <= r["setpoint_bytes"] <= 80 and 4000 <= r["scan_bytes"] <= 5000
+    for call in ("encode_setpoint", "decode_setpoint"):
+        assert r["codec_us"][call]["p50"] > 0
+    assert not any(t.name == "link-bench-udp" for t in threading.enumerate())
