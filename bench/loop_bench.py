@@ -7,7 +7,6 @@ import contextlib
 import itertools
 import os
 import select
-import signal
 import subprocess
 import sys
 import tempfile
@@ -26,6 +25,7 @@ from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
 from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
+from haptic.app import interrupt_and_reap
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from sim_device.emulator import LockstepJoystick
@@ -62,12 +62,7 @@ def _emulator(transport: str) -> Iterator[str]:
             raise RuntimeError("the joystick emulator did not start")
         yield proc.stdout.readline().strip()
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=3.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        interrupt_and_reap(proc, 3.0)
         proc.stdout.close()
 
 

@@ -277,13 +277,18 @@ def vehicle_process(files: list[str], listen: str, duration_s: float) -> Iterato
             raise UserError(f"the simulated vehicle did not start: {err.splitlines()[-1:]}")
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt_and_reap(proc, 5.0)
+
+
+def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:
+    """Ctrl-C a child process, kill it if it is still there after ``timeout_s``, reap it."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool) -> dict:

@@ -172,30 +172,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the run summary as JSON")
     s.set_defaults(func=_cmd_simulate)
 
-    sm = sub.add_parser("sim", help="the whole system on one machine (the newcomer's demo)")
-    sm.add_argument("--config", action="append", help="config TOML file (repeatable)")
-    sm.add_argument("--scenario", help=f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
+    def run_args(p: argparse.ArgumentParser, scenario_help: str) -> argparse.ArgumentParser:
+        p.add_argument("--config", action="append", help="config TOML file (repeatable)")
+        p.add_argument("--scenario", help=scenario_help)
+        p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+        p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+        return p
+
+    sm = run_args(sub.add_parser("sim", help="the whole system on one machine (the demo)"),
+                  f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
     sm.add_argument("--headless", action="store_true",
                     help="no console: the scenario's scripted pilot flies")
-    sm.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    sm.add_argument("--json", action="store_true", help="print the run summary as JSON")
     sm.set_defaults(func=_cmd_sim)
 
-    co = sub.add_parser("console", help="the master loop and console against the configured "
-                        "device and vehicle")
-    co.add_argument("--config", action="append", help="config TOML file (repeatable)")
-    co.add_argument("--scenario", help="scenario: the scripted pilot of a simulated device")
+    co = run_args(sub.add_parser("console", help="the master loop and console against the "
+                                 "configured device and vehicle"),
+                  "scenario: the scripted pilot of a simulated device")
     co.add_argument("--headless", action="store_true", help="no console UI, a status line")
-    co.add_argument("--duration", type=float, help="stop after this many seconds")
-    co.add_argument("--json", action="store_true", help="print the run summary as JSON")
     co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
     co.set_defaults(func=_cmd_console)
 
-    vs = sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh node")
-    vs.add_argument("--config", action="append", help="config TOML file (repeatable)")
-    vs.add_argument("--scenario", help="scenario TOML file: world, vehicle, scanner")
-    vs.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    vs.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    vs = run_args(sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh "
+                                 "node"), "scenario TOML file: world, vehicle, scanner")
     vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
     vs.set_defaults(func=_cmd_vehicle_sim)
 
