@@ -4,6 +4,7 @@ simulated joystick in its own process) and ``tick_us`` (the cost of one full tic
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import os
 import select
@@ -24,10 +25,13 @@ from ebsm.scan import Scan
 from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
 from firmware_iface.params import DeviceParams
+from firmware_iface.realtime import TickStats
 from firmware_iface.transports import device_from_params
-from haptic.app import interrupt_and_reap
+from haptic.app import free_tcp_port, interrupt_and_reap, master, vehicle_process
+from haptic.config import load_all
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
+from haptic.reproduce import scenario_path
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript, TargetHand
 
@@ -73,33 +77,11 @@ def _scan_publisher(mailbox: BoundaryMailbox, ebsm: EbsmParams, stop: threading.
         mailbox.publish(build_boundary(scan, ebsm), time.monotonic())
 
 
-def loop_benchmark(quick: bool) -> dict:
-    """``loop``: the master loop at 1 kHz for ``duration_s`` against ``haptic device emulate``
-    (serial protocol on a pseudo-terminal), boundary rebuilt at 40 Hz in another thread."""
-    duration = DURATION_S[size(quick)]
-    ebsm = EbsmParams()
-    haptic = HapticParams()
-    with _emulator("serial") as path:
-        params = DeviceParams(transport="serial", url=path, master_watchdog_ms=20.0)
-        device = device_from_params(params)
-        mailbox = BoundaryMailbox()
-        mailbox.publish(build_boundary(_scene_scan(), ebsm), time.monotonic())
-        stop = threading.Event()
-        publisher = threading.Thread(target=_scan_publisher, args=(mailbox, ebsm, stop),
-                                     daemon=True)
-        device.open()
-        publisher.start()
-        try:
-            loop = HapticLoop(haptic, ebsm, device, mailbox, dims=2)
-            stats = loop.run(duration)
-        finally:
-            stop.set()
-            publisher.join(timeout=2.0)
-            device.close()
+def _figures(stats: TickStats, device: Device) -> dict:
+    """Timing and device counters of one paced run."""
     report = stats.report()
     err = report.period_error_us
     return {
-        "duration_s": duration,
         "rate_hz": report.rate_hz,
         "period_error_us": err,
         "overruns": report.overruns,
@@ -107,10 +89,64 @@ def loop_benchmark(quick: bool) -> dict:
         "tick_us": report.tick_us,
         "device": {"frames_ok": device.health.frames_ok, "frames_bad": device.health.frames_bad,
                    "watchdog_trips": device.health.watchdog_trips},
-        "setup": "admittance, serial emulator process on a pty, 1081-beam boundary at 40 Hz",
-        "targets": TARGETS,
         "meets_target": bool(err["p99"] <= TARGETS["p99_us"] and err["p999"] <= TARGETS["p999_us"]
                              and report.overruns == 0),
+    }
+
+
+def _device_only(path: str, duration: float) -> dict:
+    """The loop against the emulator, the boundary rebuilt at 40 Hz by a thread, no link."""
+    ebsm = EbsmParams()
+    params = DeviceParams(transport="serial", url=path, master_watchdog_ms=20.0)
+    device = device_from_params(params)
+    mailbox = BoundaryMailbox()
+    mailbox.publish(build_boundary(_scene_scan(), ebsm), time.monotonic())
+    stop = threading.Event()
+    publisher = threading.Thread(target=_scan_publisher, args=(mailbox, ebsm, stop),
+                                 daemon=True)
+    device.open()
+    publisher.start()
+    try:
+        loop = HapticLoop(HapticParams(), ebsm, device, mailbox, dims=2)
+        stats = loop.run(duration)
+    finally:
+        stop.set()
+        publisher.join(timeout=2.0)
+        device.close()
+    return _figures(stats, device)
+
+
+def _with_link(path: str, duration: float) -> dict:
+    """The real master (``haptic.app.master``: loop, zenoh link with its decoding and boundary
+    building threads, status watcher) against the emulator and ``haptic vehicle-sim`` flying
+    the paper's static scenario with a 1081-beam scanner at 40 Hz."""
+    files = [str(scenario_path("paper_static.toml"))]
+    cfg = load_all(files)
+    cfg = dataclasses.replace(cfg, device=DeviceParams(
+        transport="serial", url=path, master_watchdog_ms=20.0))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with vehicle_process(files, endpoint, duration + 30.0), master(cfg, endpoint) as (loop, link):
+        stats = loop.run(duration, idle=link.service)
+        out = _figures(stats, loop.device)
+        out["link"] = {k: link.stats()[k] for k in ("scans", "setpoints", "latency_us",
+                                                    "dropped")}
+    return out
+
+
+def loop_benchmark(quick: bool) -> dict:
+    """``loop``: the master loop paced at 1 kHz for ``duration_s`` against ``haptic device
+    emulate`` (serial protocol on a pseudo-terminal, its own process): with the zenoh link and
+    a simulated vehicle process running (the SPEC's figures), and with the device alone."""
+    duration = DURATION_S[size(quick)]
+    with _emulator("serial") as path:
+        with_link = _with_link(path, duration)
+        alone = _device_only(path, duration)
+    return with_link | {
+        "duration_s": duration,
+        "device_only": alone,
+        "setup": "admittance; joystick emulator process on a pty (serial); vehicle-sim process "
+                 "over zenoh on loopback, 1081-beam scans at 40 Hz",
+        "targets": TARGETS,
     }
 
 

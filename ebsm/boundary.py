@@ -4,7 +4,8 @@ A :class:`Boundary` holds the per-bearing signed bounds ``b_i`` as linear constr
 ``<v, eta_i> <= b_i`` (the halfspace shape) and as a lookup table over the whole circle or
 sphere of directions (the radial shape, Eq. 6 / Eq. 30). It is built from the bounds of single
 bearings and never from sums of them, so the same wall sampled finer or coarser gives the same
-boundary.
+boundary; beams coarser than ~1 degree are densified first (:func:`_densify_layout`), so that
+the admissible set of a coarse scan has as many facets between two returns as a fine one.
 """
 
 from __future__ import annotations
@@ -18,10 +19,17 @@ import numpy as np
 from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
-from ebsm.projection import relax_soft
+from ebsm.projection import project_polytope_ball, relax_soft
 from ebsm.scan import Scan, clean_ranges
 
 MAX_PIECE_RAD = math.pi / 2.0
+# Adjacent beams of a row further apart than this get interpolated rows between them, no more
+# than this apart (a 1-degree scan already gives the 0.25-degree set point within 1 %)...
+DENSIFY_STEP_RAD = math.radians(1.0)
+# ...up to this gap: two returns further apart are no longer "a wall between two beams".
+DENSIFY_MAX_GAP_RAD = math.radians(30.0)
+# Ranges are floored here before their reciprocal (no overflow; the clearance is 0 anyway).
+_TINY_RANGE_M = 1e-300
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -47,8 +55,9 @@ class Boundary:
     ``normals`` (M, 3) are unit bearings, ``bounds_mps`` (M,) their signed bounds,
     ``assumed`` (M,) marks constraints that stand for unknown bearings (they yield first when
     the constraints conflict), ``yielded`` (M,) those of them whose bound was raised because
-    the measured ones forbid it (``ebsm.projection.relax_soft``), ``lambda_m`` (M,) the
-    clearances behind them. ``nearest_*``
+    the measured ones forbid it (``ebsm.projection.relax_soft``), and the interpolated rows of a
+    coarse scan raised because they conflicted with the beams' own rows
+    (:func:`_yield_to_beams`), ``lambda_m`` (M,) the clearances behind them. ``nearest_*``
     describe the nearest measured return (the binding bearing of the energies, largest
     ``E_p``), ``rejected`` counts invalid beams of the scan; ``hint`` remembers the active
     rows of the last projection onto this boundary, a warm start for the next (the loop projects
@@ -160,6 +169,23 @@ def _pieces(start_rad: float, width_rad: float) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class _Densify:
+    """Interpolated bearings between adjacent beams of a coarse grid (:func:`_densify_layout`).
+
+    Insert ``k`` lies between the beams with flat indices ``first[k]`` and ``second[k]`` (same
+    row, adjacent in azimuth, across the seam of a full circle) on the great circle through
+    them: ``normals[k] = w1[k] eta_first + w2[k] eta_second`` (unit), and the ray along it
+    meets the straight segment between the two returns at range ``1 / (w1/rho_1 + w2/rho_2)``.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    normals: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class _Layout:
     """What a boundary needs of a grid and the parameters alone, computed once per pair."""
 
@@ -169,6 +195,7 @@ class _Layout:
     table_edges: np.ndarray
     blind_bounds: np.ndarray
     el_edges: np.ndarray
+    densify: _Densify | None = None
 
 
 @functools.lru_cache(maxsize=64)
@@ -198,7 +225,165 @@ def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
         table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
         blind_bounds=np.full((rows, centres.size), blind_b),
         el_edges=grid.elevation_edges(),
+        densify=_densify_layout(grid),
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _densify_layout(grid: ScanGrid) -> _Densify | None:
+    """The bearings inserted between adjacent beams of a coarse grid; None when there are none
+    (every gap at most ``DENSIFY_STEP_RAD``, e.g. any scan of 1 degree or finer).
+
+    Why. With the halfspace shape the admissible set ``{v : <v, eta_i> <= b_i, |v| <= v_max}``
+    has one facet per beam, and between two facets a vertex that sticks out past the bound of
+    the bearing it points at: a wall sampled every 5 degrees admits up to ~2 % of ``v_max``
+    more than the same wall sampled every 0.25 degrees (SPEC §2 asks for 1 %). Each gap wider
+    than ``DENSIFY_STEP_RAD`` (central angle, up to ``DENSIFY_MAX_GAP_RAD``) therefore gets
+    ``ceil(gap / DENSIFY_STEP_RAD) - 1`` evenly spaced bearings on the great circle through the
+    two beams, and at build time (:func:`_densified_rows`) those of them between two finite,
+    known, positive returns get a measured row whose range is where the ray meets the straight
+    segment joining the two returns ``p1 = rho_1 eta_1``, ``p2 = rho_2 eta_2``.
+
+    The range. With ``eta = (sin(g - s) eta_1 + sin(s) eta_2) / sin(g)`` (``g`` the gap, ``s``
+    the angle from ``eta_1``) the ray meets the segment at ``1/rho = w1/rho_1 + w2/rho_2``,
+    ``w1 = sin(g - s)/sin(g)``, ``w2 = sin(s)/sin(g)``: the reciprocal range is interpolated
+    with the slerp weights (write ``rho eta = a p1 + (1 - a) p2``). This is exact for any flat
+    surface through the two returns. Weights linear in the angle (``(g - s)/g``, ``s/g``) would
+    not be: they sum to 1 where the sine weights sum to ``cos(s - g/2)/cos(g/2) >= 1``, so they
+    put a wall seen at equal ranges on the arc instead of the chord, ``1 - cos(g/2)`` too far
+    (0.1 % at 5 degrees), the unsafe side. The interpolation runs on the sensor's ranges
+    (straight lines are straight there), ``vehicle_radius`` is subtracted afterwards.
+
+    Never less safe than before. The rows are added to the beams' own rows, none of which is
+    changed or dropped, so the admissible set can only shrink: every bound of SPEC §2 still
+    holds for every measured return, and the set point never approaches one faster than
+    before. The one way more rows could hurt is an empty set where the beams alone left one
+    (returns at about ``d_sf`` on several sides: the chords dip below them), where the
+    least-violation fallback over all rows would trade a beam's bound for a chord's;
+    :func:`_yield_to_beams` raises the interpolated rows just enough that the set keeps the
+    velocity the beams alone give a zero command. Only where the beams alone conflict already
+    (a corridor narrower than ``2 d_sf``) does SPEC §2's least-violation fallback run over the
+    interpolated rows as well, as it would over the beams of a finer scan of the same walls.
+
+    Against the truth on the inserted bearing, the row assumes a straight segment between the
+    two returns:
+
+    - flat surface (the wall of SPEC §2): exact, whatever its incidence;
+    - concave as seen from the vehicle (an inside corner, the inside of a curved wall): the
+      surface between the returns lies behind the chord, the interpolated range is shorter
+      than the true one and, ``b`` increasing in the range, the row is more conservative than
+      the truth;
+    - convex (an outside corner, a pillar, a sphere): the surface bulges in front of the chord
+      by at most its sagitta, and there the row is less conservative than the truth, by the
+      sagitta: ``c^2 / (8 R)`` for a curvature radius ``R`` and a chord ``c ~ rho g``, 7.6 mm
+      for a 0.5 m pillar at 2 m seen every 5 degrees; the tip of a corner of apex angle
+      ``alpha`` centred between two beams sticks out by ``(c/2) cot(alpha/2)`` (``c/2`` for a
+      right angle). Without the row that bearing had no constraint at all, so the row is still
+      closer to the truth than the boundary it adds to; what sticks out between two beams is
+      what that beam spacing cannot see (an isolated point obstacle between two beams is
+      invisible at any interpolation);
+    - a depth step (the edge of a near object in front of a far surface): on the bearings
+      between, the truth is either the far surface (behind the chord: conservative) or the
+      near object reaching past its last return (the convex case).
+
+    What is not bridged: a beam that is unknown (NaN, below ``range_min``, negative, or a
+    dropout that took its neighbour's range), free (``+inf``) or a contact (``-inf`` or 0,
+    whose extent is unknown) has no interpolated row on either side, and no row spans the
+    blind arc of a scanner short of a full circle. So a doorway or gap that at least one beam
+    sees through stays open, and a point obstacle alone on a beam between free beams gets no
+    extra rows. A 3-D grid is interpolated along each of its elevation rows (in azimuth), not
+    between rows. Gaps wider than ``DENSIFY_MAX_GAP_RAD`` (sparse range sensors) are left
+    alone: two returns that far apart are rarely one flat surface, and the chord would be a
+    guess rather than an interpolation.
+
+    Cost: the bearings and weights are computed once per grid (cached); a build adds about
+    20 us for a 72-beam scan (4x more measured rows at 5 degrees) and nothing for a grid of
+    1 degree or finer, for which this returns None.
+    """
+    beams = grid.azimuth_rad.size
+    if beams < 2:
+        return None
+    i1 = np.arange(beams - 1)
+    i2 = i1 + 1
+    if grid.full_circle:
+        i1, i2 = np.append(i1, beams - 1), np.append(i2, 0)
+    bearings = grid.bearings()
+    e1, e2 = bearings[:, i1], bearings[:, i2]  # (rows, pairs, 3)
+    gap = np.arccos(np.clip(np.einsum("rpk,rpk->rp", e1, e2), -1.0, 1.0))
+    inserts = np.ceil(gap / DENSIFY_STEP_RAD * (1.0 - 1e-9)).astype(int) - 1
+    inserts = np.where(gap <= DENSIFY_MAX_GAP_RAD * (1.0 + 1e-9), np.maximum(inserts, 0), 0)
+    counts = inserts.reshape(-1)
+    total = int(counts.sum())
+    if total == 0:
+        return None
+    pair = np.repeat(np.arange(counts.size), counts)
+    k = 1 + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    g = gap.reshape(-1)[pair]
+    s = g * k / (counts[pair] + 1)
+    w1, w2 = np.sin(g - s) / np.sin(g), np.sin(s) / np.sin(g)
+    row = pair // i1.size
+    first = row * beams + i1[pair % i1.size]
+    second = row * beams + i2[pair % i1.size]
+    flat = bearings.reshape(-1, 3)
+    normals = w1[:, None] * flat[first] + w2[:, None] * flat[second]
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    out = _Densify(first, second, w1, w2, normals)
+    for a in (first, second, w1, w2, normals):
+        a.setflags(write=False)
+    return out
+
+
+def _densified_rows(
+    dense: _Densify, scan: Scan, unknown: np.ndarray, vehicle_radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normals and clearances of the interpolated rows whose two beams are both finite, known
+    and positive (``unknown`` as the scan has it, before narrow dropouts took a neighbour)."""
+    rho = scan.ranges_m.reshape(-1)
+    ok = (rho > 0.0) & (rho < math.inf)  # NaN, +-inf, 0 and negative ranges are not
+    if unknown.any():
+        ok &= ~unknown.reshape(-1)  # below range_min
+    inv = np.where(ok, 1.0 / np.maximum(rho, _TINY_RANGE_M), np.nan)
+    inv_ins = dense.w1 * inv[dense.first] + dense.w2 * inv[dense.second]
+    sel = inv_ins >= 0.0  # not NaN: both beams usable
+    normals = dense.normals
+    if not sel.all():
+        normals, inv_ins = normals[sel], inv_ins[sel]
+    lam = 1.0 / inv_ins
+    if vehicle_radius_m:
+        lam = np.maximum(lam - vehicle_radius_m, 0.0)
+    return normals, lam
+
+
+def _yield_to_beams(
+    beam_normals: np.ndarray,
+    beam_b: np.ndarray,
+    normals: np.ndarray,
+    bounds: np.ndarray,
+    radius_mps: float,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Bounds of the interpolated rows, raised where they would empty a set the beams' own rows
+    leave non-empty, and which were raised (None when none was).
+
+    Only called when some measured bound is negative (otherwise ``v = 0`` satisfies every
+    row). If the beams and the interpolated rows together leave no velocity within
+    ``|v| <= radius`` but the beams alone do, each interpolated row is raised to
+    ``max(b_k, <eta_k, v0>)``, ``v0`` the least-norm velocity the beams allow (the set point of
+    a zero command without interpolated rows): the set then holds ``v0`` and is still within
+    the beams' own, so no beam's bound is ever traded for an interpolated one. When the beams
+    alone conflict, nothing is raised: SPEC §2's least total squared violation then runs over
+    every measured row, as it would for a finer scan of the same surfaces.
+    """
+    zero = np.zeros(3)
+    _, _, ok = project_polytope_ball(
+        zero, np.concatenate((beam_normals, normals)), np.concatenate((beam_b, bounds)), radius_mps
+    )
+    if ok:
+        return bounds, None
+    v0, _, ok_beams = project_polytope_ball(zero, beam_normals, beam_b, radius_mps)
+    if not ok_beams:
+        return bounds, None
+    raised = np.maximum(bounds, normals @ v0)
+    return raised, raised > bounds
 
 
 def _fill_rows(lam: np.ndarray, unknown: np.ndarray, grid: ScanGrid, fill_beams: float) -> None:
@@ -242,13 +427,33 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         _fill_rows(lam, unknown, grid, layout.fill_beams)
     has_unknown = bool(unknown.any())
     bearings = grid.bearings()
-    beam_b = signed_bound(lam, params)
     masked = np.where(unknown, np.inf, lam)
     known = masked < np.inf
     normals = [bearings[known]]
     lams = [lam[known]]
-    bounds = [beam_b[known]]
-    n_measured = lams[0].size
+    n_beams = n_measured = lams[0].size
+    extra_lam = None
+    if layout.densify is not None and n_beams > 1:
+        # a coarse grid: interpolated rows between adjacent returns (measured, never yielding)
+        extra_normals, extra_lam = _densified_rows(
+            layout.densify, scan, clean.unknown, params.vehicle_radius
+        )
+    extra_yielded = None
+    if extra_lam is not None and extra_lam.size:
+        both_b = signed_bound(np.concatenate((lam.reshape(-1), extra_lam)), params)
+        beam_b = both_b[: lam.size].reshape(lam.shape)
+        bounds = [beam_b[known], both_b[lam.size :]]
+        if min(bounds[0].min(), bounds[1].min()) < 0.0:  # else v = 0 satisfies every row
+            bounds[1], extra_yielded = _yield_to_beams(
+                normals[0], bounds[0], extra_normals, bounds[1], params.v_max
+            )
+        normals.append(extra_normals)
+        lams.append(extra_lam)
+        n_measured += extra_lam.size
+    else:
+        beam_b = signed_bound(lam, params)
+        bounds = [beam_b[known]]
+    n_parts = len(normals)
     if params.unknown == "free":
         if has_unknown:
             beam_b = np.where(unknown, params.v_max, beam_b)
@@ -259,11 +464,11 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
                 bearings[unknown] if params.unknown == "strict" else _sector_normals(unknown, grid)
             )
         normals.append(layout.blind_normals)
-        n_assumed = sum(n.shape[0] for n in normals[1:])
+        n_assumed = sum(n.shape[0] for n in normals[n_parts:])
         lams.append(np.full(n_assumed, params.unknown_range_m))
         bounds.append(np.full(n_assumed, layout.unknown_b))
     nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
-    if n_measured:
+    if n_beams:
         k = int(np.argmin(masked))
         nearest_lambda = float(masked.flat[k])
         nearest_bearing = bearings.reshape(-1, 3)[k]
@@ -276,6 +481,8 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         relaxed = relax_soft(normals_all, bounds_all, params.v_max, assumed)
         yielded = relaxed > bounds_all
         bounds_all = relaxed
+    if extra_yielded is not None:
+        yielded[n_beams:n_measured] |= extra_yielded
     table = RadialTable(
         layout.table_edges,
         np.concatenate((beam_b, layout.blind_bounds), axis=1),

@@ -156,12 +156,15 @@ def run_fixed_rate(
     stats: TickStats | None = None,
     max_catchup: int = 0,
     clock: Callable[[], float] = time.perf_counter,
+    idle: Callable[[], None] | None = None,
+    idle_slack_s: float = 0.0005,
 ) -> TickStats:
     """Call ``tick(now_s, dt_s)`` at ``rate_hz`` until ``should_stop()`` or ``duration_s``.
 
     ``dt_s`` is one period, except after more than ``max_catchup`` missed deadlines, when the
     skipped ones are stepped over in one longer tick (a master passes 0: it never catches up,
-    and its tick ignores ``dt_s``).
+    and its tick ignores ``dt_s``). ``idle`` (bounded background work) runs after a tick when
+    at least ``idle_slack_s`` remain before the next deadline.
     """
     period = 1.0 / rate_hz
     stats = stats or TickStats(period)
@@ -192,4 +195,6 @@ def run_fixed_rate(
         k += 1
         if stats.count % GC_EVERY_TICKS == 0 and start + k * period - clock() > GC_SLACK_S:
             gc.collect(0)
+        if idle is not None and start + k * period - clock() > idle_slack_s:
+            idle()
     return stats

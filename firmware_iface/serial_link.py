@@ -15,6 +15,7 @@ raises :class:`LinkLost`.
 from __future__ import annotations
 
 import contextlib
+import os
 import select
 
 import serial
@@ -50,6 +51,7 @@ class SerialLink(FrameLink):
         port = serial.serial_for_url(self.url, baudrate=self.baud, timeout=0, write_timeout=0)
         try:
             self._fd = port.fileno()
+            os.set_blocking(self._fd, False)
         except Exception:
             self._fd = None
         self._bad_before += self._deframer.bad
@@ -72,7 +74,7 @@ class SerialLink(FrameLink):
             if self._tail:
                 self._push_tail(port)
             for _ in range(MAX_CHUNKS_PER_READ):
-                data = port.read(READ_CHUNK)
+                data = self._read_chunk(port)
                 if data:
                     frames.extend(self._deframer.feed(data))
                 if len(data) < READ_CHUNK:
@@ -87,10 +89,10 @@ class SerialLink(FrameLink):
         try:
             if self._tail and not self._push_tail(port):
                 return False
-            if self._fd is not None and not self._writable():
-                return False
             wire = encode_frame(can_id, data)
-            n = port.write(wire)
+            n = self._write_some(port, wire)
+            if n == 0:
+                return False
         except serial.SerialTimeoutException:
             return False
         except (serial.SerialException, OSError) as exc:
@@ -105,18 +107,43 @@ class SerialLink(FrameLink):
             raise LinkLost(f"{self.url} is not open")
         return self.port
 
-    def _writable(self) -> bool:
-        """True when the port's descriptor takes more bytes now (zero-timeout poll)."""
+    def _read_chunk(self, port: serial.SerialBase) -> bytes:
+        """What has arrived, without waiting: straight from the non-blocking descriptor when
+        there is one (pyserial's own read costs tens of microseconds a call)."""
+        if self._fd is None:
+            return port.read(READ_CHUNK)
+        try:
+            data = os.read(self._fd, READ_CHUNK)
+        except BlockingIOError:
+            return b""
+        if not data and self._hung_up():
+            raise LinkLost(f"{self.url}: the port hung up")
+        return data
+
+    def _hung_up(self) -> bool:
+        """True when the descriptor reports a hang-up (an empty read alone only means no data
+        with the port's VMIN = 0)."""
         assert self._fd is not None
-        return bool(select.select([], [self._fd], [], 0.0)[1])
+        poller = select.poll()
+        poller.register(self._fd, select.POLLIN)
+        return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL)
+                   for _, ev in poller.poll(0))
+
+    def _write_some(self, port: serial.SerialBase, data: bytes) -> int:
+        """Bytes of ``data`` written without waiting (0 when the port takes none now)."""
+        if self._fd is None:
+            n = port.write(data)
+            return len(data) if n is None else n
+        try:
+            return os.write(self._fd, data)
+        except BlockingIOError:
+            return 0
 
     def _push_tail(self, port: serial.SerialBase) -> bool:
         """Send what is left of a partly written frame; True when nothing is left."""
-        if self._fd is not None and not self._writable():
-            return False
         try:
-            n = port.write(self._tail)
+            n = self._write_some(port, self._tail)
         except serial.SerialTimeoutException:
             return False
-        self._tail = self._tail[n:] if n is not None else b""
+        self._tail = self._tail[n:]
         return not self._tail

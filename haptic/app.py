@@ -145,7 +145,8 @@ class VehicleView:
 @contextlib.contextmanager
 def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop, MasterLink]]:
     """The master's parts, opened: device (simulated or real), zenoh link, and the loop that
-    joins them (not yet running); everything is closed on exit, forces off."""
+    joins them (not yet running: run it as ``loop.run(duration, idle=link.service)``, the
+    link's work then happens in the loop's slack); everything is closed on exit, forces off."""
     link_params = master_link(cfg.link, connect)
     master_id = random.SystemRandom().getrandbits(62)
     with open_device(cfg) as (device, _joystick):
@@ -159,7 +160,7 @@ def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop
             return _set_tunable(cfg, loop_box[0] if loop_box else None, name, value)
 
         with MasterLink(link_params, master_id, ebsm=cfg.ebsm, tunables=tunables,
-                        on_set=on_set) as link:
+                        on_set=on_set, in_loop=True) as link:
             loop = HapticLoop(cfg.haptic, cfg.ebsm, device, link.mailbox,
                               dims=cfg.scenario.dims, on_setpoint=link.offer)
             loop_box.append(loop)
@@ -191,7 +192,7 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)
         stopper.start()
         try:
-            loop.run(duration_s)
+            loop.run(duration_s, idle=link.service)
         finally:
             stop.set()
             watcher.join(timeout=1.0)

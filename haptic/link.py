@@ -94,7 +94,10 @@ class MasterLink:
 
     ``ebsm`` builds the boundaries; ``tunables`` (current values) and ``on_set`` (apply one,
     returning an error or None) serve the parameter queryable, declared when ``tunables`` is
-    given. ``clock`` (s) stamps received scans for the loop's staleness check.
+    given. ``clock`` (s) stamps received scans for the loop's staleness check. With
+    ``in_loop`` the link starts no threads of its own: its owner calls :meth:`service` in the
+    slack of its real-time loop, so no other Python thread competes with the loop for the GIL
+    (zenoh's callbacks only copy bytes).
     """
 
     def __init__(
@@ -107,6 +110,7 @@ class MasterLink:
         mailbox: BoundaryMailbox | None = None,
         tunables: Tunables | None = None,
         on_set: OnSet | None = None,
+        in_loop: bool = False,
     ) -> None:
         if not 0 <= int(master_id) < 2**63:
             raise ValueError(f"master_id must be in [0, 2**63), got {master_id}")
@@ -119,6 +123,8 @@ class MasterLink:
         self.counters = LinkCounters()
         self._tunables = tunables
         self._on_set = on_set
+        self.in_loop = in_loop
+        self._next_send = 0.0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._scan_ready = threading.Event()
@@ -174,7 +180,7 @@ class MasterLink:
             if self._tunables is not None:
                 self._entities.append(session.declare_queryable(k.params, self._on_params))
             self._stop.clear()
-            self._threads = [
+            self._threads = [] if self.in_loop else [
                 threading.Thread(target=self._scan_worker, name="link-scan", daemon=True),
                 threading.Thread(target=self._sender, name="link-send", daemon=True),
             ]
@@ -337,11 +343,28 @@ class MasterLink:
             now = time.monotonic()
             if deadline < now:
                 deadline = now + period
-            sp = self._offered
-            if sp is not None and sp is not self._sent and self._control is Control.GRANTED:
-                self._sent = sp
-                self._put(sp.v_star, sp.v_ref, setpoint_flags(sp))
-            self._housekeeping()
+            self._send_due()
+
+    def _send_due(self) -> None:
+        """Put the newest offered set point (once) and do the housekeeping of a send slot."""
+        sp = self._offered
+        if sp is not None and sp is not self._sent and self._control is Control.GRANTED:
+            self._sent = sp
+            self._put(sp.v_star, sp.v_ref, setpoint_flags(sp))
+        self._housekeeping()
+
+    def service(self) -> None:
+        """One slice of the link's work for an owner that runs it in its own thread's slack
+        time (the loop's, see ``in_loop``): build the boundary of a pending scan, put a due
+        set point. Bounded: at most one scan and one set point."""
+        with self._lock:
+            item, self._scan_slot = self._scan_slot, None
+        if item is not None:
+            self._handle_scan(*item)
+        now = time.monotonic()
+        if now >= self._next_send:
+            self._next_send = max(self._next_send + 1.0 / self.params.setpoint_rate_hz, now)
+            self._send_due()
 
     def _put(self, v_star: np.ndarray, v_ref: np.ndarray, flags: int) -> None:
         msg = vm.SetpointMessage(

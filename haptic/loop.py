@@ -236,9 +236,11 @@ class HapticLoop:
         """Ask :meth:`run` to return after the current tick."""
         self._stop.set()
 
-    def run(self, duration_s: float | None = None) -> TickStats:
+    def run(self, duration_s: float | None = None,
+            idle: Callable[[], None] | None = None) -> TickStats:
         """Run at ``rate_hz`` until :meth:`stop`, ``duration_s`` or Ctrl-C; always ends with a
-        zero set point and forces off."""
+        zero set point and forces off. ``idle`` (bounded work, e.g. the link's) runs in the
+        slack after ticks."""
         self._stop.clear()
         switch = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_S)
@@ -251,6 +253,7 @@ class HapticLoop:
                     self.haptic.spin_us * 1e-6,
                     duration_s,
                     self.stats,
+                    idle=idle,
                 )
         finally:
             sys.setswitchinterval(switch)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ebsm.boundary import Boundary, build_boundary
+from ebsm.boundary import Boundary, _layout, build_boundary
 from ebsm.energy import signed_bound
 from ebsm.geometry import ScanGrid, eta
 from ebsm.modulation import modulate
@@ -18,6 +18,7 @@ from ebsm.scan import Scan, clean_ranges
 
 P = EbsmParams()  # v_max 0.5 m/s, d_sf 0.8 m, unknown "sector" at d_sf, fill 5 deg
 VM = P.v_max
+D_SF = P.d_sf
 RING = ScanGrid.from_fov(360.0, 360)  # beam k at azimuth -180 + k degrees
 LIDAR = ScanGrid.from_fov(270.0, 1081)  # 0.25 deg, beam k at -135 + k/4 degrees
 CAMERA = ScanGrid.from_fov(90.0, 91)  # 1 deg, beam k at -45 + k degrees
@@ -419,6 +420,181 @@ def test_radial_3d_grid_leaves_directions_above_its_band_free() -> None:
     np.testing.assert_allclose(modulate(steep, B).v_star, steep, atol=1e-15)
     level = eta(0.3, 0.0) * 0.4  # inside: b(0.3) = -min(0.5 sqrt((1.6/1.1)^2 - 1), 0.5) < 0
     assert modulate(level, B).v_star @ level < 0.0
+
+
+# --- coarse rows: interpolated bearings between returns ------------------------------------
+
+
+FIVE = ScanGrid.from_fov(270.0, 55)  # 5 deg, beam k at -135 + 5 k degrees
+RING72 = ScanGrid.from_fov(360.0, 72)  # 5 deg, beam k at -180 + 5 k degrees
+
+
+def wall_ranges(grid: ScanGrid, dist: float, normal_deg: float) -> np.ndarray:
+    """Ranges of an infinite straight wall at ``dist`` whose normal points at ``normal_deg``."""
+    c = np.cos(grid.azimuth_rad - math.radians(normal_deg))
+    return np.where(c > 1e-12, dist / np.where(c > 1e-12, c, 1.0), np.inf)[None, :]
+
+
+def measured_rows(B: Boundary) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    keep = ~B.assumed
+    return B.normals[keep], B.lambda_m[keep], B.bounds_mps[keep]
+
+
+@pytest.mark.parametrize("grid", [LIDAR, RING, CAMERA, ScanGrid.from_fov(270.0, 271)],
+                         ids=["quarter-degree", "ring", "camera", "one-degree"])
+def test_fine_scans_get_no_interpolated_rows(grid: ScanGrid) -> None:
+    # 1 degree or finer: one row per finite beam, as before (and no work at build time)
+    r = wall_ranges(grid, 1.5, 20.0)
+    B = build_boundary(Scan(grid, r), P)
+    assert int((~B.assumed).sum()) == int(np.isfinite(r).sum())
+    assert _layout(grid, P).densify is None
+
+
+def test_flat_wall_at_five_degrees_is_densified_exactly() -> None:
+    r = wall_ranges(FIVE, 1.3, 37.0)
+    B = build_boundary(Scan(FIVE, r), P)
+    normals, lam, bounds = measured_rows(B)
+    finite = np.isfinite(r[0])
+    pairs = int((finite[1:] & finite[:-1]).sum())
+    assert lam.size == finite.sum() + 4 * pairs  # 4 bearings, 1 deg apart, in every gap
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+    az = np.degrees(np.arctan2(normals[:, 1], normals[:, 0]))
+    np.testing.assert_allclose(az, np.round(az), atol=1e-9)  # on whole degrees
+    # every row on the wall: the range along its bearing is dist / cos(bearing - normal)
+    np.testing.assert_allclose(lam, 1.3 / np.cos(np.radians(az - 37.0)), rtol=1e-12)
+    np.testing.assert_allclose(bounds, signed_bound(lam, P), rtol=0, atol=0)
+    assert not B.yielded.any()
+    # the beams' own rows are all still there, unchanged: the admissible set only shrinks
+    beams = FIVE.bearings()[0][finite]
+    for e, b in zip(beams, signed_bound(r[0][finite], P), strict=True):
+        assert np.any((np.abs(normals - e).max(axis=1) < 1e-15) & (bounds == b))
+
+
+def test_tilted_plane_in_a_3d_grid_is_densified_exactly() -> None:
+    # rows at -15, 0, 15 deg elevation; the bearings inserted between two beams of a row lie
+    # on the great circle through them, so every interpolated return is on the plane n.p = d
+    grid = ScanGrid.from_fov(360.0, 72, rows=3, fov_el_deg=30.0)
+    n = np.array([1.0, 0.3, 0.4]) / math.hypot(1.0, 0.3, 0.4)
+    c = grid.bearings() @ n
+    r = np.where(c > 1e-9, 2.0 / np.where(c > 1e-9, c, 1.0), np.inf)
+    B = build_boundary(Scan(grid, r), P)
+    normals, lam, _ = measured_rows(B)
+    assert lam.size > 4 * np.isfinite(r).sum()
+    np.testing.assert_allclose(lam * (normals @ n), 2.0, rtol=1e-12)
+
+
+def test_interpolation_is_on_sensor_ranges_then_vehicle_radius() -> None:
+    params = with_(vehicle_radius=0.3)
+    r = wall_ranges(RING72, 2.0, 0.0)
+    normals, lam, _ = measured_rows(build_boundary(Scan(RING72, r), params))
+    az = np.arctan2(normals[:, 1], normals[:, 0])
+    np.testing.assert_allclose(lam, 2.0 / np.cos(az) - 0.3, rtol=1e-12)
+
+
+def test_point_obstacle_between_free_beams_gets_no_extra_rows() -> None:
+    for grid in (FIVE, RING72):
+        r = free_scan(grid)
+        r[0, 20] = 1.2
+        B = build_boundary(Scan(grid, r), P)
+        np.testing.assert_array_equal(measured_rows(B)[1], [1.2])
+
+
+@pytest.mark.parametrize(
+    "gap",
+    [math.inf, math.nan, -math.inf, 0.0, -1.0, 0.05],  # 0.05: below range_min
+    ids=["free", "unknown", "minus-inf", "zero", "negative", "below-range-min"],
+)
+def test_no_row_is_interpolated_next_to_a_beam_without_a_usable_return(gap: float) -> None:
+    # beams 20..24 (-35 .. -15 deg) of a 5 deg scan see a wall; beam 22 (-25 deg) has no
+    # usable return: the gaps -30..-25 and -25..-20 get no interpolated rows, -35..-30 and
+    # -20..-15 get 4 each. A 5 deg dropout is not narrower than unknown_fill_deg: it is not
+    # filled (and becomes an assumed sector); a contact is a row of its own
+    r = free_scan(FIVE)
+    r[0, 20:25] = 1.5
+    r[0, 22] = gap
+    B = build_boundary(Scan(FIVE, r, range_min_m=0.1 if gap == 0.05 else 0.0), P)
+    normals, _, _ = measured_rows(B)
+    az = np.degrees(np.arctan2(normals[:, 1], normals[:, 0]))
+    contact = gap in (0.0, -math.inf)
+    assert az.size == 4 + (1 if contact else 0) + 8
+    assert not np.any((az > -30.0 + 1e-9) & (az < -20.0 - 1e-9) & (np.round(az) != -25.0))
+    assert np.sum((az > -35.0 + 1e-9) & (az < -30.0 - 1e-9)) == 4
+    assert np.sum((az > -20.0 + 1e-9) & (az < -15.0 - 1e-9)) == 4
+
+
+def test_no_row_spans_the_blind_arc_but_the_seam_of_a_circle_is_a_gap_like_any() -> None:
+    # a ring of returns at 2 m: a 270 deg scan gets none behind it (|az| > 135 deg), a full
+    # circle gets its 4 bearings between 175 and -180 deg like every other gap
+    for grid, gaps in ((FIVE, 54), (RING72, 72)):
+        B = build_boundary(Scan(grid, np.full(grid.shape, 2.0)), P)
+        normals, lam, _ = measured_rows(B)
+        assert lam.size == grid.shape[1] + 4 * gaps
+        az = np.degrees(np.arctan2(normals[:, 1], normals[:, 0]))
+        # the ring: 17 beams beyond +-135 deg and the 4 bearings of the 18 gaps between them
+        assert np.sum(np.abs(az) > 135.0 + 1e-9) == (0 if grid is FIVE else 17 + 4 * 18)
+
+
+def test_interpolated_rows_are_measured_and_never_yield() -> None:
+    # a wall inside d_sf ahead (retreat) and the blind sector behind: the interpolated rows
+    # are measured rows, only the assumption behind yields
+    r = wall_ranges(FIVE, 0.5, 0.0)
+    B = build_boundary(Scan(FIVE, r), P)
+    assert int((~B.assumed).sum()) > int(np.isfinite(r).sum())
+    assert not np.any(B.yielded & ~B.assumed)
+    assert B.yielded[B.assumed].all()
+
+
+@pytest.mark.parametrize("scene", ["ring", "scattered"])
+def test_interpolated_rows_yield_to_the_beams_own(scene: str) -> None:
+    # every return at or beyond d_sf (b >= 0: the beams alone admit v = 0), but the chords
+    # between adjacent returns at d_sf dip inside it, so that all rows together admit nothing:
+    # the interpolated rows give way, no beam's bound is traded for theirs (the least-violation
+    # fallback over all rows approached a return at d_sf at 0.023 m/s in the scattered scene)
+    r = np.full(RING72.shape, np.inf)
+    if scene == "ring":
+        r[:] = D_SF
+        v_ref = v_at(30.0, 0.3, 0.1)
+    else:
+        beams = [4, 6, 10, 11, 12, 13, 15, 16, 18, 21, 22, 23, 28, 31, 35, 38, 43, 44, 45, 46,
+                 48, 51, 53, 54, 55, 56, 58, 62, 63, 69]
+        r[0, beams] = [0.8, 0.85, 0.8, 0.8, 0.8, 0.8, 0.85, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 0.81,
+                       2.0, 0.81, 0.8, 2.0, 2.0, 1.0, 0.85, 0.8, 0.8, 0.8, 2.0, 0.8, 0.8, 0.8,
+                       0.8, 0.8]
+        v_ref = np.array([-0.23918121, -0.00488069, 0.0])
+    B = build_boundary(Scan(RING72, r), P)
+    finite = np.isfinite(r[0])
+    interpolated = ~B.assumed
+    interpolated[: int(finite.sum())] = False
+    assert np.any(B.yielded & interpolated)
+    assert not np.any(B.yielded & ~B.assumed & ~interpolated)  # the beams' rows never
+    m = modulate(v_ref, B)
+    assert m.status == "yielded"
+    eta_i, b_i = RING72.bearings()[0][finite], signed_bound(r[0][finite], P)
+    assert np.all(eta_i @ m.v_star <= b_i + 1e-12)
+    if scene == "ring":
+        np.testing.assert_allclose(m.v_star, [0.0, 0.0, 0.1], atol=1e-12)
+
+
+def test_concave_and_convex_surfaces_between_two_beams() -> None:
+    # inside a round room of radius 2 (concave as seen from the vehicle) the chord is nearer
+    # than the wall: the interpolated rows are more conservative than the truth
+    _, lam, _ = measured_rows(build_boundary(Scan(RING72, np.full(RING72.shape, 2.0)), P))
+    assert lam.max() <= 2.0 and lam.min() >= 2.0 * math.cos(math.radians(2.5)) - 1e-12
+    # a pillar of radius 0.5 at 2 m (convex): the interpolated returns lie on the chords, at
+    # most a sagitta c^2 / (8 R) behind the surface (< 7.6 mm here)
+    centre, radius = np.array([2.0, 0.0]), 0.5
+    u = RING72.bearings()[0][:, :2]
+    along = u @ centre
+    disc = along**2 - (centre @ centre - radius**2)
+    r = np.where((disc >= 0.0) & (along > 0.0), along - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+    normals, lam, _ = measured_rows(build_boundary(Scan(RING72, r[None, :]), P))
+    points = lam[:, None] * normals[:, :2]
+    depth = radius - np.linalg.norm(points - centre, axis=1)  # > 0: inside the pillar
+    hits = np.flatnonzero(np.isfinite(r))
+    chord = np.linalg.norm(np.diff(r[hits][:, None] * u[hits], axis=0), axis=1).max()
+    assert lam.size > hits.size
+    assert depth.max() <= chord**2 / (8.0 * radius) + 1e-12
+    assert depth.max() < 7.6e-3
 
 
 # --- the boundary's bookkeeping -------------------------------------------------------------

@@ -18,6 +18,7 @@ from ebsm.energy import signed_bound
 from ebsm.geometry import ScanGrid, eta
 from ebsm.modulation import modulate
 from ebsm.params import EbsmParams
+from ebsm.projection import project_halfspace
 from ebsm.scan import Scan
 from sim_device.closed_loop import Scenario, run
 from sim_device.params import ScannerParams, VehicleParams
@@ -134,6 +135,30 @@ def test_degenerate_scans_every_shape_and_policy(grid: ScanGrid, value: float) -
 RING72 = ScanGrid.from_fov(360.0, 72)  # bin k spans -180 + 5 k +- 2.5 deg
 
 
+def chord_rows(grid: ScanGrid, lam: np.ndarray, sub_deg: float = 1.0) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+    """Bearings and bounds of the interpolated rows of a planar full ring, worked out from the
+    geometry: between two adjacent beams with finite positive ranges, evenly spaced bearings
+    at most ``sub_deg`` apart, each with the range at which its ray meets the straight segment
+    joining the two returns (``rho u = p1 + t (p2 - p1)``, solved with 2-D cross products)."""
+    az, n = grid.azimuth_rad, grid.azimuth_rad.size
+    step = 2.0 * math.pi / n
+    inserts = math.ceil(math.degrees(step) / sub_deg - 1e-9) - 1
+    ok = (lam > 0.0) & np.isfinite(lam)
+    bearings, rho = [], []
+    for k in np.flatnonzero(ok & np.roll(ok, -1)):
+        p1 = lam[k] * np.array([math.cos(az[k]), math.sin(az[k])])
+        k2 = (k + 1) % n
+        p2 = lam[k2] * np.array([math.cos(az[k2]), math.sin(az[k2])])
+        d = p2 - p1
+        for j in range(1, inserts + 1):
+            a = az[k] + j * step / (inserts + 1)
+            u = np.array([math.cos(a), math.sin(a)])
+            rho.append((p1[0] * d[1] - p1[1] * d[0]) / (u[0] * d[1] - u[1] * d[0]))
+            bearings.append([u[0], u[1], 0.0])
+    return np.array(bearings).reshape(-1, 3), signed_bound(np.array(rho), P)
+
+
 @given(
     ranges=st.lists(st.one_of(st.floats(0.0, 8.0), st.just(math.inf)), min_size=72,
                     max_size=72),
@@ -155,7 +180,10 @@ def test_speed_limit_and_identity_when_nothing_is_active(
     b_i = signed_bound(lam[0], P)
     within = float(v_ref @ v_ref) <= VM * VM
     if shape == "halfspace":
-        inactive = within and bool(np.all(RING72.bearings()[0] @ v_ref < b_i - 1e-12))
+        # the 5 deg ring is densified: the rows between two returns count as well
+        eta_c, b_c = chord_rows(RING72, lam[0])
+        inactive = (within and bool(np.all(RING72.bearings()[0] @ v_ref < b_i - 1e-12))
+                    and bool(np.all(eta_c @ v_ref < b_c - 1e-12)))
     else:
         k = math.floor((az + 180.0 + 2.5) / 5.0) % 72
         horizontal = math.hypot(v_ref[0], v_ref[1])
@@ -197,14 +225,10 @@ def test_resolution_invariance_quarter_and_one_degree(dist: float, normal_deg: f
     assert np.linalg.norm(wall_set_point(1, dist, normal_deg, v_ref) - fine) <= 0.01 * VM
 
 
-@pytest.mark.xfail(
-    reason="SPEC §2 resolution invariance: at 5 deg the sampled wall admits up to ~2 % of v_max "
-    "more than at 0.25 deg (fewer bearings between the samples constrain the set)",
-    strict=True,
-)
 def test_resolution_invariance_five_degrees() -> None:
-    # a seeded sample of the same walls and commands as above (plain numpy, so that the
-    # expected failure is deterministic and leaves no hypothesis example behind)
+    # a seeded sample of the same walls and commands as above (plain numpy, so that the check
+    # is deterministic and leaves no hypothesis example behind); the 5 deg rows are densified
+    # with interpolated bearings (ebsm.boundary._densify_layout), without them this was ~2 %
     rng = np.random.default_rng(2024)
     worst = 0.0
     for _ in range(300):
@@ -216,17 +240,93 @@ def test_resolution_invariance_five_degrees() -> None:
     assert worst <= 0.01 * VM
 
 
-@pytest.mark.xfail(
-    reason="SPEC §2 resolution invariance: wall at 1.0 m, normal at 72.5 deg (between 5 deg "
-    "beams), v_ref 0.75 m/s at 50 deg: 0.25 deg -> (0.22146, 0.14922), 5 deg -> "
-    "(0.23070, 0.14416), 2.1 % of v_max apart",
-    strict=True,
-)
 def test_resolution_invariance_five_degrees_worst_case() -> None:
     v_ref = 0.75 * eta(math.radians(50.0), 0.0)
     fine = wall_set_point(0.25, 1.0, 72.5, v_ref)
     np.testing.assert_allclose(fine, [0.22146, 0.14922, 0.0], atol=1e-5)
     assert np.linalg.norm(wall_set_point(5, 1.0, 72.5, v_ref) - fine) <= 0.01 * VM
+
+
+def test_identity_sees_the_interpolated_rows() -> None:
+    # two returns 5 deg apart at 1 m (b(1.0) = 0.22906): a command of 0.2292 m/s between them
+    # keeps below both beams' bounds (0.2292 cos 2.5 deg = 0.22898) but not below the row of
+    # the wall between them at 2 deg (rho = cos 2.5 / cos 0.5 = 0.99909 m, b = 0.22862 <
+    # 0.2292 cos 0.5 deg = 0.22919): it is projected, not passed through
+    lam = np.full(72, np.inf)
+    lam[[36, 37]] = 1.0  # 0 and 5 deg
+    B = build_boundary(Scan(RING72, lam[None, :]), P)
+    v_ref = 0.2292 * eta(math.radians(2.5), 0.0)
+    assert np.all(RING72.bearings()[0, [36, 37]] @ v_ref < signed_bound(np.array(1.0), P))
+    eta_c, b_c = chord_rows(RING72, lam)
+    assert eta_c.shape[0] == 4 and np.any(eta_c @ v_ref > b_c)
+    m = modulate(v_ref, B)
+    assert m.status == "projected"
+    assert np.all(eta_c @ m.v_star <= b_c + 1e-12)
+
+
+def doorway_ranges(grid: ScanGrid, x: float, back_x: float | None = None) -> np.ndarray:
+    """Ranges seen from (x, 0) of a wall at x = 2 m with a 2.4 m doorway (|y| < 1.2 m), wider
+    than 2 d_sf, and optionally a back wall at ``back_x`` seen through it (else free)."""
+    c = np.cos(grid.azimuth_rad)
+    cs = np.where(c > 1e-12, c, 1.0)
+    t = np.where(c > 1e-12, (2.0 - x) / cs, np.inf)
+    through = np.abs(t * np.sin(grid.azimuth_rad)) < 1.2
+    far = np.where(c > 1e-12, (back_x - x) / cs, np.inf) if back_x else np.inf
+    return np.where(through, far, t)[None, :]
+
+
+@pytest.mark.parametrize("back_x", [None, 8.0], ids=["free-beyond", "back-wall"])
+@pytest.mark.parametrize("x", [0.0, 0.5, 1.0, 1.5])
+def test_doorway_at_five_degrees_is_not_bridged(x: float, back_x: float | None) -> None:
+    # 5 deg beams, several of which see through the doorway: no interpolated row spans it, so
+    # the set point toward any point of the doorway is the projection onto the beams' own
+    # rows (worked out here from the scan alone), straight through it v_ref itself when
+    # nothing is behind it
+    grid = RESOLUTIONS[5]
+    r = doorway_ranges(grid, x, back_x)
+    B = build_boundary(Scan(grid, r), P)
+    half_deg = math.degrees(math.atan2(1.2, 2.0 - x))
+    through = np.abs(np.degrees(grid.azimuth_rad)) < half_deg
+    assert through.sum() >= 3  # a gap wider than a beam spacing
+    row_deg = np.abs(np.degrees(np.arctan2(B.normals[:, 1], B.normals[:, 0])))
+    if back_x is None:
+        assert not np.any(row_deg < half_deg - 1e-9)
+    else:
+        # between the outermost beams that see through it only the back wall's rows; the
+        # chords from the back wall to the wall lie beyond them, up to the first wall beam
+        between = row_deg <= np.degrees(np.abs(grid.azimuth_rad[through])).max() + 1e-9
+        assert np.all(B.lambda_m[between] >= back_x - x - 1e-9)
+    finite = np.isfinite(r[0])
+    A = np.vstack([grid.bearings()[0][finite], [[-1.0, 0.0, 0.0]]])  # + the blind sector
+    b = np.append(signed_bound(r[0][finite], P), 0.0)
+    soft = np.arange(b.size) == b.size - 1
+    for y in (-1.0, -0.5, 0.0, 0.6, 1.1):
+        u = np.array([2.0 - x, y, 0.0]) / math.hypot(2.0 - x, y)
+        got = modulate(VM * u, B).v_star
+        beams_only = project_halfspace(VM * u, A, b, VM, soft).point
+        np.testing.assert_allclose(got, beams_only, atol=1e-12)
+        if back_x is None and y == 0.0:
+            np.testing.assert_array_equal(got, VM * u)
+
+
+@pytest.mark.parametrize("back_x", [None, 6.0], ids=["free-beyond", "back-wall"])
+def test_doorway_at_five_degrees_lets_the_vehicle_through(back_x: float | None) -> None:
+    # closed loop, a 270 deg scanner with 5 deg beams, v_max straight at the doorway for 12 s:
+    # it flies through (the jambs pass 1.2 m > d_sf to either side) and, with a back wall,
+    # slows down in front of it
+    walls = [Segment((2.0, 1.2), (2.0, 20.0)), Segment((2.0, -1.2), (2.0, -20.0))]
+    if back_x is not None:
+        walls.append(Segment((back_x, -20.0), (back_x, 20.0)))
+    scanner = ScannerParams(fov_deg=270.0, beams=55, rate_hz=0.0)
+    result = run(scenario(World(tuple(walls), dims=2), ((0.0, VM, 0.0),), duration=12.0,
+                          scanner=scanner))
+    summary = result.summary
+    assert summary["min_distance"] >= D_SF - VM * DT
+    if back_x is None:
+        assert summary["final_position"][0] > 5.5
+        assert float(result.trace[:, 10].min()) > 0.95 * VM  # v*_x: never more than 5 % off
+    else:
+        assert 4.5 < summary["final_position"][0] <= back_x - D_SF + VM * DT
 
 
 @pytest.mark.parametrize(("dist", "normal_deg"), [(1.0, 0.0), (2.0, 30.0), (3.5, -100.0)])

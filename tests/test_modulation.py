@@ -369,13 +369,16 @@ def _halfspace_reference_check(ranges: np.ndarray, v_ref: np.ndarray) -> None:
     b_i = signed_bound(ranges[0], P)
     assert np.all(eta_i @ v <= b_i + 1e-9)  # every bearing
     assert np.linalg.norm(v) <= VM * (1.0 + 1e-12)
-    q = quadprog.solve_qp(np.eye(3), v_ref, -eta_i.T, -b_i)[0]
+    # the 5 deg ring is densified (rows between adjacent returns, ebsm.boundary): the
+    # reference projects onto the boundary's own rows, which hold every beam's row
+    A, b = B.normals, B.bounds_mps
+    q = quadprog.solve_qp(np.eye(3), v_ref, -A.T, -b)[0]
     if q @ q < VM * VM * (1.0 - 1e-6):
         np.testing.assert_allclose(v, q, atol=1e-9)
     else:
         assert abs(np.linalg.norm(v) - VM) <= 1e-9
-        on = np.abs(eta_i @ v - b_i) <= 1e-9
-        _, res = nnls(np.column_stack([eta_i[on].T, v]), v_ref - v)
+        on = np.abs(A @ v - b) <= 1e-9
+        _, res = nnls(np.column_stack([A[on].T, v]), v_ref - v)
         assert res <= 1e-8
 
 

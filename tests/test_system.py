@@ -124,7 +124,8 @@ def running_master(files: list[Path], connect: str) -> Iterator:
     """The master's loop running in a thread of this process, against ``connect``."""
     cfg = load_all([str(f) for f in files])
     with master(cfg, connect) as (loop, link):
-        worker = threading.Thread(target=loop.run, daemon=True)
+        worker = threading.Thread(target=loop.run, kwargs={"idle": link.service},
+                                  daemon=True)
         worker.start()
         try:
             yield loop, link
