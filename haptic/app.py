@@ -1,10 +1,11 @@
 """The whole system: ``haptic console`` (master loop + link), ``haptic vehicle-sim`` (the
 simulated vehicle as its own zenoh node) and ``haptic sim`` (both on one machine).
 
-Process architecture (SPEC §3): the 1 kHz loop owns the device in its own thread; the zenoh
-link does its decoding and boundary building in its own threads and hands boundaries over
-through a lock-free mailbox; the simulated vehicle always runs in another process; the live
-status line is printed from a slow (2 Hz) thread that only reads snapshots.
+Process architecture (SPEC §3): the 1 kHz loop owns the device; the zenoh link's decoding and
+boundary building run in the loop's own slack (``loop.run(idle=link.service)``), so zenoh's
+callbacks only copy bytes and no other Python thread competes for the GIL; the simulated
+vehicle and, in ``haptic sim``, the simulated joystick run in their own processes; the live
+status line comes from a slow thread that only reads snapshots.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -28,7 +30,7 @@ from typing import Any
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams
 from haptic.config import Config
-from haptic.devices import open_device
+from haptic.devices import SIM_MASTER_WATCHDOG_MS, open_device
 from haptic.errors import UserError
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
@@ -292,15 +294,43 @@ def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:
             proc.wait()
 
 
+@contextlib.contextmanager
+def joystick_process(files: list[str], link_path: str) -> Iterator[str]:
+    """``haptic device emulate`` (serial protocol on a pseudo-terminal) as a child process with
+    the scenario's scripted hand; yields the port's path, always ends and reaps the process."""
+    args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", "serial",
+            "--link", link_path]
+    for f in files:
+        args += ["--config", f]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 30.0)
+        path = proc.stdout.readline().strip() if ready else ""
+        if not path:
+            raise UserError(f"the simulated joystick did not start: {proc.stderr.read()[-200:]}")
+        yield path
+    finally:
+        interrupt_and_reap(proc, 3.0)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool) -> dict:
-    """``haptic sim``: the simulated vehicle in its own process, the master here with the
-    simulated joystick and the scenario's scripted hand, zenoh on a free loopback port."""
-    if cfg.device.transport != "sim":
-        cfg = dataclasses.replace(cfg, device=dataclasses.replace(cfg.device, transport="sim"))
+    """``haptic sim``: the simulated vehicle and the simulated joystick each in its own
+    process (so no Python thread competes with the loop), the master here; zenoh on a free
+    loopback port, the joystick on a pseudo-terminal with the scenario's scripted hand."""
     duration = cfg.scenario.duration if duration_s is None else duration_s
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with vehicle_process(files, endpoint, duration + 30.0) as proc:
-        master = run_master(cfg, duration, live, connect=endpoint)
+    link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
+    with joystick_process(files, link_path) as port, vehicle_process(
+        files, endpoint, duration + 30.0
+    ) as proc:
+        device = dataclasses.replace(
+            cfg.device_params, transport="serial", url=port, baud=1_000_000,
+            master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
+        )
+        master_cfg = dataclasses.replace(cfg, device=device)
+        master = run_master(master_cfg, duration, live, connect=endpoint)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=10.0)
     try:

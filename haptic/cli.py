@@ -94,8 +94,13 @@ def _cmd_device(args: argparse.Namespace) -> int:
         faults = parse_fault_args(args.fault or [], cfg.faults)
     except FaultError as exc:
         raise UserError(str(exc)) from None
-    run_emulator(cfg.device, args.transport, faults, cfg.operator, cfg.haptic.k_s,
-                 cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick)
+    from haptic.devices import HANDS_OFF_S
+    from sim_device.hand import Delayed, hand_from_operator
+
+    script = hand_from_operator(cfg.operator, cfg.haptic.k_s)
+    hand = None if script is None else Delayed(script, HANDS_OFF_S)
+    run_emulator(cfg.device_params, args.transport, faults, hand=hand,
+                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick)
     return 0
 
 

@@ -140,11 +140,12 @@ class VehicleNodeParams:
     physics loop, state rate and control arbitration."""
 
     physics_hz: float = param(
-        0.0, "Hz, rate of the real-time physics step; 0 = 1 / dt of the scenario",
+        250.0, "Hz, rate of the real-time physics step; 0 = 1 / dt of the scenario",
         non_negative, at_most(10000.0),
     )
     spin_us: float = param(
-        200.0, "us, the physics loop sleeps until this long before a step, then spins",
+        0.0, "us, the physics loop sleeps until this long before a step, then spins (0: it "
+        "only sleeps, leaving the CPU to the master on small machines)",
         non_negative, at_most(5000.0),
     )
     state_rate_hz: float = param(
