@@ -172,8 +172,10 @@ class Device:
 
     @property
     def ok(self) -> bool:
-        """True when connected and the state is fresh (the master watchdog is not tripped)."""
-        return self.health.connected and not self.health.watchdog
+        """True when connected, the state is fresh (the master watchdog is not tripped) and
+        the device reports no serious fault (stuck sensor, over temperature)."""
+        return (self.health.connected and not self.health.watchdog
+                and not self.health.fault_flags & SERIOUS_FAULTS)
 
     def poll(self, now_s: float | None = None) -> DeviceState | None:
         """Drain the arrived frames and run the watchdog; the latest state (None before any)."""

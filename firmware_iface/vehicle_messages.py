@@ -25,7 +25,7 @@ HEADER = struct.Struct("<4sBBHQI")
 SCAN_META = struct.Struct("<HHffffff")
 SETPOINT_BODY = struct.Struct("<Q3f3f")
 STATE_BODY = struct.Struct("<3f3ff")
-MAX_BEAMS = 1 << 20
+MAX_BEAMS = 1 << 16
 MAX_SPEED_MPS = 100.0
 
 

@@ -51,6 +51,11 @@ _FLAGS = {
 }
 
 
+IN_LOOP_SCAN_BYTES = 64 * 1024
+"""Scans up to this size (about 16 000 beams) become boundaries in the loop's slack (~0.1 ms
+for 1081 beams); bigger ones, whose build takes milliseconds, go to a helper thread."""
+
+
 class Control(enum.Enum):
     """Where the master stands with the vehicle's control arbitration."""
 
@@ -125,6 +130,7 @@ class MasterLink:
         self._on_set = on_set
         self.in_loop = in_loop
         self._next_send = 0.0
+        self._big_scan: threading.Thread | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._scan_ready = threading.Event()
@@ -360,7 +366,14 @@ class MasterLink:
         with self._lock:
             item, self._scan_slot = self._scan_slot, None
         if item is not None:
-            self._handle_scan(*item)
+            if len(item[0]) <= IN_LOOP_SCAN_BYTES:
+                self._handle_scan(*item)
+            elif self._big_scan is None or not self._big_scan.is_alive():
+                self._big_scan = threading.Thread(target=self._handle_scan, args=item,
+                                                  name="link-big-scan", daemon=True)
+                self._big_scan.start()
+            else:
+                self.counters.dropped += 1
         now = time.monotonic()
         if now >= self._next_send:
             self._next_send = max(self._next_send + 1.0 / self.params.setpoint_rate_hz, now)

@@ -9,6 +9,7 @@ recovers by itself, re-engaging the forces safely.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import sys
@@ -20,7 +21,7 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
-from firmware_iface.can_protocol import Mode
+from firmware_iface.can_protocol import Mode, Status
 from firmware_iface.device import Device, DeviceState
 from firmware_iface.realtime import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
 from haptic.filters import Ramp
@@ -155,8 +156,23 @@ class HapticLoop:
         self._tare_request = True
 
     def tick(self, now_s: float | None = None) -> Setpoint:
-        """One cycle of the loop."""
+        """One cycle of the loop; whatever raises in it ends in the safe state, counted."""
         now = self.clock() if now_s is None else now_s
+        try:
+            return self._tick(now)
+        except Exception:
+            self.counters.exceptions += 1
+            self._needs_reset = True
+            return self._safe(now, LoopState.EXCEPTION)
+
+    def _device_fault(self, state: DeviceState | None) -> bool:
+        """True when the device cannot be trusted this tick: no fresh state, a fault it
+        reports, or its own watchdog idled the motors (forces must re-engage safely)."""
+        if state is None or not self.device.ok:
+            return True
+        return bool(state.status & (Status.FAULT | Status.WATCHDOG))
+
+    def _tick(self, now: float) -> Setpoint:
         dt = 1.0 / self.haptic.rate_hz
         self.counters.ticks += 1
         state = self.device.poll(now)
@@ -164,7 +180,7 @@ class HapticLoop:
             r.step(dt)
         if self._estop:
             return self._safe(now, LoopState.ESTOP)
-        if state is None or not self.device.ok:
+        if self._device_fault(state):
             self.counters.device_fault_ticks += 1
             self._needs_reset = True
             return self._safe(now, LoopState.DEVICE_FAULT)
@@ -212,8 +228,9 @@ class HapticLoop:
         return renderer.step(handle, boundary, gains)
 
     def _safe(self, now: float, state: LoopState) -> Setpoint:
-        """Forces off and a zero set point."""
-        self.device.send(Mode.IDLE, (0.0, 0.0, 0.0))
+        """Forces off and a zero set point (even when the device itself is what failed)."""
+        with contextlib.suppress(Exception):
+            self.device.send(Mode.IDLE, (0.0, 0.0, 0.0))
         return self._emit(now, np.zeros(3), np.zeros(3), state, False)
 
     def _emit(
@@ -232,8 +249,15 @@ class HapticLoop:
         rate = self.stats.recent_rate_hz()
         return self.stats.count >= 2 and rate < self.haptic.degraded_hz
 
+    def _guarded(self, work: Callable[[], None]) -> None:
+        """Background work in the loop's slack: an exception is counted, never fatal."""
+        try:
+            work()
+        except Exception:
+            self.counters.exceptions += 1
+
     def stop(self) -> None:
-        """Ask :meth:`run` to return after the current tick."""
+        """Ask :meth:`run` to return after the current tick (also before it started)."""
         self._stop.set()
 
     def run(self, duration_s: float | None = None,
@@ -241,7 +265,6 @@ class HapticLoop:
         """Run at ``rate_hz`` until :meth:`stop`, ``duration_s`` or Ctrl-C; always ends with a
         zero set point and forces off. ``idle`` (bounded work, e.g. the link's) runs in the
         slack after ticks."""
-        self._stop.clear()
         switch = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_S)
         try:
@@ -253,9 +276,10 @@ class HapticLoop:
                     self.haptic.spin_us * 1e-6,
                     duration_s,
                     self.stats,
-                    idle=idle,
+                    idle=None if idle is None else lambda: self._guarded(idle),
                 )
         finally:
             sys.setswitchinterval(switch)
             self._safe(self.clock(), LoopState.ESTOP if self._estop else self.state)
+            self._stop.clear()
         return self.stats

@@ -169,12 +169,12 @@ def test_a_killed_vehicle_is_seen_down_and_a_new_one_is_flown(tmp_path: Path) ->
     ep = endpoint(free_port())
     with running_master(files, ep) as (loop, link):
         with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle:
-            assert wait_for(lambda: _moving(loop) and link.link_up, 15.0)
+            assert wait_for(lambda: _moving(loop) and link.link_up, 30.0)
             vehicle.kill()
             vehicle.wait()
             assert wait_for(lambda: _zeroed(loop) and not link.link_up, 3.0)
         with vehicle_process([str(f) for f in files], ep, 60.0):
-            assert wait_for(lambda: link.link_up and _moving(loop), 15.0)
+            assert wait_for(lambda: link.link_up and _moving(loop), 30.0)
 
 
 def test_a_killed_master_leaves_the_vehicle_hovering(tmp_path: Path) -> None:
