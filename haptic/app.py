@@ -35,6 +35,7 @@ from haptic.errors import UserError
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
 from haptic.params import TUNABLES
+from haptic.reload import ConfigWatcher
 from haptic.scenario import offline_scenario
 from sim_device.vehicle_node import VehicleNode
 
@@ -170,25 +171,33 @@ def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop
 
 
 def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
-           stop: threading.Event) -> None:
-    """The slow side of the master: the vehicle view at 20 Hz and the status line at 2 Hz."""
+           stop: threading.Event, watcher: ConfigWatcher | None = None) -> None:
+    """The slow side of the master: the vehicle view at 20 Hz, the status line and the config
+    reload at 2 Hz."""
     k = 0
     while not stop.wait(0.05):
         view.update(link)
         k += 1
-        if live and k % round(STATUS_PERIOD_S / 0.05) == 0:
+        if k % round(STATUS_PERIOD_S / 0.05):
+            continue
+        for line in watcher.poll() if watcher is not None else ():
+            print(("\n" if live else "") + f"haptic: {line}", file=sys.stderr, flush=True)
+        if live:
             print("\r" + _status_line(loop, link), end="", file=sys.stderr, flush=True)
 
 
 def run_master(cfg: Config, duration_s: float | None, live: bool,
-               connect: str | None = None) -> dict:
+               connect: str | None = None, files: list[str] | None = None) -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 (loop, device,
-    link, haptic) and what it saw of the vehicle."""
+    link, haptic) and what it saw of the vehicle. Edits of the tunables in ``files`` apply
+    while running (validated, ramped)."""
     stop = threading.Event()
     view = VehicleView()
     with _signals_stop(stop), master(cfg, connect) as (loop, link):
-        watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop),
+        reload = ConfigWatcher(files or [], cfg,
+                               lambda new, name, value: _set_tunable(new, loop, name, value))
+        watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop, reload),
                                    daemon=True)
         watcher.start()
         stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)

@@ -134,8 +134,10 @@ def _cmd_vehicle_sim(args: argparse.Namespace) -> int:
 def _cmd_console(args: argparse.Namespace) -> int:
     from haptic.app import run_master
 
-    cfg = checked(load_all(_files(args)))
-    summary = run_master(cfg, args.duration, live=not args.json, connect=args.connect)
+    files = _files(args)
+    cfg = checked(load_all(files))
+    summary = run_master(cfg, args.duration, live=not args.json, connect=args.connect,
+                         files=files)
     if args.json:
         print(json.dumps(summary))
     return 0
