@@ -14,7 +14,7 @@ import pytest
 from test_emulator import SPEC, drive, emulator, stop_cleanly
 
 from firmware_iface.can_link import CanLink
-from firmware_iface.device import Device, FrameLink
+from firmware_iface.device import SERIOUS_FAULTS, Device, FrameLink
 from firmware_iface.serial_link import SerialLink
 from haptic.cli import main
 
@@ -48,6 +48,10 @@ def test_corrupt_and_dropped_frames_are_counted_and_the_stack_goes_on(
             # a position frame is missing when dropped or corrupted (then discarded as bad)
             assert h.lost == pytest.approx((0.05 + 0.05) * 1000 * seconds, rel=0.4)
             assert h.frames_ok > 0.8 * frames
+            assert not h.fault_flags & SERIOUS_FAULTS  # a corrupted frame never reads as a fault
+            deadline = time.monotonic() + 1.0
+            while not device.ok and time.monotonic() < deadline:  # a loaded machine may stall
+                drive(device, 0.01)
             assert device.state is not None and device.ok
         finally:
             device.close()
