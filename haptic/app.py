@@ -35,8 +35,10 @@ from haptic.errors import UserError
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
 from haptic.params import TUNABLES
+from haptic.recorder import Recorder
 from haptic.reload import ConfigWatcher
 from haptic.scenario import offline_scenario
+from haptic.telemetry import boundary_outline, snapshot
 from sim_device.vehicle_node import VehicleNode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -171,12 +173,17 @@ def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop
 
 
 def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
-           stop: threading.Event, watcher: ConfigWatcher | None = None) -> None:
-    """The slow side of the master: the vehicle view at 20 Hz, the status line and the config
-    reload at 2 Hz."""
+           stop: threading.Event, watcher: ConfigWatcher | None = None,
+           recorder: Recorder | None = None) -> None:
+    """The slow side of the master: the vehicle view and the recording at 20 Hz, the status
+    line and the config reload at 2 Hz."""
     k = 0
     while not stop.wait(0.05):
         view.update(link)
+        if recorder is not None:
+            latest = loop.mailbox.latest()
+            outline = None if latest is None else boundary_outline(latest[0], loop.gains().k_s)
+            recorder.record(snapshot(loop, link, view), outline)
         k += 1
         if k % round(STATUS_PERIOD_S / 0.05):
             continue
@@ -187,17 +194,24 @@ def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
 
 
 def run_master(cfg: Config, duration_s: float | None, live: bool,
-               connect: str | None = None, files: list[str] | None = None) -> dict:
+               connect: str | None = None, files: list[str] | None = None,
+               record: str | None = None) -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 (loop, device,
     link, haptic) and what it saw of the vehicle. Edits of the tunables in ``files`` apply
-    while running (validated, ramped)."""
+    while running (validated, ramped); ``record`` names an MCAP file for the session."""
     stop = threading.Event()
     view = VehicleView()
-    with _signals_stop(stop), master(cfg, connect) as (loop, link):
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(_signals_stop(stop))
+        loop, link = stack.enter_context(master(cfg, connect))
+        recorder = None if record is None else stack.enter_context(
+            Recorder(record, loop.clock(), {"config": cfg.source})
+        )
         reload = ConfigWatcher(files or [], cfg,
                                lambda new, name, value: _set_tunable(new, loop, name, value))
-        watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop, reload),
+        watcher = threading.Thread(target=_watch,
+                                   args=(loop, link, view, live, stop, reload, recorder),
                                    daemon=True)
         watcher.start()
         stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)
@@ -324,7 +338,8 @@ def joystick_process(files: list[str], link_path: str) -> Iterator[str]:
         proc.stderr.close()
 
 
-def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool) -> dict:
+def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
+            record: str | None = None) -> dict:
     """``haptic sim``: the simulated vehicle and the simulated joystick each in its own
     process (so no Python thread competes with the loop), the master here; zenoh on a free
     loopback port, the joystick on a pseudo-terminal with the scenario's scripted hand."""
@@ -339,7 +354,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool)
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
         )
         master_cfg = dataclasses.replace(cfg, device=device)
-        master = run_master(master_cfg, duration, live, connect=endpoint)
+        master = run_master(master_cfg, duration, live, connect=endpoint, record=record)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=10.0)
     try:

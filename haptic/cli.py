@@ -44,6 +44,14 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from haptic.plot import plot_recording
+
+    for path in plot_recording(args.recording, args.out):
+        print(path)
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from bench.harness import run_benchmarks
 
@@ -137,7 +145,7 @@ def _cmd_console(args: argparse.Namespace) -> int:
     files = _files(args)
     cfg = checked(load_all(files))
     summary = run_master(cfg, args.duration, live=not args.json, connect=args.connect,
-                         files=files)
+                         files=files, record=args.record)
     if args.json:
         print(json.dumps(summary))
     return 0
@@ -148,7 +156,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     files = _files(args, DEFAULT_SIM_SCENARIO)
     cfg = checked(load_all(files))
-    summary = run_sim(cfg, files, args.duration, live=not args.json)
+    summary = run_sim(cfg, files, args.duration, live=not args.json, record=args.record)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -186,10 +194,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--json", action="store_true", help="print the run summary as JSON")
         return p
 
+    def record_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--record", metavar="MCAP", help="record the session to this MCAP file "
+                       "(Foxglove opens it; haptic plot draws it)")
+
     sm = run_args(sub.add_parser("sim", help="the whole system on one machine (the demo)"),
                   f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
     sm.add_argument("--headless", action="store_true",
                     help="no console: the scenario's scripted pilot flies")
+    record_arg(sm)
     sm.set_defaults(func=_cmd_sim)
 
     co = run_args(sub.add_parser("console", help="the master loop and console against the "
@@ -197,12 +210,18 @@ def build_parser() -> argparse.ArgumentParser:
                   "scenario: the scripted pilot of a simulated device")
     co.add_argument("--headless", action="store_true", help="no console UI, a status line")
     co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
+    record_arg(co)
     co.set_defaults(func=_cmd_console)
 
     vs = run_args(sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh "
                                  "node"), "scenario TOML file: world, vehicle, scanner")
     vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
     vs.set_defaults(func=_cmd_vehicle_sim)
+
+    pl = sub.add_parser("plot", help="PNG plots of a recorded session (MCAP)")
+    pl.add_argument("recording", help="MCAP file written with --record")
+    pl.add_argument("--out", default="out/plot", help="output folder (default out/plot)")
+    pl.set_defaults(func=_cmd_plot)
 
     r = sub.add_parser("reproduce", help="regenerate the paper's Figs. 2-4 (PNG and CSV)")
     r.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")

@@ -202,3 +202,29 @@ def test_a_killed_master_leaves_the_vehicle_hovering(tmp_path: Path) -> None:
         node.stop()
         runner.join(timeout=5.0)
     assert summary and not summary[0]["collision"]
+
+
+def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    rec = tmp_path / "session.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json", "--duration", "4",
+         "--scenario", str(scenario(tmp_path, duration=4.0)), "--record", str(rec)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert not summary["collision"]
+    with rec.open("rb") as fh:
+        stats = make_reader(fh).get_summary()
+    counts = {c.topic: stats.statistics.channel_message_counts[c.id]
+              for c in stats.channels.values()}
+    assert set(counts) == {"/telemetry", "/boundary", "/setpoint", "/device", "/link",
+                           "/vehicle"}
+    assert all(n > 40 for n in counts.values())  # 20 Hz for ~4 s
+    out = subprocess.run([sys.executable, "-m", "haptic.cli", "plot", str(rec), "--out",
+                          str(tmp_path / "plots")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    pngs = [Path(line) for line in out.stdout.split()]
+    assert pngs and all(p.suffix == ".png" and p.stat().st_size > 10_000 for p in pngs)

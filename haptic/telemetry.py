@@ -1,0 +1,325 @@
+"""Snapshots of the running master for the console and the recorder (SPEC §3).
+
+:func:`snapshot` reads what the loop last published (frozen set point and render results, the
+device's counters) without locks and without touching the device, so a 10-30 Hz poller thread
+can call it while the 1 kHz loop runs; :func:`boundary_outline` is the E-DKB along horizontal
+display bearings, what the console draws and the recorder keeps of each boundary.
+
+Costs on the development machine (median of 2000 calls, Python 3.11, numpy 2): ``snapshot`` of
+a running loop with a link and a vehicle view ~25 us (the link's latency percentiles are
+refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are); ``boundary_outline``
+with 72 bearings of a 1081-beam, 270-degree scan (1085 rows) ~120 us (halfspace) and ~30 us
+(radial).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+import weakref
+from typing import Any, Protocol
+
+import numpy as np
+
+from ebsm.boundary import Boundary
+from ebsm.geometry import TWO_PI, azimuth_elevation
+from firmware_iface import vehicle_messages as vm
+from haptic.loop import HapticLoop
+
+LATENCY_REFRESH_S = 1.0
+"""The link's latency percentiles (a sort over its last 8192 samples, ~0.5 ms) are taken at
+most this often, s; the counters are read at every snapshot."""
+
+_FACING = 1e-12
+"""Rows whose normal makes ``a.u`` below this with a display bearing do not bound it."""
+
+
+class LinkLike(Protocol):
+    """What a snapshot reads of the vehicle link (:class:`haptic.link.MasterLink`)."""
+
+    counters: Any
+
+    @property
+    def link_up(self) -> bool: ...
+
+    @property
+    def vehicle_alive(self) -> bool: ...
+
+    @property
+    def control(self) -> Any: ...
+
+    def stats(self) -> dict[str, Any]: ...
+
+    def latest_state(self) -> tuple[vm.StateMessage, float] | None: ...
+
+
+class ViewLike(Protocol):
+    """What a snapshot reads of the vehicle view (:class:`haptic.app.VehicleView`)."""
+
+    def as_dict(self) -> dict: ...
+
+
+_latency: weakref.WeakKeyDictionary[Any, tuple[float, float | None, float | None]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _num(x: Any) -> float | None:
+    """A finite float, or None (JSON has no NaN or infinity)."""
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _vec(v: Any) -> list[float | None] | None:
+    """A vector as a JSON list of 3 numbers (a 2-vector gets z = 0), or None."""
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.size == 2:
+        a = np.array([a[0], a[1], 0.0])
+    if np.isfinite(a).all():
+        return a.tolist()
+    return [_num(x) for x in a]
+
+
+def _link_latency(link: LinkLike) -> tuple[float | None, float | None]:
+    """The link's p50 and p99 latency, us, refreshed at most every ``LATENCY_REFRESH_S``."""
+    wall = time.monotonic()
+    cached = _latency.get(link)
+    if cached is not None and wall - cached[0] < LATENCY_REFRESH_S:
+        return cached[1], cached[2]
+    try:
+        lat = link.stats().get("latency_us", {})
+    except RuntimeError:  # its sample buffer changed while copied: keep the last figures
+        return (cached[1], cached[2]) if cached is not None else (None, None)
+    p50, p99 = lat.get("p50"), lat.get("p99")
+    p50 = None if p50 is None else _num(p50)
+    p99 = None if p99 is None else _num(p99)
+    _latency[link] = (wall, p50, p99)
+    return p50, p99
+
+
+def _link(link: LinkLike) -> dict[str, Any]:
+    """The link's health: up, counters, latency (us), control."""
+    c = link.counters
+    p50, p99 = _link_latency(link)
+    control = link.control
+    return {
+        "up": bool(link.link_up),
+        "vehicle_alive": bool(link.vehicle_alive),
+        "control": getattr(control, "value", str(control)),
+        "scans": int(c.scans),
+        "states": int(c.states),
+        "setpoints": int(c.setpoints_sent),
+        "dropped": int(c.dropped),
+        "latency_us_p50": p50,
+        "latency_us_p99": p99,
+    }
+
+
+def _vehicle(view: ViewLike | None, link: LinkLike | None) -> dict[str, Any]:
+    """The vehicle as the master saw it: least clearance so far and position (the view), the
+    newest state's own clearance (m) and its age (s) when a link is given."""
+    out: dict[str, Any] = {"min_clearance_m": None, "position": None}
+    if view is not None:
+        out |= view.as_dict()
+        pos = out.get("position")
+        out["position"] = None if pos is None else _vec(pos)
+        mc = out.get("min_clearance_m")
+        out["min_clearance_m"] = None if mc is None else _num(mc)
+    out["clearance_m"] = None
+    latest = link.latest_state() if link is not None else None
+    if latest is not None:
+        state, _ = latest
+        if state.flags & vm.StateFlag.HAS_CLEARANCE:
+            out["clearance_m"] = _num(state.clearance_m)
+        if out["position"] is None and state.flags & vm.StateFlag.HAS_POSITION:
+            out["position"] = _vec(state.position)
+    return out
+
+
+def snapshot(
+    loop: HapticLoop,
+    link: LinkLike | None = None,
+    view: ViewLike | None = None,
+    *,
+    now_s: float | None = None,
+) -> dict[str, Any]:
+    """One moment of the master as a JSON-ready dict (SI units, time ``t`` in s on the loop's
+    clock, ``now_s`` or the loop's clock when omitted); ``link`` and ``vehicle`` only when a
+    link or a view is given."""
+    t = loop.clock() if now_s is None else now_s
+    sp = loop.setpoint
+    rendered = loop.last
+    gains = loop.gains()
+    device = loop.device
+    health = device.health
+    raw = device.state
+    latest = loop.mailbox.latest()
+    stats = loop.stats
+    out: dict[str, Any] = {
+        "t": float(t),
+        "state": (sp.state if sp is not None else loop.state).value,
+        "degraded": bool(loop.degraded),
+        "mode": loop.mode,
+        "shape": loop.ebsm.shape,
+        "gains": {"k_s": gains.k_s, "stiffness": gains.stiffness, "damping": gains.damping},
+        "command_mode": None,
+        "handle_m": None,
+        "proxy_m": None,
+        "command": None,
+        "force_n": None,
+        "gain": None,
+        "penetration_m": None,
+        "status": None,
+        "v_ref": _vec(sp.v_ref) if sp is not None else None,
+        "v_star": _vec(sp.v_star) if sp is not None else None,
+        "modulated": bool(sp.modulated) if sp is not None else False,
+        "energies": {"E_p": None, "E_k_hat": None, "E_d": None},
+        "scan_age_s": None if latest is None else _num(t - latest[1]),
+        "loop": {
+            "rate_hz": _num(stats.recent_rate_hz()),
+            "overruns": int(stats.overruns),
+            "ticks": int(loop.counters.ticks),
+            "stale_ticks": int(loop.counters.stale_ticks),
+            "exceptions": int(loop.counters.exceptions),
+        },
+        "device": {
+            "connected": bool(health.connected),
+            "ok": bool(device.ok),
+            "frames_ok": int(health.frames_ok),
+            "frames_bad": int(health.frames_bad),
+            "lost": int(health.lost),
+            "faults": int(health.faults),
+            "watchdog_trips": int(health.watchdog_trips),
+            "position_m": None if raw is None else _vec(raw.position_m),
+            "sensed_force_n": None if raw is None else _vec(raw.force_n),
+            "status": None if raw is None else int(raw.status),
+            "buttons": None if raw is None else int(raw.buttons),
+        },
+    }
+    if rendered is not None:
+        m = rendered.modulation
+        out |= {
+            "command_mode": rendered.mode.name.lower(),
+            "handle_m": _vec(rendered.handle_m),
+            "proxy_m": _vec(rendered.proxy_m),
+            "command": _vec(rendered.command),
+            "force_n": _vec(rendered.force_n),
+            "gain": _num(rendered.gain),
+            "penetration_m": _num(rendered.penetration_m),
+            "status": m.status,
+            "energies": {"E_p": _num(m.e_p), "E_k_hat": _num(m.e_k_hat), "E_d": _num(m.e_d)},
+        }
+    if link is not None:
+        out["link"] = _link(link)
+    if link is not None or view is not None:
+        out["vehicle"] = _vehicle(view, link)
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DisplayBearings:
+    """``n`` horizontal bearings from straight ahead (body x) counter-clockwise: degrees,
+    unit vectors (n, 3) and azimuths in [-pi, pi) as ``ebsm.geometry`` computes them, rad."""
+
+    degrees: list[float]
+    u: np.ndarray
+    azimuth_rad: np.ndarray
+
+
+@functools.lru_cache(maxsize=8)
+def display_bearings(n: int) -> DisplayBearings:
+    """The ``n`` display bearings (cached: the console and the recorder ask every poll)."""
+    theta = np.arange(n) * (TWO_PI / n)
+    u = np.stack((np.cos(theta), np.sin(theta), np.zeros(n)), axis=1)
+    az, _ = azimuth_elevation(u)
+    u.setflags(write=False)
+    az.setflags(write=False)
+    return DisplayBearings([360.0 * k / n for k in range(n)], u, az)
+
+
+def _radial_horizontal(boundary: Boundary, az: np.ndarray) -> np.ndarray:
+    """``b(u)`` of the radial table for horizontal directions of azimuths ``az``, m/s: the
+    lookup of :func:`ebsm.boundary.radial_bounds_mps` on the one row that holds elevation 0,
+    by bisection instead of a comparison with every edge."""
+    table = boundary.radial
+    radius = boundary.radius_mps
+    j = 0
+    if not table.planar:
+        el = table.el_edges
+        if not el[0] <= 0.0 <= el[-1]:
+            return np.full(az.shape, radius)
+        j = min(max(int(np.searchsorted(el, 0.0, side="right")) - 1, 0), el.size - 2)
+    edges = table.az_edges[j]
+    a0 = edges[0]
+    col = np.searchsorted(edges[1:] - a0, (az - a0) % TWO_PI, side="right")
+    col = np.minimum(col, table.bounds_mps.shape[1] - 1)
+    return np.minimum(table.bounds_mps[j, col], radius)
+
+
+def _halfspace_extent(boundary: Boundary, u: np.ndarray) -> np.ndarray:
+    """``max t`` with ``t u`` in ``V`` along unit directions ``u`` (K, 3), m/s, not yet capped:
+    ``min b_i / (a_i.u)`` over the rows facing ``u``. Rows with ``b_i > 0`` bound it by
+    ``1 / max (a_i / b_i).u`` (one product, no division of a K x M array); the few with
+    ``b_i <= 0`` (inside ``d_sf``) are taken row by row."""
+    a, b = boundary.normals, boundary.bounds_mps
+    t = np.full(u.shape[0], np.inf)
+    pos = b > 0.0
+    if pos.any():
+        s = (u @ (a[pos] / b[pos, None]).T).max(axis=1)
+        with np.errstate(divide="ignore"):
+            t = np.where(s > 0.0, 1.0 / s, np.inf)
+    if not pos.all():
+        c = u @ a[~pos].T
+        ratio = np.full(c.shape, np.inf)
+        facing = c > _FACING
+        ratio[facing] = np.broadcast_to(b[~pos], c.shape)[facing] / c[facing]
+        t = np.minimum(t, ratio.min(axis=1))
+    return t
+
+
+def outline_extent_m(boundary: Boundary, k_s: float, bearings: DisplayBearings) -> np.ndarray:
+    """E-DKB extent along horizontal display bearings, metres of joystick deflection, within
+    ``[-k_s r, k_s r]`` (``r`` the boundary's radius): halfspace ``max t`` with ``t u`` in
+    ``k_s V``; radial ``k_s b(u)``; negative where the origin itself is outside (inside
+    ``d_sf``)."""
+    radius = boundary.radius_mps
+    if boundary.params.shape == "radial":
+        t = _radial_horizontal(boundary, bearings.azimuth_rad)
+    elif boundary.normals.shape[0]:
+        t = _halfspace_extent(boundary, bearings.u)
+    else:
+        t = np.full(bearings.u.shape[0], radius)
+    return k_s * np.clip(t, -radius, radius)
+
+
+def boundary_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
+    """The E-DKB seen from above: its extent (m of joystick deflection, to 0.1 um) along ``n``
+    evenly spaced horizontal bearings (degrees from body x, counter-clockwise), with the
+    scan's nearest return; JSON-ready."""
+    bearings = display_bearings(n)
+    extent = np.round(outline_extent_m(boundary, k_s, bearings), 7)
+    lam = boundary.nearest_lambda_m
+    bearing = np.asarray(boundary.nearest_bearing, dtype=float)
+    finite = math.isfinite(lam)
+    params = boundary.params
+    return {
+        "shape": params.shape,
+        "k_s": float(k_s),
+        "n": n,
+        "bearing_deg": bearings.degrees,
+        "extent_m": extent.tolist(),
+        "radius_m": float(k_s * boundary.radius_mps),
+        "d_sf_m": float(params.d_sf),
+        "v_max_mps": float(params.v_max),
+        "rows": int(boundary.normals.shape[0]),
+        "rejected": int(boundary.rejected),
+        "nearest": {
+            "lambda_m": float(lam) if finite else None,
+            "bearing": bearing.tolist() if finite else None,
+            "azimuth_rad": float(math.atan2(bearing[1], bearing[0])) if finite else None,
+        },
+    }

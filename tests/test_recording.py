@@ -1,0 +1,409 @@
+"""Session recording: snapshots of a lockstep loop written to MCAP, read back with the mcap
+reader, plotted; the E-DKB outline against numbers worked out by hand (no zenoh, no processes)."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from ebsm.boundary import Boundary, build_boundary, radial_bounds_mps
+from ebsm.energy import potential_energy, signed_bound
+from ebsm.geometry import ScanGrid
+from ebsm.params import EbsmParams
+from ebsm.scan import Scan
+from firmware_iface import vehicle_messages as vm
+from firmware_iface.can_link import CanLink
+from firmware_iface.device import Device
+from firmware_iface.params import DeviceParams
+from haptic.app import VehicleView
+from haptic.errors import UserError
+from haptic.loop import BoundaryMailbox, HapticLoop
+from haptic.params import HapticParams
+from haptic.plot import plot_recording, read_recording
+from haptic.recorder import CHANNELS, SCHEMAS, Recorder
+from haptic.telemetry import boundary_outline, display_bearings, outline_extent_m, snapshot
+from sim_device.emulator import LockstepJoystick
+from sim_device.hand import ForceScript
+
+DT = 1e-3
+EBSM = EbsmParams()
+RADIAL = dataclasses.replace(EBSM, shape="radial")
+RING = ScanGrid.from_fov(360.0, 360)
+K_S = 0.1
+POLL_TICKS = 50
+TICKS = 600
+LINK_FROM_POLL = 4
+_CHANNELS = itertools.count()
+
+
+def wall_ahead(distance_m: float, params: EbsmParams = EBSM) -> Boundary:
+    """A wall across the x axis at ``distance_m`` metres, seen by a 360-beam ring."""
+    c = np.cos(RING.azimuth_rad)
+    r = np.where(c > 1e-9, distance_m / np.where(c > 1e-9, c, 1.0), np.inf)
+    return build_boundary(Scan(RING, r[None, :]), params)
+
+
+class FakeLink:
+    """The parts of ``MasterLink`` a snapshot reads, with a vehicle closing in on the wall."""
+
+    def __init__(self) -> None:
+        self.counters = SimpleNamespace(scans=0, states=0, setpoints_sent=0, dropped=0)
+        self.link_up = True
+        self.vehicle_alive = True
+        self.control = "granted"
+        self.clearance_m = 1.2
+        self._state: tuple[vm.StateMessage, float] | None = None
+
+    def step(self, now_s: float) -> None:
+        """One more scan, state and set point; the vehicle 2 cm closer."""
+        c = self.counters
+        c.scans += 1
+        c.states += 1
+        c.setpoints_sent += 50
+        self.clearance_m -= 0.02
+        flags = vm.StateFlag.HAS_CLEARANCE | vm.StateFlag.HAS_POSITION
+        msg = vm.StateMessage(round(now_s * 1e9), c.states, (0.1, 0.0, 0.0),
+                              (1.2 - self.clearance_m, 0.0, 1.0), self.clearance_m, int(flags))
+        self._state = (msg, now_s)
+
+    def stats(self) -> dict:
+        return {"latency_us": {"p50": 850.0, "p99": 1900.0}}
+
+    def latest_state(self) -> tuple[vm.StateMessage, float] | None:
+        return self._state
+
+
+@dataclasses.dataclass
+class Session:
+    """A recorded run: the file, the snapshots taken and the loop."""
+
+    path: Path
+    snapshots: list[dict]
+    outlines: list[dict]
+    loop: HapticLoop
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[HapticLoop, LockstepJoystick, BoundaryMailbox, list[float]]]:
+    """An admittance loop over the lockstep simulated joystick, pushed toward a wall at 1.2 m
+    once the hand has let go for 0.3 s."""
+    dev_params = DeviceParams(kind="admittance")
+    channel = f"recording-{next(_CHANNELS)}"
+    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 6.0, 1.5, 0.0]])
+    joystick = LockstepJoystick(channel, dev_params, None, hand)
+    joystick.open()
+    now = [0.0]
+    device = Device(lambda: CanLink("virtual", channel, 1_000_000), dev_params.spec,
+                    dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
+    device.open()
+    mailbox = BoundaryMailbox()
+    params = HapticParams(mode="admittance", engage_ramp_s=0.05, k_s=K_S)
+    loop = HapticLoop(params, EBSM, device, mailbox, dims=2, clock=lambda: now[0])
+    try:
+        yield loop, joystick, mailbox, now
+    finally:
+        device.close()
+        joystick.close()
+
+
+@pytest.fixture
+def session(rig, tmp_path: Path) -> Session:
+    """600 ticks, a poll every 50 (the first four without link and vehicle view)."""
+    loop, joystick, mailbox, now = rig
+    boundary = wall_ahead(1.2)
+    link, view = FakeLink(), VehicleView()
+    snaps, outlines = [], []
+    path = tmp_path / "session.mcap"
+    with Recorder(path, started_s=0.0, metadata={"scenario": "wall at 1.2 m"}) as rec:
+        for k in range(1, TICKS + 1):
+            now[0] += DT
+            mailbox.publish(boundary, now[0])
+            joystick.tick(DT)
+            loop.tick(now[0])
+            loop.stats.record(now[0], 0.0, 0.0)
+            if k % POLL_TICKS:
+                continue
+            poll = k // POLL_TICKS - 1
+            with_link = poll >= LINK_FROM_POLL
+            if with_link:
+                link.step(now[0])
+                view.update(link)
+            snap = snapshot(loop, link if with_link else None, view if with_link else None,
+                            now_s=now[0])
+            latest = loop.mailbox.latest()
+            assert latest is not None
+            outline = boundary_outline(latest[0], loop.gains().k_s)
+            rec.record(snap, outline)
+            snaps.append(snap)
+            outlines.append(outline)
+    return Session(path, snaps, outlines, loop)
+
+
+def read_back(path: Path) -> tuple[dict, dict[str, list], dict[str, list[tuple[int, int]]]]:
+    """Summary channels by topic, decoded messages and (log, publish) times per topic."""
+    messages: dict[str, list] = {t: [] for t in CHANNELS}
+    times: dict[str, list[tuple[int, int]]] = {t: [] for t in CHANNELS}
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        channels = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
+        for _schema, channel, message in reader.iter_messages():
+            messages[channel.topic].append(json.loads(message.data))
+            times[channel.topic].append((message.log_time, message.publish_time))
+    return channels, messages, times
+
+
+def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> None:
+    channels, messages, times = read_back(session.path)
+    assert set(channels) == set(CHANNELS)
+    polls = TICKS // POLL_TICKS
+    linked = polls - LINK_FROM_POLL
+    expected = {"/telemetry": polls, "/boundary": polls, "/setpoint": polls, "/device": polls,
+                "/link": linked, "/vehicle": linked}
+    assert {t: len(m) for t, m in messages.items()} == expected
+    for topic, (channel, schema) in channels.items():
+        assert channel.message_encoding == "json"
+        assert schema.encoding == "jsonschema"
+        js = json.loads(schema.data)
+        assert js == SCHEMAS[topic] and js["type"] == "object"
+        for m in messages[topic]:  # every field is declared (Foxglove's message paths)
+            assert set(m) <= set(js["properties"]), topic
+        stamps = [round(m["t"] * 1e9) for m in messages[topic]]
+        assert times[topic] == [(s, s) for s in stamps]
+        assert stamps == sorted(stamps)
+    assert [m["t"] for m in messages["/telemetry"]] == [s["t"] for s in session.snapshots]
+
+
+def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Session) -> None:
+    _, messages, _ = read_back(session.path)
+    assert messages["/telemetry"] == session.snapshots
+    last = messages["/telemetry"][-1]
+    for key in ("t", "state", "degraded", "mode", "shape", "gains", "handle_m", "proxy_m",
+                "command", "force_n", "gain", "penetration_m", "v_ref", "v_star", "modulated",
+                "energies", "loop", "device", "link", "vehicle"):
+        assert key in last, key
+    assert last["state"] == "ok" and last["mode"] == "admittance" and last["shape"] == "halfspace"
+    assert last["gains"] == {"k_s": K_S, "stiffness": 1000.0, "damping": 2.0}
+    assert last["loop"]["ticks"] == TICKS and last["loop"]["rate_hz"] == pytest.approx(1000.0)
+    assert last["device"]["connected"] and last["device"]["ok"]
+    assert last["device"]["frames_ok"] > TICKS and last["device"]["frames_bad"] == 0
+    e = last["energies"]
+    assert e["E_p"] == pytest.approx(float(potential_energy(np.array(1.2), EBSM)))
+    assert e["E_k_hat"] == pytest.approx(abs(EBSM.e_max - e["E_p"]))
+    v_ref = np.array(last["v_ref"])
+    assert v_ref[0] > 0.05 and e["E_d"] == pytest.approx(0.5 * EBSM.mass * v_ref @ v_ref)
+    assert "link" not in messages["/telemetry"][0] and "vehicle" not in messages["/telemetry"][0]
+
+    sp = messages["/setpoint"][-1]
+    assert sp == {"t": last["t"], "v_ref": last["v_ref"], "v_star": last["v_star"],
+                  "state": "ok", "modulated": last["modulated"]}
+    dev = messages["/device"][-1]
+    assert dev["health"] == last["device"] and dev["handle_m"] == last["handle_m"]
+    assert dev["command_mode"] == "position"
+    link = messages["/link"][-1]
+    assert link["up"] and link["control"] == "granted" and link["latency_us_p50"] == 850.0
+    assert link["scans"] == TICKS // POLL_TICKS - LINK_FROM_POLL
+    veh = messages["/vehicle"]
+    clearances = [m["clearance_m"] for m in veh]
+    assert clearances == pytest.approx([1.2 - 0.02 * (i + 1) for i in range(len(veh))])
+    assert veh[-1]["min_clearance_m"] == pytest.approx(clearances[-1])
+    assert veh[-1]["position"] == pytest.approx([1.2 - clearances[-1], 0.0, 1.0])
+    bnd = messages["/boundary"][-1]
+    assert bnd["extent_m"] == pytest.approx(session.outlines[-1]["extent_m"])
+    assert bnd["nearest"]["lambda_m"] == pytest.approx(1.2)
+
+
+def test_plot_writes_the_figures(session: Session, tmp_path: Path) -> None:
+    pngs = plot_recording(session.path, tmp_path / "plots")
+    assert [p.name for p in pngs] == ["distance.png", "health.png"]
+    for p in pngs:
+        assert p.stat().st_size > 10_000
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rec = read_recording(session.path)
+    assert rec.started_s == 0.0 and len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS
+
+
+def test_an_unfinished_recording_still_reads(session: Session, tmp_path: Path) -> None:
+    data = session.path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) - 200])  # footer and part of the summary gone
+    rec = read_recording(cut)
+    assert len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS
+
+
+def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_path) -> None:
+    loop, *_ = rig
+    path = tmp_path / "bare.mcap"
+    with Recorder(path, started_s=5.0) as rec:
+        rec.record(snapshot(loop, now_s=5.0))  # before the first tick: nothing rendered yet
+        rec.record(snapshot(loop, now_s=5.05))
+    _, messages, _ = read_back(path)
+    assert {t: len(m) for t, m in messages.items()} == {
+        "/telemetry": 2, "/boundary": 0, "/setpoint": 2, "/device": 2, "/link": 0, "/vehicle": 0
+    }
+    first = messages["/telemetry"][0]
+    assert first["handle_m"] is None and first["energies"]["E_p"] is None
+    assert first["loop"]["rate_hz"] == 0.0 and first["scan_age_s"] is None
+
+
+def test_a_closed_recorder_ignores_further_polls(rig, tmp_path: Path) -> None:
+    loop, *_ = rig
+    rec = Recorder(tmp_path / "closed.mcap", started_s=0.0)
+    rec.close()
+    rec.record(snapshot(loop, now_s=1.0))
+    rec.close()
+    assert rec.counts["/telemetry"] == 0
+
+
+@pytest.mark.parametrize("content", [None, "this is not a recording\n", "", "dir"])
+def test_plot_refuses_what_is_not_a_recording(tmp_path: Path, content: str | None) -> None:
+    path = tmp_path / "rec.mcap"
+    if content == "dir":
+        path.mkdir()
+    elif content is not None:
+        path.write_text(content)
+    with pytest.raises(UserError) as err:
+        plot_recording(path, tmp_path / "out")
+    text = str(err.value)
+    assert "\n" not in text and str(path) in text
+    assert not (tmp_path / "out" / "distance.png").exists()
+
+
+def test_plot_refuses_a_recording_of_something_else(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        w.finish()
+    with pytest.raises(UserError, match="no /telemetry messages"):
+        plot_recording(path, tmp_path / "out")
+
+
+# --- the E-DKB outline --------------------------------------------------------------------
+
+
+def at(outline: dict, deg: float) -> float:
+    """The outline's extent on the display bearing at ``deg`` degrees."""
+    k = round(deg * outline["n"] / 360.0) % outline["n"]
+    assert outline["bearing_deg"][k] == pytest.approx(deg % 360.0)
+    return outline["extent_m"][k]
+
+
+def halfspace_extent(boundary: Boundary, theta_rad: float) -> float:
+    """``max t`` with ``t u`` in ``V``, row by row (the reference for the vectorised one)."""
+    u = np.array([math.cos(theta_rad), math.sin(theta_rad), 0.0])
+    best = boundary.radius_mps
+    for a, b in zip(boundary.normals, boundary.bounds_mps, strict=True):
+        c = float(a @ u)
+        if c > 1e-12:
+            best = min(best, b / c)
+    return max(best, -boundary.radius_mps)
+
+
+def test_halfspace_outline_of_a_wall_ahead() -> None:
+    boundary = wall_ahead(1.2)
+    o = boundary_outline(boundary, K_S)
+    b_ahead = float(signed_bound(np.array(1.2), EBSM))  # 0.5 sqrt(1 - (1.6/2.0)^2) = 0.3
+    assert b_ahead == pytest.approx(0.3)
+    assert o["n"] == 72 and len(o["extent_m"]) == 72 and o["shape"] == "halfspace"
+    assert at(o, 0.0) == pytest.approx(K_S * b_ahead, abs=1e-7)
+    assert at(o, 180.0) == pytest.approx(K_S * EBSM.v_max, abs=1e-7)  # nothing behind
+    # along the wall, the beams at 60-90 degrees (ranges past 2.4 m) bound t sin(theta) a
+    # little below v_max: the extent is their least b / sin(theta), just under k_s v_max
+    side = at(o, 90.0)
+    assert side == pytest.approx(K_S * halfspace_extent(boundary, math.pi / 2), abs=1e-7)
+    assert 0.95 * K_S * EBSM.v_max < side < K_S * EBSM.v_max
+    assert at(o, -90.0) == pytest.approx(side, abs=1e-7)
+    for k, deg in enumerate(o["bearing_deg"]):
+        reference = K_S * halfspace_extent(boundary, math.radians(deg))
+        assert o["extent_m"][k] == pytest.approx(reference, abs=1e-7)  # kept to 0.1 um
+    assert min(o["extent_m"]) == pytest.approx(at(o, 0.0), abs=1e-7)  # nearest: ahead
+    assert o["nearest"]["lambda_m"] == pytest.approx(1.2)
+    assert o["nearest"]["bearing"] == pytest.approx([1.0, 0.0, 0.0], abs=1e-7)
+    assert o["nearest"]["azimuth_rad"] == pytest.approx(0.0, abs=1e-7)
+    assert o["radius_m"] == pytest.approx(K_S * EBSM.v_max) and o["d_sf_m"] == EBSM.d_sf
+    json.dumps(o, allow_nan=False)
+
+
+def test_radial_outline_of_a_wall_ahead() -> None:
+    o = boundary_outline(wall_ahead(1.2, RADIAL), K_S, n=36)
+    assert o["shape"] == "radial" and len(o["extent_m"]) == 36
+    assert at(o, 0.0) == pytest.approx(K_S * 0.3, abs=1e-7)
+    assert at(o, 90.0) == pytest.approx(K_S * EBSM.v_max, abs=1e-7)  # that beam sees no wall
+    assert at(o, 180.0) == pytest.approx(K_S * EBSM.v_max, abs=1e-7)
+    lam60 = 1.2 / math.cos(math.radians(60.0))
+    assert at(o, 60.0) == pytest.approx(K_S * float(signed_bound(np.array(lam60), RADIAL)))
+
+
+def test_outline_inside_d_sf_goes_negative_and_collapsed_is_a_point() -> None:
+    b_close = float(signed_bound(np.array(0.5), EBSM))
+    assert b_close < 0.0
+    radial = boundary_outline(wall_ahead(0.5, RADIAL), K_S)
+    assert at(radial, 0.0) == pytest.approx(K_S * b_close, abs=1e-7)
+    half = boundary_outline(wall_ahead(0.5), K_S)
+    assert at(half, 0.0) == pytest.approx(K_S * b_close, abs=1e-7)
+    assert min(half["extent_m"]) >= -K_S * EBSM.v_max
+    collapsed = boundary_outline(Boundary.collapsed(EBSM), K_S)
+    assert collapsed["extent_m"] == [0.0] * 72 and collapsed["nearest"]["lambda_m"] is None
+    free = boundary_outline(Boundary.free(RADIAL), 0.2, n=8)
+    assert free["extent_m"] == pytest.approx([0.2 * EBSM.v_max] * 8)
+
+
+@pytest.mark.parametrize("grid", [RING, ScanGrid.from_fov(270.0, 271),
+                                  ScanGrid.from_fov(90.0, 31, rows=5, fov_el_deg=40.0),
+                                  ScanGrid.from_fov(360.0, 90, rows=4, fov_el_deg=40.0)],
+                         ids=["ring", "270deg", "3d-row-at-horizon", "3d-edge-at-horizon"])
+@pytest.mark.parametrize("n", [7, 72, 360])
+def test_radial_outline_is_the_boundarys_own_lookup(grid: ScanGrid, n: int) -> None:
+    rng = np.random.default_rng(n)
+    ranges = np.where(rng.random(grid.shape) < 0.2, np.inf, rng.uniform(0.3, 6.0, grid.shape))
+    for unknown in ("sector", "strict", "free"):
+        params = dataclasses.replace(RADIAL, unknown=unknown)
+        boundary = build_boundary(Scan(grid, ranges), params)
+        bearings = display_bearings(n)
+        reference = radial_bounds_mps(boundary.radial, np.array(bearings.u), boundary.radius_mps)
+        np.testing.assert_array_equal(outline_extent_m(boundary, K_S, bearings),
+                                      K_S * np.clip(reference, -params.v_max, params.v_max))
+
+
+@pytest.mark.parametrize("grid", [RING, ScanGrid.from_fov(270.0, 271),
+                                  ScanGrid.from_fov(60.0, 13),
+                                  ScanGrid.from_fov(90.0, 31, rows=5, fov_el_deg=40.0)],
+                         ids=["ring", "270deg", "coarse-60deg", "3d"])
+@pytest.mark.parametrize("near_m", [0.2, 0.6, 1.5])
+def test_halfspace_outline_is_the_row_by_row_extent(grid: ScanGrid, near_m: float) -> None:
+    rng = np.random.default_rng(round(near_m * 10))
+    ranges = np.where(rng.random(grid.shape) < 0.2, np.inf, rng.uniform(near_m, 6.0, grid.shape))
+    boundary = build_boundary(Scan(grid, ranges), EBSM)
+    bearings = display_bearings(72)
+    got = outline_extent_m(boundary, K_S, bearings)
+    for k, deg in enumerate(bearings.degrees):
+        assert got[k] == pytest.approx(K_S * halfspace_extent(boundary, math.radians(deg)),
+                                       rel=1e-9, abs=1e-12)
+
+
+def test_outline_of_a_1081_beam_scan_is_cheap() -> None:
+    import time
+
+    grid = ScanGrid.from_fov(270.0, 1081)
+    rng = np.random.default_rng(6)
+    boundary = build_boundary(Scan(grid, rng.uniform(0.6, 8.0, grid.shape)), EBSM)
+    assert boundary.normals.shape[0] > 1081
+    best = math.inf
+    for _ in range(20):
+        start = time.perf_counter()
+        boundary_outline(boundary, K_S)
+        best = min(best, time.perf_counter() - start)
+    assert best < 2e-3  # ~0.1 ms measured; generous for a loaded machine
