@@ -49,6 +49,7 @@ class NodeCounters:
     scans: int = 0
     states: int = 0
     late_resets: int = 0
+    late_estops: int = 0
     releases: dict[str, int] = dataclasses.field(default_factory=dict)
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
 
@@ -104,6 +105,7 @@ class VehicleNode:
         self._rot = yaw_matrix(self.yaw_rad)
         self._clock_id = clock_id()
         self._holder: int | None = None
+        self._last_holder: int | None = None
         self._holder_seen_s = -math.inf
         self._last_seq = -1
         self._accepted: _Accepted | None = None
@@ -213,6 +215,7 @@ class VehicleNode:
                 "scans": c.scans,
                 "states": c.states,
                 "late_resets": c.late_resets,
+                "late_estops": c.late_estops,
                 "releases": dict(c.releases),
                 "rejected": dict(c.rejected),
                 "holder": self._holder,
@@ -278,6 +281,7 @@ class VehicleNode:
         table[reason] = table.get(reason, 0) + 1
 
     def _release_locked(self, why: str) -> None:
+        self._last_holder = self._holder
         self._holder = None
         self._accepted = None
         self._count(self.counters.releases, why)
@@ -290,6 +294,9 @@ class VehicleNode:
                 self._count(self.counters.rejected, msg.reason)
                 return
             if self._holder is None or msg.master_id != self._holder:
+                if msg.master_id == self._last_holder and msg.flags & vm.SetpointFlag.ESTOP:
+                    self.counters.late_estops += 1  # its stop overtaken by its release
+                    return
                 self.counters.ignored += 1
                 return
             if msg.seq <= self._last_seq:
