@@ -35,8 +35,18 @@ class Recording:
 
 
 def _one_line(exc: BaseException) -> str:
+    """The first line of an exception's text (its type when it has none)."""
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
+
+
+def _float_or_none(text: str | None) -> float | None:
+    """A finite number from a metadata string, else None."""
+    try:
+        value = float(text) if text is not None else math.nan
+    except ValueError:
+        return None
+    return value if math.isfinite(value) else None
 
 
 def _read_indexed(fh: BinaryIO) -> Recording:
@@ -49,8 +59,8 @@ def _read_indexed(fh: BinaryIO) -> Recording:
         messages[channel.topic].append(json.loads(message.data))
     started = None
     for meta in reader.iter_metadata():
-        if meta.name == SESSION_METADATA and "started_s" in meta.metadata:
-            started = float(meta.metadata["started_s"])
+        if meta.name == SESSION_METADATA:
+            started = _float_or_none(meta.metadata.get("started_s"))
     return Recording(messages, started)
 
 
@@ -72,10 +82,10 @@ def _read_linear(fh: BinaryIO) -> Recording:
                 if topic in messages:
                     messages[topic].append(json.loads(record.data))
             elif isinstance(record, Metadata) and record.name == SESSION_METADATA:
-                started = float(record.metadata.get("started_s", "nan"))
+                started = _float_or_none(record.metadata.get("started_s"))
     for found in messages.values():
         found.sort(key=lambda m: m.get("t", 0.0))
-    return Recording(messages, started if started is not None and started == started else None)
+    return Recording(messages, started)
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -137,14 +147,17 @@ def series(messages: list[dict[str, Any]], key: str, index: int | None = None) -
 
 
 def _times(messages: list[dict[str, Any]], t0: float) -> np.ndarray:
+    """The messages' times from ``t0``, s."""
     return series(messages, "t") - t0
 
 
 def _has(a: np.ndarray) -> bool:
+    """True when a series holds at least one number."""
     return bool(np.isfinite(a).any())
 
 
 def _no_data(ax: Any, text: str) -> None:
+    """A grey note in the middle of an empty panel."""
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="0.4")
 
 
@@ -195,6 +208,7 @@ def _velocity_panel(ax: Any, rec: Recording, t0: float) -> None:
 
 
 def _energy_panel(ax: Any, rec: Recording, t0: float) -> None:
+    """``E_p``, ``E_k_hat`` and ``E_d`` of the binding bearing, J."""
     tel = rec.messages["/telemetry"]
     t = _times(tel, t0)
     ax.plot(t, series(tel, "energies.E_p"), label=r"$E_p$")
@@ -215,15 +229,23 @@ def _health_panels(ax: Any, rec: Recording, t0: float) -> None:
         ax[0].fill_between(t, 0, 1, where=degraded, color="tab:red", alpha=0.15,
                            transform=ax[0].get_xaxis_transform(), label="degraded")
     ax[0].set_ylabel("rate [Hz]")
+    ax[0].ticklabel_format(axis="y", useOffset=False)
+    top = float(np.nanmax(rate)) if _has(rate) else 1.0
+    ax[0].set_ylim(0.0, 1.1 * top if math.isfinite(top) and top > 0 else 1.0)
+    most = 1.0
     for key, label in (("frames_bad", "frames bad"), ("faults", "faults"), ("lost", "lost"),
                        ("watchdog_trips", "watchdog trips")):
-        ax[1].step(t, series(tel, f"device.{key}"), where="post", label=label)
+        counts = series(tel, f"device.{key}")
+        ax[1].step(t, counts, where="post", label=label)
+        most = max(most, float(np.nanmax(counts)) if _has(counts) else 0.0)
     ax[1].set_ylabel("device [count]")
+    ax[1].set_ylim(0.0, 1.15 * most)
+    ax[1].yaxis.get_major_locator().set_params(integer=True)
     if not link:
         for a in ax[2:]:
             _no_data(a, "no link in this recording")
         ax[2].set_ylabel("latency [us]")
-        ax[3].set_ylabel("link [count]")
+        ax[3].set_ylabel("scans [count]")
         return
     tl = _times(link, t0)
     p50, p99 = series(link, "latency_us_p50"), series(link, "latency_us_p99")
@@ -233,18 +255,25 @@ def _health_panels(ax: Any, rec: Recording, t0: float) -> None:
     else:
         _no_data(ax[2], "no latency measured (clocks not shared)")
     ax[2].set_ylabel("latency [us]")
-    for key, label in (("scans", "scans"), ("setpoints", "set points sent"),
-                       ("dropped", "scans dropped")):
-        ax[3].plot(tl, series(link, key), label=label)
-    ax[3].set_ylabel("link [count]")
+    ax[3].plot(tl, series(link, "scans"), label="scans received")
+    ax[3].plot(tl, series(link, "dropped"), label="scans dropped")
+    ax[3].set_ylabel("scans [count]")
+    ax[3].set_ylim(bottom=0.0)
+    sent = ax[3].twinx()
+    sent.plot(tl, series(link, "setpoints"), color="tab:gray", ls="--", label="set points sent")
+    sent.set_ylabel("set points [count]")
+    sent.set_ylim(bottom=0.0)
+    sent.legend(loc="lower right", fontsize=8)
+    ax[3].legend(loc="upper left", fontsize=8)
 
 
 def _finish(fig: Any, ax: Any, title: str, png: Path) -> None:
+    """Grids, legends, the title and the time axis; the figure saved and closed."""
     import matplotlib.pyplot as plt
 
     for a in ax:
         a.grid(True, alpha=0.3)
-        if a.get_legend_handles_labels()[0]:
+        if a.get_legend() is None and a.get_legend_handles_labels()[0]:
             a.legend(loc="best", fontsize=8)
     ax[-1].set_xlabel("time [s]")
     fig.suptitle(title)

@@ -3,13 +3,16 @@
 One :meth:`Recorder.record` per poll of the master's snapshot poller splits a
 :func:`haptic.telemetry.snapshot` (and a :func:`haptic.telemetry.boundary_outline`) into the
 channels of ``CHANNELS``; log and publish times are the snapshot's ``t`` on the master's clock,
-in ns. Chunks are small (``CHUNK_BYTES``) so that compressing one never takes long; measured on
-the development machine, a call costs ~90 us median and ~0.4 ms when it closes a chunk (once
-every ~30 calls).
+in ns. Chunks are small (``CHUNK_BYTES``, zstd) so that closing one never takes long. Measured
+on the 2-core development machine: a call costs ~100 us median (~180 us for a session whose
+numbers change every poll), p99 ~250 us when it closes a chunk; ~620 bytes a poll on disk
+(45 MB an hour at 20 Hz). A recording cut short (the master killed) loses its open chunk,
+about the last second; :func:`haptic.plot.read_recording` reads the rest.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import threading
@@ -26,11 +29,14 @@ PROFILE = ""
 LIBRARY = "ebsm-haptics recorder"
 SESSION_METADATA = "session"
 
-_NUM = {"type": ["number", "null"]}
-_INT = {"type": ["integer", "null"]}
-_BOOL = {"type": ["boolean", "null"]}
-_STR = {"type": ["string", "null"]}
-_VEC = {"type": ["array", "null"], "items": {"type": ["number", "null"]}}
+# The schemas keep to what Foxglove's JSON-schema reader takes: one type name per field
+# ("object" with "properties", "array" with typed "items", number, integer, boolean, string);
+# a field that is unknown at a moment is null in the message, which it shows as empty.
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_BOOL = {"type": "boolean"}
+_STR = {"type": "string"}
+_VEC = {"type": "array", "items": {"type": "number"}}
 
 
 def _obj(title: str | None = None, **props: dict) -> dict[str, Any]:
@@ -53,10 +59,10 @@ _LINK = dict(
     up=_BOOL, vehicle_alive=_BOOL, control=_STR, scans=_INT, states=_INT, setpoints=_INT,
     dropped=_INT, latency_us_p50=_NUM, latency_us_p99=_NUM,
 )
-_VEHICLE = dict(min_clearance_m=_NUM, clearance_m=_NUM, position=_VEC)
+_VEHICLE = dict(min_clearance_m=_NUM, clearance_m=_NUM, state_age_s=_NUM, position=_VEC)
 _RENDER = dict(
     command_mode=_STR, handle_m=_VEC, proxy_m=_VEC, command=_VEC, force_n=_VEC, gain=_NUM,
-    penetration_m=_NUM, status=_STR,
+    penetration_m=_NUM, modulation_status=_STR,
 )
 _SETPOINT = dict(v_ref=_VEC, v_star=_VEC, state=_STR, modulated=_BOOL)
 
@@ -64,8 +70,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "/telemetry": _obj(
         "haptic.Telemetry", t=_T, degraded=_BOOL, mode=_STR, shape=_STR, gains=_GAINS,
         energies=_ENERGIES, scan_age_s=_NUM, loop=_LOOP, device=_HEALTH,
-        link={**_obj(**_LINK), "type": ["object", "null"]},
-        vehicle={**_obj(**_VEHICLE), "type": ["object", "null"]},
+        link=_obj(**_LINK), vehicle=_obj(**_VEHICLE),
         **_RENDER, **_SETPOINT,
     ),
     "/boundary": _obj(
@@ -125,7 +130,9 @@ def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None) -> di
 
 class Recorder:
     """An MCAP file being written: one :meth:`record` per poll, :meth:`close` to finalise
-    (also as a context manager); ``started_s`` (the master's clock, s) is kept as metadata."""
+    (also as a context manager); ``started_s`` (the master's clock, s) is kept as metadata.
+    A failing disk never reaches the poller: recording stops, ``error`` says why and
+    :meth:`close` raises it as a one-line :class:`UserError`."""
 
     def __init__(self, path: str | Path, started_s: float,
                  metadata: dict[str, str] | None = None) -> None:
@@ -138,6 +145,7 @@ class Recorder:
         self.path = Path(path)
         self.started_s = float(started_s)
         self.counts = dict.fromkeys(CHANNELS, 0)
+        self.error: str | None = None
         self._lock = threading.Lock()
         self._closed = False
         try:
@@ -146,52 +154,71 @@ class Recorder:
         except OSError as exc:
             raise UserError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
         self._writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=LIBRARY)
-        self._channels: dict[str, int] = {}
-        for topic, schema in SCHEMAS.items():
-            schema_id = self._writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+        try:
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            self._channels: dict[str, int] = {}
+            for topic, schema in SCHEMAS.items():
+                schema_id = self._writer.register_schema(
+                    name=schema["title"], encoding="jsonschema",
+                    data=json.dumps(schema).encode(),
+                )
+                self._channels[topic] = self._writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema_id
+                )
+            wall = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+            self._writer.add_metadata(
+                SESSION_METADATA,
+                {"started_s": repr(self.started_s), "clock": "master monotonic, s",
+                 "wall_clock_at_start": wall} | (metadata or {}),
             )
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_id
-            )
-        wall = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
-        self._writer.add_metadata(
-            SESSION_METADATA,
-            {"started_s": repr(self.started_s), "clock": "master monotonic, s",
-             "wall_clock_at_start": wall} | (metadata or {}),
-        )
+        except OSError as exc:
+            self._fh.close()
+            raise UserError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
 
     def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None) -> None:
         """Write one poll: the snapshot split into its channels at its time ``t``; ignored
-        once closed."""
+        once closed or failed."""
         messages = split(snapshot, outline)
         stamp = max(0, round(float(snapshot["t"]) * 1e9))
         encoded = [(topic, _encode(m)) for topic, m in messages.items()]
         with self._lock:
-            if self._closed:
+            if self._closed or self.error is not None:
                 return
-            for topic, data in encoded:
-                self._writer.add_message(
-                    self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
-                    sequence=self.counts[topic],
-                )
-                self.counts[topic] += 1
+            try:
+                for topic, data in encoded:
+                    self._writer.add_message(
+                        self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
+                        sequence=self.counts[topic],
+                    )
+                    self.counts[topic] += 1
+            except (OSError, ValueError) as exc:
+                self.error = f"recording stopped: {getattr(exc, 'strerror', None) or exc}"
 
     def close(self) -> None:
-        """Finalise the file (summary and index written); safe to call twice."""
+        """Finalise the file (summary and index written); safe to call twice; a one-line
+        UserError when the recording failed."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             try:
-                self._writer.finish()
+                if self.error is None:
+                    self._writer.finish()
+            except (OSError, ValueError) as exc:
+                self.error = f"cannot finish: {getattr(exc, 'strerror', None) or exc}"
             finally:
-                self._fh.close()
+                with contextlib.suppress(OSError):
+                    self._fh.close()
+        if self.error is not None:
+            raise UserError(f"{self.path}: {self.error}")
 
     def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()
+            return
+        with contextlib.suppress(UserError):
+            self.close()

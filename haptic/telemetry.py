@@ -1,15 +1,18 @@
 """Snapshots of the running master for the console and the recorder (SPEC §3).
 
 :func:`snapshot` reads what the loop last published (frozen set point and render results, the
-device's counters) without locks and without touching the device, so a 10-30 Hz poller thread
-can call it while the 1 kHz loop runs; :func:`boundary_outline` is the E-DKB along horizontal
+device's counters) without locks and without touching the device, so a 10-30 Hz poller can
+call it while the 1 kHz loop runs; :func:`boundary_outline` is the E-DKB along horizontal
 display bearings, what the console draws and the recorder keeps of each boundary.
 
-Costs on the development machine (median of 2000 calls, Python 3.11, numpy 2): ``snapshot`` of
-a running loop with a link and a vehicle view ~25 us (the link's latency percentiles are
-refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are); ``boundary_outline``
-with 72 bearings of a 1081-beam, 270-degree scan (1085 rows) ~120 us (halfspace) and ~30 us
-(radial).
+Costs on the 2-core development machine (Python 3.11, numpy 2.4, median / p99 of 2000 calls):
+``snapshot`` of a running loop with a link and a vehicle view 24 / 47 us (the link's latency
+percentiles are refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are);
+``boundary_outline`` with 72 bearings of a 1081-beam 270-degree scan (1082 rows) 116 / 228 us
+(halfspace), 14 / 29 us (radial). Any Python thread beside the loop still competes for the GIL:
+a 20 Hz thread doing snapshot, outline and record raised the loop's period error p99 from
+3-16 us to 80-560 us there; waiting for the loop's slack first (:func:`wait_for_slack`) brought
+it to 2-100 us on a quiet machine. The SPEC §8 figures need the recording in another process.
 """
 
 from __future__ import annotations
@@ -119,7 +122,7 @@ def _link(link: LinkLike) -> dict[str, Any]:
     }
 
 
-def _vehicle(view: ViewLike | None, link: LinkLike | None) -> dict[str, Any]:
+def _vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> dict[str, Any]:
     """The vehicle as the master saw it: least clearance so far and position (the view), the
     newest state's own clearance (m) and its age (s) when a link is given."""
     out: dict[str, Any] = {"min_clearance_m": None, "position": None}
@@ -130,9 +133,11 @@ def _vehicle(view: ViewLike | None, link: LinkLike | None) -> dict[str, Any]:
         mc = out.get("min_clearance_m")
         out["min_clearance_m"] = None if mc is None else _num(mc)
     out["clearance_m"] = None
+    out["state_age_s"] = None
     latest = link.latest_state() if link is not None else None
     if latest is not None:
-        state, _ = latest
+        state, received_s = latest
+        out["state_age_s"] = _num(now_s - received_s)
         if state.flags & vm.StateFlag.HAS_CLEARANCE:
             out["clearance_m"] = _num(state.clearance_m)
         if out["position"] is None and state.flags & vm.StateFlag.HAS_POSITION:
@@ -173,7 +178,7 @@ def snapshot(
         "force_n": None,
         "gain": None,
         "penetration_m": None,
-        "status": None,
+        "modulation_status": None,
         "v_ref": _vec(sp.v_ref) if sp is not None else None,
         "v_star": _vec(sp.v_star) if sp is not None else None,
         "modulated": bool(sp.modulated) if sp is not None else False,
@@ -210,14 +215,36 @@ def snapshot(
             "force_n": _vec(rendered.force_n),
             "gain": _num(rendered.gain),
             "penetration_m": _num(rendered.penetration_m),
-            "status": m.status,
+            "modulation_status": m.status,
             "energies": {"E_p": _num(m.e_p), "E_k_hat": _num(m.e_k_hat), "E_d": _num(m.e_d)},
         }
     if link is not None:
         out["link"] = _link(link)
     if link is not None or view is not None:
-        out["vehicle"] = _vehicle(view, link)
+        out["vehicle"] = _vehicle(view, link, t)
     return out
+
+
+def wait_for_slack(loop: HapticLoop, need_s: float, timeout_s: float = 0.01) -> bool:
+    """Sleep (the GIL released) until the running loop has just finished a tick and ``need_s``
+    remain before it starts spinning for the next deadline; False after ``timeout_s``, True at
+    once when the loop is not running. For a poller thread in the loop's process, before each
+    piece of its work (``HapticLoop.run`` paces on ``time.perf_counter``, as this does)."""
+    stats = loop.stats
+    period = 1.0 / loop.haptic.rate_hz
+    spin = loop.haptic.spin_us * 1e-6
+    end = time.perf_counter() + timeout_s
+    while True:
+        now = time.perf_counter()
+        last = stats.last_s
+        if last is None or now - last > 3.0 * period:
+            return True
+        if now + need_s <= last + period - spin:
+            return True
+        if now > end:
+            return False
+        cost = float(stats.cost[(stats.count - 1) % stats.cost.size])
+        time.sleep(min(max(last + period + cost + 3e-5 - now, 2e-5), max(end - now, 0.0)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -13,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from ebsm.boundary import Boundary, build_boundary, radial_bounds_mps
@@ -30,7 +31,13 @@ from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.plot import plot_recording, read_recording
 from haptic.recorder import CHANNELS, SCHEMAS, Recorder
-from haptic.telemetry import boundary_outline, display_bearings, outline_extent_m, snapshot
+from haptic.telemetry import (
+    boundary_outline,
+    display_bearings,
+    outline_extent_m,
+    snapshot,
+    wait_for_slack,
+)
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript
 
@@ -148,6 +155,11 @@ def session(rig, tmp_path: Path) -> Session:
     return Session(path, snaps, outlines, loop)
 
 
+def strict(name: str) -> None:
+    """Strict JSON: no NaN or Infinity (Foxglove's JSON.parse refuses them)."""
+    raise AssertionError(f"{name} in a message")
+
+
 def read_back(path: Path) -> tuple[dict, dict[str, list], dict[str, list[tuple[int, int]]]]:
     """Summary channels by topic, decoded messages and (log, publish) times per topic."""
     messages: dict[str, list] = {t: [] for t in CHANNELS}
@@ -158,7 +170,7 @@ def read_back(path: Path) -> tuple[dict, dict[str, list], dict[str, list[tuple[i
         assert summary is not None
         channels = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
         for _schema, channel, message in reader.iter_messages():
-            messages[channel.topic].append(json.loads(message.data))
+            messages[channel.topic].append(json.loads(message.data, parse_constant=strict))
             times[channel.topic].append((message.log_time, message.publish_time))
     return channels, messages, times
 
@@ -176,12 +188,58 @@ def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> 
         assert schema.encoding == "jsonschema"
         js = json.loads(schema.data)
         assert js == SCHEMAS[topic] and js["type"] == "object"
-        for m in messages[topic]:  # every field is declared (Foxglove's message paths)
-            assert set(m) <= set(js["properties"]), topic
         stamps = [round(m["t"] * 1e9) for m in messages[topic]]
         assert times[topic] == [(s, s) for s in stamps]
         assert stamps == sorted(stamps)
     assert [m["t"] for m in messages["/telemetry"]] == [s["t"] for s in session.snapshots]
+
+
+FOXGLOVE_SCALARS = {"number": (int, float), "integer": (int,), "boolean": (bool,),
+                    "string": (str,)}
+
+
+def check_foxglove_schema(schema: dict, where: str) -> None:
+    """The subset of JSON Schema Foxglove's reader accepts (``parseJsonSchema`` of its
+    mcap-support package): objects with properties, typed arrays, one type name per field."""
+    assert schema["type"] == "object" and isinstance(schema["properties"], dict), where
+    for name, field in schema["properties"].items():
+        kind = field["type"]
+        assert isinstance(kind, str), f"{where}.{name}: one type name, got {kind!r}"
+        if kind == "object":
+            check_foxglove_schema(field, f"{where}.{name}")
+        elif kind == "array":
+            assert field["items"]["type"] in FOXGLOVE_SCALARS, f"{where}.{name}"
+        else:
+            assert kind in FOXGLOVE_SCALARS, f"{where}.{name}: {kind}"
+
+
+def conforms(value: object, schema: dict, where: str) -> None:
+    """``value`` is null or of the schema's type, every field of an object declared."""
+    if value is None:
+        return
+    kind = schema["type"]
+    if kind == "object":
+        assert isinstance(value, dict), where
+        assert set(value) <= set(schema["properties"]), f"{where}: undeclared fields"
+        for k, v in value.items():
+            conforms(v, schema["properties"][k], f"{where}.{k}")
+    elif kind == "array":
+        assert isinstance(value, list), where
+        for i, v in enumerate(value):
+            conforms(v, schema["items"], f"{where}[{i}]")
+    else:
+        ok = isinstance(value, FOXGLOVE_SCALARS[kind])
+        ok = ok and (kind == "boolean" or not isinstance(value, bool))
+        assert ok, f"{where}: {value!r} is not {kind}"
+
+
+def test_every_message_fits_a_schema_foxglove_reads(session: Session) -> None:
+    channels, messages, _ = read_back(session.path)
+    for topic, (_channel, schema) in channels.items():
+        js = json.loads(schema.data)
+        check_foxglove_schema(js, topic)
+        for m in messages[topic]:
+            conforms(m, js, topic)
 
 
 def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Session) -> None:
@@ -218,6 +276,7 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     assert clearances == pytest.approx([1.2 - 0.02 * (i + 1) for i in range(len(veh))])
     assert veh[-1]["min_clearance_m"] == pytest.approx(clearances[-1])
     assert veh[-1]["position"] == pytest.approx([1.2 - clearances[-1], 0.0, 1.0])
+    assert veh[-1]["state_age_s"] == 0.0
     bnd = messages["/boundary"][-1]
     assert bnd["extent_m"] == pytest.approx(session.outlines[-1]["extent_m"])
     assert bnd["nearest"]["lambda_m"] == pytest.approx(1.2)
@@ -237,8 +296,24 @@ def test_an_unfinished_recording_still_reads(session: Session, tmp_path: Path) -
     data = session.path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) - 200])  # footer and part of the summary gone
+    with cut.open("rb") as fh, pytest.raises(McapError):  # the index is gone
+        list(make_reader(fh).iter_messages())
     rec = read_recording(cut)
-    assert len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS
+    assert len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS and rec.started_s == 0.0
+
+
+def test_a_recording_cut_mid_chunk_reads_up_to_the_cut(tmp_path: Path) -> None:
+    path = tmp_path / "long.mcap"
+    with Recorder(path, started_s=0.0) as rec:
+        for k in range(400):
+            rec.record({"t": k * 0.05, "v_ref": [0.1, 0.0, 0.0], "state": "ok",
+                        "loop": {"rate_hz": 1000.0 + k}}, {"extent_m": [0.01 * k] * 72})
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    tel = read_recording(cut).messages["/telemetry"]
+    assert 0 < len(tel) < 400
+    assert [m["t"] for m in tel] == [k * 0.05 for k in range(len(tel))]
 
 
 def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_path) -> None:
@@ -256,13 +331,51 @@ def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_p
     assert first["loop"]["rate_hz"] == 0.0 and first["scan_age_s"] is None
 
 
+def test_non_finite_numbers_are_recorded_as_null(tmp_path: Path) -> None:
+    path = tmp_path / "nan.mcap"
+    with Recorder(path, started_s=0.0) as rec:
+        rec.record({"t": 1.0, "gain": math.nan, "loop": {"rate_hz": math.inf},
+                    "v_ref": [0.1, -math.inf, 0.0]})
+    _, messages, _ = read_back(path)
+    tel = messages["/telemetry"][0]
+    assert tel["gain"] is None and tel["loop"]["rate_hz"] is None
+    assert tel["v_ref"] == [0.1, None, 0.0] and messages["/setpoint"][0]["v_ref"] == tel["v_ref"]
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_full_disk_stops_the_recording_not_the_poller(rig) -> None:
+    loop, *_ = rig
+    rec = Recorder("/dev/full", started_s=0.0)
+    for k in range(200):  # past the first chunk
+        rec.record(snapshot(loop, now_s=k * 0.05), {"pad": "x" * 1000})
+    assert rec.error is not None and "No space left" in rec.error
+    written = rec.counts["/telemetry"]
+    rec.record(snapshot(loop, now_s=11.0))
+    assert rec.counts["/telemetry"] == written
+    with pytest.raises(UserError) as err:
+        rec.close()
+    assert "\n" not in str(err.value) and "/dev/full" in str(err.value)
+    rec.close()
+
+
 def test_a_closed_recorder_ignores_further_polls(rig, tmp_path: Path) -> None:
     loop, *_ = rig
     rec = Recorder(tmp_path / "closed.mcap", started_s=0.0)
     rec.close()
     rec.record(snapshot(loop, now_s=1.0))
     rec.close()
-    assert rec.counts["/telemetry"] == 0
+    assert rec.counts["/telemetry"] == 0 and rec.error is None
+
+
+def test_wait_for_slack_returns_in_the_window_after_a_tick(rig) -> None:
+    import time
+
+    loop, *_ = rig
+    start = time.perf_counter()
+    assert wait_for_slack(loop, 3e-4)  # not running: nothing to wait for
+    loop.stats.record(time.perf_counter() - 1e-4, 0.0, 5e-5)  # a tick ended just now
+    assert wait_for_slack(loop, 3e-4)
+    assert time.perf_counter() - start < 0.05
 
 
 @pytest.mark.parametrize("content", [None, "this is not a recording\n", "", "dir"])
