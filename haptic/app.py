@@ -45,24 +45,26 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 STATUS_PERIOD_S = 0.5
 
 
-def vehicle_link(link: LinkParams, listen: str | None = None) -> LinkParams:
-    """The vehicle's ``[link]``: listen on ``listen`` when given, else on the loopback default
-    when neither side is configured."""
-    if listen is not None:
-        return dataclasses.replace(link, listen=listen, connect="")
+def _side(link: LinkParams, role: str, endpoints: str | None) -> LinkParams:
+    """``[link]`` for the side that ``role``s ("listen" or "connect"): on ``endpoints`` when
+    given (and nothing the other way), else on the loopback default when neither side is
+    configured, else as configured."""
+    other = "connect" if role == "listen" else "listen"
+    if endpoints is not None:
+        return dataclasses.replace(link, **{role: endpoints, other: ""})
     if not link.listen and not link.connect:
-        return dataclasses.replace(link, listen=DEFAULT_ENDPOINT)
+        return dataclasses.replace(link, **{role: DEFAULT_ENDPOINT})
     return link
+
+
+def vehicle_link(link: LinkParams, listen: str | None = None) -> LinkParams:
+    """The vehicle's ``[link]``: it listens (``listen``, or the loopback default)."""
+    return _side(link, "listen", listen)
 
 
 def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
-    """The master's ``[link]``: connect to ``connect`` when given, else to the loopback default
-    when neither side is configured."""
-    if connect is not None:
-        return dataclasses.replace(link, connect=connect, listen="")
-    if not link.listen and not link.connect:
-        return dataclasses.replace(link, connect=DEFAULT_ENDPOINT)
-    return link
+    """The master's ``[link]``: it connects (``connect``, or the loopback default)."""
+    return _side(link, "connect", connect)
 
 
 @contextlib.contextmanager
