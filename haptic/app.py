@@ -24,7 +24,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from firmware_iface import vehicle_messages as vm
@@ -43,6 +43,7 @@ from sim_device.vehicle_node import VehicleNode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 STATUS_PERIOD_S = 0.5
+RECORD_PERIOD_S = 0.05
 
 
 def _side(link: LinkParams, role: str, endpoints: str | None) -> LinkParams:
@@ -175,17 +176,12 @@ def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop
 
 
 def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
-           stop: threading.Event, watcher: ConfigWatcher | None = None,
-           recorder: Recorder | None = None) -> None:
-    """The slow side of the master: the vehicle view and the recording at 20 Hz, the status
-    line and the config reload at 2 Hz."""
+           stop: threading.Event, watcher: ConfigWatcher | None = None) -> None:
+    """The slow side of the master: the vehicle view at 20 Hz, the status line and the config
+    reload at 2 Hz."""
     k = 0
     while not stop.wait(0.05):
         view.update(link)
-        if recorder is not None:
-            latest = loop.mailbox.latest()
-            outline = None if latest is None else boundary_outline(latest[0], loop.gains().k_s)
-            recorder.record(snapshot(loop, link, view), outline)
         k += 1
         if k % round(STATUS_PERIOD_S / 0.05):
             continue
@@ -193,6 +189,27 @@ def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
             print(("\n" if live else "") + f"haptic: {line}", file=sys.stderr, flush=True)
         if live:
             print("\r" + _status_line(loop, link), end="", file=sys.stderr, flush=True)
+
+
+def _slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
+                recorder: Recorder | None) -> Callable[[], None]:
+    """The loop's idle work: the link's slice, and with a recorder one snapshot at
+    ``RECORD_PERIOD_S``, both in the loop's own slack so no other thread takes the GIL."""
+    if recorder is None:
+        return link.service
+    due = [0.0]
+
+    def work() -> None:
+        link.service()
+        now = loop.clock()
+        if now < due[0]:
+            return
+        due[0] = now + RECORD_PERIOD_S
+        latest = loop.mailbox.latest()
+        outline = None if latest is None else boundary_outline(latest[0], loop.gains().k_s)
+        recorder.record(snapshot(loop, link, view, now_s=now), outline)
+
+    return work
 
 
 def run_master(cfg: Config, duration_s: float | None, live: bool,
@@ -212,14 +229,13 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         )
         reload = ConfigWatcher(files or [], cfg,
                                lambda new, name, value: _set_tunable(new, loop, name, value))
-        watcher = threading.Thread(target=_watch,
-                                   args=(loop, link, view, live, stop, reload, recorder),
+        watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop, reload),
                                    daemon=True)
         watcher.start()
         stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)
         stopper.start()
         try:
-            loop.run(duration_s, idle=link.service)
+            loop.run(duration_s, idle=_slack_work(loop, link, view, recorder))
         finally:
             stop.set()
             watcher.join(timeout=1.0)

@@ -87,10 +87,6 @@ class Config:
             return dataclasses.replace(d, kind=self.haptic.mode)
         return d
 
-    def vector3(self, values: list[float]) -> list[float]:
-        """A scenario vector padded to 3 components (z = 0 in 2-D)."""
-        return [float(v) for v in values] + [0.0] * (3 - len(values))
-
 
 def _where(source: str, section: str | None, key: str) -> str:
     return f"{source}: [{section}] {key}" if section else f"{source}: {key}"

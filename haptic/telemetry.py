@@ -9,10 +9,9 @@ Costs on the 2-core development machine (Python 3.11, numpy 2.4, median / p99 of
 ``snapshot`` of a running loop with a link and a vehicle view 24 / 47 us (the link's latency
 percentiles are refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are);
 ``boundary_outline`` with 72 bearings of a 1081-beam 270-degree scan (1082 rows) 116 / 228 us
-(halfspace), 14 / 29 us (radial). Any Python thread beside the loop still competes for the GIL:
-a 20 Hz thread doing snapshot, outline and record raised the loop's period error p99 from
-3-16 us to 80-560 us there; waiting for the loop's slack first (:func:`wait_for_slack`) brought
-it to 2-100 us on a quiet machine. The SPEC §8 figures need the recording in another process.
+(halfspace), 14 / 29 us (radial). A Python thread doing this beside the loop competes for the
+GIL (a 20 Hz thread raised the loop's period error p99 from 3-16 us to 80-560 us), so the
+master records from the loop's own slack instead (``haptic.app``).
 """
 
 from __future__ import annotations
@@ -223,28 +222,6 @@ def snapshot(
     if link is not None or view is not None:
         out["vehicle"] = _vehicle(view, link, t)
     return out
-
-
-def wait_for_slack(loop: HapticLoop, need_s: float, timeout_s: float = 0.01) -> bool:
-    """Sleep (the GIL released) until the running loop has just finished a tick and ``need_s``
-    remain before it starts spinning for the next deadline; False after ``timeout_s``, True at
-    once when the loop is not running. For a poller thread in the loop's process, before each
-    piece of its work (``HapticLoop.run`` paces on ``time.perf_counter``, as this does)."""
-    stats = loop.stats
-    period = 1.0 / loop.haptic.rate_hz
-    spin = loop.haptic.spin_us * 1e-6
-    end = time.perf_counter() + timeout_s
-    while True:
-        now = time.perf_counter()
-        last = stats.last_s
-        if last is None or now - last > 3.0 * period:
-            return True
-        if now + need_s <= last + period - spin:
-            return True
-        if now > end:
-            return False
-        cost = float(stats.cost[(stats.count - 1) % stats.cost.size])
-        time.sleep(min(max(last + period + cost + 3e-5 - now, 2e-5), max(end - now, 0.0)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

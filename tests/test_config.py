@@ -121,7 +121,6 @@ def test_default_vectors_follow_dims() -> None:
     cfg = parse({"dims": 3})
     assert cfg.vehicle.position == [0.0, 0.0, 0.0]
     assert cfg.vehicle.velocity == [0.0, 0.0, 0.0]
-    assert defaults().vector3([1, 2]) == [1.0, 2.0, 0.0]
 
 
 def _rendered_sections(text: str) -> dict[str | None, list[str]]:

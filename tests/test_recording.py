@@ -36,7 +36,6 @@ from haptic.telemetry import (
     display_bearings,
     outline_extent_m,
     snapshot,
-    wait_for_slack,
 )
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript
@@ -365,17 +364,6 @@ def test_a_closed_recorder_ignores_further_polls(rig, tmp_path: Path) -> None:
     rec.record(snapshot(loop, now_s=1.0))
     rec.close()
     assert rec.counts["/telemetry"] == 0 and rec.error is None
-
-
-def test_wait_for_slack_returns_in_the_window_after_a_tick(rig) -> None:
-    import time
-
-    loop, *_ = rig
-    start = time.perf_counter()
-    assert wait_for_slack(loop, 3e-4)  # not running: nothing to wait for
-    loop.stats.record(time.perf_counter() - 1e-4, 0.0, 5e-5)  # a tick ended just now
-    assert wait_for_slack(loop, 3e-4)
-    assert time.perf_counter() - start < 0.05
 
 
 @pytest.mark.parametrize("content", [None, "this is not a recording\n", "", "dir"])
