@@ -25,10 +25,21 @@ from ebsm.scan import Scan
 from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
 from firmware_iface.params import DeviceParams
-from firmware_iface.realtime import TickStats
+from firmware_iface.realtime import TickStats, realtime_permitted
 from firmware_iface.transports import device_from_params
-from haptic.app import free_tcp_port, interrupt_and_reap, master, vehicle_process
+from haptic.app import (
+    RecordingSlot,
+    VehicleView,
+    console_actions,
+    console_hello,
+    free_tcp_port,
+    interrupt_and_reap,
+    master,
+    slack_work,
+    vehicle_process,
+)
 from haptic.config import load_all
+from haptic.console_link import ConsoleServer
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.reproduce import scenario_path
@@ -38,6 +49,9 @@ from sim_device.hand import ForceScript, TargetHand
 DURATION_S = {TINY: 0.5, QUICK: 5.0, FULL: 60.0}
 TICKS = {TINY: 300, QUICK: 5000, FULL: 30000}
 SCAN_RATE_HZ = 40.0
+RT_PRIORITY = 50
+"""SCHED_FIFO priority of the loop thread in the headline run, as a master PC would set
+``[haptic] rt_priority`` (needs root or CAP_SYS_NICE; the run says when it was refused)."""
 TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0}
 _CHANNELS = itertools.count()
 
@@ -116,20 +130,60 @@ def _device_only(path: str, duration: float) -> dict:
     return _figures(stats, device)
 
 
-def _with_link(path: str, duration: float) -> dict:
-    """The real master (``haptic.app.master``: loop, zenoh link with its decoding and boundary
-    building threads, status watcher) against the emulator and ``haptic vehicle-sim`` flying
-    the paper's static scenario with a 1081-beam scanner at 40 Hz."""
+@contextlib.contextmanager
+def _console_process(seconds: float) -> Iterator[tuple[int, int, subprocess.Popen]]:
+    """The operator console (Textual, rendering headless) in its own process on a fresh pair
+    of pipes; yields the master's ends (commands in, telemetry out) and the process."""
+    cmd_r, cmd_w = os.pipe()
+    tel_r, tel_w = os.pipe()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "haptic.console", str(tel_r), str(cmd_w), "--seconds",
+         str(seconds), "--headless"],
+        pass_fds=(tel_r, cmd_w), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    os.close(tel_r)
+    os.close(cmd_w)
+    try:
+        ready, _, _ = select.select([cmd_r], [], [], 30.0)
+        if not ready:
+            raise RuntimeError("the console did not start")
+        yield cmd_r, tel_w, proc
+    finally:
+        interrupt_and_reap(proc, 5.0)
+        for fd in (cmd_r, tel_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0) -> dict:
+    """The real master (``haptic.app.master``: loop, zenoh link served in the loop's slack)
+    against the emulator and ``haptic vehicle-sim`` flying the paper's static scenario; with
+    ``console`` the operator console in its own process served from the slack too; the loop
+    thread at SCHED_FIFO ``rt_priority`` when given (``[haptic] rt_priority``)."""
     files = [str(scenario_path("paper_static.toml"))]
     cfg = load_all(files)
-    cfg = dataclasses.replace(cfg, device=DeviceParams(
-        transport="serial", url=path, master_watchdog_ms=20.0))
+    cfg = dataclasses.replace(
+        cfg, device=DeviceParams(transport="serial", url=path, master_watchdog_ms=20.0),
+        haptic=dataclasses.replace(cfg.haptic, rt_priority=rt_priority))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with vehicle_process(files, endpoint, duration + 30.0), master(cfg, endpoint) as (loop, link):
-        stats = loop.run(duration, idle=link.service)
+    with contextlib.ExitStack() as stack:
+        if console:  # started first and drawing, as when the console starts the master
+            cmd_r, tel_w, _proc = stack.enter_context(_console_process(duration + 60.0))
+        stack.enter_context(vehicle_process(files, endpoint, duration + 30.0))
+        loop, link = stack.enter_context(master(cfg, endpoint))
+        view = VehicleView()
+        recording = RecordingSlot(loop, cfg, None)
+        server = None
+        if console:
+            server = ConsoleServer(loop, cmd_r, tel_w,
+                                   console_actions(cfg, loop, recording, None),
+                                   console_hello(cfg, loop, False), link, view)
+        stats = loop.run(duration, idle=slack_work(loop, link, view, recording, server))
         out = _figures(stats, loop.device)
         out["link"] = {k: link.stats()[k] for k in ("scans", "setpoints", "latency_us",
                                                     "dropped")}
+        if server is not None:
+            out["console"] = {"telemetry_sent": server.sent, "dropped": server.writer.dropped}
     return out
 
 
@@ -138,14 +192,24 @@ def loop_benchmark(quick: bool) -> dict:
     emulate`` (serial protocol on a pseudo-terminal, its own process): with the zenoh link and
     a simulated vehicle process running (the SPEC's figures), and with the device alone."""
     duration = DURATION_S[size(quick)]
+    rt = RT_PRIORITY if realtime_permitted(RT_PRIORITY) else 0
     with _emulator("serial") as path:
-        with_link = _with_link(path, duration)
+        with_console = _with_link(path, duration, console=True, rt_priority=rt)
+        default_scheduling = _with_link(path, duration, console=True) if rt else None
+        without_console = _with_link(path, duration, console=False)
         alone = _device_only(path, duration)
-    return with_link | {
+    return with_console | {
         "duration_s": duration,
+        "rt_priority": rt,
+        "default_scheduling": default_scheduling,
+        "without_console": without_console,
         "device_only": alone,
         "setup": "admittance; joystick emulator process on a pty (serial); vehicle-sim process "
-                 "over zenoh on loopback, 1081-beam scans at 40 Hz",
+                 "over zenoh on loopback (the paper's static scene); the operator console "
+                 "(Textual, headless) in its own process, served from the loop's slack at "
+                 f"15 Hz; the loop thread at SCHED_FIFO {rt} ([haptic] rt_priority; 0 = not "
+                 "permitted here). default_scheduling: the same without SCHED_FIFO; "
+                 "without_console: no console, no SCHED_FIFO; device_only: no link either",
         "targets": TARGETS,
     }
 
@@ -199,11 +263,19 @@ def tick_us_benchmark(quick: bool) -> dict:
 
 
 def loop_line(r: dict) -> str:
-    """One line for the report."""
+    """One line for the report: the headline run, then the others' p99 / p999 / overruns."""
+
+    def brief(x: dict) -> str:
+        e = x["period_error_us"]
+        return f"p99 {e['p99']:.0f} p999 {e['p999']:.0f} us {x['overruns']} overruns"
+
     e = r["period_error_us"]
-    return (f"{r['rate_hz']:.1f} Hz for {r['duration_s']:g} s: period error p50 {e['p50']:.0f} "
-            f"p99 {e['p99']:.0f} p999 {e['p999']:.0f} max {e['max']:.0f} us, overruns "
-            f"{r['overruns']} (target p99 <= 50, p999 <= 250, 0)")
+    others = [f"{name.replace('_', ' ')}: {brief(r[name])}"
+              for name in ("default_scheduling", "without_console", "device_only") if r.get(name)]
+    return (f"{r['rate_hz']:.1f} Hz for {r['duration_s']:g} s with link and console, "
+            f"SCHED_FIFO {r['rt_priority']}: period error p50 {e['p50']:.0f} p99 {e['p99']:.0f} "
+            f"p999 {e['p999']:.0f} max {e['max']:.0f} us, overruns {r['overruns']} (target p99 "
+            f"<= 50, p999 <= 250, 0); " + "; ".join(others))
 
 
 def tick_line(r: dict) -> str:

@@ -6,7 +6,7 @@ import dataclasses
 
 from ebsm.params import at_least, at_most, non_negative, param, positive
 
-KINDS = ("admittance", "impedance")
+KINDS = ("admittance", "impedance", "dual")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -14,7 +14,8 @@ class DeviceSpec:
     """What a joystick can do; every clamp of the renderer derives from it.
 
     ``kind``: admittance devices sense force and are position-controlled, impedance devices
-    sense position and are force-controlled.
+    sense position and are force-controlled, dual devices do both (a force sensor and
+    force-controlled motors: either rendering mode, switchable while running).
     """
 
     kind: str
@@ -74,7 +75,8 @@ class DeviceParams:
     record: str = param("", "record the device traffic to this .blf or .asc file")
     replay: str = param("", "the .blf or .asc file the replay transport plays back")
     preset: str = param("sim", "device spec preset: " + " | ".join(PRESETS), choices=tuple(PRESETS))
-    kind: str = param("", 'override the preset: "admittance" | "impedance"', choices=("", *KINDS))
+    kind: str = param("", 'override the preset: "admittance" | "impedance" | "dual"',
+                      choices=("", *KINDS))
     workspace_radius: float = param(0.0, "m, override the preset (0 = preset)", non_negative)
     max_force: float = param(0.0, "N, override the preset (0 = preset)", non_negative)
     max_stiffness: float = param(

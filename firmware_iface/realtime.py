@@ -78,6 +78,16 @@ class TickStats:
         oldest = self._recent[(self.count - n) % self._recent.size]
         return (n - 1) / (newest - oldest) if newest > oldest else math.inf
 
+    def recent_lateness_us(self, n: int = 1000) -> tuple[float, float]:
+        """Period error (start lateness) p99 and max over the last ``n`` ticks, us (cheap
+        enough for a 15 Hz console: ``n`` values, not the whole ring)."""
+        k = min(self.count, n, self.lateness.size)
+        if k == 0:
+            return 0.0, 0.0
+        idx = (self.count - 1 - np.arange(k)) % self.lateness.size
+        recent = self.lateness[idx]
+        return float(np.percentile(recent, 99.0)) * 1e6, float(recent.max()) * 1e6
+
     def report(self) -> TimingReport:
         """Percentiles over the ticks kept in the ring."""
         n = min(self.count, self.lateness.size)
@@ -130,6 +140,20 @@ def realtime(priority: int, cpu: int) -> Iterator[None]:
         if old_affinity is not None:
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, old_affinity)
+
+
+def realtime_permitted(priority: int) -> bool:
+    """True when this process may take SCHED_FIFO ``priority`` (root or CAP_SYS_NICE); the
+    calling thread's policy is left as it was."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, policy, param)
+    return True
 
 
 @contextlib.contextmanager

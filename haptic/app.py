@@ -28,17 +28,20 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from firmware_iface import vehicle_messages as vm
+from firmware_iface.lines import LineWriter
 from firmware_iface.zenoh_session import LinkParams
 from haptic.config import Config
+from haptic.console_link import ConsoleActions, ConsoleServer
 from haptic.devices import SIM_MASTER_WATCHDOG_MS, open_device
 from haptic.errors import UserError
+from haptic.limits import LimitReport
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
 from haptic.params import TUNABLES
 from haptic.recorder import Recorder
 from haptic.reload import ConfigWatcher
 from haptic.scenario import offline_scenario
-from haptic.telemetry import boundary_outline, snapshot
+from haptic.telemetry import boundary_outline, scan_points, snapshot
 from sim_device.vehicle_node import VehicleNode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -191,42 +194,162 @@ def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
             print("\r" + _status_line(loop, link), end="", file=sys.stderr, flush=True)
 
 
-def _slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
-                recorder: Recorder | None) -> Callable[[], None]:
-    """The loop's idle work: the link's slice, and with a recorder one snapshot at
-    ``RECORD_PERIOD_S``, both in the loop's own slack so no other thread takes the GIL."""
-    if recorder is None:
-        return link.service
+class RecordingSlot:
+    """The session's recording, started and stopped while running (``--record`` or the
+    console's key); written from the loop's slack."""
+
+    def __init__(self, loop: HapticLoop, cfg: Config, path: str | None) -> None:
+        self.loop = loop
+        self.cfg = cfg
+        self.path = path
+        self.recorder: Recorder | None = None
+        self.error: str | None = None
+
+    def start(self) -> str:
+        """Open a recording (at ``path``, else a new timestamped file in ``recordings/``)."""
+        if self.recorder is not None:
+            return f"recording to {self.recorder.path}"
+        path = self.path or time.strftime("recordings/haptic-%Y%m%d-%H%M%S.mcap")
+        self.recorder = Recorder(path, self.loop.clock(), {"config": self.cfg.source})
+        self.path = None
+        return f"recording to {path}"
+
+    def stop(self) -> str:
+        """Finish the recording (its index written); the one-line error when it failed."""
+        recorder, self.recorder = self.recorder, None
+        if recorder is None:
+            return "not recording"
+        try:
+            recorder.close()
+        except UserError as exc:
+            self.error = str(exc)
+            raise ValueError(str(exc)) from None
+        return f"recorded {sum(recorder.counts.values())} messages to {recorder.path}"
+
+    def close(self) -> None:
+        """Finish the open recording, if any; a one-line UserError when it failed."""
+        try:
+            self.stop()
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+
+    def toggle(self) -> str:
+        """Start when stopped, stop when recording."""
+        try:
+            return self.stop() if self.recorder is not None else self.start()
+        except UserError as exc:
+            raise ValueError(str(exc)) from None
+
+    @property
+    def current(self) -> str | None:
+        """The path being recorded to, or None."""
+        return None if self.recorder is None else str(self.recorder.path)
+
+    def record(self, link: MasterLink, view: VehicleView, now_s: float) -> None:
+        """One poll into the open recording (nothing when none is open)."""
+        recorder = self.recorder
+        if recorder is None:
+            return
+        latest = self.loop.mailbox.latest()
+        outline = scan = None
+        if latest is not None:
+            outline = boundary_outline(latest[0], self.loop.gains().k_s)
+            scan = scan_points(latest[0])
+        recorder.record(snapshot(self.loop, link, view, now_s=now_s), outline, scan)
+
+
+def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
+                recording: RecordingSlot, console: ConsoleServer | None) -> Callable[[], None]:
+    """The loop's idle work: the link's slice, a recording poll every ``RECORD_PERIOD_S``
+    while recording, and the console's slice; all in the loop's own slack so no other thread
+    takes the GIL. Each slice does one of the recording and the console (the link always),
+    so no slack runs long."""
     due = [0.0]
 
     def work() -> None:
         link.service()
         now = loop.clock()
-        if now < due[0]:
-            return
-        due[0] = now + RECORD_PERIOD_S
-        latest = loop.mailbox.latest()
-        outline = None if latest is None else boundary_outline(latest[0], loop.gains().k_s)
-        recorder.record(snapshot(loop, link, view, now_s=now), outline)
+        if recording.recorder is not None and now >= due[0]:
+            due[0] = now + RECORD_PERIOD_S
+            recording.record(link, view, now)
+        elif console is not None:
+            console.service()
 
     return work
 
 
+def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
+                     steer: LineWriter | None) -> ConsoleActions:
+    """What the console's commands do on this master."""
+
+    def set_mode(mode: str) -> str:
+        limits = mode_limits(cfg, loop, mode)
+        if limits.errors:
+            raise ValueError(limits.errors[0])
+        loop.set_mode(mode)
+        warn = f" (warning: {limits.warnings[0]})" if limits.warnings else ""
+        return f"mode {mode}: forces re-engage over {cfg.haptic.engage_ramp_s:g} s{warn}"
+
+    def tune(name: str, value: float | None, factor: float | None) -> str:
+        if name not in TUNABLES:
+            raise ValueError(f"{name} is not a tunable (tunables: {', '.join(TUNABLES)})")
+        if value is None:
+            value = loop.gain_target(name) * (1.0 if factor is None else factor)
+        error = _set_tunable(cfg, loop, name, value)
+        if error is not None:
+            raise ValueError(error)
+        return f"{name} -> {value:.4g} (ramping over {cfg.haptic.param_ramp_s:g} s)"
+
+    def estop(engaged: bool) -> str:
+        loop.estop(engaged)
+        return ("E-STOP: zero set point, forces off" if engaged
+                else "e-stop released: forces re-engage")
+
+    def steer_to(target: list[float] | None) -> str:
+        assert steer is not None
+        line = "off" if target is None else " ".join(f"{x:.6f}" for x in target)
+        if not steer.write(line.encode(), droppable=False):
+            raise ValueError("the simulated joystick is gone")
+        return "hand off" if target is None else "hand target " + line
+
+    return ConsoleActions(set_mode=set_mode, tune=tune, estop=estop, record=recording.toggle,
+                          recording=lambda: recording.current, quit=loop.stop,
+                          steer=steer_to if steer is not None else None)
+
+
+def console_hello(cfg: Config, loop: HapticLoop, steer: bool) -> dict[str, Any]:
+    """What the console needs to know once: the scene's dimensions, the device, the limits."""
+    spec = cfg.device_params.spec
+    return {"dims": loop.dims, "device_kind": spec.kind, "device_transport": cfg.device.transport,
+            "workspace_radius_m": spec.workspace_radius_m, "steer": steer,
+            "config": cfg.source, "v_max_mps": cfg.ebsm.v_max, "d_sf_m": cfg.ebsm.d_sf,
+            "tunables": list(TUNABLES), "vehicle": cfg.link.vehicle}
+
+
 def run_master(cfg: Config, duration_s: float | None, live: bool,
                connect: str | None = None, files: list[str] | None = None,
-               record: str | None = None) -> dict:
+               record: str | None = None, serve_console: bool = False,
+               steer: LineWriter | None = None) -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 (loop, device,
     link, haptic) and what it saw of the vehicle. Edits of the tunables in ``files`` apply
-    while running (validated, ramped); ``record`` names an MCAP file for the session."""
+    while running (validated, ramped); ``record`` names an MCAP file for the session. With
+    ``serve_console`` the operator console is served on stdin/stdout (``haptic.console_link``;
+    its quitting ends the run), ``steer`` carries its hand keys to a simulated joystick."""
     stop = threading.Event()
     view = VehicleView()
     with contextlib.ExitStack() as stack:
         stack.enter_context(_signals_stop(stop))
         loop, link = stack.enter_context(master(cfg, connect))
-        recorder = None if record is None else stack.enter_context(
-            Recorder(record, loop.clock(), {"config": cfg.source})
-        )
+        recording = RecordingSlot(loop, cfg, record)
+        stack.callback(recording.close)
+        if record is not None:
+            recording.start()
+        console = None
+        if serve_console:
+            console = ConsoleServer(loop, sys.stdin.fileno(), sys.stdout.fileno(),
+                                    console_actions(cfg, loop, recording, steer),
+                                    console_hello(cfg, loop, steer is not None), link, view)
         reload = ConfigWatcher(files or [], cfg,
                                lambda new, name, value: _set_tunable(new, loop, name, value))
         watcher = threading.Thread(target=_watch, args=(loop, link, view, live, stop, reload),
@@ -234,15 +357,33 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         watcher.start()
         stopper = threading.Thread(target=lambda: (stop.wait(), loop.stop()), daemon=True)
         stopper.start()
+        summary = None
         try:
-            loop.run(duration_s, idle=_slack_work(loop, link, view, recorder))
+            loop.run(duration_s, idle=slack_work(loop, link, view, recording, console))
+            view.update(link)
+            summary = master_summary(loop, link) | {"vehicle": view.as_dict()}
         finally:
             stop.set()
             watcher.join(timeout=1.0)
             if live:
                 print(file=sys.stderr)
-        view.update(link)
-        return master_summary(loop, link) | {"vehicle": view.as_dict()}
+            if console is not None:
+                console.close(summary)
+        return summary
+
+
+def mode_limits(cfg: Config, loop: HapticLoop, mode: str) -> LimitReport:
+    """The device-limit check of rendering ``mode`` with the tunables as they stand."""
+    from ebsm.params import ParamError, from_table
+    from haptic.limits import check_limits
+    from haptic.params import HapticParams
+
+    values = {k: loop.gain_target(k) for k in TUNABLES} | {"mode": mode}
+    try:
+        candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values)
+    except ParamError as exc:
+        return LimitReport((f"[haptic] {exc}",), ())
+    return check_limits(candidate, cfg.ebsm, cfg.device_params.spec)
 
 
 def _set_tunable(cfg: Config, loop: HapticLoop | None, name: str, value: Any) -> str | None:
@@ -255,6 +396,8 @@ def _set_tunable(cfg: Config, loop: HapticLoop | None, name: str, value: Any) ->
         return f"{name} is not a tunable (tunables: {', '.join(TUNABLES)})"
     current = loop.gains() if loop is not None else cfg.haptic
     values = {k: getattr(current, k) for k in TUNABLES} | {name: value}
+    if loop is not None:
+        values["mode"] = loop.mode
     try:
         candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values)
     except ParamError as exc:
@@ -295,12 +438,13 @@ def free_tcp_port() -> int:
 
 
 @contextlib.contextmanager
-def vehicle_process(files: list[str], listen: str, duration_s: float) -> Iterator[
+def vehicle_process(files: list[str], listen: str, duration_s: float | None) -> Iterator[
     subprocess.Popen
 ]:
-    """``haptic vehicle-sim`` as a child process, ready to serve; always ended and reaped."""
+    """``haptic vehicle-sim`` as a child process, ready to serve (for ``duration_s``, or until
+    ended); always ended and reaped."""
     args = [sys.executable, "-m", "haptic.cli", "vehicle-sim", "--listen", listen,
-            "--duration", str(duration_s), "--json"]
+            *([] if duration_s is None else ["--duration", str(duration_s)]), "--json"]
     for f in files:
         args += ["--config", f]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -336,43 +480,51 @@ def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:
 
 
 @contextlib.contextmanager
-def joystick_process(files: list[str], link_path: str) -> Iterator[str]:
+def joystick_process(files: list[str], link_path: str,
+                     steer: bool = False) -> Iterator[tuple[str, LineWriter | None]]:
     """``haptic device emulate`` (serial protocol on a pseudo-terminal) as a child process with
-    the scenario's scripted hand; yields the port's path, always ends and reaps the process."""
+    the scenario's scripted hand, or with ``steer`` a hand steered through the yielded writer
+    (its stdin); yields the port's path and that writer, always ends and reaps the process."""
     args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", "serial",
-            "--link", link_path]
+            "--link", link_path, *(["--steer"] if steer else [])]
     for f in files:
         args += ["--config", f]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, stdin=subprocess.PIPE if steer else subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 30.0)
         path = proc.stdout.readline().strip() if ready else ""
         if not path:
             raise UserError(f"the simulated joystick did not start: {proc.stderr.read()[-200:]}")
-        yield path
+        yield path, None if proc.stdin is None else LineWriter(proc.stdin.fileno())
     finally:
         interrupt_and_reap(proc, 3.0)
-        proc.stdout.close()
-        proc.stderr.close()
+        for stream in (proc.stdin, proc.stdout, proc.stderr):
+            if stream is not None:
+                with contextlib.suppress(OSError):
+                    stream.close()
 
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
-            record: str | None = None) -> dict:
+            record: str | None = None, serve_console: bool = False) -> dict:
     """``haptic sim``: the simulated vehicle and the simulated joystick each in its own
     process (so no Python thread competes with the loop), the master here; zenoh on a free
-    loopback port, the joystick on a pseudo-terminal with the scenario's scripted hand."""
-    duration = cfg.scenario.duration if duration_s is None else duration_s
+    loopback port, the joystick on a pseudo-terminal with the scenario's scripted hand. With
+    ``serve_console`` the console is served on stdin/stdout and steers the hand, and the run
+    lasts until it quits (or ``duration_s``)."""
+    duration = duration_s if serve_console or duration_s is not None else cfg.scenario.duration
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
-    with joystick_process(files, link_path) as port, vehicle_process(
-        files, endpoint, duration + 30.0
-    ) as proc:
+    with joystick_process(files, link_path, steer=serve_console) as (port, steer), \
+            vehicle_process(files, endpoint, None if duration is None else duration + 30.0
+                            ) as proc:
         device = dataclasses.replace(
             cfg.device_params, transport="serial", url=port, baud=1_000_000,
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
         )
         master_cfg = dataclasses.replace(cfg, device=device)
-        master = run_master(master_cfg, duration, live, connect=endpoint, record=record)
+        master = run_master(master_cfg, duration, live, connect=endpoint, record=record,
+                            serve_console=serve_console, steer=steer)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=10.0)
     try:

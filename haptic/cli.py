@@ -105,10 +105,11 @@ def _cmd_device(args: argparse.Namespace) -> int:
     from haptic.devices import HANDS_OFF_S
     from sim_device.hand import Delayed, hand_from_operator
 
-    script = hand_from_operator(cfg.operator, cfg.haptic.k_s)
+    script = None if args.steer else hand_from_operator(cfg.operator, cfg.haptic.k_s)
     hand = None if script is None else Delayed(script, HANDS_OFF_S)
-    run_emulator(cfg.device_params, args.transport, faults, hand=hand,
-                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick)
+    run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator, hand=hand,
+                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick,
+                 steer_fd=sys.stdin.fileno() if args.steer else None)
     return 0
 
 
@@ -139,14 +140,35 @@ def _cmd_vehicle_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _console_ui(args: argparse.Namespace, command: str) -> int:
+    """The operator console: this process runs the UI, the master runs as a child serving
+    it (``--serve-console``) with the same arguments."""
+    from haptic.console import run_console
+
+    argv = [sys.executable, "-m", "haptic.cli", command, "--headless", "--serve-console"]
+    for f in args.config or []:
+        argv += ["--config", f]
+    for flag in ("scenario", "duration", "record", "connect"):
+        value = getattr(args, flag, None)
+        if value is not None:
+            argv += [f"--{flag}", str(value)]
+    summary = run_console(argv)
+    if summary is not None:
+        print(json.dumps(summary) if args.json else _master_line(summary))
+    return 0
+
+
 def _cmd_console(args: argparse.Namespace) -> int:
     from haptic.app import run_master
 
     files = _files(args)
     cfg = checked(load_all(files))
-    summary = run_master(cfg, args.duration, live=not args.json, connect=args.connect,
-                         files=files, record=args.record)
-    if args.json:
+    if not args.headless:
+        return _console_ui(args, "console")
+    summary = run_master(cfg, args.duration, live=not (args.json or args.serve_console),
+                         connect=args.connect, files=files, record=args.record,
+                         serve_console=args.serve_console)
+    if args.json and not args.serve_console:
         print(json.dumps(summary))
     return 0
 
@@ -156,12 +178,28 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     files = _files(args, DEFAULT_SIM_SCENARIO)
     cfg = checked(load_all(files))
-    summary = run_sim(cfg, files, args.duration, live=not args.json, record=args.record)
+    if not args.headless:
+        return _console_ui(args, "sim")
+    summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
+                      record=args.record, serve_console=args.serve_console)
+    if args.serve_console:
+        return 0
     if args.json:
         print(json.dumps(summary))
     else:
         print(_summary_line(summary))
     return 0
+
+
+def _master_line(s: dict) -> str:
+    """One line of a console session's summary."""
+    loop, dev, link = s["loop"], s["device"], s["link"]
+    clearance = (s.get("vehicle") or {}).get("min_clearance_m")
+    seen = "n/a" if clearance is None else f"{clearance:.3f} m"
+    return (f"loop {loop['rate_hz']:.1f} Hz (period error p99 {loop['period_error_us']['p99']:.0f}"
+            f" us, {loop['overruns']} overruns); device {dev['frames_ok']} frames ok, "
+            f"{dev['frames_bad']} bad, {dev['faults']} faults; link {link['setpoints']} set "
+            f"points, {link['scans']} scans; least clearance seen {seen}")
 
 
 def _summary_line(s: dict) -> str:
@@ -198,11 +236,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--record", metavar="MCAP", help="record the session to this MCAP file "
                        "(Foxglove opens it; haptic plot draws it)")
 
+    def serve_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--serve-console", action="store_true", help=argparse.SUPPRESS)
+
     sm = run_args(sub.add_parser("sim", help="the whole system on one machine (the demo)"),
                   f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
     sm.add_argument("--headless", action="store_true",
                     help="no console: the scenario's scripted pilot flies")
     record_arg(sm)
+    serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)
 
     co = run_args(sub.add_parser("console", help="the master loop and console against the "
@@ -211,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--headless", action="store_true", help="no console UI, a status line")
     co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
     record_arg(co)
+    serve_arg(co)
     co.set_defaults(func=_cmd_console)
 
     vs = run_args(sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh "
@@ -244,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="emulate: inject a fault (drop, corrupt, delay_ms, stall_at, stall_s, "
                    "disconnect_at, reconnect_after, stuck_sensor_at); repeatable")
     d.add_argument("--link", help="emulate: keep the port reachable at this path")
+    d.add_argument("--steer", action="store_true", help="emulate: the hand pulls toward the "
+                   "targets read from stdin, one 'x y z' (m) or 'off' a line (the console's "
+                   "keys), instead of the scenario's script")
     d.set_defaults(func=_cmd_device)
 
     c = sub.add_parser("config", help="show the defaults or check a file")

@@ -80,11 +80,11 @@ class Config:
 
     @property
     def device_params(self) -> DeviceParams:
-        """``[device]`` as used: a simulated joystick is of the kind ``[haptic] mode`` renders
-        for unless ``[device] kind`` says otherwise."""
+        """``[device]`` as used: a simulated joystick is a dual one (either rendering mode,
+        switchable from the console) unless ``[device] kind`` says otherwise."""
         d = self.device
         if d.transport == "sim" and not d.kind:
-            return dataclasses.replace(d, kind=self.haptic.mode)
+            return dataclasses.replace(d, kind="dual")
         return d
 
 

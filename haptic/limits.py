@@ -83,7 +83,7 @@ def check_limits(haptic: HapticParams, ebsm: EbsmParams, spec: DeviceSpec) -> Li
                 f"{spec.physical_damping_nspm - margin:g} N s/m at {haptic.rate_hz:g} Hz)"
             )
             (errors if haptic.strict_passivity else warnings).append(msg)
-    if haptic.mode != spec.kind:
+    if spec.kind != "dual" and haptic.mode != spec.kind:
         errors.append(
             f"[haptic] mode {haptic.mode!r} needs an {haptic.mode} device, the [device] is an "
             f"{spec.kind} one (set [device] kind or preset)"

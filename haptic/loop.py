@@ -140,6 +140,10 @@ class HapticLoop:
         the caller against the device limits)."""
         self._ramps[name].set(value)
 
+    def gain_target(self, name: str) -> float:
+        """The value a tunable ramps toward (its current value once reached)."""
+        return self._ramps[name].target
+
     def gains(self) -> Gains:
         """The tunables as they stand this tick."""
         r = self._ramps

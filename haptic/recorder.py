@@ -50,7 +50,8 @@ def _obj(title: str | None = None, **props: dict) -> dict[str, Any]:
 _T = {"type": "number", "description": "s, the master's clock"}
 _GAINS = _obj(k_s=_NUM, stiffness=_NUM, damping=_NUM)
 _ENERGIES = _obj(E_p=_NUM, E_k_hat=_NUM, E_d=_NUM)
-_LOOP = _obj(rate_hz=_NUM, overruns=_INT, ticks=_INT, stale_ticks=_INT, exceptions=_INT)
+_LOOP = _obj(rate_hz=_NUM, period_error_us_p99=_NUM, period_error_us_max=_NUM, overruns=_INT,
+             ticks=_INT, stale_ticks=_INT, exceptions=_INT)
 _HEALTH = _obj(
     connected=_BOOL, ok=_BOOL, frames_ok=_INT, frames_bad=_INT, lost=_INT, faults=_INT,
     watchdog_trips=_INT, position_m=_VEC, sensed_force_n=_VEC, status=_INT, buttons=_INT,
@@ -78,6 +79,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         extent_m=_VEC, radius_m=_NUM, d_sf_m=_NUM, v_max_mps=_NUM, rows=_INT, rejected=_INT,
         nearest=_obj(lambda_m=_NUM, bearing=_VEC, azimuth_rad=_NUM),
     ),
+    "/scan": _obj("haptic.Scan", t=_T, azimuth_rad=_VEC, range_m=_VEC),
     "/setpoint": _obj("haptic.Setpoint", t=_T, **_SETPOINT),
     "/device": _obj("haptic.Device", t=_T, mode=_STR, **_RENDER, health=_HEALTH),
     "/link": _obj("haptic.Link", t=_T, **_LINK),
@@ -108,9 +110,11 @@ def _encode(message: dict[str, Any]) -> bytes:
     return text.encode()
 
 
-def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None) -> dict[str, dict]:
+def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
+          scan: dict[str, Any] | None = None) -> dict[str, dict]:
     """The channel messages of one poll: topic -> message (``/boundary`` only with an outline,
-    ``/link`` and ``/vehicle`` only when the snapshot has them)."""
+    ``/scan`` only with the scan's points, ``/link`` and ``/vehicle`` only when the snapshot
+    has them)."""
     t = snapshot["t"]
     out: dict[str, dict] = {
         "/telemetry": snapshot,
@@ -121,6 +125,8 @@ def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None) -> di
     }
     if outline is not None:
         out["/boundary"] = {"t": t} | outline
+    if scan is not None:
+        out["/scan"] = {"t": t} | scan
     if snapshot.get("link") is not None:
         out["/link"] = {"t": t} | snapshot["link"]
     if snapshot.get("vehicle") is not None:
@@ -175,10 +181,12 @@ class Recorder:
             self._fh.close()
             raise UserError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
 
-    def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None) -> None:
-        """Write one poll: the snapshot split into its channels at its time ``t``; ignored
-        once closed or failed."""
-        messages = split(snapshot, outline)
+    def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
+               scan: dict[str, Any] | None = None) -> None:
+        """Write one poll: the snapshot (with the E-DKB outline and the scan's points, see
+        :func:`split`) split into its channels at its time ``t``; ignored once closed or
+        failed."""
+        messages = split(snapshot, outline, scan)
         stamp = max(0, round(float(snapshot["t"]) * 1e9))
         encoded = [(topic, _encode(m)) for topic, m in messages.items()]
         with self._lock:

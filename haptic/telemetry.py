@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ebsm.boundary import Boundary
+from ebsm.boundary import Boundary, radial_bounds_mps
 from ebsm.geometry import TWO_PI, azimuth_elevation
 from firmware_iface import vehicle_messages as vm
 from haptic.loop import HapticLoop
@@ -163,6 +163,7 @@ def snapshot(
     raw = device.state
     latest = loop.mailbox.latest()
     stats = loop.stats
+    err_p99, err_max = stats.recent_lateness_us()
     out: dict[str, Any] = {
         "t": float(t),
         "state": (sp.state if sp is not None else loop.state).value,
@@ -185,6 +186,8 @@ def snapshot(
         "scan_age_s": None if latest is None else _num(t - latest[1]),
         "loop": {
             "rate_hz": _num(stats.recent_rate_hz()),
+            "period_error_us_p99": _num(err_p99),
+            "period_error_us_max": _num(err_max),
             "overruns": int(stats.overruns),
             "ticks": int(loop.counters.ticks),
             "stale_ticks": int(loop.counters.stale_ticks),
@@ -327,3 +330,40 @@ def boundary_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, A
             "azimuth_rad": float(math.atan2(bearing[1], bearing[0])) if finite else None,
         },
     }
+
+
+def side_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
+    """The E-DKB seen from the side (the body x-z plane, for 3-D): its extent (m of joystick
+    deflection) along ``n`` bearings from body x toward body z (degrees); JSON-ready."""
+    theta = np.arange(n) * (TWO_PI / n)
+    u = np.stack((np.cos(theta), np.zeros(n), np.sin(theta)), axis=1)
+    radius = boundary.radius_mps
+    if boundary.params.shape == "radial":
+        t = radial_bounds_mps(boundary.radial, u, radius)
+    elif boundary.normals.shape[0]:
+        t = _halfspace_extent(boundary, u)
+    else:
+        t = np.full(n, radius)
+    extent = np.round(k_s * np.clip(t, -radius, radius), 7)
+    return {"n": n, "bearing_deg": [360.0 * k / n for k in range(n)],
+            "extent_m": extent.tolist(), "radius_m": float(k_s * radius)}
+
+
+def scan_points(boundary: Boundary, bins: int = 120) -> dict[str, Any]:
+    """The measured returns behind the boundary seen from above, the nearest per azimuth bin
+    (``bins`` over a full turn): azimuth (rad, from body x counter-clockwise) and horizontal
+    range (m) of each bin that holds a finite return; JSON-ready, for the console's scan."""
+    measured = ~boundary.assumed & np.isfinite(boundary.lambda_m)
+    a = boundary.normals[measured]
+    lam = boundary.lambda_m[measured]
+    if lam.size == 0:
+        return {"azimuth_rad": [], "range_m": []}
+    az = np.arctan2(a[:, 1], a[:, 0])
+    horizontal = lam * np.hypot(a[:, 0], a[:, 1])
+    k = ((az + math.pi) * (bins / TWO_PI)).astype(int) % bins
+    nearest = np.full(bins, np.inf)
+    np.minimum.at(nearest, k, horizontal)
+    keep = np.isfinite(nearest)
+    centres = (np.arange(bins) + 0.5) * (TWO_PI / bins) - math.pi
+    return {"azimuth_rad": np.round(centres[keep], 4).tolist(),
+            "range_m": np.round(nearest[keep], 4).tolist()}

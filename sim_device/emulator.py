@@ -15,6 +15,7 @@ import sys
 import threading
 from collections.abc import Callable
 
+from firmware_iface.lines import LineReader
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from sim_device.endpoints import (
@@ -25,7 +26,7 @@ from sim_device.endpoints import (
     VirtualCanEndpoint,
 )
 from sim_device.faults import FaultSchedule
-from sim_device.hand import hand_from_operator
+from sim_device.hand import SteeredHand, hand_from_operator
 from sim_device.joystick import HandModel, JoystickFirmware
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
@@ -106,12 +107,13 @@ def realtime_loop(
     stop: threading.Event,
     spin_s: float = DEFAULT_SPIN_S,
     max_catchup: int = 50,
+    idle: Callable[[], None] | None = None,
 ) -> TickStats:
     """Call ``tick(dt_s)`` at ``rate_hz`` until ``stop`` is set, on the shared fixed-rate
     scheduler; late ticks run back to back to catch up (up to ``max_catchup``), as a real
-    device's buffered frames would arrive."""
+    device's buffered frames would arrive. ``idle`` (bounded work) runs in the slack."""
     return run_fixed_rate(lambda _now, dt: tick(dt), rate_hz, stop.is_set, spin_s,
-                          max_catchup=max_catchup)
+                          max_catchup=max_catchup, idle=idle)
 
 
 class VirtualJoystick:
@@ -182,6 +184,7 @@ def run_emulator(
     hand: HandModel | None = None,
     joystick: JoystickParams | None = None,
     spin_s: float = DEFAULT_SPIN_S,
+    steer_fd: int | None = None,
 ) -> TickStats:
     """Serve the simulated joystick on a new pty until SIGINT/SIGTERM or ``stop_event``.
 
@@ -189,12 +192,18 @@ def run_emulator(
     CAN bus at ``device.bitrate``). The first line printed is the port's path (a symlink that
     survives simulated disconnects: ``link_path`` or one in a temporary directory). The hand is
     ``hand``, else the one of ``operator`` (``v_ref`` rows scaled by ``k_s``, m per m/s).
+    With ``steer_fd`` the hand is a :class:`~sim_device.hand.SteeredHand` taking its targets
+    from the lines read there (non-blocking, in the loop's slack: the console's keys).
     Returns the loop's timing.
     """
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
     faults = faults or FaultParams()
-    if hand is None and operator is not None:
+    idle = None
+    if steer_fd is not None:
+        steered = SteeredHand(*_hand_gains(operator), reach_m=device.spec.workspace_radius_m)
+        hand, idle = steered, _steering(steered, LineReader(steer_fd))
+    elif hand is None and operator is not None:
         hand = hand_from_operator(operator, k_s)
     stop = stop_event or threading.Event()
     port = PtyPort(link_path)
@@ -215,8 +224,24 @@ def run_emulator(
         host.open()
         print_fn(port.path)
         sys.stdout.flush()
-        return realtime_loop(host.tick, rate_hz, stop, spin_s)
+        return realtime_loop(host.tick, rate_hz, stop, spin_s, idle=idle)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
         port.cleanup()
+
+
+def _hand_gains(operator: OperatorParams | None) -> tuple[float, float]:
+    """Hand stiffness (N/m) and damping (N s/m): the scenario's ``[operator]`` or defaults."""
+    op = operator or OperatorParams()
+    return op.hand_stiffness, op.hand_damping
+
+
+def _steering(hand: SteeredHand, reader: LineReader) -> Callable[[], None]:
+    """The slack work of a steered hand: apply the lines that arrived."""
+
+    def poll() -> None:
+        for line in reader.lines(4096):
+            hand.apply(line)
+
+    return poll

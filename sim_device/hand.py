@@ -85,6 +85,44 @@ class TargetHand:
         return f
 
 
+class SteeredHand:
+    """A hand the console steers (``haptic sim``): it pulls the handle toward the target the
+    keys set like :class:`TargetHand` (``f = K (target - x) - B v``), or keeps off the handle
+    while the target is None. :meth:`apply` takes the console's lines: ``x y z`` (m) or
+    ``off``; anything else is counted in ``rejected``."""
+
+    def __init__(self, stiffness_npm: float = 200.0, damping_nspm: float = 5.0,
+                 reach_m: float = math.inf) -> None:
+        self.stiffness = stiffness_npm
+        self.damping = damping_nspm
+        self.reach_m = reach_m
+        self.target: np.ndarray | None = None
+        self.rejected = 0
+
+    def apply(self, line: bytes | str) -> None:
+        """Take one console line: a target (m, its norm capped at ``reach_m``) or ``off``."""
+        text = line.decode(errors="replace") if isinstance(line, bytes) else line
+        words = text.split()
+        if words == ["off"]:
+            self.target = None
+            return
+        try:
+            target = np.array([float(w) for w in words], dtype=float)
+        except ValueError:
+            target = np.zeros(0)
+        if target.shape != (3,) or not np.isfinite(target).all():
+            self.rejected += 1
+            return
+        norm = float(np.linalg.norm(target))
+        self.target = target * (self.reach_m / norm) if norm > self.reach_m else target
+
+    def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
+        """The hand's force (N): the spring-damper toward the target, zero when off."""
+        if self.target is None:
+            return np.zeros(3)
+        return self.stiffness * (self.target - position_m) - self.damping * velocity_mps
+
+
 class Delayed:
     """A hand that keeps off the handle for ``delay_s`` seconds, then acts as ``hand`` with its
     clock starting then (so the master's tare and safe engage see a hands-off start)."""

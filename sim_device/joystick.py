@@ -8,7 +8,9 @@ frames to send. Two kinds, from the :class:`~firmware_iface.params.DeviceSpec`:
   mechanics substep, tracks the commanded position reference with its force clamped to
   ``max_force``; the force sensor reads the force of the hand on the handle;
 - *impedance* (encoders, force-controlled): the commanded force is applied, scaled down to
-  ``max_force`` when larger; the force reading is zero.
+  ``max_force`` when larger; the force reading is zero;
+- *dual* (both): it acts as whichever of the two the master's commands ask for (position or
+  force), switching while running, and always senses the hand's force.
 
 The handle is a point mass with the spec's physical damping inside a hard spherical stop at the
 workspace radius, integrated with semi-implicit Euler (damping implicit) in substeps. Readings
@@ -96,7 +98,8 @@ class JoystickFirmware:
         self.hand = hand
         self.schedule = FaultSchedule(faults or FaultParams())
         self.node_id = self.device.node_id
-        self.admittance = self.spec.kind == "admittance"
+        self.dual = self.spec.kind == "dual"
+        self.admittance = self.spec.kind in ("admittance", "dual")
         self.watchdog_s = self.device.watchdog_ms * 1e-3
         self._rng = np.random.default_rng(self.params.seed)
         self._inv_mass = 1.0 / self.params.mass
@@ -222,6 +225,8 @@ class JoystickFirmware:
         self.commands_received += 1
         self._last_cmd_s = t
         self.mode = msg.mode
+        if self.dual and msg.mode != Mode.IDLE:
+            self.admittance = msg.mode == Mode.POSITION
         self.values = np.array(msg.values, dtype=float)
 
     def _supervise(self, t: float) -> None:
@@ -248,7 +253,7 @@ class JoystickFirmware:
             if self.params.position_noise > 0.0:
                 pos = pos + self._rng.normal(0.0, self.params.position_noise, 3)
             self._sensed_pos = quantise(pos, POSITION_LSB_M)
-            if self.admittance:
+            if self.admittance or self.dual:
                 force = self.hand_force_n
                 if self.params.force_noise > 0.0:
                     force = force + self._rng.normal(0.0, self.params.force_noise, 3)

@@ -1,0 +1,110 @@
+"""Newline-delimited messages over pipes without ever blocking the reader or the writer.
+
+The console and the simulated hand talk to the master process through pipes (SPEC §3): the
+master reads and writes them in its loop's slack, so neither side may wait. :class:`LineReader`
+returns the complete lines that have arrived; :class:`LineWriter` queues lines and writes what
+the pipe takes, dropping (and counting) droppable lines when the reader falls behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+READ_CHUNK_BYTES = 65536
+MAX_LINE_BYTES = 1 << 20
+"""A line longer than this is discarded (counted in ``overlong``): the peer is not ours."""
+
+
+def set_nonblocking(fd: int) -> None:
+    """Put ``fd`` in non-blocking mode (reads and writes return at once)."""
+    os.set_blocking(fd, False)
+
+
+class LineReader:
+    """Complete lines from a non-blocking file descriptor; ``eof`` once the writer closed."""
+
+    def __init__(self, fd: int, max_line_bytes: int = MAX_LINE_BYTES) -> None:
+        self.fd = fd
+        self.max_line_bytes = max_line_bytes
+        self.eof = False
+        self.overlong = 0
+        self._buf = bytearray()
+        self._skipping = False
+        set_nonblocking(fd)
+
+    def lines(self, max_bytes: int = READ_CHUNK_BYTES) -> list[bytes]:
+        """The lines (without their newline) read now, at most ``max_bytes`` of input."""
+        if self.eof:
+            return []
+        try:
+            data = os.read(self.fd, max_bytes)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError:
+            data = b""
+        if not data:
+            self.eof = True
+            return []
+        self._buf += data
+        *complete, rest = self._buf.split(b"\n")
+        if self._skipping and complete:
+            complete = complete[1:]
+            self._skipping = False
+        self._buf = bytearray(rest)
+        if len(self._buf) > self.max_line_bytes:
+            self._buf.clear()
+            self._skipping = True
+            self.overlong += 1
+        out = [bytes(line) for line in complete if len(line) <= self.max_line_bytes]
+        self.overlong += len(complete) - len(out)
+        return out
+
+
+class LineWriter:
+    """Lines queued to a non-blocking file descriptor; ``broken`` once the reader is gone."""
+
+    def __init__(self, fd: int, max_pending_bytes: int = 1 << 20) -> None:
+        self.fd = fd
+        self.max_pending_bytes = max_pending_bytes
+        self.broken = False
+        self.dropped = 0
+        self._pending = bytearray()
+        set_nonblocking(fd)
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes queued and not yet taken by the pipe."""
+        return len(self._pending)
+
+    def write(self, line: bytes, droppable: bool = True) -> bool:
+        """Queue one line (no newline in it) and write what the pipe takes; a droppable line
+        is dropped (False) while earlier ones still wait beyond ``max_pending_bytes``."""
+        if self.broken:
+            return False
+        if droppable and len(self._pending) > self.max_pending_bytes:
+            self.dropped += 1
+            return False
+        self._pending += line
+        self._pending += b"\n"
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """Write as much of the queue as the pipe takes now."""
+        while self._pending and not self.broken:
+            try:
+                n = os.write(self.fd, self._pending)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self.broken = True
+                self._pending.clear()
+                return
+            del self._pending[:n]
+
+    def close(self) -> None:
+        """Close the descriptor (queued lines that the pipe did not take are lost)."""
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+        self.broken = True

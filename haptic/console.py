@@ -1,0 +1,378 @@
+"""The operator console (``haptic console``, ``haptic sim``): a Textual UI in its own process.
+
+The master runs as a child process serving the console on a pipe (``haptic.console_link``),
+so rendering the screen never takes the loop's GIL. The screen shows the joystick workspace
+from above (and from the side in 3-D) with the E-DKB, the handle, the proxy and the set point;
+the vehicle's scan with the d_sf circle; v_ref, v*, the energies; the rendering and its
+tunables; and the health of the loop, the device and the link, in green when fine, yellow when
+degraded and red on a fault. Keys switch the rendering mode, tune k_s, stiffness and damping
+(ramped on the master), stop and release, record, and in ``haptic sim`` steer the simulated
+hand.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from typing import Any, ClassVar
+
+import numpy as np
+from rich.text import Text
+from textual.app import App, ComposeResult
+from textual.binding import Binding, BindingType
+from textual.containers import Horizontal
+from textual.screen import ModalScreen
+from textual.widgets import Footer, Header, Static
+
+from haptic.console_draw import scan_view, workspace_view
+from haptic.console_link import ConsoleClient
+
+REFRESH_S = 1.0 / 15.0
+CONSOLE_NICE = 10
+"""The console lowers its own CPU priority by this much (after starting the master, which
+keeps its own): on a busy machine drawing the screen waits, the 1 kHz loop does not."""
+TUNE_STEP = 1.1
+"""Each tuning key multiplies the tunable's target by this (or divides it)."""
+STEER_STEPS = 12
+"""The hand keys move the hand's target by the workspace radius over this many presses."""
+OK, WARN, BAD = "green", "yellow", "bold red"
+
+HELP = """\
+[b]Keys[/b]
+
+  m            switch the rendering mode (admittance / impedance), if the device can
+  k / K        k_s down / up by 10 %   (m of deflection per m/s; ramped)
+  s / S        wall stiffness down / up by 10 %   (impedance; ramped)
+  d / D        wall damping down / up by 10 %   (impedance; ramped)
+  space        E-STOP: zero set point, forces off
+  u            release the e-stop (forces re-engage over the engage ramp)
+  r            start / stop recording (MCAP; haptic plot draws it)
+  t            tare the force sensor (hands off the handle)
+  arrows       haptic sim: push the simulated hand forward / back / left / right
+  PgUp / PgDn  haptic sim: push it up / down (3-D)
+  0            haptic sim: hands off
+  ?            this help          q   quit (forces off, the master ends)
+
+Tunables are checked against the device's limits on the master; a refused value leaves
+the old one in place and says why below. Colours: green fine, yellow degraded, red fault.
+[dim]escape or ? closes this help[/dim]"""
+
+
+def _f(x: float | None, fmt: str = "+.3f", none: str = "—") -> str:
+    return none if x is None else format(x, fmt)
+
+
+def _v(v: list[float | None] | None, dims: int = 3) -> str:
+    if v is None:
+        return "—"
+    return "[" + " ".join(_f(x, "+.2f") for x in v[:dims]) + "]"
+
+
+class HelpScreen(ModalScreen[None]):
+    """The key reference."""
+
+    BINDINGS: ClassVar[list[BindingType]] = [
+        Binding("escape", "dismiss", "close"),
+        Binding("question_mark", "dismiss", "close"),
+    ]
+
+    def compose(self) -> ComposeResult:
+        yield Static(HELP, id="help-text")
+
+
+class ConsoleApp(App[dict | None]):
+    """The console on one :class:`ConsoleClient` (which the caller closes)."""
+
+    TITLE = "ebsm-haptics"
+    CSS = """
+    Screen { layout: vertical; }
+    #views { height: 1fr; min-height: 12; }
+    .view { width: 1fr; height: 100%; border: round $primary-darken-2; padding: 0 1; }
+    #numbers { height: auto; }
+    .panel { width: 1fr; border: round $primary-darken-2; padding: 0 1; height: auto; }
+    #state { height: 1; content-align: center middle; text-style: bold; }
+    #log { height: 4; border: round $primary-darken-3; padding: 0 1; }
+    HelpScreen { align: center middle; }
+    #help-text { width: 90; height: auto; border: thick $accent; background: $surface;
+                 padding: 1 2; }
+    """
+    BINDINGS: ClassVar[list[BindingType]] = [
+        Binding("m", "mode", "mode"),
+        Binding("k", "tune('k_s', -1)", "k_s-", show=False),
+        Binding("K", "tune('k_s', 1)", "k_s+"),
+        Binding("s", "tune('stiffness', -1)", "K-", show=False),
+        Binding("S", "tune('stiffness', 1)", "K+"),
+        Binding("d", "tune('damping', -1)", "B-", show=False),
+        Binding("D", "tune('damping', 1)", "B+"),
+        Binding("space", "estop(True)", "E-STOP"),
+        Binding("u", "estop(False)", "release"),
+        Binding("r", "record", "rec"),
+        Binding("t", "tare", "tare", show=False),
+        Binding("up", "steer(0, 1)", "hand", show=False),
+        Binding("down", "steer(0, -1)", show=False),
+        Binding("left", "steer(1, 1)", show=False),
+        Binding("right", "steer(1, -1)", show=False),
+        Binding("pageup", "steer(2, 1)", show=False),
+        Binding("pagedown", "steer(2, -1)", show=False),
+        Binding("0", "hands_off", show=False),
+        Binding("question_mark", "help", "help"),
+        Binding("q", "quit_console", "quit"),
+    ]
+
+    def __init__(self, client: ConsoleClient, quit_after_s: float | None = None) -> None:
+        super().__init__()
+        self.client = client
+        self.quit_after_s = quit_after_s
+        self.shown: dict[str, Any] | None = None
+        """The telemetry message the panels show now (tests read it)."""
+        self.messages: list[tuple[bool, str]] = []
+        self.hand_target: np.ndarray | None = None
+
+    def compose(self) -> ComposeResult:
+        yield Header(show_clock=True)
+        yield Static("starting the master…", id="state")
+        with Horizontal(id="views"):
+            yield Static(id="top", classes="view")
+            yield Static(id="side", classes="view")
+            yield Static(id="scan", classes="view")
+        with Horizontal(id="numbers"):
+            yield Static(id="setpoint", classes="panel")
+            yield Static(id="render", classes="panel")
+            yield Static(id="health", classes="panel")
+        yield Static(id="log")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.query_one("#top").border_title = "joystick from above"
+        self.query_one("#side").border_title = "joystick from the side"
+        self.query_one("#scan").border_title = "scan"
+        self.query_one("#setpoint").border_title = "set point"
+        self.query_one("#render").border_title = "rendering"
+        self.query_one("#health").border_title = "health"
+        self.query_one("#side").display = False
+        self.set_interval(REFRESH_S, self.refresh_panels)
+        self.client.send({"cmd": "ready"})
+        if self.quit_after_s is not None:
+            self.set_timer(self.quit_after_s, self.action_quit_console)
+
+    # -- the picture ------------------------------------------------------------------------
+
+    @property
+    def hello(self) -> dict[str, Any]:
+        """What the master said of itself at start (empty until it did)."""
+        return self.client.hello or {}
+
+    def refresh_panels(self) -> None:
+        """Show the newest telemetry, replies and log lines."""
+        self._drain_messages()
+        hello = self.hello
+        if hello:
+            self.sub_title = f"{hello.get('vehicle', '')} · {hello.get('config', '')}"
+            self.query_one("#side").display = hello.get("dims") == 3
+        tele = self.client.telemetry
+        if tele is not None and tele is not self.shown:
+            self.shown = tele
+            self._draw(tele)
+        if self.client.closed.is_set() and tele is None:
+            self.query_one("#state", Static).update(Text("the master ended", BAD))
+
+    def _draw(self, tele: dict[str, Any]) -> None:
+        hello = self.hello
+        snap = tele["snapshot"]
+        ws = float(hello.get("workspace_radius_m") or 0.075)
+        for wid, horizontal in (("#top", True), ("#side", False)):
+            widget = self.query_one(wid, Static)
+            if widget.display:
+                size = widget.content_size
+                widget.update(workspace_view(tele, ws, size.width, size.height, horizontal))
+        scan = self.query_one("#scan", Static)
+        size = scan.content_size
+        scan.update(scan_view(tele, float(hello.get("d_sf_m") or 1.0), size.width, size.height))
+        self.query_one("#state", Static).update(self.state_text(tele))
+        self.query_one("#setpoint", Static).update(self.setpoint_text(snap))
+        self.query_one("#render", Static).update(self.render_text(snap, tele))
+        self.query_one("#health", Static).update(self.health_text(snap, tele))
+
+    def state_text(self, tele: dict[str, Any]) -> Text:
+        """The banner: the loop's state in its colour."""
+        snap = tele["snapshot"]
+        state = snap["state"]
+        words = {"ok": "OK", "stale_scan": "STALE SCAN: zero set point",
+                 "device_fault": "DEVICE FAULT: forces off, zero set point",
+                 "exception": "EXCEPTION: forces off, zero set point",
+                 "estop": "E-STOP: forces off, zero set point (u releases)"}
+        text = Text(words.get(state, state.upper()),
+                    OK if state == "ok" else ("bold white on red" if state == "estop" else BAD))
+        if snap.get("degraded"):
+            text.append("   DEGRADED LOOP", "bold black on yellow")
+        if tele.get("recording"):
+            text.append(f"   ● REC {tele['recording']}", "bold red")
+        return text
+
+    def setpoint_text(self, snap: dict[str, Any]) -> Text:
+        """v_ref, v*, whether modulated, and the energies."""
+        dims = int(self.hello.get("dims") or 3)
+        e = snap["energies"]
+        t = Text()
+        t.append(f"v_ref {_v(snap['v_ref'], dims)} m/s\n")
+        t.append(f"v*    {_v(snap['v_star'], dims)} m/s", "bold yellow")
+        t.append("  modulated\n" if snap.get("modulated") else "\n")
+        t.append(f"E_p {_f(e['E_p'], '.3f')} J  E_k_hat {_f(e['E_k_hat'], '.3f')} J  "
+                 f"E_d {_f(e['E_d'], '.3f')} J\n")
+        v = snap.get("vehicle") or {}
+        t.append(f"clearance {_f(v.get('clearance_m'), '.3f')} m  "
+                 f"least {_f(v.get('min_clearance_m'), '.3f')} m")
+        return t
+
+    def render_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
+        """Mode, shape, the tunables, force and penetration."""
+        g = snap["gains"]
+        t = Text()
+        t.append(f"mode {snap['mode']}  shape {snap['shape']}\n", "bold")
+        t.append(f"k_s {g['k_s']:.4g} m/(m/s)  stiffness {g['stiffness']:.4g} N/m  "
+                 f"damping {g['damping']:.4g} N s/m\n")
+        force = snap.get("force_n")
+        fnorm = None if force is None or None in force else math.hypot(*force)
+        pen = snap["penetration_m"]
+        t.append(f"force {_f(fnorm, '.2f')} N  penetration "
+                 f"{_f(None if pen is None else pen * 1e3, '.1f')} mm  "
+                 f"gain {_f(snap.get('gain'), '.2f')}\n")
+        t.append(f"handle {_v(snap.get('handle_m'))} m")
+        if self.hello.get("steer"):
+            hand = "off" if self.hand_target is None else _v(self.hand_target.tolist())
+            t.append(f"\nhand target {hand}")
+        return t
+
+    def health_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
+        """Loop, device, link and scan health, each in its colour."""
+        t = Text()
+        loop = snap["loop"]
+        rate, p99 = loop["rate_hz"], loop.get("period_error_us_p99")
+        t.append(f"loop {_f(rate, '.0f')} Hz  period error p99 {_f(p99, '.0f')} us  "
+                 f"overruns {loop['overruns']}\n", WARN if snap.get("degraded") else OK)
+        d = snap["device"]
+        dev_style = OK if d["ok"] else BAD
+        t.append(f"device {'ok' if d['ok'] else 'FAULT'}  frames {d['frames_ok']} ok "
+                 f"{d['frames_bad']} bad {d['lost']} lost  faults {d['faults']}  "
+                 f"watchdog {d['watchdog_trips']}\n", dev_style)
+        link = snap.get("link")
+        if link is not None:
+            up = link["up"]
+            alive = link["vehicle_alive"]
+            control = link["control"]
+            style = OK if up and alive and control == "granted" else BAD
+            t.append(f"link {'up' if up else 'DOWN'}  vehicle {'alive' if alive else 'GONE'}  "
+                     f"control {control}  latency p50 {_f(link['latency_us_p50'], '.0f')} / "
+                     f"p99 {_f(link['latency_us_p99'], '.0f')} us\n", style)
+        age = snap.get("scan_age_s")
+        stale = snap["state"] == "stale_scan"
+        t.append(f"scan age {_f(None if age is None else age * 1e3, '.0f')} ms  "
+                 f"scans {link['scans'] if link else '—'}",
+                 BAD if stale or age is None else OK)
+        dropped = (tele.get("console") or {}).get("dropped", 0)
+        if dropped:
+            t.append(f"\nconsole dropped {dropped} updates", WARN)
+        return t
+
+    def _drain_messages(self) -> None:
+        """New replies and master log lines into the log panel (the newest three)."""
+        new = self.client.take_messages()
+        if not new:
+            return
+        self.messages = (self.messages + new)[-3:]
+        text = Text()
+        for i, (ok, line) in enumerate(self.messages):
+            text.append(("" if i == 0 else "\n") + line, None if ok else BAD)
+        self.query_one("#log", Static).update(text)
+
+    # -- the keys ---------------------------------------------------------------------------
+
+    def action_mode(self) -> None:
+        self.client.send({"cmd": "mode"})
+
+    def action_tune(self, name: str, direction: int) -> None:
+        self.client.send({"cmd": "tune", "name": name,
+                          "factor": TUNE_STEP if direction > 0 else 1.0 / TUNE_STEP})
+
+    def action_estop(self, engaged: bool) -> None:
+        self.client.send({"cmd": "estop", "engaged": engaged})
+
+    def action_record(self) -> None:
+        self.client.send({"cmd": "record"})
+
+    def action_tare(self) -> None:
+        self.client.send({"cmd": "tare"})
+
+    def action_steer(self, axis: int, direction: int) -> None:
+        if not self.hello.get("steer"):
+            self.client.note(False, "no simulated hand here (haptic sim has one)")
+            return
+        ws = float(self.hello.get("workspace_radius_m") or 0.075)
+        target = np.zeros(3) if self.hand_target is None else self.hand_target.copy()
+        target[axis] = float(np.clip(target[axis] + direction * ws / STEER_STEPS, -ws, ws))
+        if int(self.hello.get("dims") or 3) == 2:
+            target[2] = 0.0
+        self.hand_target = target
+        self.client.send({"cmd": "steer", "target": target.tolist()})
+
+    def action_hands_off(self) -> None:
+        self.hand_target = None
+        if self.hello.get("steer"):
+            self.client.send({"cmd": "steer", "target": None})
+
+    def action_help(self) -> None:
+        self.push_screen(HelpScreen())
+
+    def action_quit_console(self) -> None:
+        self.client.send({"cmd": "quit"})
+        self.exit(None)
+
+
+def _lower_priority() -> None:
+    """Make this process yield the CPU to the master's loop (``CONSOLE_NICE``)."""
+    with contextlib.suppress(OSError):
+        os.nice(CONSOLE_NICE)
+
+
+def run_console(argv: list[str]) -> dict | None:
+    """Start the master (``argv``, serving the console) as a child, run the console until the
+    pilot quits or the master ends; the master's run summary, or None."""
+    client = ConsoleClient.spawn(argv)
+    _lower_priority()
+    try:
+        ConsoleApp(client).run()
+    finally:
+        client.close()
+    if client.proc is not None and client.proc.returncode not in (0, None):
+        tail = [line for line in client.log if line.strip()][-3:]
+        from haptic.errors import UserError
+
+        raise UserError("the master ended: " + (" / ".join(tail) or
+                                                f"exit status {client.proc.returncode}"))
+    return client.summary
+
+
+def attach(rx_fd: int, tx_fd: int, seconds: float | None = None,
+           headless: bool = False) -> None:
+    """Run the console on a master that serves it on the given pipe descriptors (the
+    ``loop`` benchmark's console), for ``seconds`` or until the pilot quits."""
+    client = ConsoleClient(os.fdopen(rx_fd, "rb"), os.fdopen(tx_fd, "wb"))
+    _lower_priority()
+    try:
+        ConsoleApp(client, quit_after_s=seconds).run(headless=headless)
+    finally:
+        client.close()
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m haptic.console",
+                                description="the console on a master's pipe descriptors")
+    p.add_argument("rx_fd", type=int, help="descriptor the master's messages arrive on")
+    p.add_argument("tx_fd", type=int, help="descriptor the commands go to")
+    p.add_argument("--seconds", type=float, help="quit after this long")
+    p.add_argument("--headless", action="store_true", help="render without a terminal")
+    a = p.parse_args()
+    attach(a.rx_fd, a.tx_fd, a.seconds, a.headless)

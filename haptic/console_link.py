@@ -1,0 +1,340 @@
+"""The pipe between the master process and the operator console (SPEC §3): JSON lines.
+
+The console is its own process (Textual renders for milliseconds at a time; beside the loop in
+one process that would hold the GIL through ticks). The master serves it on a pair of pipes
+from its loop's slack, never blocking: :class:`ConsoleServer` writes a ``telemetry`` message
+every ``TELEMETRY_PERIOD_S`` (dropped, and counted, while the console lags) and carries out
+the console's commands between ticks; :class:`ConsoleClient` is the console's end, which starts
+the master as a child process or attaches to given pipes.
+
+Messages, master to console (one JSON object a line, ``type`` first):
+``hello`` (version, dims, device kind and workspace, whether the hand is steered, config),
+``telemetry`` (``snapshot`` of :func:`haptic.telemetry.snapshot`, ``outline`` seen from above,
+``side`` outline for 3-D, ``scan`` points, ``recording`` path or null, ``console`` counters),
+``reply`` (``ok``, ``text``: the outcome of one command), ``summary`` (the run summary, last).
+
+Commands, console to master: ``{"cmd": "mode"}`` (switch admittance / impedance, validated
+against the device), ``{"cmd": "tune", "name": "k_s", "factor": 1.1}`` (or ``"value"``;
+validated, ramped), ``{"cmd": "estop", "engaged": true}``, ``{"cmd": "record"}`` (start or stop
+recording), ``{"cmd": "steer", "target": [x, y, z]}`` (or ``null``: hands off; the simulated
+hand of ``haptic sim``), ``{"cmd": "tare"}``, ``{"cmd": "ready"}`` (the console's first
+line, once it draws), ``{"cmd": "quit"}``. A line that is not a known command gets a reply
+with ``ok`` false, and the master goes on.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import json
+import math
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from typing import IO, Any
+
+from firmware_iface.lines import LineReader, LineWriter
+from haptic.loop import HapticLoop
+from haptic.telemetry import boundary_outline, scan_points, side_outline, snapshot
+
+PROTOCOL_VERSION = 1
+TELEMETRY_PERIOD_S = 1.0 / 15.0
+"""The console's refresh: 15 Hz is smooth to the eye; a message costs the loop's slack
+~0.2-0.4 ms (snapshot, outlines, scan points, JSON), spread over five slices."""
+COMMANDS_PER_SLICE = 4
+"""At most this many commands are carried out in one slice of slack (each is short)."""
+
+
+def encode(message: dict[str, Any]) -> bytes:
+    """One message as a compact JSON line (no newline; non-finite floats become null)."""
+    try:
+        return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(message), separators=(",", ":")).encode()
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+@dataclasses.dataclass
+class ConsoleActions:
+    """What the console's commands do on the master (the app provides them): each returns
+    the text of its reply, and raises ``ValueError`` with a one-line reason when refused."""
+
+    set_mode: Callable[[str], str]
+    tune: Callable[[str, float | None, float | None], str]
+    estop: Callable[[bool], str]
+    record: Callable[[], str]
+    recording: Callable[[], str | None]
+    quit: Callable[[], None]
+    steer: Callable[[list[float] | None], str] | None = None
+
+
+class ConsoleServer:
+    """The master's end: :meth:`service` in the loop's slack reads commands and writes
+    telemetry without blocking; the console closing its pipe ends the run (forces off)."""
+
+    def __init__(self, loop: HapticLoop, rx_fd: int, tx_fd: int, actions: ConsoleActions,
+                 hello: dict[str, Any], link: Any = None, view: Any = None,
+                 period_s: float = TELEMETRY_PERIOD_S) -> None:
+        self.loop = loop
+        self.link = link
+        self.view = view
+        self.actions = actions
+        self.period_s = period_s
+        self.reader = LineReader(rx_fd)
+        self.writer = LineWriter(tx_fd)
+        self.sent = 0
+        self.rejected = 0
+        self._due = 0.0
+        self._parts: dict[str, Any] | None = None
+        self._quit = False
+        self.writer.write(encode({"type": "hello", "version": PROTOCOL_VERSION} | hello),
+                          droppable=False)
+
+    def service(self) -> None:
+        """One slice: the commands that arrived (a few), then one stage of the telemetry
+        message when due (see :meth:`_stage`), so no slice of slack runs long."""
+        for line in self.reader.lines(4096)[:COMMANDS_PER_SLICE]:
+            self._reply(*self._command(line))
+        if (self.reader.eof or self.writer.broken) and not self._quit:
+            self._quit = True
+            self.actions.quit()
+            return
+        if self._parts is not None:
+            self._stage()
+            return
+        now = self.loop.clock()
+        if now >= self._due:
+            self._due = now + self.period_s
+            self._parts = {"t": now}
+            self._stage()
+        else:
+            self.writer.flush()
+
+    def _stage(self) -> None:
+        """The next stage of the telemetry message being built: the snapshot, the outline
+        from above, the scan points, the side outline (3-D), then encoding and writing it
+        (each ~20-90 us on the development machine)."""
+        parts = self._parts
+        assert parts is not None
+        latest = self.loop.mailbox.latest()
+        boundary = None if latest is None else latest[0]
+        if "snapshot" not in parts:
+            parts["snapshot"] = snapshot(self.loop, self.link, self.view, now_s=parts["t"])
+            parts["boundary"] = boundary
+        elif "outline" not in parts:
+            b = parts["boundary"]
+            parts["outline"] = None if b is None else boundary_outline(b, self._k_s())
+        elif "scan" not in parts:
+            b = parts["boundary"]
+            parts["scan"] = None if b is None else scan_points(b)
+        elif "side" not in parts:
+            b = parts["boundary"]
+            three_d = b is not None and self.loop.dims == 3
+            parts["side"] = side_outline(b, self._k_s()) if three_d else None
+        else:
+            self._parts = None
+            if self.writer.write(encode(self._message(parts))):
+                self.sent += 1
+
+    def _k_s(self) -> float:
+        return self.loop.gains().k_s
+
+    def _message(self, parts: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "type": "telemetry", "snapshot": parts["snapshot"], "outline": parts["outline"],
+            "side": parts["side"], "scan": parts["scan"], "recording": self.actions.recording(),
+            "console": {"sent": self.sent, "dropped": self.writer.dropped,
+                        "rejected": self.rejected},
+        }
+
+    def telemetry(self, now_s: float) -> dict[str, Any]:
+        """The ``telemetry`` message of this moment, built at once (the stages of
+        :meth:`service` in one call)."""
+        self._parts = {"t": now_s}
+        message: dict[str, Any] = {}
+        while self._parts is not None:
+            parts = self._parts
+            if "side" in parts:
+                self._parts = None
+                message = self._message(parts)
+            else:
+                self._stage()
+        return message
+
+    def _command(self, line: bytes) -> tuple[bool, str]:
+        """Carry out one command line: (ok, the reply's text)."""
+        try:
+            cmd = json.loads(line)
+            if not isinstance(cmd, dict):
+                raise ValueError("a command is a JSON object")
+            return True, self._dispatch(cmd)
+        except (ValueError, TypeError, KeyError) as exc:
+            self.rejected += 1
+            text = str(exc) if not isinstance(exc, KeyError) else f"missing {exc}"
+            return False, text.splitlines()[0] if text else type(exc).__name__
+
+    def _dispatch(self, cmd: dict[str, Any]) -> str:
+        name = cmd.get("cmd")
+        a = self.actions
+        if name == "mode":
+            other = "impedance" if self.loop.mode == "admittance" else "admittance"
+            return a.set_mode(str(cmd.get("value") or other))
+        if name == "tune":
+            value, factor = cmd.get("value"), cmd.get("factor")
+            return a.tune(str(cmd["name"]), None if value is None else float(value),
+                          None if factor is None else float(factor))
+        if name == "estop":
+            return a.estop(bool(cmd.get("engaged", True)))
+        if name == "record":
+            return a.record()
+        if name == "steer":
+            if a.steer is None:
+                raise ValueError("no simulated hand to steer (haptic sim has one)")
+            target = cmd.get("target")
+            return a.steer(None if target is None else [float(x) for x in target])
+        if name == "ready":
+            return "console ready"
+        if name == "tare":
+            self.loop.tare()
+            return "force sensor tared"
+        if name == "quit":
+            self._quit = True
+            a.quit()
+            return "quitting"
+        raise ValueError(f"unknown command {name!r}")
+
+    def _reply(self, ok: bool, text: str) -> None:
+        self.writer.write(encode({"type": "reply", "ok": ok, "text": text}), droppable=False)
+
+    def close(self, summary: dict[str, Any] | None) -> None:
+        """Send the run summary (when there is one) and close the pipe to the console."""
+        if summary is not None:
+            self.writer.write(encode({"type": "summary", "summary": summary}), droppable=False)
+        deadline = time.monotonic() + 1.0
+        while self.writer.pending_bytes and not self.writer.broken:
+            if time.monotonic() > deadline:
+                break
+            self.writer.flush()
+            time.sleep(0.001)
+        self.writer.close()
+
+
+class ConsoleClient:
+    """The console's end: the newest telemetry, the replies and the master's log lines, read
+    by threads of the console's own process; :meth:`send` writes a command."""
+
+    def __init__(self, rx: IO[bytes], tx: IO[bytes], proc: subprocess.Popen | None = None,
+                 stderr: IO[bytes] | None = None) -> None:
+        self.rx, self.tx, self.proc = rx, tx, proc
+        self.hello: dict[str, Any] | None = None
+        self.telemetry: dict[str, Any] | None = None
+        self.telemetry_count = 0
+        self.summary: dict[str, Any] | None = None
+        self.replies: collections.deque[dict[str, Any]] = collections.deque(maxlen=1000)
+        self.log: collections.deque[str] = collections.deque(maxlen=200)
+        self._inbox: collections.deque[tuple[bool, str]] = collections.deque(maxlen=100)
+        self.closed = threading.Event()
+        self.got_hello = threading.Event()
+        self._tx_lock = threading.Lock()
+        self._threads = [threading.Thread(target=self._read, daemon=True, name="console-rx")]
+        if stderr is not None:
+            self._threads.append(threading.Thread(target=self._read_log, args=(stderr,),
+                                                  daemon=True, name="console-log"))
+        for t in self._threads:
+            t.start()
+
+    @classmethod
+    def spawn(cls, args: list[str]) -> ConsoleClient:
+        """Start the master as a child process (``args``, its command line, serving the
+        console on its stdin and stdout) and attach to it."""
+        proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
+        assert proc.stdout is not None and proc.stdin is not None
+        return cls(proc.stdout, proc.stdin, proc, proc.stderr)
+
+    def _read(self) -> None:
+        try:
+            for raw in self.rx:
+                try:
+                    msg = json.loads(raw)
+                except ValueError:
+                    self.log.append(raw.decode(errors="replace").rstrip())
+                    continue
+                kind = msg.get("type") if isinstance(msg, dict) else None
+                if kind == "telemetry":
+                    self.telemetry = msg
+                    self.telemetry_count += 1
+                elif kind == "reply":
+                    self.replies.append(msg)
+                    self.note(bool(msg.get("ok")), str(msg.get("text", "")))
+                elif kind == "hello":
+                    self.hello = msg
+                    self.got_hello.set()
+                elif kind == "summary":
+                    self.summary = msg.get("summary")
+        except (OSError, ValueError):
+            pass
+        finally:
+            self.closed.set()
+            self.got_hello.set()
+
+    def _read_log(self, stream: IO[bytes]) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            for raw in stream:
+                line = raw.decode(errors="replace").strip("\r\n ")
+                if line:
+                    self.log.append(line)
+                    self.note(True, line)
+
+    def note(self, ok: bool, text: str) -> None:
+        """Queue a line for the console's log panel (``ok`` False shows it as an error)."""
+        self._inbox.append((ok, text))
+
+    def take_messages(self) -> list[tuple[bool, str]]:
+        """The log lines queued since the last call: replies, the master's stderr, notes."""
+        out = []
+        while self._inbox:
+            out.append(self._inbox.popleft())
+        return out
+
+    def send(self, cmd: dict[str, Any]) -> bool:
+        """Write one command; False once the master is gone."""
+        try:
+            with self._tx_lock:
+                self.tx.write(encode(cmd) + b"\n")
+                self.tx.flush()
+            return True
+        except (OSError, ValueError):
+            return False
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Ask the master to quit, wait for it (Ctrl-C, then kill, past ``timeout_s``), and
+        close the pipes."""
+        self.send({"cmd": "quit"})
+        with contextlib.suppress(OSError, ValueError):
+            self.tx.close()
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                from haptic.app import interrupt_and_reap
+
+                interrupt_and_reap(self.proc, 3.0)
+        self.closed.wait(timeout=2.0)
+        for t in self._threads:
+            t.join(timeout=1.0)
+        for stream in (self.rx, self.proc.stderr if self.proc is not None else None):
+            if stream is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    stream.close()
