@@ -47,6 +47,10 @@ def spread(fov_rad: float, count: int, full_circle_spacing: bool) -> np.ndarray:
     return np.linspace(-fov_rad / 2.0, fov_rad / 2.0, count)
 
 
+FULL_CIRCLE_TOL_RAD = 1e-5
+"""Azimuth sectors this close to a whole turn cover it (float32 angles on the wire)."""
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ScanGrid:
     """Beam directions of a scan: an azimuth x elevation grid of beam centres.
@@ -98,8 +102,10 @@ class ScanGrid:
 
     @functools.cached_property
     def full_circle(self) -> bool:
-        """True when the azimuth sectors cover the whole circle."""
-        return self.azimuth_rad.size * self.azimuth_step_rad >= TWO_PI - 1e-9
+        """True when the azimuth sectors cover the whole circle, to within ``FULL_CIRCLE_TOL``
+        (a grid that crossed a wire as float32 angles falls short of 2 pi by ~1e-7 rad; that
+        is no blind sector)."""
+        return self.azimuth_rad.size * self.azimuth_step_rad >= TWO_PI - FULL_CIRCLE_TOL_RAD
 
     @functools.cached_property
     def _azimuth_edges(self) -> np.ndarray:

@@ -54,8 +54,9 @@ class LineReader:
         self._buf = bytearray(rest)
         if len(self._buf) > self.max_line_bytes:
             self._buf.clear()
+            if not self._skipping:
+                self.overlong += 1
             self._skipping = True
-            self.overlong += 1
         out = [bytes(line) for line in complete if len(line) <= self.max_line_bytes]
         self.overlong += len(complete) - len(out)
         return out
@@ -78,8 +79,9 @@ class LineWriter:
         return len(self._pending)
 
     def write(self, line: bytes, droppable: bool = True) -> bool:
-        """Queue one line (no newline in it) and write what the pipe takes; a droppable line
-        is dropped (False) while earlier ones still wait beyond ``max_pending_bytes``."""
+        """Queue one line (no newline in it) and write what the pipe takes; False when it is
+        lost: a droppable line while earlier ones still wait beyond ``max_pending_bytes``, or
+        any line once the reader is gone."""
         if self.broken:
             return False
         if droppable and len(self._pending) > self.max_pending_bytes:
@@ -88,7 +90,7 @@ class LineWriter:
         self._pending += line
         self._pending += b"\n"
         self.flush()
-        return True
+        return not self.broken
 
     def flush(self) -> None:
         """Write as much of the queue as the pipe takes now."""

@@ -128,6 +128,8 @@ class ConsoleApp(App[dict | None]):
         """The telemetry message the panels show now (tests read it)."""
         self.messages: list[tuple[bool, str]] = []
         self.hand_target: np.ndarray | None = None
+        self.panels: dict[str, Static] = {}
+        """The main screen's panels by id (the help screen may be on top of it)."""
 
     def compose(self) -> ComposeResult:
         yield Header(show_clock=True)
@@ -144,13 +146,14 @@ class ConsoleApp(App[dict | None]):
         yield Footer()
 
     def on_mount(self) -> None:
-        self.query_one("#top").border_title = "joystick from above"
-        self.query_one("#side").border_title = "joystick from the side"
-        self.query_one("#scan").border_title = "scan"
-        self.query_one("#setpoint").border_title = "set point"
-        self.query_one("#render").border_title = "rendering"
-        self.query_one("#health").border_title = "health"
-        self.query_one("#side").display = False
+        titles = {"top": "joystick from above", "side": "joystick from the side",
+                  "scan": "scan", "setpoint": "set point", "render": "rendering",
+                  "health": "health", "state": None, "log": None}
+        for name, title in titles.items():
+            self.panels[name] = self.query_one(f"#{name}", Static)
+            if title is not None:
+                self.panels[name].border_title = title
+        self.panels["side"].display = False
         self.set_interval(REFRESH_S, self.refresh_panels)
         self.client.send({"cmd": "ready"})
         if self.quit_after_s is not None:
@@ -165,34 +168,36 @@ class ConsoleApp(App[dict | None]):
 
     def refresh_panels(self) -> None:
         """Show the newest telemetry, replies and log lines."""
+        if not self.panels:
+            return
         self._drain_messages()
         hello = self.hello
         if hello:
             self.sub_title = f"{hello.get('vehicle', '')} · {hello.get('config', '')}"
-            self.query_one("#side").display = hello.get("dims") == 3
+            self.panels["side"].display = hello.get("dims") == 3
         tele = self.client.telemetry
         if tele is not None and tele is not self.shown:
             self.shown = tele
             self._draw(tele)
         if self.client.closed.is_set() and tele is None:
-            self.query_one("#state", Static).update(Text("the master ended", BAD))
+            self.panels["state"].update(Text.assemble(("the master ended", BAD)))
 
     def _draw(self, tele: dict[str, Any]) -> None:
         hello = self.hello
         snap = tele["snapshot"]
         ws = float(hello.get("workspace_radius_m") or 0.075)
-        for wid, horizontal in (("#top", True), ("#side", False)):
-            widget = self.query_one(wid, Static)
+        for wid, horizontal in (("top", True), ("side", False)):
+            widget = self.panels[wid]
             if widget.display:
                 size = widget.content_size
                 widget.update(workspace_view(tele, ws, size.width, size.height, horizontal))
-        scan = self.query_one("#scan", Static)
+        scan = self.panels["scan"]
         size = scan.content_size
         scan.update(scan_view(tele, float(hello.get("d_sf_m") or 1.0), size.width, size.height))
-        self.query_one("#state", Static).update(self.state_text(tele))
-        self.query_one("#setpoint", Static).update(self.setpoint_text(snap))
-        self.query_one("#render", Static).update(self.render_text(snap, tele))
-        self.query_one("#health", Static).update(self.health_text(snap, tele))
+        self.panels["state"].update(self.state_text(tele))
+        self.panels["setpoint"].update(self.setpoint_text(snap))
+        self.panels["render"].update(self.render_text(snap, tele))
+        self.panels["health"].update(self.health_text(snap, tele))
 
     def state_text(self, tele: dict[str, Any]) -> Text:
         """The banner: the loop's state in its colour."""
@@ -202,7 +207,8 @@ class ConsoleApp(App[dict | None]):
                  "device_fault": "DEVICE FAULT: forces off, zero set point",
                  "exception": "EXCEPTION: forces off, zero set point",
                  "estop": "E-STOP: forces off, zero set point (u releases)"}
-        text = Text(words.get(state, state.upper()),
+        text = Text()
+        text.append(words.get(state, state.upper()),
                     OK if state == "ok" else ("bold white on red" if state == "estop" else BAD))
         if snap.get("degraded"):
             text.append("   DEGRADED LOOP", "bold black on yellow")
@@ -284,7 +290,7 @@ class ConsoleApp(App[dict | None]):
         text = Text()
         for i, (ok, line) in enumerate(self.messages):
             text.append(("" if i == 0 else "\n") + line, None if ok else BAD)
-        self.query_one("#log", Static).update(text)
+        self.panels["log"].update(text)
 
     # -- the keys ---------------------------------------------------------------------------
 

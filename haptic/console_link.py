@@ -44,7 +44,8 @@ TELEMETRY_PERIOD_S = 1.0 / 15.0
 """The console's refresh: 15 Hz is smooth to the eye; a message costs the loop's slack
 ~0.2-0.4 ms (snapshot, outlines, scan points, JSON), spread over five slices."""
 COMMANDS_PER_SLICE = 4
-"""At most this many commands are carried out in one slice of slack (each is short)."""
+"""At most this many commands are carried out in one slice of slack (each is short); the
+rest wait for the next slices, in order."""
 
 
 def encode(message: dict[str, Any]) -> bytes:
@@ -97,6 +98,7 @@ class ConsoleServer:
         self.rejected = 0
         self._due = 0.0
         self._parts: dict[str, Any] | None = None
+        self._backlog: collections.deque[bytes] = collections.deque()
         self._quit = False
         self.writer.write(encode({"type": "hello", "version": PROTOCOL_VERSION} | hello),
                           droppable=False)
@@ -104,9 +106,11 @@ class ConsoleServer:
     def service(self) -> None:
         """One slice: the commands that arrived (a few), then one stage of the telemetry
         message when due (see :meth:`_stage`), so no slice of slack runs long."""
-        for line in self.reader.lines(4096)[:COMMANDS_PER_SLICE]:
-            self._reply(*self._command(line))
-        if (self.reader.eof or self.writer.broken) and not self._quit:
+        self._backlog.extend(self.reader.lines(4096))
+        for _ in range(min(COMMANDS_PER_SLICE, len(self._backlog))):
+            self._reply(*self._command(self._backlog.popleft()))
+        gone = (self.reader.eof and not self._backlog) or self.writer.broken
+        if gone and not self._quit:
             self._quit = True
             self.actions.quit()
             return
@@ -179,10 +183,11 @@ class ConsoleServer:
             if not isinstance(cmd, dict):
                 raise ValueError("a command is a JSON object")
             return True, self._dispatch(cmd)
-        except (ValueError, TypeError, KeyError) as exc:
+        except Exception as exc:  # any bad line is refused in one line; the master goes on
             self.rejected += 1
-            text = str(exc) if not isinstance(exc, KeyError) else f"missing {exc}"
-            return False, text.splitlines()[0] if text else type(exc).__name__
+            text = f"missing {exc}" if isinstance(exc, KeyError) else str(exc)
+            first = text.splitlines()[0][:200] if text else ""
+            return False, first or type(exc).__name__
 
     def _dispatch(self, cmd: dict[str, Any]) -> str:
         name = cmd.get("cmd")
@@ -255,11 +260,11 @@ class ConsoleClient:
             t.start()
 
     @classmethod
-    def spawn(cls, args: list[str]) -> ConsoleClient:
+    def spawn(cls, args: list[str], cwd: str | None = None) -> ConsoleClient:
         """Start the master as a child process (``args``, its command line, serving the
-        console on its stdin and stdout) and attach to it."""
+        console on its stdin and stdout; in ``cwd`` when given) and attach to it."""
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE)
+                                stderr=subprocess.PIPE, cwd=cwd)
         assert proc.stdout is not None and proc.stdin is not None
         return cls(proc.stdout, proc.stdin, proc, proc.stderr)
 

@@ -134,3 +134,24 @@ def test_key_expressions() -> None:
     )
     assert k.alive("master", "m1") == "ebsm/uav1/alive/master/m1"
     assert k.control == "ebsm/uav1/control" and k.params == "ebsm/uav1/params"
+
+
+@pytest.mark.parametrize("beams", [72, 360, 1440])
+def test_a_full_turn_scan_stays_a_full_turn_across_the_wire(beams: int) -> None:
+    """float32 angles on the wire fall short of 2 pi by ~1e-7 rad: that must not open a blind
+    sector behind the vehicle (which would forbid every backward velocity)."""
+    from ebsm.boundary import build_boundary
+    from ebsm.params import EbsmParams
+
+    grid = ScanGrid.from_fov(360.0, beams)
+    ranges = np.full(beams, np.inf)
+    ranges[beams // 2] = 2.5
+    scan = Scan(grid, ranges[None, :], 0.0, 30.0)
+    decoded = vm.decode(vm.encode_scan(vm.ScanMessage(0, 0, scan)), vm.Kind.SCAN)
+    assert isinstance(decoded, vm.ScanMessage)
+    assert decoded.scan.grid.full_circle
+    params = EbsmParams(v_max=0.5, d_sf=0.8)
+    direct, wired = build_boundary(scan, params), build_boundary(decoded.scan, params)
+    assert not wired.assumed.any()
+    assert wired.normals.shape == direct.normals.shape
+    np.testing.assert_allclose(wired.bounds_mps, direct.bounds_mps, atol=1e-6)

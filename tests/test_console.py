@@ -1,0 +1,389 @@
+"""The operator console with Textual's headless pilot against real running sessions: a
+``haptic sim`` (master, simulated joystick and simulated vehicle, each its own process), and a
+``haptic console`` with no vehicle, a failing device and a degraded-rate threshold; and the
+real terminal entry point on a pseudo-terminal.
+
+Each key is pressed and its effect read back from what the master reports (the telemetry the
+panels draw), never from the console's own state alone."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import pty
+import re
+import select
+import subprocess
+import sys
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from zenoh_util import endpoint, free_port
+
+from haptic.console import ConsoleApp, HelpScreen
+from haptic.console_link import ConsoleClient
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys and signals as on Linux")
+
+SIZE = (150, 48)
+WAIT_S = 30.0
+
+SCENARIO = """
+name = "console test"
+duration = 60.0
+dt = 0.002
+dims = 2
+
+[ebsm]
+v_max = 0.5
+d_sf = 0.8
+
+[scanner]
+fov_deg = 360.0
+beams = 360
+rate_hz = 40.0
+
+[vehicle]
+position = [2.5, 0.0]
+yaw_deg = 180.0
+
+[[world.obstacles]]
+kind = "point"
+position = [0.0, 0.0]
+"""
+
+FAULTY = """
+[haptic]
+degraded_hz = 5000.0       # a 1 kHz loop counts as degraded: the banner must say so
+
+[faults]
+disconnect_at = 4.0        # the simulated joystick's bus goes away for good
+reconnect_after = 1000.0
+"""
+
+
+def _master_argv(command: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "haptic.cli", command, "--headless", "--serve-console",
+            *extra]
+
+
+@contextlib.contextmanager
+def _session(argv: list[str], cwd: Path) -> Iterator[ConsoleClient]:
+    client = ConsoleClient.spawn(argv, cwd=str(cwd))
+    try:
+        yield client
+    finally:
+        client.close()
+        assert client.proc is not None and client.proc.poll() is not None
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The working folder of the shared ``haptic sim`` (its scenario, its recordings)."""
+    cwd = tmp_path_factory.mktemp("console-sim")
+    (cwd / "scene.toml").write_text(SCENARIO)
+    return cwd
+
+
+@pytest.fixture(scope="module")
+def sim(sim_dir: Path) -> Iterator[ConsoleClient]:
+    """One running ``haptic sim`` (steered hand) that the tests of this module share."""
+    with _session(_master_argv("sim", "--scenario", "scene.toml"), sim_dir) as client:
+        yield client
+
+
+async def _until(pilot: Any, what: str, cond: Callable[[], bool],
+                 timeout_s: float = WAIT_S) -> None:
+    """Let the app run until ``cond()`` holds; fail naming ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await pilot.pause(0.05)
+
+
+def _snap(app: ConsoleApp) -> dict[str, Any]:
+    assert app.shown is not None
+    return app.shown["snapshot"]
+
+
+def _fresh(app: ConsoleApp) -> Callable[[], bool]:
+    """True once a telemetry message newer than the one shown at the call has been shown."""
+    seen = app.client.telemetry_count
+    return lambda: app.client.telemetry_count > seen + 1 and app.shown is app.client.telemetry
+
+
+def _panel(app: ConsoleApp, wid: str) -> str:
+    return str(app.panels[wid.lstrip("#")].content)
+
+
+def _styles(app: ConsoleApp, wid: str, needle: str) -> set[str]:
+    """The styles of the spans of a panel's text that cover ``needle``."""
+    text = app.panels[wid.lstrip("#")].content
+    start = str(text).find(needle)
+    assert start >= 0, f"{needle!r} not in {wid}: {text}"
+    return {str(s.style) for s in text.spans if s.start <= start < s.end}
+
+
+def _pilot(client: ConsoleClient, test: Callable[[ConsoleApp, Any], Awaitable[None]]) -> None:
+    """Run ``test(app, pilot)`` in a headless console on ``client`` once its first telemetry
+    is on screen."""
+
+    async def main() -> None:
+        app = ConsoleApp(client)
+        async with app.run_test(size=SIZE) as pilot:
+            await _until(pilot, "the first telemetry", lambda: app.shown is not None)
+            await test(app, pilot)
+
+    asyncio.run(main())
+
+
+def _replied(client: ConsoleClient, since: int, needle: str) -> Callable[[], bool]:
+    return lambda: any(needle in r["text"] for r in list(client.replies)[since:])
+
+
+def test_panels_show_the_numbers_of_the_running_session(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        await _until(pilot, "the link granted", lambda: (_snap(app).get("link") or {}).get(
+            "control") == "granted" and _snap(app)["state"] == "ok")
+        await _until(pilot, "a newer message on screen", _fresh(app))
+        snap = _snap(app)
+        health = _panel(app, "#health")
+        assert f"frames {snap['device']['frames_ok']} ok" in health
+        assert snap["device"]["frames_ok"] > 100
+        assert f"scans {snap['link']['scans']}" in health and snap["link"]["scans"] > 0
+        assert f"loop {snap['loop']['rate_hz']:.0f} Hz" in health
+        assert 900 < snap["loop"]["rate_hz"] < 1100
+        assert "link up  vehicle alive  control granted" in health
+        assert "green" in _styles(app, "#health", "device ok")
+        render = _panel(app, "#render")
+        assert f"mode {snap['mode']}  shape {snap['shape']}" in render
+        assert f"k_s {snap['gains']['k_s']:.4g}" in render
+        setpoint = _panel(app, "#setpoint")
+        e_p = snap["energies"]["E_p"]
+        assert f"E_p {e_p:.3f} J" in setpoint and e_p > 0
+        assert "OK" in _panel(app, "#state")
+        top, scan = _panel(app, "#top"), _panel(app, "#scan")
+        assert "•" in top and "H" in top, top  # the handle, at rest, hides the centre +
+        assert "X" in scan and "o" in scan and "^" in scan
+        assert app.panels["side"].display is False  # a 2-D scene has no side view
+
+    _pilot(sim, test)
+
+
+def test_hand_keys_push_the_simulated_hand_and_fly(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        assert app.hello["steer"] is True
+        for _ in range(6):
+            await pilot.press("up")
+        await pilot.press("left")
+        await _until(pilot, "the handle pushed forward and left", lambda: (
+            _snap(app)["handle_m"][0] > 0.012 and _snap(app)["handle_m"][1] > 0.001))
+        await _until(pilot, "a forward set point", lambda: _snap(app)["v_ref"][0] > 0.1
+                     and _snap(app)["v_star"][0] > 0.1)
+        assert "hand target [+0.04 +0.01" in _panel(app, "#render")
+        await pilot.press("0")
+        await _until(pilot, "the handle back at centre", lambda: (
+            abs(_snap(app)["handle_m"][0]) < 0.004 and abs(_snap(app)["v_ref"][0]) < 0.05))
+        assert "hand target off" in _panel(app, "#render")
+        await pilot.press("down")
+        await _until(pilot, "the handle pulled back", lambda: _snap(app)["handle_m"][0] < -0.002)
+        await pilot.press("0")
+
+    _pilot(sim, test)
+
+
+def test_tuning_keys_ramp_the_tunables_on_the_master(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        g0 = dict(_snap(app)["gains"])
+        for key, name, factor in (("K", "k_s", 1.1), ("S", "stiffness", 1.1),
+                                  ("D", "damping", 1.1), ("k", "k_s", 1 / 1.1)):
+            before = _snap(app)["gains"][name]
+            await pilot.press(key)
+            want = before * factor
+            await _until(pilot, f"{name} at {want:g}", lambda n=name, w=want: abs(
+                _snap(app)["gains"][n] - w) < 1e-9 * w)
+            assert f"{name} -> {want:.4g}" in _panel(app, "#log")
+        for key in ("s", "d"):
+            await pilot.press(key)
+        await _until(pilot, "the gains back where they were", lambda: all(
+            abs(_snap(app)["gains"][n] - g0[n]) < 1e-9 * g0[n] for n in g0))
+        since = len(sim.replies)
+        for _ in range(20):  # k_s v_max must fit the 0.075 m workspace: k_s <= 0.15
+            await pilot.press("K")
+        await _until(pilot, "the refusal", _replied(sim, since, "k_s must be <= 0.15"))
+        assert "k_s must be <= 0.15" in _panel(app, "#log")
+        assert "bold red" in _styles(app, "#log", "k_s must be")
+        await _until(pilot, "k_s settled", _fresh(app))
+        assert 0.14 < _snap(app)["gains"]["k_s"] <= 0.15
+        for _ in range(5):
+            await pilot.press("k")
+        await _until(pilot, "k_s below its limit again", lambda: _snap(app)["gains"]["k_s"] < 0.1)
+
+    _pilot(sim, test)
+
+
+def test_mode_key_switches_the_rendering(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        assert _snap(app)["mode"] == "admittance"
+        await pilot.press("m")
+        await _until(pilot, "impedance rendering", lambda: _snap(app)["mode"] == "impedance"
+                     and _snap(app)["command_mode"] == "force")
+        assert "mode impedance" in _panel(app, "#render")
+        await pilot.press("m")
+        await _until(pilot, "admittance again", lambda: _snap(app)["command_mode"] == "position")
+
+    _pilot(sim, test)
+
+
+def test_estop_zeroes_the_setpoint_and_releases(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        for _ in range(5):
+            await pilot.press("up")
+        await _until(pilot, "flying forward", lambda: _snap(app)["v_star"][0] > 0.1)
+        await pilot.press("space")
+        await _until(pilot, "the e-stop", lambda: _snap(app)["state"] == "estop")
+        await _until(pilot, "a newer message", _fresh(app))
+        snap = _snap(app)
+        assert snap["v_star"] == [0.0, 0.0, 0.0] and snap["v_ref"] == [0.0, 0.0, 0.0]
+        assert "E-STOP" in _panel(app, "#state")
+        assert "bold white on red" in _styles(app, "#state", "E-STOP")
+        await pilot.press("u")
+        await _until(pilot, "flying again", lambda: _snap(app)["state"] == "ok"
+                     and _snap(app)["v_star"][0] > 0.05)
+        await pilot.press("0")
+
+    _pilot(sim, test)
+
+
+def test_record_key_starts_and_stops_a_recording(sim: ConsoleClient, sim_dir: Path) -> None:
+    from mcap.reader import make_reader
+
+    from haptic.recorder import CHANNELS
+
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        since = len(sim.replies)
+        await pilot.press("r")
+        await _until(pilot, "recording", lambda: bool(app.shown and app.shown["recording"]))
+        assert "REC" in _panel(app, "#state")
+        await pilot.pause(1.0)
+        await pilot.press("r")
+        await _until(pilot, "the recording closed", _replied(sim, since, "recorded"))
+        await _until(pilot, "the banner without REC", lambda: "REC" not in _panel(app, "#state"))
+
+    _pilot(sim, test)
+    text = next(r["text"] for r in sim.replies if r["text"].startswith("recorded "))
+    rec = sim_dir / text.split(" to ", 1)[1]
+    assert rec.parent == sim_dir / "recordings"
+    with rec.open("rb") as f:
+        reader = make_reader(f)
+        topics = {ch.topic for _, ch, _ in reader.iter_messages()}
+    assert topics == set(CHANNELS)
+
+
+def test_help_and_tare_keys(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        await pilot.press("question_mark")
+        await _until(pilot, "the help screen", lambda: isinstance(app.screen, HelpScreen))
+        help_text = str(app.screen.query_one("#help-text").content)
+        for key in ("E-STOP", "k / K", "arrows", "record", "quit"):
+            assert key in help_text
+        await pilot.press("escape")
+        await _until(pilot, "the help closed", lambda: not isinstance(app.screen, HelpScreen))
+        since = len(sim.replies)
+        await pilot.press("t")
+        await _until(pilot, "the tare", _replied(sim, since, "tared"))
+
+    _pilot(sim, test)
+
+
+def test_faults_and_degraded_state_are_visible_and_quit_ends_the_master(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / "faulty.toml").write_text(FAULTY)
+    nobody = endpoint(free_port())  # no vehicle: link down, scans stale
+    argv = _master_argv("console", "--config", "faulty.toml", "--connect", nobody)
+    with _session(argv, tmp_path) as client:
+
+        async def test(app: ConsoleApp, pilot: Any) -> None:
+            assert app.hello["steer"] is False
+            await _until(pilot, "the stale scan", lambda: _snap(app)["state"] == "stale_scan")
+            assert "STALE SCAN" in _panel(app, "#state")
+            assert "bold red" in _styles(app, "#state", "STALE SCAN")
+            assert "DEGRADED LOOP" in _panel(app, "#state")
+            assert "yellow" in _styles(app, "#health", "loop")
+            assert "link DOWN" in _panel(app, "#health")
+            assert "bold red" in _styles(app, "#health", "link DOWN")
+            await _until(pilot, "the device fault", lambda: _snap(app)["state"] == "device_fault"
+                         and not _snap(app)["device"]["ok"], timeout_s=WAIT_S)
+            assert "DEVICE FAULT" in _panel(app, "#state")
+            assert "bold red" in _styles(app, "#health", "device FAULT")
+            await pilot.press("up")  # no simulated hand to push here: said so
+            await _until(pilot, "the note", lambda: "no simulated hand" in _panel(app, "#log"))
+            await pilot.press("q")
+            await _until(pilot, "the master's summary", lambda: client.summary is not None)
+
+        _pilot(client, test)
+        assert client.proc is not None and client.proc.wait(timeout=WAIT_S) == 0
+    assert client.summary is not None
+    assert client.summary["haptic"]["device_fault_ticks"] > 0
+    assert client.summary["link"]["scans"] == 0
+
+
+def test_haptic_sim_runs_the_console_in_a_terminal(tmp_path: Path) -> None:
+    """The real entry point: ``haptic sim`` on a pseudo-terminal draws the console, and q
+    ends it with the run's summary line."""
+    (tmp_path / "scene.toml").write_text(SCENARIO)
+    leader, follower = pty.openpty()
+    env = os.environ | {"TERM": "xterm-256color", "COLUMNS": "140", "LINES": "45"}
+    proc = subprocess.Popen([sys.executable, "-m", "haptic.cli", "sim", "--scenario",
+                             "scene.toml"], stdin=follower, stdout=follower, stderr=follower,
+                            cwd=tmp_path, env=env, start_new_session=True)
+    os.close(follower)
+    out = b""
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while b"control granted" not in out and time.monotonic() < deadline:
+            ready, _, _ = select.select([leader], [], [], 0.5)
+            if ready:
+                with contextlib.suppress(OSError):
+                    out += os.read(leader, 65536)
+        assert b"control granted" in out, out[-2000:]
+        assert b"joystick from above" in out
+        os.write(leader, b"q")
+        deadline = time.monotonic() + WAIT_S
+        while proc.poll() is None and time.monotonic() < deadline:
+            ready, _, _ = select.select([leader], [], [], 0.5)
+            if ready:
+                with contextlib.suppress(OSError):
+                    out += os.read(leader, 65536)
+        assert proc.wait(timeout=5.0) == 0
+        with contextlib.suppress(OSError):
+            while select.select([leader], [], [], 0.2)[0]:
+                chunk = os.read(leader, 65536)
+                if not chunk:
+                    break
+                out += chunk
+        tail = out.decode(errors="replace").splitlines()[-1]
+        assert re.search(r"loop \d+\.\d Hz .* frames ok, 0 bad, 0 faults; .* least clearance "
+                         r"seen \d\.\d{3} m$", tail), tail[-300:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(leader)
+
+
+def test_master_summary_is_json_with_json_flag(tmp_path: Path) -> None:
+    """``--serve-console`` keeps stdout for the console: nothing but JSON lines on it."""
+    (tmp_path / "scene.toml").write_text(SCENARIO)
+    argv = _master_argv("sim", "--scenario", "scene.toml", "--duration", "3")
+    proc = subprocess.run(argv, cwd=tmp_path, input=b"", capture_output=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr.decode()[-500:]
+    kinds = [json.loads(line)["type"] for line in proc.stdout.splitlines()]
+    assert kinds[0] == "hello" and kinds[-1] == "summary"

@@ -1,0 +1,865 @@
+"""The operator console's parts on their own: the non-blocking line pipes, the steered hand,
+the dual-kind simulated joystick, the console's text pictures and the master's console server
+against a real loop on a lockstep joystick (virtual CAN, fake clock, real os.pipe pairs).
+
+Every pipe, bus and device a test opens is closed by it (the ``pipes`` and ``console``
+fixtures); nothing sleeps: the lockstep joystick and the loop are stepped by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import os
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from rich.text import Text
+
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.scan import Scan
+from firmware_iface.can_protocol import Mode, Status
+from firmware_iface.device import Device
+from firmware_iface.lines import LineReader, LineWriter
+from firmware_iface.params import DeviceParams
+from firmware_iface.transports import device_from_params
+from haptic.app import RecordingSlot, console_actions, console_hello
+from haptic.config import Config, defaults
+from haptic.console_draw import Canvas, scan_view, workspace_view
+from haptic.console_link import PROTOCOL_VERSION, ConsoleServer
+from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
+from sim_device.emulator import LockstepJoystick
+from sim_device.hand import ForceScript, SteeredHand, TargetHand
+
+DT = 1e-3
+_CHANNELS = itertools.count()
+
+
+def _channel() -> str:
+    """A python-can virtual channel no other test in this process uses."""
+    return f"console-parts-{os.getpid()}-{next(_CHANNELS)}"
+
+
+class Pipes:
+    """os.pipe pairs made by a test, each descriptor closed exactly once."""
+
+    def __init__(self) -> None:
+        self.open_fds: set[int] = set()
+
+    def new(self) -> tuple[int, int]:
+        r, w = os.pipe()
+        self.open_fds |= {r, w}
+        return r, w
+
+    def close(self, fd: int) -> None:
+        if fd in self.open_fds:
+            self.open_fds.discard(fd)
+            os.close(fd)
+
+    def close_all(self) -> None:
+        for fd in sorted(self.open_fds):
+            self.close(fd)
+
+
+@pytest.fixture
+def pipes() -> Iterator[Pipes]:
+    p = Pipes()
+    yield p
+    p.close_all()
+
+
+# --- firmware_iface.lines ---------------------------------------------------------------
+
+
+def test_reader_returns_nothing_before_anything_arrives(pipes: Pipes) -> None:
+    r, _w = pipes.new()
+    reader = LineReader(r)
+    assert reader.lines() == []
+    assert not reader.eof and reader.overlong == 0
+
+
+def test_partial_line_waits_for_its_newline(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    reader = LineReader(r)
+    os.write(w, b"hel")
+    assert reader.lines() == []
+    os.write(w, b"lo")
+    assert reader.lines() == []
+    os.write(w, b"\nwor")
+    assert reader.lines() == [b"hello"]
+    os.write(w, b"ld\n")
+    assert reader.lines() == [b"world"]
+    assert not reader.eof
+
+
+def test_several_lines_arrive_in_one_read(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    reader = LineReader(r)
+    os.write(w, b"one\ntwo\nthree\nfour")
+    assert reader.lines() == [b"one", b"two", b"three"]
+    os.write(w, b"\n")
+    assert reader.lines() == [b"four"]
+
+
+def test_eof_once_the_writer_closed_and_complete_lines_only(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    reader = LineReader(r)
+    os.write(w, b"last\nhalf a line")
+    pipes.close(w)
+    got: list[bytes] = []
+    for _ in range(10):
+        if reader.eof:
+            break
+        got += reader.lines()
+    assert reader.eof
+    assert got == [b"last"]
+    assert reader.lines() == []
+
+
+def test_overlong_line_in_one_read_is_discarded_and_counted(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    reader = LineReader(r, max_line_bytes=16)
+    os.write(w, b"x" * 40 + b"\nok\n" + b"y" * 16 + b"\n")
+    assert reader.lines() == [b"ok", b"y" * 16]
+    assert reader.overlong == 1
+
+
+def test_overlong_partial_line_is_skipped_up_to_its_newline(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    reader = LineReader(r, max_line_bytes=16)
+    os.write(w, b"z" * 40)
+    assert reader.lines() == []
+    assert reader.overlong == 1
+    os.write(w, b"its tail\nnext\nand more\n")
+    assert reader.lines() == [b"next", b"and more"]
+    assert reader.overlong == 1
+
+
+def test_overlong_line_arriving_over_several_reads_is_counted_once(pipes: Pipes) -> None:
+    # One line too long, arriving in three pieces: it is one overlong line.
+    r, w = pipes.new()
+    reader = LineReader(r, max_line_bytes=16)
+    os.write(w, b"a" * 40)
+    assert reader.lines() == []
+    os.write(w, b"a" * 40)
+    assert reader.lines() == []
+    os.write(w, b"a\nok\n")
+    assert reader.lines() == [b"ok"]
+    assert reader.overlong == 1
+
+
+def test_writer_writes_at_once_while_the_pipe_takes_it(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    writer = LineWriter(w)
+    reader = LineReader(r)
+    assert writer.write(b"first")
+    assert writer.write(b"second", droppable=False)
+    assert writer.pending_bytes == 0 and writer.dropped == 0
+    assert reader.lines() == [b"first", b"second"]
+
+
+def test_writer_queues_on_a_full_pipe_drops_droppable_lines_and_flush_delivers_in_order(
+    pipes: Pipes,
+) -> None:
+    r, w = pipes.new()
+    writer = LineWriter(w, max_pending_bytes=1000)
+    sent: list[bytes] = []
+    for k in range(64):  # 64 KiB lines until the pipe is full (never blocks: non-blocking fd)
+        line = bytes([ord("a") + k % 26]) * (65536 - 1)
+        assert writer.write(line)
+        sent.append(line)
+        if writer.pending_bytes > 0:
+            break
+    assert writer.pending_bytes > writer.max_pending_bytes
+
+    pending = writer.pending_bytes
+    assert writer.write(b"telemetry 1") is False
+    assert writer.write(b"telemetry 2", droppable=True) is False
+    assert writer.dropped == 2 and writer.pending_bytes == pending
+    assert writer.write(b"reply 1", droppable=False) is True
+    assert writer.write(b"reply 2", droppable=False) is True
+    assert writer.pending_bytes == pending + len(b"reply 1\n") + len(b"reply 2\n")
+    assert not writer.broken
+
+    reader = LineReader(r)
+    expected = [*sent, b"reply 1", b"reply 2"]
+    got: list[bytes] = []
+    for _ in range(1000):
+        got += reader.lines()
+        writer.flush()
+        if len(got) >= len(expected):
+            break
+    assert got == expected
+    assert writer.pending_bytes == 0 and writer.dropped == 2
+
+    assert writer.write(b"after the drain")  # droppable, but nothing waits: it goes out
+    assert reader.lines() == [b"after the drain"]
+    assert writer.dropped == 2
+
+
+def test_writer_is_broken_once_the_reader_is_gone(pipes: Pipes) -> None:
+    r, w = pipes.new()
+    writer = LineWriter(w)
+    pipes.close(r)
+    writer.write(b"into the void", droppable=False)  # EPIPE (SIGPIPE is ignored by Python)
+    assert writer.broken
+    assert writer.pending_bytes == 0
+    assert writer.write(b"again", droppable=False) is False
+    assert writer.write(b"and again") is False
+    writer.flush()
+    assert writer.broken
+
+
+# --- sim_device.hand.SteeredHand -----------------------------------------------------------
+
+
+def test_steered_hand_is_off_until_it_gets_a_target() -> None:
+    hand = SteeredHand()
+    assert hand.target is None
+    np.testing.assert_array_equal(hand.force(0.0, np.array([0.01, 0.0, 0.0]),
+                                             np.array([0.1, 0.0, 0.0])), np.zeros(3))
+
+
+def test_steered_hand_pulls_toward_its_target_like_a_spring_damper() -> None:
+    hand = SteeredHand(stiffness_npm=200.0, damping_nspm=5.0)
+    hand.apply(b"0.01 0 0")
+    np.testing.assert_array_equal(hand.target, [0.01, 0.0, 0.0])
+    x = np.array([0.002, 0.001, 0.0])
+    v = np.array([0.1, 0.0, -0.2])
+    # 200 (target - x) - 5 v
+    np.testing.assert_allclose(hand.force(1.0, x, v), [1.6 - 0.5, -0.2, 1.0], atol=1e-12)
+    np.testing.assert_allclose(hand.force(0.0, np.array([0.01, 0.0, 0.0]), np.zeros(3)),
+                               np.zeros(3), atol=1e-12)
+    hand.apply("-0.02 0.005 0.001")  # str lines too
+    np.testing.assert_allclose(hand.force(0.0, np.zeros(3), np.zeros(3)),
+                               [-4.0, 1.0, 0.2], atol=1e-12)
+    assert hand.rejected == 0
+
+
+def test_steered_hand_off_lets_go() -> None:
+    hand = SteeredHand()
+    hand.apply(b"0.01 0.01 0")
+    hand.apply(b"off")
+    assert hand.target is None
+    np.testing.assert_array_equal(hand.force(0.0, np.array([0.02, 0.0, 0.0]),
+                                             np.array([0.3, 0.1, 0.0])), np.zeros(3))
+    assert hand.rejected == 0
+
+
+@pytest.mark.parametrize("line", [
+    b"", b"garbage", b"0.01 0", b"0.01 0 0 0", b"nan 0 0", b"0 inf 0", b"0 0 -inf",
+    b"0.01,0,0", b"\xff\xfe 0 0", b"off now", b"OFF", "1 2",
+])
+def test_steered_hand_rejects_bad_lines_and_keeps_its_target(line: bytes | str) -> None:
+    hand = SteeredHand()
+    hand.apply(b"0.01 0.02 0.0")
+    hand.apply(line)
+    assert hand.rejected == 1
+    np.testing.assert_array_equal(hand.target, [0.01, 0.02, 0.0])
+
+
+def test_steered_hand_rejects_a_bad_line_while_off_and_stays_off() -> None:
+    hand = SteeredHand()
+    hand.apply(b"nan nan nan")
+    assert hand.rejected == 1 and hand.target is None
+
+
+def test_steered_hand_scales_a_target_beyond_its_reach_to_it() -> None:
+    hand = SteeredHand(reach_m=0.05)
+    hand.apply(b"0.3 0.4 0")  # 0.5 m away, along (0.6, 0.8, 0)
+    np.testing.assert_allclose(hand.target, [0.03, 0.04, 0.0], atol=1e-15)
+    assert np.linalg.norm(hand.target) == pytest.approx(0.05)
+    hand.apply(b"0.01 -0.02 0.03")  # within reach: as given
+    np.testing.assert_array_equal(hand.target, [0.01, -0.02, 0.03])
+    assert hand.rejected == 0
+
+
+# --- sim_device.joystick: the dual kind ----------------------------------------------------
+
+
+@dataclasses.dataclass
+class DualRig:
+    """A dual-kind lockstep joystick and the master's device on one virtual bus, fake clock."""
+
+    joystick: LockstepJoystick
+    device: Device
+    now: list[float]
+
+    def drive(self, mode: Mode, values: tuple[float, float, float], ticks: int) -> None:
+        """Step the joystick, poll the device and command it, ``ticks`` times."""
+        for _ in range(ticks):
+            self.now[0] += DT
+            self.joystick.tick(DT)
+            self.device.poll(self.now[0])
+            self.device.send(mode, values)
+
+
+@pytest.fixture
+def dual_rig() -> Iterator:
+    opened: list[DualRig] = []
+
+    def make(hand) -> DualRig:
+        channel = _channel()
+        params = DeviceParams(transport="can", interface="virtual", channel=channel, kind="dual")
+        now = [0.0]
+        joystick = LockstepJoystick(channel, params, hand=hand)
+        joystick.open()
+        device = device_from_params(params, clock=lambda: now[0])
+        rig = DualRig(joystick, device, now)
+        opened.append(rig)
+        device.open()
+        return rig
+
+    yield make
+    for rig in opened:
+        rig.device.close()
+        rig.joystick.close()
+
+
+def test_dual_joystick_acts_as_the_commands_ask_and_always_senses_the_hand(dual_rig) -> None:
+    k_hand = 200.0
+    target = np.array([0.02, 0.01, 0.0])
+    rig = dual_rig(TargetHand([[0.0, *target]], stiffness_npm=k_hand, damping_nspm=5.0))
+    fw, device = rig.joystick.firmware, rig.device
+    assert fw.dual and device.spec.kind == "dual"
+
+    # Position commands: an admittance device (PD tracking the reference, motors on).
+    ref = np.array([0.01, 0.0, 0.0])
+    rig.drive(Mode.POSITION, tuple(ref), 400)
+    state = device.state
+    assert state is not None and device.ok
+    assert fw.motors_on and fw.admittance and state.engaged
+    assert state.status & Status.ADMITTANCE and state.status & Status.MOTORS_ON
+    kp = fw.params.position_kp
+    x_eq = (kp * ref + k_hand * target) / (kp + k_hand)  # PD against the hand's spring
+    np.testing.assert_allclose(fw.position_m, x_eq, atol=2e-5)
+    np.testing.assert_allclose(state.position_m, x_eq, atol=5e-5)
+    hand_f = k_hand * (target - x_eq)
+    assert np.linalg.norm(hand_f) > 1.0
+    np.testing.assert_allclose(state.force_n, fw.hand_force_n, atol=0.05)
+    np.testing.assert_allclose(state.force_n, hand_f, atol=0.05)
+
+    # Force commands: an impedance device (the commanded force applied, motors on).
+    command = np.array([0.5, 0.0, 0.0])
+    rig.drive(Mode.FORCE, tuple(command), 400)
+    state = device.state
+    assert state is not None and device.ok
+    assert fw.motors_on and not fw.admittance and state.engaged
+    assert not state.status & Status.ADMITTANCE and state.status & Status.MOTORS_ON
+    np.testing.assert_array_equal(fw.motor_force_n, command)
+    x_eq = target + command / k_hand  # the motors' force against the hand's spring
+    np.testing.assert_allclose(fw.position_m, x_eq, atol=2e-4)
+    # ... and it still senses the hand (an impedance-kind device reads zero force)
+    np.testing.assert_allclose(state.force_n, fw.hand_force_n, atol=0.05)
+    np.testing.assert_allclose(state.force_n, -command, atol=0.05)
+
+    # And back to position commands: admittance again.
+    rig.drive(Mode.POSITION, (0.0, 0.0, 0.0), 300)
+    state = device.state
+    assert fw.motors_on and fw.admittance and state.status & Status.ADMITTANCE
+    np.testing.assert_allclose(fw.position_m, k_hand * target / (kp + k_hand), atol=2e-5)
+
+
+def test_dual_joystick_idle_turns_the_motors_off_but_keeps_sensing(dual_rig) -> None:
+    rig = dual_rig(ForceScript([[0.0, 1.0, -0.5, 0.0]]))
+    fw = rig.joystick.firmware
+    rig.drive(Mode.FORCE, (0.2, 0.0, 0.0), 50)
+    assert fw.motors_on
+    rig.drive(Mode.IDLE, (0.0, 0.0, 0.0), 20)
+    assert not fw.motors_on and not rig.device.state.engaged
+    np.testing.assert_array_equal(fw.motor_force_n, np.zeros(3))
+    np.testing.assert_allclose(rig.device.state.force_n, [1.0, -0.5, 0.0], atol=0.05)
+
+
+# --- haptic.console_draw -------------------------------------------------------------------
+
+COLS, ROWS = 61, 31
+WORKSPACE_M = 0.075
+N_BEARINGS = 72
+BEARINGS = [5.0 * k for k in range(N_BEARINGS)]
+
+
+def rows_of(text: Text) -> list[str]:
+    lines = text.plain.split("\n")
+    assert len(lines) == ROWS and all(len(line) == COLS for line in lines)
+    return lines
+
+
+def style_at(text: Text, row: int, col: int) -> str | None:
+    """The style of one cell of a canvas' text (rows of ``COLS`` cells and a newline)."""
+    offset = row * (COLS + 1) + col
+    styles = [str(s.style) for s in text.spans if s.start <= offset < s.end]
+    return styles[-1] if styles else None
+
+
+def cell(half_m: float, right_m: float, up_m: float) -> tuple[int, int]:
+    """The (row, col) a point (screen right, up; m) falls on, as the views' canvas maps it."""
+    row, col = Canvas(COLS, ROWS, half_m).cells(np.array([right_m]), np.array([up_m]))
+    assert row.size == 1
+    return int(row[0]), int(col[0])
+
+
+def outline(extent_m: list[float | None], radius_m: float = 0.05) -> dict:
+    return {"shape": "halfspace", "k_s": 0.1, "n": len(extent_m), "bearing_deg": BEARINGS,
+            "extent_m": extent_m, "radius_m": radius_m, "d_sf_m": 0.8, "v_max_mps": 0.5,
+            "rows": 10, "rejected": 0, "nearest": {"lambda_m": None, "bearing": None,
+                                                   "azimuth_rad": None}}
+
+
+def telemetry(handle, proxy, v_star, top=None, side=None, scan=None) -> dict:
+    return {"type": "telemetry",
+            "snapshot": {"gains": {"k_s": 0.1, "stiffness": 1000.0, "damping": 2.0},
+                         "handle_m": handle, "proxy_m": proxy, "v_star": v_star},
+            "outline": top, "side": side, "scan": scan, "recording": None,
+            "console": {"sent": 0, "dropped": 0, "rejected": 0}}
+
+
+def test_workspace_view_from_above_puts_h_p_s_where_body_x_is_up_and_y_left() -> None:
+    tel = telemetry(handle=[0.03, 0.01, 0.0], proxy=[-0.02, -0.025, 0.0], v_star=[0.0, 0.3, 0.0],
+                    top=outline([0.04] * N_BEARINGS))
+    text = workspace_view(tel, WORKSPACE_M, COLS, ROWS)
+    grid = rows_of(text)
+    half = WORKSPACE_M * 1.05
+    mid_row, mid_col = (ROWS - 1) // 2, (COLS - 1) // 2
+
+    h = cell(half, -0.01, 0.03)  # body (x, y) -> screen (right = -y, up = x)
+    p = cell(half, 0.025, -0.02)
+    s = cell(half, -0.03, 0.0)  # k_s v* = (0, 0.03): straight to the left
+    assert len({h, p, s}) == 3
+    assert grid[h[0]][h[1]] == "H" and style_at(text, *h) == "bold cyan"
+    assert grid[p[0]][p[1]] == "P" and style_at(text, *p) == "bold magenta"
+    assert grid[s[0]][s[1]] == "S" and style_at(text, *s) == "bold yellow"
+    assert grid[mid_row][mid_col] == "+"
+    # the directions themselves: forward is up, left is left
+    assert h[0] < mid_row and h[1] < mid_col
+    assert p[0] > mid_row and p[1] > mid_col
+    assert s[0] == mid_row and s[1] < mid_col
+    assert "".join(grid).count("H") == 1 and "".join(grid).count("S") == 1
+
+    ahead, left = cell(half, 0.0, 0.04), cell(half, -0.04, 0.0)
+    for r, c in (ahead, left):
+        assert grid[r][c] == "•" and style_at(text, r, c) == "green"
+    outline_styles = {style_at(text, r, c) for r in range(ROWS) for c in range(COLS)
+                      if grid[r][c] == "•"}
+    assert outline_styles == {"green"}
+    assert "·" in text.plain  # the workspace edge and the boundary's radius
+
+
+def test_workspace_view_draws_the_outline_red_when_an_extent_is_negative() -> None:
+    extents: list[float | None] = [0.04] * N_BEARINGS
+    extents[36] = -0.01  # behind: the origin is outside the E-DKB there
+    extents[40] = None
+    tel = telemetry(handle=[0.0, 0.0, 0.0], proxy=[0.0, 0.0, 0.0], v_star=[0.0, 0.0, 0.0],
+                    top=outline(extents))
+    text = workspace_view(tel, WORKSPACE_M, COLS, ROWS)
+    grid = rows_of(text)
+    r, c = cell(WORKSPACE_M * 1.05, 0.0, 0.04)
+    assert grid[r][c] == "•" and style_at(text, r, c) == "bold red"
+    styles = {style_at(text, r, c) for r in range(ROWS) for c in range(COLS)
+              if grid[r][c] == "•"}
+    assert styles == {"bold red"}
+
+
+def test_workspace_view_without_outline_or_render_results_draws_the_rest() -> None:
+    tel = {"snapshot": {"gains": {"k_s": 0.1}, "handle_m": None, "proxy_m": None,
+                        "v_star": None}, "outline": None}
+    text = workspace_view(tel, WORKSPACE_M, COLS, ROWS)
+    plain = text.plain
+    assert "+" in plain and "·" in plain
+    assert not {"H", "P", "S", "•"} & set(plain)
+
+
+def test_side_view_uses_body_x_right_and_z_up() -> None:
+    side = {"n": N_BEARINGS, "bearing_deg": BEARINGS, "extent_m": [0.04] * N_BEARINGS,
+            "radius_m": 0.05}
+    tel = telemetry(handle=[0.02, 0.01, 0.03], proxy=[-0.02, 0.0, 0.01],
+                    v_star=[0.2, 0.05, -0.1], top=outline([0.06] * N_BEARINGS), side=side)
+    text = workspace_view(tel, WORKSPACE_M, COLS, ROWS, horizontal=False)
+    grid = rows_of(text)
+    half = WORKSPACE_M * 1.05
+    mid_row, mid_col = (ROWS - 1) // 2, (COLS - 1) // 2
+    h, p, s = cell(half, 0.02, 0.03), cell(half, -0.02, 0.01), cell(half, 0.02, -0.01)
+    assert grid[h[0]][h[1]] == "H" and h[0] < mid_row and h[1] > mid_col
+    assert grid[p[0]][p[1]] == "P" and p[0] < mid_row and p[1] < mid_col
+    assert grid[s[0]][s[1]] == "S" and s[0] > mid_row and s[1] > mid_col
+    # the side outline (not the one from above): bearing 0 is body x (right), 90 body z (up)
+    for r, c in (cell(half, 0.04, 0.0), cell(half, 0.0, 0.04), cell(half, -0.04, 0.0)):
+        assert grid[r][c] == "•" and style_at(text, r, c) == "green"
+    r, c = cell(half, 0.06, 0.0)
+    assert grid[r][c] != "•"
+
+
+def test_scan_view_marks_the_nearest_return_and_draws_the_d_sf_circle() -> None:
+    d_sf = 0.8
+    # ranges small enough that the scale is the minimum, 2.5 d_sf
+    scan = {"azimuth_rad": [0.0, math.pi / 2, math.pi, -math.pi / 2],
+            "range_m": [1.5, 1.0, 1.6, 1.7]}
+    tel = telemetry(handle=None, proxy=None, v_star=[0.3, 0.0, 0.0], scan=scan)
+    text = scan_view(tel, d_sf, COLS, ROWS)
+    grid = rows_of(text)
+    half = 2.5 * d_sf
+    mid_row, mid_col = (ROWS - 1) // 2, (COLS - 1) // 2
+
+    x = cell(half, -1.0, 0.0)  # the nearest, 1.0 m at +90 degrees: to the left
+    assert grid[x[0]][x[1]] == "X" and style_at(text, *x) == "bold red"
+    assert x[0] == mid_row and x[1] < mid_col
+    assert text.plain.count("X") == 1
+    for right, up in ((0.0, 1.5), (0.0, -1.6), (1.7, 0.0)):  # the other returns
+        r, c = cell(half, right, up)
+        assert grid[r][c] == "•"
+    for right, up in ((0.0, d_sf), (d_sf, 0.0), (-d_sf, 0.0), (0.0, -d_sf)):
+        r, c = cell(half, right, up)
+        assert grid[r][c] == "o" and style_at(text, r, c) == "red"
+    assert grid[mid_row][mid_col] == "^"
+    r, c = cell(half, 0.0, 0.6 * d_sf)  # the set point's direction: ahead
+    assert grid[r][c] == "∙"
+
+
+def test_scan_view_scales_to_far_returns() -> None:
+    d_sf = 0.8
+    scan = {"azimuth_rad": [0.0, -math.pi / 2], "range_m": [5.0, 4.0]}
+    text = scan_view(telemetry(None, None, None, scan=scan), d_sf, COLS, ROWS)
+    grid = rows_of(text)
+    half = max(2.5 * d_sf, min(float(np.percentile([5.0, 4.0], 90)) * 1.1, 12.0))
+    x = cell(half, 4.0, 0.0)  # the nearest, 4 m at -90 degrees: to the right
+    assert grid[x[0]][x[1]] == "X" and x[1] > (COLS - 1) // 2
+    r, c = cell(half, 0.0, 5.0)
+    assert grid[r][c] == "•"
+
+
+def test_scan_view_without_a_scan_still_draws_the_circle_and_the_vehicle() -> None:
+    text = scan_view({"snapshot": None, "scan": None}, 0.8, COLS, ROWS)
+    plain = text.plain
+    assert "o" in plain and "^" in plain and "X" not in plain
+
+
+# --- haptic.console_link.ConsoleServer ----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scene() -> Boundary:
+    """bench/loop_bench.py's scene: a 1081-beam 270-degree scan, a wall 1.2 m ahead and a post
+    to the left, as a boundary under the default EBSM parameters."""
+    grid = ScanGrid.from_fov(270.0, 1081)
+    c = np.cos(grid.azimuth_rad)
+    r = np.where(c > 1e-9, 1.2 / np.where(c > 1e-9, c, 1.0), np.inf)
+    r[int(np.argmin(np.abs(grid.azimuth_rad - 1.2)))] = 0.9
+    return build_boundary(Scan(grid, r[None, :], 0.05, 30.0), defaults().ebsm)
+
+
+@dataclasses.dataclass
+class Console:
+    """A ConsoleServer over a real loop on a lockstep dual joystick, and the console's ends
+    of its two pipes (``cmd_w`` written by the test, ``tel`` reading what the master sends)."""
+
+    cfg: Config
+    loop: HapticLoop
+    joystick: LockstepJoystick
+    device: Device
+    mailbox: BoundaryMailbox
+    boundary: Boundary
+    now: list[float]
+    server: ConsoleServer
+    cmd_w: int
+    tel: LineReader
+    pipes: Pipes
+
+    def ticks(self, n: int) -> None:
+        """Publish the scene, step the joystick, then the loop, ``n`` times."""
+        for _ in range(n):
+            self.now[0] += DT
+            self.mailbox.publish(self.boundary, self.now[0])
+            self.joystick.tick(DT)
+            self.loop.tick(self.now[0])
+
+    def send(self, cmd: dict | bytes) -> None:
+        line = cmd if isinstance(cmd, bytes) else json.dumps(cmd).encode()
+        os.write(self.cmd_w, line + b"\n")
+
+    def received(self) -> list[dict]:
+        """The messages that have arrived (the pipe drained, the writer flushed)."""
+        out = []
+        for _ in range(10_000):
+            lines = self.tel.lines(1 << 20)
+            self.server.writer.flush()
+            if not lines and self.server.writer.pending_bytes == 0:
+                extra = self.tel.lines(1 << 20)
+                if not extra:
+                    break
+                lines = extra
+            out += [json.loads(line) for line in lines]
+        return out
+
+    def replies(self) -> list[dict]:
+        return [m for m in self.received() if m["type"] == "reply"]
+
+    def command(self, cmd: dict | bytes) -> dict:
+        """Send one command, give the server one slice; its one reply."""
+        self.send(cmd)
+        self.server.service()
+        replies = self.replies()
+        assert len(replies) == 1, replies
+        return replies[0]
+
+
+@pytest.fixture
+def console(pipes: Pipes, scene: Boundary) -> Iterator[Console]:
+    cfg = defaults()
+    assert cfg.device_params.spec.kind == "dual"  # the simulated joystick: either mode
+    channel = _channel()
+    params = DeviceParams(transport="can", interface="virtual", channel=channel, kind="dual")
+    now = [0.0]
+    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 2.0, 0.0, 0.0]])  # hands off, then push
+    joystick = LockstepJoystick(channel, params, hand=hand)
+    joystick.open()
+    device = device_from_params(params, clock=lambda: now[0])
+    device.open()
+    try:
+        mailbox = BoundaryMailbox()
+        loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=2, clock=lambda: now[0])
+        cmd_r, cmd_w = pipes.new()
+        tel_r, tel_w = pipes.new()
+        actions = console_actions(cfg, loop, RecordingSlot(loop, cfg, None), steer=None)
+        server = ConsoleServer(loop, cmd_r, tel_w, actions, console_hello(cfg, loop, False))
+        yield Console(cfg, loop, joystick, device, mailbox, scene, now, server, cmd_w,
+                      LineReader(tel_r), pipes)
+    finally:
+        device.close()
+        joystick.close()
+
+
+def test_hello_comes_first_then_a_telemetry_message_built_in_stages(console: Console) -> None:
+    console.ticks(50)
+    first = console.received()
+    assert len(first) == 1
+    hello = first[0]
+    assert hello["type"] == "hello" and hello["version"] == PROTOCOL_VERSION
+    assert hello["device_kind"] == "dual" and hello["dims"] == 2 and hello["steer"] is False
+
+    calls = 0
+    got: list[dict] = []
+    while not got and calls < 20:
+        console.server.service()
+        calls += 1
+        got = console.received()
+    assert calls > 1  # not built in one slice
+    assert [m["type"] for m in got] == ["telemetry"]
+    tel = got[0]
+    snap = tel["snapshot"]
+    assert snap["state"] == "ok" and snap["mode"] == "admittance"
+    assert snap["gains"]["k_s"] == pytest.approx(0.1)
+    assert snap["t"] == pytest.approx(console.now[0])
+    assert snap["device"]["connected"] and snap["device"]["ok"]
+    assert tel["outline"]["n"] == len(tel["outline"]["extent_m"]) == 72
+    assert tel["outline"]["radius_m"] == pytest.approx(0.1 * console.cfg.ebsm.v_max)
+    assert tel["outline"]["nearest"]["lambda_m"] is not None
+    assert len(tel["scan"]["azimuth_rad"]) == len(tel["scan"]["range_m"]) > 0
+    assert min(tel["scan"]["range_m"]) < 1.0  # the post, 0.9 m away
+    assert tel["side"] is None  # 2-D
+    assert tel["recording"] is None
+    assert tel["console"] == {"sent": 0, "dropped": 0, "rejected": 0}
+    assert console.server.sent == 1
+
+    for _ in range(20):  # not due again until a period has passed on the loop's clock
+        console.server.service()
+    assert console.received() == []
+    console.now[0] += console.server.period_s
+    for _ in range(5):
+        console.server.service()
+    again = console.received()
+    assert [m["type"] for m in again] == ["telemetry"]
+    assert again[0]["console"]["sent"] == 1
+
+
+def test_tune_raises_the_target_by_the_factor(console: Console) -> None:
+    console.ticks(10)
+    console.received()
+    before = console.loop.gain_target("k_s")
+    reply = console.command({"cmd": "tune", "name": "k_s", "factor": 1.1})
+    assert reply["ok"] is True and "k_s" in reply["text"]
+    assert console.loop.gain_target("k_s") == pytest.approx(before * 1.1)
+    reply = console.command({"cmd": "tune", "name": "damping", "value": 3.0})
+    assert reply["ok"] is True
+    assert console.loop.gain_target("damping") == pytest.approx(3.0)
+    assert console.server.rejected == 0
+
+
+def test_tune_beyond_the_device_limits_is_refused_and_changes_nothing(console: Console) -> None:
+    console.received()
+    before = console.loop.gain_target("k_s")
+    reply = console.command({"cmd": "tune", "name": "k_s", "value": 10})
+    assert reply["ok"] is False
+    limit = console.cfg.device_params.spec.workspace_radius_m / console.cfg.ebsm.v_max
+    assert "k_s must be <=" in reply["text"] and f"{limit:g}" in reply["text"]
+    assert console.loop.gain_target("k_s") == before
+    reply = console.command({"cmd": "tune", "name": "stiffness", "factor": 100.0})
+    assert reply["ok"] is False and "stiffness must be <=" in reply["text"]
+    assert console.loop.gain_target("stiffness") == console.cfg.haptic.stiffness
+    assert console.server.rejected == 2
+
+
+def test_estop_zeroes_the_set_point_and_release_recovers(console: Console) -> None:
+    console.ticks(700)  # tare and engage hands-off, then the hand pushes ahead
+    loop = console.loop
+    assert loop.state is LoopState.OK
+    assert np.linalg.norm(loop.setpoint.v_star) > 0.05
+    console.received()
+
+    reply = console.command({"cmd": "estop", "engaged": True})
+    assert reply["ok"] is True and "E-STOP" in reply["text"]
+    console.ticks(5)
+    assert loop.state is LoopState.ESTOP
+    assert loop.setpoint.state is LoopState.ESTOP
+    np.testing.assert_array_equal(loop.setpoint.v_star, np.zeros(3))
+    assert not console.joystick.firmware.motors_on  # forces off
+
+    reply = console.command({"cmd": "estop", "engaged": False})
+    assert reply["ok"] is True and "released" in reply["text"]
+    console.ticks(20)
+    assert loop.state is not LoopState.ESTOP
+    assert loop.state is LoopState.OK
+
+
+def test_mode_switches_the_loop_between_admittance_and_impedance(console: Console) -> None:
+    console.ticks(50)
+    console.received()
+    fw = console.joystick.firmware
+    assert console.loop.mode == "admittance" and fw.admittance
+    reply = console.command({"cmd": "mode"})
+    assert reply["ok"] is True and "impedance" in reply["text"]
+    assert console.loop.mode == "impedance"
+    console.ticks(100)
+    assert not fw.admittance and fw.mode == Mode.FORCE  # the dual joystick follows
+    reply = console.command({"cmd": "mode"})
+    assert reply["ok"] is True and console.loop.mode == "admittance"
+    console.ticks(100)
+    assert fw.admittance and fw.mode == Mode.POSITION
+    reply = console.command({"cmd": "mode", "value": "telepathy"})
+    assert reply["ok"] is False and console.loop.mode == "admittance"
+
+
+@pytest.mark.parametrize("line", [
+    b"not json",
+    b"{\"cmd\": ",
+    b"[1, 2]",
+    b"\"tune\"",
+    b"\xff\xfe",
+    b'{"cmd": "fly"}',
+    b'{"no": "cmd"}',
+    b'{"cmd": "tune"}',
+    b'{"cmd": "tune", "name": "gain", "value": 1}',
+    b'{"cmd": "tune", "name": "k_s", "factor": "more"}',
+    b'{"cmd": "tune", "name": "k_s", "factor": {}}',
+], ids=lambda line: line.decode(errors="replace")[:40])
+def test_bad_lines_get_an_ok_false_reply_and_the_server_goes_on(console: Console,
+                                                                line: bytes) -> None:
+    console.received()
+    targets = {k: console.loop.gain_target(k) for k in ("k_s", "stiffness", "damping")}
+    reply = console.command(line)
+    assert reply["ok"] is False and reply["text"]
+    assert console.server.rejected == 1
+    assert {k: console.loop.gain_target(k) for k in targets} == targets
+    reply = console.command({"cmd": "ready"})
+    assert reply == {"type": "reply", "ok": True, "text": "console ready"}
+    assert console.server.rejected == 1
+
+
+@pytest.mark.parametrize("line", [
+    b'{"cmd": "tune", "name": "k_s", "value": 1' + b"0" * 400 + b"}",  # OverflowError
+    b"[" * 2000,  # RecursionError
+], ids=["huge-int", "deep-nesting"])
+def test_any_bad_line_gets_an_ok_false_reply_instead_of_raising(console: Console,
+                                                                line: bytes) -> None:
+    console.received()
+    console.send(line)
+    try:
+        console.server.service()
+    except Exception as exc:
+        pytest.fail(f"service() raised {exc!r} on a bad command line")
+    replies = console.replies()
+    assert len(replies) == 1 and replies[0]["ok"] is False
+    assert console.server.rejected == 1
+
+
+def test_steer_without_a_steered_hand_is_refused(console: Console) -> None:
+    console.received()
+    reply = console.command({"cmd": "steer", "target": [0.01, 0.0, 0.0]})
+    assert reply["ok"] is False and "steer" in reply["text"]
+    reply = console.command({"cmd": "steer", "target": None})
+    assert reply["ok"] is False
+    assert console.server.rejected == 2
+
+
+def test_every_command_of_a_burst_is_carried_out(console: Console) -> None:
+    # Six commands arriving together (one read): some may wait for later slices, none may be
+    # lost without a reply.
+    console.received()
+    os.write(console.cmd_w, b'{"cmd": "ready"}\n' * 6)
+    for _ in range(10):
+        console.server.service()
+    replies = console.replies()
+    assert [r["text"] for r in replies] == ["console ready"] * 6
+
+
+def test_the_console_closing_its_pipe_quits_the_run(console: Console) -> None:
+    console.ticks(10)
+    console.server.service()
+    console.pipes.close(console.cmd_w)  # EOF on the master's command pipe
+    console.server.service()
+    assert console.server.reader.eof
+    t0 = time.monotonic()
+    console.loop.run(duration_s=5.0)  # stop was asked for: returns at once
+    assert time.monotonic() - t0 < 1.0
+    assert console.loop.counters.ticks == 10
+
+
+def test_quit_command_stops_the_loop(console: Console) -> None:
+    console.received()
+    reply = console.command({"cmd": "quit"})
+    assert reply["ok"] is True
+    t0 = time.monotonic()
+    console.loop.run(duration_s=5.0)
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_a_console_that_stops_reading_loses_telemetry_but_never_replies(
+    console: Console,
+) -> None:
+    server = console.server
+    console.ticks(10)
+    for _ in range(2000):  # the console reads nothing: the pipe fills, then the queue
+        console.now[0] += server.period_s
+        for _ in range(5):
+            server.service()
+        if server.writer.dropped >= 3:
+            break
+    dropped = server.writer.dropped
+    assert dropped >= 3
+    assert server.writer.pending_bytes > server.writer.max_pending_bytes
+
+    for _ in range(3):  # commands still get replies, queued behind the telemetry
+        console.send({"cmd": "ready"})
+        server.service()
+    console.send({"cmd": "tune", "name": "k_s", "value": 10})
+    server.service()
+    assert server.writer.dropped == dropped
+
+    messages = console.received()
+    assert messages[0]["type"] == "hello"
+    replies = [m for m in messages if m["type"] == "reply"]
+    assert [r["ok"] for r in replies] == [True, True, True, False]
+    assert sum(m["type"] == "telemetry" for m in messages) == server.sent
+    assert server.writer.pending_bytes == 0
+
+    console.now[0] += server.period_s  # once read again, telemetry flows and tells the drops
+    for _ in range(5):
+        server.service()
+    latest = [m for m in console.received() if m["type"] == "telemetry"]
+    assert len(latest) == 1
+    assert latest[0]["console"]["dropped"] == dropped
+    assert latest[0]["console"]["rejected"] == 1
