@@ -237,11 +237,6 @@ class Keys:
         """The master's parameter queryable (read and set tunables)."""
         return f"{self.base}/params"
 
-    @property
-    def telemetry(self) -> str:
-        """Master telemetry for the console."""
-        return f"{self.base}/telemetry"
-
     def alive(self, role: str, ident: str = "") -> str:
         """Liveliness token of a ``role`` ("master" or "vehicle")."""
         return f"{self.base}/alive/{role}" + (f"/{ident}" if ident else "")

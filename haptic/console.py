@@ -99,12 +99,12 @@ class ConsoleApp(App[dict | None]):
     """
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding("m", "mode", "mode"),
-        Binding("k", "tune('k_s', -1)", "k_s-", show=False),
+        Binding("k", "tune('k_s', -1)", "k_s-"),
         Binding("K", "tune('k_s', 1)", "k_s+"),
-        Binding("s", "tune('stiffness', -1)", "K-", show=False),
-        Binding("S", "tune('stiffness', 1)", "K+"),
-        Binding("d", "tune('damping', -1)", "B-", show=False),
-        Binding("D", "tune('damping', 1)", "B+"),
+        Binding("s", "tune('stiffness', -1)", "stiff-", show=False),
+        Binding("S", "tune('stiffness', 1)", "stiff+"),
+        Binding("d", "tune('damping', -1)", "damp-", show=False),
+        Binding("D", "tune('damping', 1)", "damp+"),
         Binding("space", "estop(True)", "E-STOP"),
         Binding("u", "estop(False)", "release"),
         Binding("r", "record", "rec"),
@@ -118,6 +118,8 @@ class ConsoleApp(App[dict | None]):
         Binding("0", "hands_off", show=False),
         Binding("question_mark", "help", "help"),
         Binding("q", "quit_console", "quit"),
+        Binding("ctrl+c", "quit_console", show=False, priority=True),
+        Binding("ctrl+q", "quit_console", show=False, priority=True),
     ]
 
     def __init__(self, client: ConsoleClient, quit_after_s: float | None = None) -> None:
@@ -179,8 +181,8 @@ class ConsoleApp(App[dict | None]):
         if tele is not None and tele is not self.shown:
             self.shown = tele
             self._draw(tele)
-        if self.client.closed.is_set() and tele is None:
-            self.panels["state"].update(Text.assemble(("the master ended", BAD)))
+        if self.client.closed.is_set():
+            self.panels["state"].update(Text.assemble(("the master ended (q quits)", BAD)))
 
     def _draw(self, tele: dict[str, Any]) -> None:
         hello = self.hello

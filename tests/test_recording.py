@@ -35,6 +35,7 @@ from haptic.telemetry import (
     boundary_outline,
     display_bearings,
     outline_extent_m,
+    scan_points,
     snapshot,
 )
 from sim_device.emulator import LockstepJoystick
@@ -148,7 +149,7 @@ def session(rig, tmp_path: Path) -> Session:
             latest = loop.mailbox.latest()
             assert latest is not None
             outline = boundary_outline(latest[0], loop.gains().k_s)
-            rec.record(snap, outline)
+            rec.record(snap, outline, scan_points(latest[0]))
             snaps.append(snap)
             outlines.append(outline)
     return Session(path, snaps, outlines, loop)
@@ -179,8 +180,8 @@ def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> 
     assert set(channels) == set(CHANNELS)
     polls = TICKS // POLL_TICKS
     linked = polls - LINK_FROM_POLL
-    expected = {"/telemetry": polls, "/boundary": polls, "/setpoint": polls, "/device": polls,
-                "/link": linked, "/vehicle": linked}
+    expected = {"/telemetry": polls, "/boundary": polls, "/scan": polls, "/setpoint": polls,
+                "/device": polls, "/link": linked, "/vehicle": linked}
     assert {t: len(m) for t, m in messages.items()} == expected
     for topic, (channel, schema) in channels.items():
         assert channel.message_encoding == "json"
@@ -323,7 +324,8 @@ def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_p
         rec.record(snapshot(loop, now_s=5.05))
     _, messages, _ = read_back(path)
     assert {t: len(m) for t, m in messages.items()} == {
-        "/telemetry": 2, "/boundary": 0, "/setpoint": 2, "/device": 2, "/link": 0, "/vehicle": 0
+        "/telemetry": 2, "/boundary": 0, "/scan": 0, "/setpoint": 2, "/device": 2, "/link": 0,
+        "/vehicle": 0,
     }
     first = messages["/telemetry"][0]
     assert first["handle_m"] is None and first["energies"]["E_p"] is None

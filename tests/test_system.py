@@ -220,7 +220,7 @@ def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> Non
         stats = make_reader(fh).get_summary()
     counts = {c.topic: stats.statistics.channel_message_counts[c.id]
               for c in stats.channels.values()}
-    assert set(counts) == {"/telemetry", "/boundary", "/setpoint", "/device", "/link",
+    assert set(counts) == {"/telemetry", "/boundary", "/scan", "/setpoint", "/device", "/link",
                            "/vehicle"}
     assert all(n > 40 for n in counts.values())  # 20 Hz for ~4 s
     out = subprocess.run([sys.executable, "-m", "haptic.cli", "plot", str(rec), "--out",
