@@ -38,6 +38,7 @@ from haptic.limits import LimitReport
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
 from haptic.params import TUNABLES
+from haptic.processes import interrupt_and_reap
 from haptic.recorder import Recorder
 from haptic.reload import ConfigWatcher
 from haptic.scenario import offline_scenario
@@ -466,17 +467,6 @@ def vehicle_process(files: list[str], listen: str, duration_s: float | None) -> 
         yield proc
     finally:
         interrupt_and_reap(proc, 5.0)
-
-
-def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:
-    """Ctrl-C a child process, kill it if it is still there after ``timeout_s``, reap it."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @contextlib.contextmanager

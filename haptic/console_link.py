@@ -28,7 +28,6 @@ import collections
 import contextlib
 import dataclasses
 import json
-import math
 import subprocess
 import threading
 import time
@@ -37,7 +36,14 @@ from typing import IO, Any
 
 from firmware_iface.lines import LineReader, LineWriter
 from haptic.loop import HapticLoop
-from haptic.telemetry import boundary_outline, scan_points, side_outline, snapshot
+from haptic.processes import interrupt_and_reap
+from haptic.telemetry import (
+    boundary_outline,
+    encode_json,
+    scan_points,
+    side_outline,
+    snapshot,
+)
 
 PROTOCOL_VERSION = 1
 TELEMETRY_PERIOD_S = 1.0 / 15.0
@@ -46,24 +52,6 @@ TELEMETRY_PERIOD_S = 1.0 / 15.0
 COMMANDS_PER_SLICE = 4
 """At most this many commands are carried out in one slice of slack (each is short); the
 rest wait for the next slices, in order."""
-
-
-def encode(message: dict[str, Any]) -> bytes:
-    """One message as a compact JSON line (no newline; non-finite floats become null)."""
-    try:
-        return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_finite(message), separators=(",", ":")).encode()
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    return x
 
 
 @dataclasses.dataclass
@@ -100,7 +88,7 @@ class ConsoleServer:
         self._parts: dict[str, Any] | None = None
         self._backlog: collections.deque[bytes] = collections.deque()
         self._quit = False
-        self.writer.write(encode({"type": "hello", "version": PROTOCOL_VERSION} | hello),
+        self.writer.write(encode_json({"type": "hello", "version": PROTOCOL_VERSION} | hello),
                           droppable=False)
 
     def service(self) -> None:
@@ -148,7 +136,7 @@ class ConsoleServer:
             parts["side"] = side_outline(b, self._k_s()) if three_d else None
         else:
             self._parts = None
-            if self.writer.write(encode(self._message(parts))):
+            if self.writer.write(encode_json(self._message(parts))):
                 self.sent += 1
 
     def _k_s(self) -> float:
@@ -220,12 +208,12 @@ class ConsoleServer:
         raise ValueError(f"unknown command {name!r}")
 
     def _reply(self, ok: bool, text: str) -> None:
-        self.writer.write(encode({"type": "reply", "ok": ok, "text": text}), droppable=False)
+        self.writer.write(encode_json({"type": "reply", "ok": ok, "text": text}), droppable=False)
 
     def close(self, summary: dict[str, Any] | None) -> None:
         """Send the run summary (when there is one) and close the pipe to the console."""
         if summary is not None:
-            self.writer.write(encode({"type": "summary", "summary": summary}), droppable=False)
+            self.writer.write(encode_json({"type": "summary", "summary": summary}), droppable=False)
         deadline = time.monotonic() + 1.0
         while self.writer.pending_bytes and not self.writer.broken:
             if time.monotonic() > deadline:
@@ -317,7 +305,7 @@ class ConsoleClient:
         """Write one command; False once the master is gone."""
         try:
             with self._tx_lock:
-                self.tx.write(encode(cmd) + b"\n")
+                self.tx.write(encode_json(cmd) + b"\n")
                 self.tx.flush()
             return True
         except (OSError, ValueError):
@@ -333,8 +321,6 @@ class ConsoleClient:
             try:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                from haptic.app import interrupt_and_reap
-
                 interrupt_and_reap(self.proc, 3.0)
         self.closed.wait(timeout=2.0)
         for t in self._threads:

@@ -21,6 +21,7 @@ from types import TracebackType
 from typing import Any
 
 from haptic.errors import UserError
+from haptic.telemetry import encode_json
 
 CHUNK_BYTES = 64 * 1024
 """Uncompressed size at which a chunk is compressed and written."""
@@ -88,26 +89,6 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 CHANNELS = tuple(SCHEMAS)
 """Every channel a recording holds (``/link`` and ``/vehicle`` only get messages when the
 snapshots carry them)."""
-
-
-def _finite(x: Any) -> Any:
-    """``x`` with every non-finite float replaced by None (strict JSON)."""
-    if isinstance(x, float):
-        return x if x == x and abs(x) != float("inf") else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    return x
-
-
-def _encode(message: dict[str, Any]) -> bytes:
-    """Compact strict JSON, UTF-8."""
-    try:
-        text = json.dumps(message, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        text = json.dumps(_finite(message), separators=(",", ":"), allow_nan=False)
-    return text.encode()
 
 
 def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
@@ -188,7 +169,7 @@ class Recorder:
         failed."""
         messages = split(snapshot, outline, scan)
         stamp = max(0, round(float(snapshot["t"]) * 1e9))
-        encoded = [(topic, _encode(m)) for topic, m in messages.items()]
+        encoded = [(topic, encode_json(m)) for topic, m in messages.items()]
         with self._lock:
             if self._closed or self.error is not None:
                 return

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import time
 import weakref
@@ -72,6 +73,27 @@ def _num(x: Any) -> float | None:
     """A finite float, or None (JSON has no NaN or infinity)."""
     v = float(x)
     return v if math.isfinite(v) else None
+
+
+def _finite(x: Any) -> Any:
+    """``x`` with every non-finite float replaced by None, through dicts and lists."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def encode_json(message: dict[str, Any]) -> bytes:
+    """A message as compact strict JSON, UTF-8 (non-finite numbers become null: JSON has no
+    NaN, and Foxglove's parser refuses it), one line: the recorder's and the console's."""
+    try:
+        text = json.dumps(message, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        text = json.dumps(_finite(message), separators=(",", ":"), allow_nan=False)
+    return text.encode()
 
 
 def _vec(v: Any) -> list[float | None] | None:
