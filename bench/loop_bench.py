@@ -207,7 +207,7 @@ def loop_benchmark(quick: bool) -> dict:
         "setup": "admittance; joystick emulator process on a pty (serial); vehicle-sim process "
                  "over zenoh on loopback (the paper's static scene); the operator console "
                  "(Textual, headless) in its own process, served from the loop's slack at "
-                 f"15 Hz; the loop thread at SCHED_FIFO {rt} ([haptic] rt_priority; 0 = not "
+                 f"10 Hz; the loop thread at SCHED_FIFO {rt} ([haptic] rt_priority; 0 = not "
                  "permitted here). default_scheduling: the same without SCHED_FIFO; "
                  "without_console: no console, no SCHED_FIFO; device_only: no link either",
         "targets": TARGETS,

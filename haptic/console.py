@@ -28,7 +28,7 @@ from textual.widgets import Footer, Header, Static
 from haptic.console_draw import scan_view, workspace_view
 from haptic.console_link import ConsoleClient
 
-REFRESH_S = 1.0 / 15.0
+REFRESH_S = 0.1
 CONSOLE_NICE = 10
 """The console lowers its own CPU priority by this much (after starting the master, which
 keeps its own): on a busy machine drawing the screen waits, the 1 kHz loop does not."""

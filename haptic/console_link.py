@@ -46,8 +46,10 @@ from haptic.telemetry import (
 )
 
 PROTOCOL_VERSION = 1
-TELEMETRY_PERIOD_S = 1.0 / 15.0
-"""The console's refresh: 15 Hz is smooth to the eye; a message costs the loop's slack
+TELEMETRY_PERIOD_S = 0.1
+"""The console's refresh. 10 Hz is enough to watch (the pilot feels the boundary through the
+joystick at 1 kHz) and keeps the console's drawing to about a fifth of a core (15 Hz: about
+0.3 of a core, measured on the 2-core development machine); a message costs the loop's slack
 ~0.2-0.4 ms (snapshot, outlines, scan points, JSON), spread over five slices."""
 COMMANDS_PER_SLICE = 4
 """At most this many commands are carried out in one slice of slack (each is short); the
