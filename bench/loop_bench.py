@@ -33,7 +33,6 @@ from haptic.app import (
     console_actions,
     console_hello,
     free_tcp_port,
-    interrupt_and_reap,
     master,
     slack_work,
     vehicle_process,
@@ -42,6 +41,7 @@ from haptic.config import load_all
 from haptic.console_link import ConsoleServer
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
+from haptic.processes import interrupt_and_reap
 from haptic.reproduce import scenario_path
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript, TargetHand

@@ -102,7 +102,7 @@ class ScanGrid:
 
     @functools.cached_property
     def full_circle(self) -> bool:
-        """True when the azimuth sectors cover the whole circle, to within ``FULL_CIRCLE_TOL``
+        """True when the azimuth sectors cover the whole circle, to within ``FULL_CIRCLE_TOL_RAD``
         (a grid that crossed a wire as float32 angles falls short of 2 pi by ~1e-7 rad; that
         is no blind sector)."""
         return self.azimuth_rad.size * self.azimuth_step_rad >= TWO_PI - FULL_CIRCLE_TOL_RAD

@@ -31,7 +31,17 @@ class LineReader:
         self.overlong = 0
         self._buf = bytearray()
         self._skipping = False
+        self._was_blocking = os.get_blocking(fd)
         set_nonblocking(fd)
+
+    def release(self, close: bool = False) -> None:
+        """Give the descriptor back as it was (blocking again if it was: a terminal must not
+        be left non-blocking for the shell), and close it with ``close``."""
+        with contextlib.suppress(OSError):
+            os.set_blocking(self.fd, self._was_blocking)
+            if close:
+                os.close(self.fd)
+        self.eof = True
 
     def lines(self, max_bytes: int = READ_CHUNK_BYTES) -> list[bytes]:
         """The lines (without their newline) read now, at most ``max_bytes`` of input."""
@@ -71,6 +81,7 @@ class LineWriter:
         self.broken = False
         self.dropped = 0
         self._pending = bytearray()
+        self._was_blocking = os.get_blocking(fd)
         set_nonblocking(fd)
 
     @property
@@ -106,7 +117,10 @@ class LineWriter:
             del self._pending[:n]
 
     def close(self) -> None:
-        """Close the descriptor (queued lines that the pipe did not take are lost)."""
+        """Close the descriptor, blocking again if it was (queued lines that the pipe did not
+        take are lost)."""
+        with contextlib.suppress(OSError):
+            os.set_blocking(self.fd, self._was_blocking)
         with contextlib.suppress(OSError):
             os.close(self.fd)
         self.broken = True

@@ -80,7 +80,7 @@ class TickStats:
 
     def recent_lateness_us(self, n: int = 1000) -> tuple[float, float]:
         """Period error (start lateness) p99 and max over the last ``n`` ticks, us (cheap
-        enough for a 15 Hz console: ``n`` values, not the whole ring)."""
+        enough for a 10 Hz console: ``n`` values, not the whole ring)."""
         k = min(self.count, n, self.lateness.size)
         if k == 0:
             return 0.0, 0.0

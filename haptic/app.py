@@ -37,7 +37,7 @@ from haptic.errors import UserError
 from haptic.limits import LimitReport
 from haptic.link import MasterLink
 from haptic.loop import HapticLoop
-from haptic.params import TUNABLES
+from haptic.params import TUNABLES, HapticParams
 from haptic.processes import interrupt_and_reap
 from haptic.recorder import Recorder
 from haptic.reload import ConfigWatcher
@@ -74,10 +74,11 @@ def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
 
 @contextlib.contextmanager
 def _signals_stop(stop: threading.Event) -> Iterator[None]:
-    """SIGINT and SIGTERM set ``stop`` (main thread only) for the duration of the block."""
+    """SIGINT, SIGTERM and SIGHUP (the terminal closed) set ``stop`` (main thread only) for
+    the duration of the block."""
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
         yield
@@ -205,12 +206,17 @@ class RecordingSlot:
         self.path = path
         self.recorder: Recorder | None = None
         self.error: str | None = None
+        with contextlib.suppress(ImportError):  # not at the keypress, in the loop's slack
+            import mcap.writer  # noqa: F401
 
     def start(self) -> str:
-        """Open a recording (at ``path``, else a new timestamped file in ``recordings/``)."""
+        """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
+        time to the millisecond). Opening it costs the loop's slack ~1-2 ms, once."""
         if self.recorder is not None:
             return f"recording to {self.recorder.path}"
-        path = self.path or time.strftime("recordings/haptic-%Y%m%d-%H%M%S.mcap")
+        wall = time.time()
+        path = self.path or (time.strftime("recordings/haptic-%Y%m%d-%H%M%S", time.localtime(wall))
+                             + f"{wall % 1.0:.3f}"[1:] + ".mcap")
         self.recorder = Recorder(path, self.loop.clock(), {"config": self.cfg.source})
         self.path = None
         return f"recording to {path}"
@@ -243,8 +249,15 @@ class RecordingSlot:
 
     @property
     def current(self) -> str | None:
-        """The path being recorded to, or None."""
-        return None if self.recorder is None else str(self.recorder.path)
+        """The path being recorded to, or None (also once writing failed: see ``failure``)."""
+        recorder = self.recorder
+        return None if recorder is None or recorder.error else str(recorder.path)
+
+    @property
+    def failure(self) -> str | None:
+        """Why the open recording stopped writing, or None."""
+        recorder = self.recorder
+        return None if recorder is None else recorder.error
 
     def record(self, link: MasterLink, view: VehicleView, now_s: float) -> None:
         """One poll into the open recording (nothing when none is open)."""
@@ -264,17 +277,18 @@ def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
     """The loop's idle work: the link's slice, a recording poll every ``RECORD_PERIOD_S``
     while recording, and the console's slice; all in the loop's own slack so no other thread
     takes the GIL. Each slice does one of the recording and the console (the link always),
-    so no slack runs long."""
+    so no slack runs long; each part is guarded on its own (one that raises is counted and
+    does not starve the others)."""
     due = [0.0]
 
     def work() -> None:
-        link.service()
+        loop.guarded(link.service)
         now = loop.clock()
         if recording.recorder is not None and now >= due[0]:
             due[0] = now + RECORD_PERIOD_S
-            recording.record(link, view, now)
+            loop.guarded(lambda: recording.record(link, view, now))
         elif console is not None:
-            console.service()
+            loop.guarded(console.service)
 
     return work
 
@@ -284,7 +298,9 @@ def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
     """What the console's commands do on this master."""
 
     def set_mode(mode: str) -> str:
-        limits = mode_limits(cfg, loop, mode)
+        if mode == loop.mode:
+            return f"already rendering {mode}"
+        _, limits = candidate_limits(cfg, loop, mode=mode)
         if limits.errors:
             raise ValueError(limits.errors[0])
         loop.set_mode(mode)
@@ -292,9 +308,7 @@ def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
         return f"mode {mode}: forces re-engage over {cfg.haptic.engage_ramp_s:g} s{warn}"
 
     def tune(name: str, value: float | None, factor: float | None) -> str:
-        if name not in TUNABLES:
-            raise ValueError(f"{name} is not a tunable (tunables: {', '.join(TUNABLES)})")
-        if value is None:
+        if value is None and name in TUNABLES:
             value = loop.gain_target(name) * (1.0 if factor is None else factor)
         error = _set_tunable(cfg, loop, name, value)
         if error is not None:
@@ -302,9 +316,13 @@ def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
         return f"{name} -> {value:.4g} (ramping over {cfg.haptic.param_ramp_s:g} s)"
 
     def estop(engaged: bool) -> str:
-        loop.estop(engaged)
-        return ("E-STOP: zero set point, forces off" if engaged
-                else "e-stop released: forces re-engage")
+        if engaged:
+            loop.estop(True)
+            return "E-STOP: zero set point, forces off"
+        if not loop.estopped:
+            return "not in e-stop"
+        loop.estop(False)
+        return "e-stop released: centre the stick to resume (forces then re-engage)"
 
     def steer_to(target: list[float] | None) -> str:
         assert steer is not None
@@ -314,7 +332,8 @@ def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
         return "hand off" if target is None else "hand target " + line
 
     return ConsoleActions(set_mode=set_mode, tune=tune, estop=estop, record=recording.toggle,
-                          recording=lambda: recording.current, quit=loop.stop,
+                          recording=lambda: recording.current,
+                          recording_error=lambda: recording.failure, quit=loop.stop,
                           steer=steer_to if steer is not None else None)
 
 
@@ -330,13 +349,15 @@ def console_hello(cfg: Config, loop: HapticLoop, steer: bool) -> dict[str, Any]:
 def run_master(cfg: Config, duration_s: float | None, live: bool,
                connect: str | None = None, files: list[str] | None = None,
                record: str | None = None, serve_console: bool = False,
-               steer: LineWriter | None = None) -> dict:
+               steer: LineWriter | None = None,
+               finish: Callable[[dict], dict] | None = None) -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 (loop, device,
     link, haptic) and what it saw of the vehicle. Edits of the tunables in ``files`` apply
     while running (validated, ramped); ``record`` names an MCAP file for the session. With
     ``serve_console`` the operator console is served on stdin/stdout (``haptic.console_link``;
-    its quitting ends the run), ``steer`` carries its hand keys to a simulated joystick."""
+    its quitting ends the run), ``steer`` carries its hand keys to a simulated joystick;
+    ``finish`` completes the summary (with what the caller adds) before it is sent."""
     stop = threading.Event()
     view = VehicleView()
     with contextlib.ExitStack() as stack:
@@ -348,8 +369,8 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
             recording.start()
         console = None
         if serve_console:
-            console = ConsoleServer(loop, sys.stdin.fileno(), sys.stdout.fileno(),
-                                    console_actions(cfg, loop, recording, steer),
+            rx, tx = _console_fds()
+            console = ConsoleServer(loop, rx, tx, console_actions(cfg, loop, recording, steer),
                                     console_hello(cfg, loop, steer is not None), link, view)
         reload = ConfigWatcher(files or [], cfg,
                                lambda new, name, value: _set_tunable(new, loop, name, value))
@@ -363,6 +384,8 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
             loop.run(duration_s, idle=slack_work(loop, link, view, recording, console))
             view.update(link)
             summary = master_summary(loop, link) | {"vehicle": view.as_dict()}
+            if finish is not None:
+                summary = finish(summary)
         finally:
             stop.set()
             watcher.join(timeout=1.0)
@@ -373,39 +396,40 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         return summary
 
 
-def mode_limits(cfg: Config, loop: HapticLoop, mode: str) -> LimitReport:
-    """The device-limit check of rendering ``mode`` with the tunables as they stand."""
+def _console_fds() -> tuple[int, int]:
+    """The console's pipe, taken off stdin and stdout (duplicated), with stdout then pointing
+    at stderr: a stray print can no longer corrupt the protocol."""
+    rx, tx = os.dup(sys.stdin.fileno()), os.dup(sys.stdout.fileno())
+    sys.stdout.flush()
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    return rx, tx
+
+
+def candidate_limits(cfg: Config, loop: HapticLoop | None,
+                     **changes: Any) -> tuple[HapticParams | None, LimitReport]:
+    """``[haptic]`` as it will stand once the ramps settle (the tunables' targets and the
+    rendering mode in use, or the config's without a loop) with ``changes`` applied, and its
+    check against the device's limits; no params when a value is invalid."""
     from ebsm.params import ParamError, from_table
     from haptic.limits import check_limits
-    from haptic.params import HapticParams
 
-    values = {k: loop.gain_target(k) for k in TUNABLES} | {"mode": mode}
+    values: dict[str, Any] = {}
+    if loop is not None:
+        values = {k: loop.gain_target(k) for k in TUNABLES} | {"mode": loop.mode}
     try:
-        candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values)
+        candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values | changes)
     except ParamError as exc:
-        return LimitReport((f"[haptic] {exc}",), ())
-    return check_limits(candidate, cfg.ebsm, cfg.device_params.spec)
+        return None, LimitReport((f"[haptic] {exc}",), ())
+    return candidate, check_limits(candidate, cfg.ebsm, cfg.device_params.spec)
 
 
 def _set_tunable(cfg: Config, loop: HapticLoop | None, name: str, value: Any) -> str | None:
     """Validate and ramp one tunable; the error text, or None when accepted."""
-    from ebsm.params import ParamError, from_table
-    from haptic.limits import check_limits
-    from haptic.params import HapticParams
-
     if name not in TUNABLES:
         return f"{name} is not a tunable (tunables: {', '.join(TUNABLES)})"
-    current = loop.gains() if loop is not None else cfg.haptic
-    values = {k: getattr(current, k) for k in TUNABLES} | {name: value}
-    if loop is not None:
-        values["mode"] = loop.mode
-    try:
-        candidate = from_table(HapticParams, dataclasses.asdict(cfg.haptic) | values)
-    except ParamError as exc:
-        return f"[haptic] {exc}"
-    errors = check_limits(candidate, cfg.ebsm, cfg.device_params.spec).errors
-    if errors:
-        return errors[0]
+    candidate, limits = candidate_limits(cfg, loop, **{name: value})
+    if candidate is None or limits.errors:
+        return limits.errors[0]
     if loop is not None:
         loop.set_gain(name, float(getattr(candidate, name)))
     return None
@@ -443,12 +467,14 @@ def vehicle_process(files: list[str], listen: str, duration_s: float | None) -> 
     subprocess.Popen
 ]:
     """``haptic vehicle-sim`` as a child process, ready to serve (for ``duration_s``, or until
-    ended); always ended and reaped."""
+    ended when None); always ended and reaped."""
+    duration = "inf" if duration_s is None else str(duration_s)
     args = [sys.executable, "-m", "haptic.cli", "vehicle-sim", "--listen", listen,
-            *([] if duration_s is None else ["--duration", str(duration_s)]), "--json"]
+            "--duration", duration, "--json"]
     for f in files:
         args += ["--config", f]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
                             env=os.environ | {"PYTHONUNBUFFERED": "1"})
     try:
         deadline = time.monotonic() + 30.0
@@ -513,12 +539,16 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
         )
         master_cfg = dataclasses.replace(cfg, device=device)
-        master = run_master(master_cfg, duration, live, connect=endpoint, record=record,
-                            serve_console=serve_console, steer=steer)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10.0)
-    try:
-        vehicle = json.loads(out.strip().splitlines()[-1])
-    except (json.JSONDecodeError, IndexError):
-        raise UserError(f"the simulated vehicle gave no summary: {err.strip()[-200:]}") from None
-    return vehicle | master | {"vehicle_link": vehicle.get("link", {})}
+
+        def with_vehicle(master: dict) -> dict:
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=10.0)
+            try:
+                vehicle = json.loads(out.strip().splitlines()[-1])
+            except (json.JSONDecodeError, IndexError):
+                raise UserError("the simulated vehicle gave no summary: "
+                                f"{err.strip()[-200:]}") from None
+            return vehicle | master | {"vehicle_link": vehicle.get("link", {})}
+
+        return run_master(master_cfg, duration, live, connect=endpoint, record=record,
+                          serve_console=serve_console, steer=steer, finish=with_vehicle)

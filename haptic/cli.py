@@ -152,10 +152,23 @@ def _console_ui(args: argparse.Namespace, command: str) -> int:
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag}", str(value)]
-    summary = run_console(argv)
+    summary = run_console(argv, exit_with_master=args.duration is not None)
     if summary is not None:
         print(json.dumps(summary) if args.json else _master_line(summary))
+        if "scenario" in summary and not args.json:
+            print(_summary_line(summary))
     return 0
+
+
+def _interactive(args: argparse.Namespace) -> bool:
+    """True when the console should open: not ``--headless`` and a terminal to draw on
+    (without one, e.g. in a script or a pipe, the run goes headless and says so)."""
+    if args.headless or args.serve_console:
+        return False
+    if sys.stdin.isatty() and sys.stdout.isatty():
+        return True
+    print("haptic: no terminal for the console: running headless", file=sys.stderr)
+    return False
 
 
 def _cmd_console(args: argparse.Namespace) -> int:
@@ -163,7 +176,7 @@ def _cmd_console(args: argparse.Namespace) -> int:
 
     files = _files(args)
     cfg = checked(load_all(files))
-    if not args.headless:
+    if _interactive(args):
         return _console_ui(args, "console")
     summary = run_master(cfg, args.duration, live=not (args.json or args.serve_console),
                          connect=args.connect, files=files, record=args.record,
@@ -178,7 +191,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     files = _files(args, DEFAULT_SIM_SCENARIO)
     cfg = checked(load_all(files))
-    if not args.headless:
+    if _interactive(args):
         return _console_ui(args, "sim")
     summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
                       record=args.record, serve_console=args.serve_console)

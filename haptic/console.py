@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import time
 from typing import Any, ClassVar
 
 import numpy as np
@@ -32,6 +33,8 @@ REFRESH_S = 0.1
 CONSOLE_NICE = 10
 """The console lowers its own CPU priority by this much (after starting the master, which
 keeps its own): on a busy machine drawing the screen waits, the 1 kHz loop does not."""
+TELEMETRY_LATE_S = 1.0
+"""Telemetry older than this turns the banner red: what the panels show is out of date."""
 TUNE_STEP = 1.1
 """Each tuning key multiplies the tunable's target by this (or divides it)."""
 STEER_STEPS = 12
@@ -46,12 +49,13 @@ HELP = """\
   s / S        wall stiffness down / up by 10 %   (impedance; ramped)
   d / D        wall damping down / up by 10 %   (impedance; ramped)
   space        E-STOP: zero set point, forces off
-  u            release the e-stop (forces re-engage over the engage ramp)
+  u            release the e-stop: takes effect once the stick is back at centre,
+               then forces re-engage over the engage ramp
   r            start / stop recording (MCAP; haptic plot draws it)
-  t            tare the force sensor (hands off the handle)
+  t            tare the force sensor (admittance; hands off the handle)
   arrows       haptic sim: push the simulated hand forward / back / left / right
   PgUp / PgDn  haptic sim: push it up / down (3-D)
-  0            haptic sim: hands off
+  0            haptic sim: bring the hand (and the stick) back to centre
   ?            this help          q   quit (forces off, the master ends)
 
 Tunables are checked against the device's limits on the master; a refused value leaves
@@ -115,17 +119,19 @@ class ConsoleApp(App[dict | None]):
         Binding("right", "steer(1, -1)", show=False),
         Binding("pageup", "steer(2, 1)", show=False),
         Binding("pagedown", "steer(2, -1)", show=False),
-        Binding("0", "hands_off", show=False),
+        Binding("0", "centre_hand", show=False),
         Binding("question_mark", "help", "help"),
         Binding("q", "quit_console", "quit"),
         Binding("ctrl+c", "quit_console", show=False, priority=True),
         Binding("ctrl+q", "quit_console", show=False, priority=True),
     ]
 
-    def __init__(self, client: ConsoleClient, quit_after_s: float | None = None) -> None:
+    def __init__(self, client: ConsoleClient, quit_after_s: float | None = None,
+                 exit_with_master: bool = False) -> None:
         super().__init__()
         self.client = client
         self.quit_after_s = quit_after_s
+        self.exit_with_master = exit_with_master
         self.shown: dict[str, Any] | None = None
         """The telemetry message the panels show now (tests read it)."""
         self.messages: list[tuple[bool, str]] = []
@@ -182,12 +188,19 @@ class ConsoleApp(App[dict | None]):
             self.shown = tele
             self._draw(tele)
         if self.client.closed.is_set():
+            if self.exit_with_master:
+                self.exit(None)
             self.panels["state"].update(Text.assemble(("the master ended (q quits)", BAD)))
+        elif tele is not None:
+            silent = time.monotonic() - self.client.telemetry_at
+            if silent > TELEMETRY_LATE_S:
+                self.panels["state"].update(Text.assemble(
+                    (f"NO TELEMETRY for {silent:.0f} s: the master is not answering", BAD)))
 
     def _draw(self, tele: dict[str, Any]) -> None:
         hello = self.hello
         snap = tele["snapshot"]
-        ws = float(hello.get("workspace_radius_m") or 0.075)
+        ws = float(hello["workspace_radius_m"])
         for wid, horizontal in (("top", True), ("side", False)):
             widget = self.panels[wid]
             if widget.display:
@@ -209,6 +222,8 @@ class ConsoleApp(App[dict | None]):
                  "device_fault": "DEVICE FAULT: forces off, zero set point",
                  "exception": "EXCEPTION: forces off, zero set point",
                  "estop": "E-STOP: forces off, zero set point (u releases)"}
+        if state == "estop" and snap.get("estop_release_pending"):
+            words["estop"] = "E-STOP released: centre the stick to resume"
         text = Text()
         text.append(words.get(state, state.upper()),
                     OK if state == "ok" else ("bold white on red" if state == "estop" else BAD))
@@ -216,6 +231,8 @@ class ConsoleApp(App[dict | None]):
             text.append("   DEGRADED LOOP", "bold black on yellow")
         if tele.get("recording"):
             text.append(f"   ● REC {tele['recording']}", "bold red")
+        if tele.get("recording_error"):
+            text.append(f"   RECORDING FAILED: {tele['recording_error']} (r closes it)", BAD)
         return text
 
     def setpoint_text(self, snap: dict[str, Any]) -> Text:
@@ -316,7 +333,7 @@ class ConsoleApp(App[dict | None]):
         if not self.hello.get("steer"):
             self.client.note(False, "no simulated hand here (haptic sim has one)")
             return
-        ws = float(self.hello.get("workspace_radius_m") or 0.075)
+        ws = float(self.hello["workspace_radius_m"])
         target = np.zeros(3) if self.hand_target is None else self.hand_target.copy()
         target[axis] = float(np.clip(target[axis] + direction * ws / STEER_STEPS, -ws, ws))
         if int(self.hello.get("dims") or 3) == 2:
@@ -324,10 +341,12 @@ class ConsoleApp(App[dict | None]):
         self.hand_target = target
         self.client.send({"cmd": "steer", "target": target.tolist()})
 
-    def action_hands_off(self) -> None:
-        self.hand_target = None
-        if self.hello.get("steer"):
-            self.client.send({"cmd": "steer", "target": None})
+    def action_centre_hand(self) -> None:
+        if not self.hello.get("steer"):
+            self.client.note(False, "no simulated hand here (haptic sim has one)")
+            return
+        self.hand_target = np.zeros(3)
+        self.client.send({"cmd": "steer", "target": [0.0, 0.0, 0.0]})
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen())
@@ -343,13 +362,14 @@ def _lower_priority() -> None:
         os.nice(CONSOLE_NICE)
 
 
-def run_console(argv: list[str]) -> dict | None:
+def run_console(argv: list[str], exit_with_master: bool = False) -> dict | None:
     """Start the master (``argv``, serving the console) as a child, run the console until the
-    pilot quits or the master ends; the master's run summary, or None."""
+    pilot quits (or, with ``exit_with_master``, the master's run ends); the master's run
+    summary, or None."""
     client = ConsoleClient.spawn(argv)
     _lower_priority()
     try:
-        ConsoleApp(client).run()
+        ConsoleApp(client, exit_with_master=exit_with_master).run()
     finally:
         client.close()
     if client.proc is not None and client.proc.returncode not in (0, None):

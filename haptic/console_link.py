@@ -28,6 +28,7 @@ import collections
 import contextlib
 import dataclasses
 import json
+import math
 import subprocess
 import threading
 import time
@@ -38,6 +39,8 @@ from firmware_iface.lines import LineReader, LineWriter
 from haptic.loop import HapticLoop
 from haptic.processes import interrupt_and_reap
 from haptic.telemetry import (
+    LinkLike,
+    ViewLike,
     boundary_outline,
     encode_json,
     scan_points,
@@ -51,6 +54,11 @@ TELEMETRY_PERIOD_S = 0.1
 joystick at 1 kHz) and keeps the console's drawing to about a fifth of a core (15 Hz: about
 0.3 of a core, measured on the 2-core development machine); a message costs the loop's slack
 ~0.2-0.4 ms (snapshot, outlines, scan points, JSON), spread over five slices."""
+MAX_BACKLOG = 64
+"""Commands waiting beyond this are refused (a console does not type that fast)."""
+MAX_PENDING_BYTES = 32 * 1024
+"""Telemetry is dropped while this much output waits for a lagging console (~10 messages:
+stale pictures are of no use, and replies must not queue behind them)."""
 COMMANDS_PER_SLICE = 4
 """At most this many commands are carried out in one slice of slack (each is short); the
 rest wait for the next slices, in order."""
@@ -68,6 +76,7 @@ class ConsoleActions:
     recording: Callable[[], str | None]
     quit: Callable[[], None]
     steer: Callable[[list[float] | None], str] | None = None
+    recording_error: Callable[[], str | None] = lambda: None
 
 
 class ConsoleServer:
@@ -75,17 +84,19 @@ class ConsoleServer:
     telemetry without blocking; the console closing its pipe ends the run (forces off)."""
 
     def __init__(self, loop: HapticLoop, rx_fd: int, tx_fd: int, actions: ConsoleActions,
-                 hello: dict[str, Any], link: Any = None, view: Any = None,
+                 hello: dict[str, Any], link: LinkLike | None = None,
+                 view: ViewLike | None = None,
                  period_s: float = TELEMETRY_PERIOD_S) -> None:
         self.loop = loop
         self.link = link
         self.view = view
         self.actions = actions
         self.period_s = period_s
-        self.reader = LineReader(rx_fd)
-        self.writer = LineWriter(tx_fd)
+        self.reader = LineReader(rx_fd, max_line_bytes=65536)
+        self.writer = LineWriter(tx_fd, MAX_PENDING_BYTES)
         self.sent = 0
         self.rejected = 0
+        self.failed = 0
         self._due = 0.0
         self._parts: dict[str, Any] | None = None
         self._backlog: collections.deque[bytes] = collections.deque()
@@ -96,7 +107,14 @@ class ConsoleServer:
     def service(self) -> None:
         """One slice: the commands that arrived (a few), then one stage of the telemetry
         message when due (see :meth:`_stage`), so no slice of slack runs long."""
-        self._backlog.extend(self.reader.lines(4096))
+        for line in self.reader.lines(4096):
+            if not line.strip():
+                continue
+            if len(self._backlog) < MAX_BACKLOG:
+                self._backlog.append(line)
+            else:
+                self.rejected += 1
+                self._reply(False, "too many commands at once: this one was dropped")
         for _ in range(min(COMMANDS_PER_SLICE, len(self._backlog))):
             self._reply(*self._command(self._backlog.popleft()))
         gone = (self.reader.eof and not self._backlog) or self.writer.broken
@@ -104,16 +122,18 @@ class ConsoleServer:
             self._quit = True
             self.actions.quit()
             return
-        if self._parts is not None:
-            self._stage()
-            return
         now = self.loop.clock()
-        if now >= self._due:
+        if self._parts is None and now >= self._due:
             self._due = now + self.period_s
             self._parts = {"t": now}
-            self._stage()
-        else:
+        if self._parts is None:
             self.writer.flush()
+            return
+        try:
+            self._stage()
+        except Exception:  # this message is lost (counted), the next one starts afresh
+            self._parts = None
+            self.failed += 1
 
     def _stage(self) -> None:
         """The next stage of the telemetry message being built: the snapshot, the outline
@@ -148,23 +168,10 @@ class ConsoleServer:
         return {
             "type": "telemetry", "snapshot": parts["snapshot"], "outline": parts["outline"],
             "side": parts["side"], "scan": parts["scan"], "recording": self.actions.recording(),
+            "recording_error": self.actions.recording_error(),
             "console": {"sent": self.sent, "dropped": self.writer.dropped,
-                        "rejected": self.rejected},
+                        "rejected": self.rejected, "failed": self.failed},
         }
-
-    def telemetry(self, now_s: float) -> dict[str, Any]:
-        """The ``telemetry`` message of this moment, built at once (the stages of
-        :meth:`service` in one call)."""
-        self._parts = {"t": now_s}
-        message: dict[str, Any] = {}
-        while self._parts is not None:
-            parts = self._parts
-            if "side" in parts:
-                self._parts = None
-                message = self._message(parts)
-            else:
-                self._stage()
-        return message
 
     def _command(self, line: bytes) -> tuple[bool, str]:
         """Carry out one command line: (ok, the reply's text)."""
@@ -197,12 +204,17 @@ class ConsoleServer:
             if a.steer is None:
                 raise ValueError("no simulated hand to steer (haptic sim has one)")
             target = cmd.get("target")
-            return a.steer(None if target is None else [float(x) for x in target])
+            if target is None:
+                return a.steer(None)
+            xyz = [float(x) for x in target]
+            if len(xyz) != 3 or not all(math.isfinite(x) for x in xyz):
+                raise ValueError("steer: target must be three finite numbers, metres")
+            return a.steer(xyz)
         if name == "ready":
             return "console ready"
         if name == "tare":
             self.loop.tare()
-            return "force sensor tared"
+            return "force sensor zeroed at the next tick (hands off the handle)"
         if name == "quit":
             self._quit = True
             a.quit()
@@ -223,6 +235,7 @@ class ConsoleServer:
             self.writer.flush()
             time.sleep(0.001)
         self.writer.close()
+        self.reader.release(close=True)
 
 
 class ConsoleClient:
@@ -235,6 +248,8 @@ class ConsoleClient:
         self.hello: dict[str, Any] | None = None
         self.telemetry: dict[str, Any] | None = None
         self.telemetry_count = 0
+        self.telemetry_at = time.monotonic()
+        """When the newest telemetry arrived (or the client started), monotonic s."""
         self.summary: dict[str, Any] | None = None
         self.replies: collections.deque[dict[str, Any]] = collections.deque(maxlen=1000)
         self.log: collections.deque[str] = collections.deque(maxlen=200)
@@ -252,9 +267,11 @@ class ConsoleClient:
     @classmethod
     def spawn(cls, args: list[str], cwd: str | None = None) -> ConsoleClient:
         """Start the master as a child process (``args``, its command line, serving the
-        console on its stdin and stdout; in ``cwd`` when given) and attach to it."""
+        console on its stdin and stdout; in ``cwd`` when given) and attach to it. It gets a
+        session of its own: the terminal's signals are the console's keys, and the master
+        ends (forces off) when the console's end of the pipe closes."""
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, cwd=cwd)
+                                stderr=subprocess.PIPE, cwd=cwd, start_new_session=True)
         assert proc.stdout is not None and proc.stdin is not None
         return cls(proc.stdout, proc.stdin, proc, proc.stderr)
 
@@ -269,6 +286,7 @@ class ConsoleClient:
                 kind = msg.get("type") if isinstance(msg, dict) else None
                 if kind == "telemetry":
                     self.telemetry = msg
+                    self.telemetry_at = time.monotonic()
                     self.telemetry_count += 1
                 elif kind == "reply":
                     self.replies.append(msg)

@@ -33,6 +33,11 @@ GIL_SWITCH_S = 0.0002
 default 5 ms would make a woken loop wait that long behind a busy link or joystick thread)."""
 
 
+RELEASE_CENTRE_FRACTION = 0.1
+"""An e-stop release waits until the handle is this close to centre, as a fraction of full
+deflection ``k_s v_max``."""
+
+
 class LoopState(enum.Enum):
     """What the loop is doing this tick."""
 
@@ -119,19 +124,31 @@ class HapticLoop:
             for k in ("k_s", "stiffness", "damping")
         }
         self._estop = False
+        self.release_pending = False
+        """True after an e-stop release until the stick is back at centre (see :meth:`estop`)."""
         self._stop = threading.Event()
         self._needs_reset = True
-        self._tare_request = True
+        self.tare_n = np.zeros(3)
+        """The force sensor's zero, N (admittance; kept across mode switches)."""
+        self._tare_request = haptic.mode == "admittance"
         self.mode = haptic.mode
         self.renderer = self._renderer(self.mode)
 
     def _renderer(self, mode: str) -> AdmittanceRenderer | GodObjectRenderer:
-        cls = AdmittanceRenderer if mode == "admittance" else GodObjectRenderer
-        return cls(self.haptic, self.device.spec, self.dims)
+        if mode == "admittance":
+            renderer = AdmittanceRenderer(self.haptic, self.device.spec, self.dims)
+            renderer.tare_n = self.tare_n.copy()
+            return renderer
+        return GodObjectRenderer(self.haptic, self.device.spec, self.dims)
 
     def set_mode(self, mode: str) -> None:
-        """Switch between admittance and impedance; forces re-engage safely."""
+        """Switch between admittance and impedance; forces re-engage safely. The force
+        sensor keeps its zero (no new tare is taken: the pilot's hand may be on the stick);
+        switching to the mode in use does nothing."""
+        if mode == self.mode:
+            return
         self.mode = mode
+        self._tare_request = False
         self.renderer = self._renderer(mode)
         self._needs_reset = True
 
@@ -150,13 +167,25 @@ class HapticLoop:
         return Gains(r["k_s"].value, r["stiffness"].value, r["damping"].value)
 
     def estop(self, engaged: bool = True) -> None:
-        """Emergency stop: zero set point, forces off until released."""
-        self._estop = engaged
-        if not engaged:
-            self._needs_reset = True
+        """Emergency stop: zero set point, forces off. A release takes effect once the stick
+        is back within ``RELEASE_CENTRE_FRACTION`` of full deflection of the centre (the set
+        point never jumps to where the hand holds it), then forces re-engage safely; a
+        release while not stopped does nothing."""
+        if engaged:
+            self._estop = True
+            self.release_pending = False
+        elif self._estop:
+            self.release_pending = True
+
+    @property
+    def estopped(self) -> bool:
+        """True while the e-stop holds (including a release waiting for the stick)."""
+        return self._estop
 
     def tare(self) -> None:
-        """Zero the force sensor at the next tick (admittance)."""
+        """Zero the force sensor at the next tick, hands off (admittance only)."""
+        if self.mode != "admittance":
+            raise ValueError("tare needs admittance rendering (the force sensor's zero)")
         self._tare_request = True
 
     def tick(self, now_s: float | None = None) -> Setpoint:
@@ -183,7 +212,11 @@ class HapticLoop:
         for r in self._ramps.values():
             r.step(dt)
         if self._estop:
-            return self._safe(now, LoopState.ESTOP)
+            if self.release_pending and state is not None and self._centred(state):
+                self._estop = self.release_pending = False
+                self._needs_reset = True
+            else:
+                return self._safe(now, LoopState.ESTOP)
         if self._device_fault(state):
             self.counters.device_fault_ticks += 1
             self._needs_reset = True
@@ -216,6 +249,13 @@ class HapticLoop:
             now, v_star, rendered.v_ref_mps, loop_state, rendered.modulation.modulated
         )
 
+    def _centred(self, state: DeviceState) -> bool:
+        """True when the handle is within ``RELEASE_CENTRE_FRACTION`` of full deflection
+        (``k_s v_max``) of the centre."""
+        reach = self.gains().k_s * self.ebsm.v_max
+        offset = np.asarray(state.position_m, dtype=float)[: self.dims]
+        return float(np.linalg.norm(offset)) <= RELEASE_CENTRE_FRACTION * reach
+
     def _render(self, state: DeviceState, boundary: Boundary) -> Rendered:
         handle = np.asarray(state.position_m, dtype=float)
         renderer = self.renderer
@@ -227,6 +267,7 @@ class HapticLoop:
             force = np.asarray(state.force_n, dtype=float)
             if self._tare_request:
                 renderer.tare(force)
+                self.tare_n = renderer.tare_n.copy()
                 self._tare_request = False
             return renderer.step(handle, force, boundary, gains)
         return renderer.step(handle, boundary, gains)
@@ -253,7 +294,7 @@ class HapticLoop:
         rate = self.stats.recent_rate_hz()
         return self.stats.count >= 2 and rate < self.haptic.degraded_hz
 
-    def _guarded(self, work: Callable[[], None]) -> None:
+    def guarded(self, work: Callable[[], None]) -> None:
         """Background work in the loop's slack: an exception is counted, never fatal."""
         try:
             work()
@@ -280,7 +321,7 @@ class HapticLoop:
                     self.haptic.spin_us * 1e-6,
                     duration_s,
                     self.stats,
-                    idle=None if idle is None else lambda: self._guarded(idle),
+                    idle=None if idle is None else lambda: self.guarded(idle),
                 )
         finally:
             sys.setswitchinterval(switch)

@@ -70,8 +70,8 @@ _SETPOINT = dict(v_ref=_VEC, v_star=_VEC, state=_STR, modulated=_BOOL)
 
 SCHEMAS: dict[str, dict[str, Any]] = {
     "/telemetry": _obj(
-        "haptic.Telemetry", t=_T, degraded=_BOOL, mode=_STR, shape=_STR, gains=_GAINS,
-        energies=_ENERGIES, scan_age_s=_NUM, loop=_LOOP, device=_HEALTH,
+        "haptic.Telemetry", t=_T, degraded=_BOOL, estop_release_pending=_BOOL, mode=_STR,
+        shape=_STR, gains=_GAINS, energies=_ENERGIES, scan_age_s=_NUM, loop=_LOOP, device=_HEALTH,
         link=_obj(**_LINK), vehicle=_obj(**_VEHICLE),
         **_RENDER, **_SETPOINT,
     ),

@@ -190,6 +190,7 @@ def snapshot(
         "t": float(t),
         "state": (sp.state if sp is not None else loop.state).value,
         "degraded": bool(loop.degraded),
+        "estop_release_pending": bool(loop.release_pending),
         "mode": loop.mode,
         "shape": loop.ebsm.shape,
         "gains": {"k_s": gains.k_s, "stiffness": gains.stiffness, "damping": gains.damping},
@@ -310,19 +311,28 @@ def _halfspace_extent(boundary: Boundary, u: np.ndarray) -> np.ndarray:
     return t
 
 
+def _extent_mps(boundary: Boundary, u: np.ndarray, azimuth_rad: np.ndarray | None = None
+                ) -> np.ndarray:
+    """``max t`` with ``t u`` in ``V`` along unit directions ``u`` (K, 3), m/s, within
+    ``[-r, r]`` (``r`` the boundary's radius): halfspace by the rows, radial by the table
+    (``azimuth_rad`` given: horizontal directions, looked up by bisection)."""
+    radius = boundary.radius_mps
+    if boundary.params.shape == "radial":
+        t = (_radial_horizontal(boundary, azimuth_rad) if azimuth_rad is not None
+             else radial_bounds_mps(boundary.radial, u, radius))
+    elif boundary.normals.shape[0]:
+        t = _halfspace_extent(boundary, u)
+    else:
+        t = np.full(u.shape[0], radius)
+    return np.clip(t, -radius, radius)
+
+
 def outline_extent_m(boundary: Boundary, k_s: float, bearings: DisplayBearings) -> np.ndarray:
     """E-DKB extent along horizontal display bearings, metres of joystick deflection, within
     ``[-k_s r, k_s r]`` (``r`` the boundary's radius): halfspace ``max t`` with ``t u`` in
     ``k_s V``; radial ``k_s b(u)``; negative where the origin itself is outside (inside
     ``d_sf``)."""
-    radius = boundary.radius_mps
-    if boundary.params.shape == "radial":
-        t = _radial_horizontal(boundary, bearings.azimuth_rad)
-    elif boundary.normals.shape[0]:
-        t = _halfspace_extent(boundary, bearings.u)
-    else:
-        t = np.full(bearings.u.shape[0], radius)
-    return k_s * np.clip(t, -radius, radius)
+    return k_s * _extent_mps(boundary, bearings.u, bearings.azimuth_rad)
 
 
 def boundary_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
@@ -359,16 +369,9 @@ def side_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
     deflection) along ``n`` bearings from body x toward body z (degrees); JSON-ready."""
     theta = np.arange(n) * (TWO_PI / n)
     u = np.stack((np.cos(theta), np.zeros(n), np.sin(theta)), axis=1)
-    radius = boundary.radius_mps
-    if boundary.params.shape == "radial":
-        t = radial_bounds_mps(boundary.radial, u, radius)
-    elif boundary.normals.shape[0]:
-        t = _halfspace_extent(boundary, u)
-    else:
-        t = np.full(n, radius)
-    extent = np.round(k_s * np.clip(t, -radius, radius), 7)
+    extent = np.round(k_s * _extent_mps(boundary, u), 7)
     return {"n": n, "bearing_deg": [360.0 * k / n for k in range(n)],
-            "extent_m": extent.tolist(), "radius_m": float(k_s * radius)}
+            "extent_m": extent.tolist(), "radius_m": float(k_s * boundary.radius_mps)}
 
 
 def scan_points(boundary: Boundary, bins: int = 120) -> dict[str, Any]:

@@ -193,19 +193,21 @@ def run_emulator(
     survives simulated disconnects: ``link_path`` or one in a temporary directory). The hand is
     ``hand``, else the one of ``operator`` (``v_ref`` rows scaled by ``k_s``, m per m/s).
     With ``steer_fd`` the hand is a :class:`~sim_device.hand.SteeredHand` taking its targets
-    from the lines read there (non-blocking, in the loop's slack: the console's keys).
+    from the lines read there (non-blocking, in the loop's slack: the console's keys); its
+    end of file (the master gone) ends the emulator.
     Returns the loop's timing.
     """
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
     faults = faults or FaultParams()
+    stop = stop_event or threading.Event()
     idle = None
-    if steer_fd is not None:
+    steer_reader = None if steer_fd is None else LineReader(steer_fd, max_line_bytes=4096)
+    if steer_reader is not None:
         steered = SteeredHand(*_hand_gains(operator), reach_m=device.spec.workspace_radius_m)
-        hand, idle = steered, _steering(steered, LineReader(steer_fd))
+        hand, idle = steered, _steering(steered, steer_reader, stop)
     elif hand is None and operator is not None:
         hand = hand_from_operator(operator, k_s)
-    stop = stop_event or threading.Event()
     port = PtyPort(link_path)
     endpoint: Endpoint = (
         SerialPtyEndpoint(port, faults) if transport == "serial"
@@ -229,6 +231,8 @@ def run_emulator(
         for sig, handler in previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
         port.cleanup()
+        if steer_reader is not None:
+            steer_reader.release()
 
 
 def _hand_gains(operator: OperatorParams | None) -> tuple[float, float]:
@@ -237,11 +241,15 @@ def _hand_gains(operator: OperatorParams | None) -> tuple[float, float]:
     return op.hand_stiffness, op.hand_damping
 
 
-def _steering(hand: SteeredHand, reader: LineReader) -> Callable[[], None]:
-    """The slack work of a steered hand: apply the lines that arrived."""
+def _steering(hand: SteeredHand, reader: LineReader,
+              stop: threading.Event) -> Callable[[], None]:
+    """The slack work of a steered hand: apply the lines that arrived; the steering end
+    closing (the master gone) ends the emulator."""
 
     def poll() -> None:
         for line in reader.lines(4096):
             hand.apply(line)
+        if reader.eof:
+            stop.set()
 
     return poll

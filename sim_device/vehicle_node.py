@@ -16,6 +16,7 @@ answers ``{"granted": bool, "holder": id | null, "reason": str, "vehicle": id, "
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import threading
@@ -125,7 +126,8 @@ class VehicleNode:
         self._stop.set()
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
-        """Serve the vehicle for ``duration_s`` (default: the scenario's) or until :meth:`stop`;
+        """Serve the vehicle for ``duration_s`` (default: the scenario's; infinity: until
+        stopped) or until :meth:`stop`;
         returns the summary of ``sim_device.closed_loop.run`` plus ``link`` counters."""
         duration = self.scenario.duration_s if duration_s is None else duration_s
         k = self.keys
@@ -153,7 +155,7 @@ class VehicleNode:
 
     def _physics(self, duration_s: float) -> dict[str, Any]:
         sc, dt = self.scenario, self.dt_s
-        steps = round(duration_s / dt)
+        ticks = range(round(duration_s / dt)) if math.isfinite(duration_s) else itertools.count()
         scan_every = (
             1 if sc.scanner.rate_hz <= 0 else max(1, round(1.0 / (sc.scanner.rate_hz * dt)))
         )
@@ -166,7 +168,7 @@ class VehicleNode:
         spin = self.node.spin_us * 1e-6
         t0 = self.clock()
         done = 0
-        for step in range(steps):
+        for step in ticks:
             if self._stop.is_set():
                 break
             deadline = t0 + step * dt

@@ -662,7 +662,7 @@ def test_hello_comes_first_then_a_telemetry_message_built_in_stages(console: Con
     assert min(tel["scan"]["range_m"]) < 1.0  # the post, 0.9 m away
     assert tel["side"] is None  # 2-D
     assert tel["recording"] is None
-    assert tel["console"] == {"sent": 0, "dropped": 0, "rejected": 0}
+    assert tel["console"] == {"sent": 0, "dropped": 0, "rejected": 0, "failed": 0}
     assert console.server.sent == 1
 
     for _ in range(20):  # not due again until a period has passed on the loop's clock
@@ -718,11 +718,21 @@ def test_estop_zeroes_the_set_point_and_release_recovers(console: Console) -> No
     np.testing.assert_array_equal(loop.setpoint.v_star, np.zeros(3))
     assert not console.joystick.firmware.motors_on  # forces off
 
+    # Released while the hand still holds the stick ahead: the set point stays zero (it
+    # must not jump to full speed) until the stick is back at centre.
     reply = console.command({"cmd": "estop", "engaged": False})
-    assert reply["ok"] is True and "released" in reply["text"]
-    console.ticks(20)
-    assert loop.state is not LoopState.ESTOP
-    assert loop.state is LoopState.OK
+    assert reply["ok"] is True and "centre the stick" in reply["text"]
+    console.ticks(200)
+    assert loop.state is LoopState.ESTOP and loop.release_pending
+    np.testing.assert_array_equal(loop.setpoint.v_star, np.zeros(3))
+    console.joystick.firmware.hand = TargetHand([[0.0, 0.0, 0.0, 0.0]])  # back to centre
+    for _ in range(300):
+        console.ticks(10)
+        if loop.state is not LoopState.ESTOP:
+            break
+    assert loop.state is LoopState.OK and not loop.release_pending
+    assert np.linalg.norm(console.device.state.position_m) <= 0.1 * 0.1 * loop.ebsm.v_max
+    assert console.command({"cmd": "estop", "engaged": False})["text"] == "not in e-stop"
 
 
 def test_mode_switches_the_loop_between_admittance_and_impedance(console: Console) -> None:
@@ -863,3 +873,68 @@ def test_a_console_that_stops_reading_loses_telemetry_but_never_replies(
     assert len(latest) == 1
     assert latest[0]["console"]["dropped"] == dropped
     assert latest[0]["console"]["rejected"] == 1
+
+
+def test_a_mode_switch_keeps_the_force_sensors_zero_and_takes_no_new_tare(
+    console: Console,
+) -> None:
+    """The startup tare (hands off) is kept through impedance and back; the switch takes no
+    tare of its own (the pilot may be pushing), and tare is refused in impedance."""
+    console.ticks(50)
+    loop = console.loop
+    zero = loop.tare_n.copy()
+    console.received()
+    assert console.command({"cmd": "mode"})["ok"] and loop.mode == "impedance"
+    refused = console.command({"cmd": "tare"})
+    assert refused["ok"] is False and "admittance" in refused["text"]
+    console.ticks(400)  # the hand pushes 2 N from 0.3 s on
+    assert console.command({"cmd": "mode"})["ok"] and loop.mode == "admittance"
+    console.ticks(5)
+    np.testing.assert_array_equal(loop.tare_n, zero)
+    np.testing.assert_array_equal(loop.renderer.tare_n, zero)
+    again = console.command({"cmd": "mode", "value": "admittance"})
+    assert again["ok"] is True and "already" in again["text"]
+    renderer = loop.renderer
+    console.ticks(5)
+    assert loop.renderer is renderer  # no reset: the same renderer goes on
+
+
+def test_tunables_are_checked_as_they_will_settle_not_as_they_stand(console: Console) -> None:
+    """Two quick tunes inside one ramp are checked together: the second is validated with the
+    first one's target, not with the value still ramping."""
+    loop = console.loop
+    console.ticks(10)
+    console.received()
+    k_max = 0.075 / loop.ebsm.v_max  # the workspace's limit on k_s
+    first = console.command({"cmd": "tune", "name": "k_s", "value": 0.95 * k_max})
+    assert first["ok"] is True
+    assert loop.gains().k_s < 0.95 * k_max  # still ramping
+    assert loop.gain_target("k_s") == pytest.approx(0.95 * k_max)
+    second = console.command({"cmd": "tune", "name": "k_s", "factor": 1.1})
+    assert second["ok"] is False and "k_s must be <=" in second["text"]
+    assert loop.gain_target("k_s") == pytest.approx(0.95 * k_max)
+
+
+@pytest.mark.parametrize("target", [[0.01, 0.0], [0.01, 0.0, float("nan")], ["x", 0, 0]])
+def test_a_bad_steer_target_is_refused_on_the_master(console: Console, target: list) -> None:
+    sent: list = []
+    console.server.actions.steer = lambda xyz: sent.append(xyz) or "ok"
+    console.ticks(5)
+    console.received()
+    reply = console.command(json.dumps({"cmd": "steer", "target": target}).encode())
+    assert reply["ok"] is False and not sent
+
+
+def test_a_flood_of_commands_is_refused_beyond_the_backlog(console: Console) -> None:
+    from haptic.console_link import COMMANDS_PER_SLICE, MAX_BACKLOG
+
+    console.ticks(5)
+    console.received()
+    n = MAX_BACKLOG + 10
+    console.send(b"".join(b'{"cmd": "ready"}\n' for _ in range(n)))
+    for _ in range(n // COMMANDS_PER_SLICE + 2):
+        console.server.service()
+    replies = console.replies()
+    assert len(replies) == n
+    assert sum(r["ok"] for r in replies) == MAX_BACKLOG
+    assert console.server.rejected == n - MAX_BACKLOG
