@@ -211,7 +211,7 @@ class RecordingSlot:
 
     def start(self) -> str:
         """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
-        time to the millisecond). Opening it costs the loop's slack ~1-2 ms, once."""
+        time to the millisecond). Opening it costs the loop's slack 0.2-0.8 ms, once."""
         if self.recorder is not None:
             return f"recording to {self.recorder.path}"
         wall = time.time()
