@@ -33,6 +33,7 @@ from haptic.app import (
     console_actions,
     console_hello,
     free_tcp_port,
+    joystick_process,
     master,
     slack_work,
     vehicle_process,
@@ -63,25 +64,6 @@ def _scene_scan() -> Scan:
     r = np.where(c > 1e-9, 1.2 / np.where(c > 1e-9, c, 1.0), np.inf)
     r[int(np.argmin(np.abs(grid.azimuth_rad - 1.2)))] = 0.9
     return Scan(grid, r[None, :], 0.05, 30.0)
-
-
-@contextlib.contextmanager
-def _emulator(transport: str) -> Iterator[str]:
-    """``haptic device emulate`` in its own process; yields the port path, ends the process."""
-    link = os.path.join(tempfile.mkdtemp(prefix="ebsm-bench-"), "joystick")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", transport,
-         "--link", link],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], 20.0)
-        if not ready:
-            raise RuntimeError("the joystick emulator did not start")
-        yield proc.stdout.readline().strip()
-    finally:
-        interrupt_and_reap(proc, 3.0)
-        proc.stdout.close()
 
 
 def _scan_publisher(mailbox: BoundaryMailbox, ebsm: EbsmParams, stop: threading.Event) -> None:
@@ -193,7 +175,8 @@ def loop_benchmark(quick: bool) -> dict:
     a simulated vehicle process running (the SPEC's figures), and with the device alone."""
     duration = DURATION_S[size(quick)]
     rt = RT_PRIORITY if realtime_permitted(RT_PRIORITY) else 0
-    with _emulator("serial") as path:
+    link = os.path.join(tempfile.mkdtemp(prefix="ebsm-bench-"), "joystick")
+    with joystick_process([], link) as (path, _):
         with_console = _with_link(path, duration, console=True, rt_priority=rt)
         default_scheduling = _with_link(path, duration, console=True) if rt else None
         without_console = _with_link(path, duration, console=False)

@@ -16,11 +16,6 @@ MAX_LINE_BYTES = 1 << 20
 """A line longer than this is discarded (counted in ``overlong``): the peer is not ours."""
 
 
-def set_nonblocking(fd: int) -> None:
-    """Put ``fd`` in non-blocking mode (reads and writes return at once)."""
-    os.set_blocking(fd, False)
-
-
 class LineReader:
     """Complete lines from a non-blocking file descriptor; ``eof`` once the writer closed."""
 
@@ -32,7 +27,7 @@ class LineReader:
         self._buf = bytearray()
         self._skipping = False
         self._was_blocking = os.get_blocking(fd)
-        set_nonblocking(fd)
+        os.set_blocking(fd, False)
 
     def release(self, close: bool = False) -> None:
         """Give the descriptor back as it was (blocking again if it was: a terminal must not
@@ -82,7 +77,7 @@ class LineWriter:
         self.dropped = 0
         self._pending = bytearray()
         self._was_blocking = os.get_blocking(fd)
-        set_nonblocking(fd)
+        os.set_blocking(fd, False)
 
     @property
     def pending_bytes(self) -> int:

@@ -205,7 +205,6 @@ class RecordingSlot:
         self.cfg = cfg
         self.path = path
         self.recorder: Recorder | None = None
-        self.error: str | None = None
         with contextlib.suppress(ImportError):  # not at the keypress, in the loop's slack
             import mcap.writer  # noqa: F401
 
@@ -222,26 +221,17 @@ class RecordingSlot:
         return f"recording to {path}"
 
     def stop(self) -> str:
-        """Finish the recording (its index written); the one-line error when it failed."""
+        """Finish the recording (its index written), if one is open; a one-line UserError
+        when it failed."""
         recorder, self.recorder = self.recorder, None
         if recorder is None:
             return "not recording"
-        try:
-            recorder.close()
-        except UserError as exc:
-            self.error = str(exc)
-            raise ValueError(str(exc)) from None
+        recorder.close()
         return f"recorded {sum(recorder.counts.values())} messages to {recorder.path}"
 
-    def close(self) -> None:
-        """Finish the open recording, if any; a one-line UserError when it failed."""
-        try:
-            self.stop()
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-
     def toggle(self) -> str:
-        """Start when stopped, stop when recording."""
+        """Start when stopped, stop when recording (the console's key: a failure is the
+        command's one-line refusal)."""
         try:
             return self.stop() if self.recorder is not None else self.start()
         except UserError as exc:
@@ -259,17 +249,22 @@ class RecordingSlot:
         recorder = self.recorder
         return None if recorder is None else recorder.error
 
-    def record(self, link: MasterLink, view: VehicleView, now_s: float) -> None:
-        """One poll into the open recording (nothing when none is open)."""
-        recorder = self.recorder
-        if recorder is None:
-            return
+    def record(self, link: MasterLink, view: VehicleView, now_s: float) -> dict[str, Any]:
+        """One poll into the open recording (there must be one); the parts it was made of
+        (``t``, ``snapshot``, ``boundary``, ``outline``, ``scan``), which the console reuses
+        (:meth:`haptic.console_link.ConsoleServer.offer`)."""
+        assert self.recorder is not None
         latest = self.loop.mailbox.latest()
-        outline = scan = None
-        if latest is not None:
-            outline = boundary_outline(latest[0], self.loop.gains().k_s)
-            scan = scan_points(latest[0])
-        recorder.record(snapshot(self.loop, link, view, now_s=now_s), outline, scan)
+        boundary = None if latest is None else latest[0]
+        parts: dict[str, Any] = {
+            "t": now_s, "snapshot": snapshot(self.loop, link, view, now_s=now_s),
+            "boundary": boundary, "outline": None, "scan": None,
+        }
+        if boundary is not None:
+            parts["outline"] = boundary_outline(boundary, self.loop.gains().k_s)
+            parts["scan"] = scan_points(boundary)
+        self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"])
+        return parts
 
 
 def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
@@ -278,7 +273,8 @@ def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
     while recording, and the console's slice; all in the loop's own slack so no other thread
     takes the GIL. Each slice does one of the recording and the console (the link always),
     so no slack runs long; each part is guarded on its own (one that raises is counted and
-    does not starve the others)."""
+    does not starve the others). While recording, the console's telemetry reuses the
+    recording's snapshot, outline and scan instead of building them again."""
     due = [0.0]
 
     def work() -> None:
@@ -286,9 +282,14 @@ def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
         now = loop.clock()
         if recording.recorder is not None and now >= due[0]:
             due[0] = now + RECORD_PERIOD_S
-            loop.guarded(lambda: recording.record(link, view, now))
+            loop.guarded(lambda: record(now))
         elif console is not None:
             loop.guarded(console.service)
+
+    def record(now: float) -> None:
+        parts = recording.record(link, view, now)
+        if console is not None:
+            console.offer(parts)
 
     return work
 
@@ -340,10 +341,9 @@ def console_actions(cfg: Config, loop: HapticLoop, recording: RecordingSlot,
 def console_hello(cfg: Config, loop: HapticLoop, steer: bool) -> dict[str, Any]:
     """What the console needs to know once: the scene's dimensions, the device, the limits."""
     spec = cfg.device_params.spec
-    return {"dims": loop.dims, "device_kind": spec.kind, "device_transport": cfg.device.transport,
+    return {"dims": loop.dims, "device_kind": spec.kind,
             "workspace_radius_m": spec.workspace_radius_m, "steer": steer,
-            "config": cfg.source, "v_max_mps": cfg.ebsm.v_max, "d_sf_m": cfg.ebsm.d_sf,
-            "tunables": list(TUNABLES), "vehicle": cfg.link.vehicle}
+            "config": cfg.source, "d_sf_m": cfg.ebsm.d_sf, "vehicle": cfg.link.vehicle}
 
 
 def run_master(cfg: Config, duration_s: float | None, live: bool,
@@ -364,7 +364,7 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         stack.enter_context(_signals_stop(stop))
         loop, link = stack.enter_context(master(cfg, connect))
         recording = RecordingSlot(loop, cfg, record)
-        stack.callback(recording.close)
+        stack.callback(recording.stop)
         if record is not None:
             recording.start()
         console = None

@@ -182,7 +182,7 @@ class ConsoleApp(App[dict | None]):
         hello = self.hello
         if hello:
             self.sub_title = f"{hello.get('vehicle', '')} · {hello.get('config', '')}"
-            self.panels["side"].display = hello.get("dims") == 3
+            self.panels["side"].display = hello["dims"] == 3
         tele = self.client.telemetry
         if tele is not None and tele is not self.shown:
             self.shown = tele
@@ -208,7 +208,7 @@ class ConsoleApp(App[dict | None]):
                 widget.update(workspace_view(tele, ws, size.width, size.height, horizontal))
         scan = self.panels["scan"]
         size = scan.content_size
-        scan.update(scan_view(tele, float(hello.get("d_sf_m") or 1.0), size.width, size.height))
+        scan.update(scan_view(tele, float(hello["d_sf_m"]), size.width, size.height))
         self.panels["state"].update(self.state_text(tele))
         self.panels["setpoint"].update(self.setpoint_text(snap))
         self.panels["render"].update(self.render_text(snap, tele))
@@ -237,7 +237,7 @@ class ConsoleApp(App[dict | None]):
 
     def setpoint_text(self, snap: dict[str, Any]) -> Text:
         """v_ref, v*, whether modulated, and the energies."""
-        dims = int(self.hello.get("dims") or 3)
+        dims = int(self.hello["dims"])
         e = snap["energies"]
         t = Text()
         t.append(f"v_ref {_v(snap['v_ref'], dims)} m/s\n")
@@ -336,7 +336,7 @@ class ConsoleApp(App[dict | None]):
         ws = float(self.hello["workspace_radius_m"])
         target = np.zeros(3) if self.hand_target is None else self.hand_target.copy()
         target[axis] = float(np.clip(target[axis] + direction * ws / STEER_STEPS, -ws, ws))
-        if int(self.hello.get("dims") or 3) == 2:
+        if self.hello["dims"] == 2:
             target[2] = 0.0
         self.hand_target = target
         self.client.send({"cmd": "steer", "target": target.tolist()})

@@ -99,6 +99,7 @@ class ConsoleServer:
         self.failed = 0
         self._due = 0.0
         self._parts: dict[str, Any] | None = None
+        self._offered: dict[str, Any] | None = None
         self._backlog: collections.deque[bytes] = collections.deque()
         self._quit = False
         self.writer.write(encode_json({"type": "hello", "version": PROTOCOL_VERSION} | hello),
@@ -125,7 +126,9 @@ class ConsoleServer:
         now = self.loop.clock()
         if self._parts is None and now >= self._due:
             self._due = now + self.period_s
-            self._parts = {"t": now}
+            offered, self._offered = self._offered, None
+            fresh = offered is not None and now - offered["t"] < self.period_s
+            self._parts = dict(offered) if fresh else {"t": now}
         if self._parts is None:
             self.writer.flush()
             return
@@ -134,6 +137,12 @@ class ConsoleServer:
         except Exception:  # this message is lost (counted), the next one starts afresh
             self._parts = None
             self.failed += 1
+
+    def offer(self, parts: dict[str, Any]) -> None:
+        """Parts of a telemetry message built elsewhere (the recorder's poll: ``t``,
+        ``snapshot``, ``boundary``, ``outline``, ``scan``); the next message due starts from
+        them while they are fresh, and builds only what they lack."""
+        self._offered = parts
 
     def _stage(self) -> None:
         """The next stage of the telemetry message being built: the snapshot, the outline

@@ -47,6 +47,12 @@ class Rows:
         return out
 
 
+def pull_n(target_m: np.ndarray, position_m: np.ndarray, velocity_mps: np.ndarray,
+           stiffness_npm: float, damping_nspm: float) -> np.ndarray:
+    """A hand's spring-damper pull toward ``target_m``: ``K (target - x) - B v``, N."""
+    return stiffness_npm * (target_m - position_m) - damping_nspm * velocity_mps
+
+
 class ForceScript:
     """A hand applying scripted forces (rows ``[t, fx, fy(, fz)]``, N), whatever the handle
     does."""
@@ -77,7 +83,7 @@ class TargetHand:
 
     def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
         """The hand's force (N) on the handle at ``position_m``, ``velocity_mps``."""
-        f = self.stiffness * (self.rows.at(t_s) - position_m) - self.damping * velocity_mps
+        f = pull_n(self.rows.at(t_s), position_m, velocity_mps, self.stiffness, self.damping)
         if math.isfinite(self.max_force_n):
             n2 = float(f @ f)
             if n2 > self.max_force_n**2:
@@ -120,7 +126,7 @@ class SteeredHand:
         """The hand's force (N): the spring-damper toward the target, zero when off."""
         if self.target is None:
             return np.zeros(3)
-        return self.stiffness * (self.target - position_m) - self.damping * velocity_mps
+        return pull_n(self.target, position_m, velocity_mps, self.stiffness, self.damping)
 
 
 class Delayed:

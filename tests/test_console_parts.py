@@ -938,3 +938,28 @@ def test_a_flood_of_commands_is_refused_beyond_the_backlog(console: Console) -> 
     assert len(replies) == n
     assert sum(r["ok"] for r in replies) == MAX_BACKLOG
     assert console.server.rejected == n - MAX_BACKLOG
+
+
+def test_a_message_due_starts_from_parts_offered_while_they_are_fresh(
+    console: Console,
+) -> None:
+    """While recording, the console sends the recorder's snapshot, outline and scan rather
+    than building them again; stale offered parts are not used."""
+    console.ticks(5)
+    console.received()
+    now = console.loop.clock()
+    offered = {"t": now, "snapshot": {"t": now, "offered": True}, "boundary": None,
+               "outline": {"offered": True}, "scan": {"offered": True}}
+    console.server.offer(offered)
+    for _ in range(3):  # side, then encode and write: nothing else left to build
+        console.server.service()
+    telemetry = [m for m in console.received() if m["type"] == "telemetry"]
+    assert len(telemetry) == 1
+    assert telemetry[0]["snapshot"] == {"t": now, "offered": True}
+    assert telemetry[0]["outline"] == {"offered": True} and telemetry[0]["side"] is None
+    console.server.offer(offered)  # now older than a period when the next one is due
+    console.now[0] += 2 * console.server.period_s
+    for _ in range(8):
+        console.server.service()
+    telemetry = [m for m in console.received() if m["type"] == "telemetry"]
+    assert len(telemetry) == 1 and "offered" not in telemetry[0]["snapshot"]
