@@ -19,7 +19,13 @@ import numpy as np
 from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
-from ebsm.projection import project_polytope_ball, relax_soft
+from ebsm.projection import (
+    Admissible,
+    admissible_set,
+    planar_cone_rows,
+    project_polytope_ball,
+    relax_soft,
+)
 from ebsm.scan import Scan, clean_ranges
 
 MAX_PIECE_RAD = math.pi / 2.0
@@ -59,9 +65,10 @@ class Boundary:
     coarse scan raised because they conflicted with the beams' own rows
     (:func:`_yield_to_beams`), ``lambda_m`` (M,) the clearances behind them. ``nearest_*``
     describe the nearest measured return (the binding bearing of the energies, largest
-    ``E_p``), ``rejected`` counts invalid beams of the scan; ``hint`` remembers the active
-    rows of the last projection onto this boundary, a warm start for the next (the loop projects
-    nearby commands 1000 times a second).
+    ``E_p``; among equally near returns the direction of their mean bearing, never the first
+    beam's), ``rejected`` counts invalid beams of the scan. :attr:`admissible` is the set the
+    halfspace shape projects onto and :attr:`no_approach` the rows no set point may approach
+    (every measured row inside ``d_sf``), both fixed by the boundary alone.
     """
 
     params: EbsmParams
@@ -72,7 +79,6 @@ class Boundary:
     radial: RadialTable
     radius_mps: float
     yielded: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
-    hint: list = dataclasses.field(default_factory=list)
     nearest_lambda_m: float = math.inf
     nearest_bearing: np.ndarray = dataclasses.field(
         default_factory=lambda: np.array([1.0, 0.0, 0.0])
@@ -85,6 +91,27 @@ class Boundary:
         return float(potential_ratio(np.array(self.nearest_lambda_m), self.params.d_sf)) * (
             self.params.e_max
         )
+
+    @functools.cached_property
+    def no_approach(self) -> np.ndarray:
+        """Normals ``eta_i`` of the measured rows inside ``d_sf`` (``b_i < 0``), as few as
+        describe the same cone ``{v : <v, eta_i> <= 0}``: in a squeeze no set point has a
+        positive component along any of them (SPEC §2)."""
+        inside = ~self.assumed & (self.bounds_mps < 0.0)
+        return planar_cone_rows(self.normals[inside]) if inside.any() else np.zeros((0, 3))
+
+    @functools.cached_property
+    def squeezed(self) -> bool:
+        """True when every measured row lies inside ``d_sf`` (``b_i < 0``): no direction is
+        both measured and clear."""
+        measured = ~self.assumed
+        return bool(measured.any()) and bool((self.bounds_mps[measured] < 0.0).all())
+
+    @functools.cached_property
+    def admissible(self) -> Admissible:
+        """The set of the halfspace shape (:class:`ebsm.projection.Admissible`); built with
+        the boundary when the shape is halfspace, so no tick pays for it."""
+        return admissible_set(self.normals, self.bounds_mps, self.radius_mps, self.assumed)
 
     @property
     def nearest_bound_mps(self) -> float:
@@ -469,9 +496,7 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         bounds.append(np.full(n_assumed, layout.unknown_b))
     nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
     if n_beams:
-        k = int(np.argmin(masked))
-        nearest_lambda = float(masked.flat[k])
-        nearest_bearing = bearings.reshape(-1, 3)[k]
+        nearest_lambda, nearest_bearing = _nearest(masked, bearings)
     normals_all = np.concatenate(normals) if len(normals) > 1 else normals[0]
     bounds_all = np.concatenate(bounds) if len(bounds) > 1 else bounds[0]
     assumed = np.zeros(bounds_all.size, dtype=bool)
@@ -489,7 +514,7 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         layout.el_edges,
         grid.planar,
     )
-    return Boundary(
+    boundary = Boundary(
         params=params,
         normals=normals_all,
         bounds_mps=bounds_all,
@@ -502,6 +527,27 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         nearest_bearing=nearest_bearing,
         rejected=clean.rejected,
     )
+    # settled now, not in the first tick that projects onto it
+    _ = boundary.admissible if params.shape == "halfspace" else boundary.no_approach
+    return boundary
+
+
+def _nearest(masked: np.ndarray, bearings: np.ndarray) -> tuple[float, np.ndarray]:
+    """The smallest clearance of a scan and its bearing; equally near returns (within 1e-9
+    relative) give the direction of their mean bearing (the first of them when they cancel),
+    so no tie is broken by beam order."""
+    flat = masked.reshape(-1)
+    k = int(np.argmin(flat))
+    lam = float(flat[k])
+    rows = bearings.reshape(-1, 3)
+    if not math.isfinite(lam):
+        return lam, rows[k]
+    tied = flat <= lam + 1e-9 * max(1.0, lam)
+    if np.count_nonzero(tied) == 1:
+        return lam, rows[k]
+    mean = rows[tied].sum(axis=0)
+    norm = math.sqrt(float(mean @ mean))
+    return lam, (mean / norm if norm > 1e-9 else rows[k])
 
 
 def _empty(params: EbsmParams, radius_mps: float) -> Boundary:

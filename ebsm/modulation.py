@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from ebsm.boundary import Boundary
-from ebsm.projection import FREE, PROJECTED, YIELDED, project_halfspace
+from ebsm.projection import FREE, PROJECTED, YIELDED, project_admissible, project_polytope_ball
 
 DISCHARGE = "discharge"
 INVALID = "invalid_input"
@@ -60,18 +61,12 @@ def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
     return v * (radius / n) if n > radius else v
 
 
-def modulate_halfspace(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str, tuple]:
-    """``v* = argmin_{v in V} |v - v_ref|`` over the admissible set (SPEC §2, halfspace)."""
-    p = project_halfspace(
-        v_ref,
-        boundary.normals,
-        boundary.bounds_mps,
-        boundary.radius_mps,
-        boundary.assumed,
-        relaxed=True,
-        hint=boundary.hint,
-    )
-    boundary.hint[:] = p.active
+def modulate_halfspace(
+    v_ref: np.ndarray, boundary: Boundary, hint: Sequence[int] = ()
+) -> tuple[np.ndarray, str, tuple]:
+    """``v* = argmin_{v in V} |v - v_ref|`` over the admissible set (SPEC §2, halfspace);
+    ``hint`` (the active rows of the previous tick's projection) is tried first."""
+    p = project_admissible(v_ref, boundary.admissible, hint)
     if p.status == PROJECTED and boundary.yielded.any():
         rows = np.flatnonzero(boundary.yielded)
         tol = 1e-9 * max(1.0, boundary.radius_mps)
@@ -80,13 +75,38 @@ def modulate_halfspace(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarra
     return p.point, p.status, p.active
 
 
+def _no_approach(v: np.ndarray, boundary: Boundary) -> np.ndarray:
+    """``v`` projected onto ``{<v, eta_i> <= 0 for every measured return inside d_sf,
+    |v| <= R}``: a discharge never heads toward another return that is already too close."""
+    cone = boundary.no_approach
+    if cone.shape[0] == 0 or float((cone @ v).max()) <= 0.0:
+        return v
+    out, _, ok = project_polytope_ball(v, cone, np.zeros(cone.shape[0]), boundary.radius_mps)
+    return out if ok else np.zeros(3)
+
+
 def modulate_radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str, tuple]:
     """``v* = min(|v_ref|, b(u)) u`` with ``b(u)`` the bound of the bin holding ``u`` (Eq. 6).
 
     A zero command inside ``d_sf`` discharges along the greatest potential gradient
     (``v* = b_k eta_k``, ``k`` the nearest return). With a planar scan the horizontal part of
-    the command is modulated and the vertical part passes, then ``|v*| <= v_max``.
+    the command is modulated and the vertical part passes, then ``|v*| <= v_max``. Neither a
+    discharge nor any set point in a squeeze (every measured return inside ``d_sf``)
+    approaches a measured return inside ``d_sf`` (SPEC §2): it is then the nearest velocity
+    that approaches none. Outside a squeeze the command's own bin decides, as in the paper
+    (a grazing approach stops ``d_sf sin(angle)`` from a wall).
     """
+    v, status = _radial(v_ref, boundary)
+    if status == DISCHARGE or boundary.squeezed:
+        kept = _no_approach(v, boundary)
+        if status == FREE and not np.array_equal(kept, v):
+            status = PROJECTED
+        v = kept
+    return v, status, ()
+
+
+def _radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str]:
+    """Eq. 6 in the radial shape, before the no-approach rule."""
     R = boundary.radius_mps
     x = _clip_norm(v_ref.copy(), R)
     planar = boundary.radial.planar
@@ -98,9 +118,9 @@ def modulate_radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, 
             v = b_k * boundary.nearest_bearing
             if planar:
                 v = np.array([v[0], v[1], x[2]])
-            return _clip_norm(v, R), DISCHARGE, ()
+            return _clip_norm(v, R), DISCHARGE
         out = _clip_norm(x, R)
-        return out, (FREE if np.array_equal(out, x) else PROJECTED), ()
+        return out, (FREE if np.array_equal(out, x) else PROJECTED)
     u = h / speed
     b = boundary.radial_bound_mps(u)
     v = min(speed, b) * u
@@ -108,12 +128,15 @@ def modulate_radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, 
         v[2] = x[2]
     v = _clip_norm(v, R)
     if b < 0.0:
-        return v, DISCHARGE, ()
-    return v, (FREE if np.array_equal(v, x) else PROJECTED), ()
+        return v, DISCHARGE
+    return v, (FREE if np.array_equal(v, x) else PROJECTED)
 
 
-def modulate(v_ref: np.ndarray, boundary: Boundary) -> Modulation:
-    """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame)."""
+def modulate(v_ref: np.ndarray, boundary: Boundary, hint: Sequence[int] = ()) -> Modulation:
+    """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame).
+
+    ``hint``: the ``active`` rows of the previous modulation on this boundary (a warm start
+    for the halfspace projection; a caller that modulates nearby commands keeps it)."""
     x, n = _as3(v_ref)
     status_override = None
     big = float(np.abs(x).max())
@@ -125,7 +148,7 @@ def modulate(v_ref: np.ndarray, boundary: Boundary) -> Modulation:
     if boundary.params.shape == "radial":
         v, status, active = modulate_radial(x, boundary)
     else:
-        v, status, active = modulate_halfspace(x, boundary)
+        v, status, active = modulate_halfspace(x, boundary, hint)
     params = boundary.params
     e_p = boundary.nearest_e_p
     return Modulation(

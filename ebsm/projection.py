@@ -16,8 +16,17 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ebsm.geometry import TWO_PI
+
 FREE, PROJECTED, YIELDED, INFEASIBLE = "free", "projected", "yielded", "infeasible"
 _MAX_STEPS = 400
+_MAX_NEWTON_STEPS = 50
+_MAX_ROOT_STEPS = 80
+_FAR = 1e3
+"""Commands beyond this many times the radius are projected at their own rounding scale."""
+_RELAX_PAD = 1e-9
+"""m/s (relative to max(1, R)): a raised assumption is raised this much more than the least
+value the measurements allow, so that rounding cannot make the two conflict."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +213,9 @@ def _project_polytope_ball(
     x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float, hint: Sequence[int] = ()
 ) -> tuple[np.ndarray, list[int], bool]:
     tol = 1e-12 * max(1.0, R)
-    v, act, ok = _polytope(x, A, b, tol, hint)
+    # far commands: v = x - t z carries rounding of the size of |x|, so judge it at that scale
+    big = float(np.abs(x).max()) / (_FAR * max(1.0, R))
+    v, act, ok = _polytope(x, A, b, tol * max(1.0, big), hint)
     if not ok:
         return v, act, False
     if float(v @ v) <= R * R * (1.0 + 1e-12):
@@ -243,57 +254,130 @@ def _into_ball(v: np.ndarray, R: float) -> np.ndarray:
     return v * (R / n) if n > R else v
 
 
-def least_violation(x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float) -> np.ndarray:
-    """Minimiser of the total squared violation ``sum (A v - b)_+^2`` within ``|v| <= R``,
-    then of the distance to ``x`` (a tiny Tikhonov term); semi-smooth Newton with backtracking."""
-    mu = 1e-9
-    d = x.size
+def planar_cone_rows(C: np.ndarray) -> np.ndarray:
+    """Rows describing the same cone ``{v : C v <= 0}`` as ``C``, fewer where that is exact.
 
-    def cost(v: np.ndarray) -> float:
-        e = np.maximum(A @ v - b, 0.0)
-        return 0.5 * float(e @ e) + 0.5 * mu * float((v - x) @ (v - x))
+    When every row lies in the horizontal plane (a planar scan) the cone's horizontal section
+    is fixed by the two rows that border the widest angular gap between the rows: a wedge
+    when that gap exceeds 180 degrees, the vertical axis alone (``±x``, ``±y`` rows) when it
+    does not. Other rows are returned as they are.
+    """
+    if C.shape[0] <= 2 or float(np.abs(C[:, 2]).max()) > 1e-12:
+        return C
+    ang = np.sort(np.arctan2(C[:, 1], C[:, 0]))
+    gaps = np.diff(np.append(ang, ang[0] + TWO_PI))
+    j = int(np.argmax(gaps))
+    if gaps[j] < math.pi - 1e-12:
+        return np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    ends = (ang[j], ang[(j + 1) % ang.size])
+    return np.array([[math.cos(a), math.sin(a), 0.0] for a in ends])
 
-    v = _into_ball(x.copy(), R)
-    f = cost(v)
-    for _ in range(60):
-        J = (A @ v - b) > -1e-12
+
+def _cone_qp(H: np.ndarray, g: np.ndarray, C: np.ndarray, R: float) -> np.ndarray:
+    """``argmin 1/2 v'Hv - g'v`` over ``{C v <= 0, |v| <= R}`` for a 3 x 3 positive definite
+    ``H``: with ``H = L L'`` and ``v = L^-T w`` it is the projection of ``L^-1 g`` onto a
+    polyhedral cone; when that lands outside the ball, ``H + nu I`` for the ``nu >= 0`` at which
+    the norm reaches ``R`` (the norm falls with ``nu``; safeguarded secant on ``1/|v|``)."""
+    eye = np.eye(3)
+    zeros = np.zeros(C.shape[0])
+
+    def solve(nu: float) -> np.ndarray:
+        L = np.linalg.cholesky(H + nu * eye)
+        Lt_inv = np.linalg.inv(L).T
+        w, _, _ = _polytope(np.linalg.solve(L, g), C @ Lt_inv, zeros, 1e-15)
+        return Lt_inv @ w
+
+    v = solve(0.0)
+    norm = math.sqrt(float(v @ v))
+    if norm <= R:
+        return v
+    lo, hi = 0.0, math.sqrt(float(g @ g)) / max(R, 1e-300) + 1.0
+    f_lo = 1.0 / norm - 1.0 / R
+    best = solve(hi)
+    n_hi = math.sqrt(float(best @ best))
+    f_hi = (1.0 / n_hi if n_hi > 0 else math.inf) - 1.0 / R
+    for _ in range(_MAX_ROOT_STEPS):
+        if f_hi <= 1e-12 / R or hi - lo <= 1e-15 * max(1.0, hi):
+            break
+        nu = hi - f_hi * (hi - lo) / (f_hi - f_lo) if math.isfinite(f_hi) else 0.5 * (lo + hi)
+        if not lo < nu < hi:
+            nu = 0.5 * (lo + hi)
+        v = solve(nu)
+        n = math.sqrt(float(v @ v))
+        f = (1.0 / n if n > 0 else math.inf) - 1.0 / R
+        if f < 0.0:
+            lo, f_lo = nu, f
+        else:
+            hi, f_hi, best = nu, f, v
+    return _into_ball(best, R)
+
+
+def _violation_cost(A: np.ndarray, b: np.ndarray, v: np.ndarray, mu: float) -> float:
+    e = np.maximum(A @ v - b, 0.0)
+    return 0.5 * float(e @ e) + 0.5 * mu * float(v @ v)
+
+
+def least_violation(A: np.ndarray, b: np.ndarray, C: np.ndarray, R: float) -> np.ndarray:
+    """A minimiser of the total squared violation ``sum (A v - b)_+^2`` over the velocities
+    that approach nothing ``C`` stands for (``C v <= 0``) within ``|v| <= R`` (SPEC §2, an
+    empty admissible set); the one of least norm among equals (a 1e-12 Tikhonov term).
+
+    Semi-smooth Newton from ``v = 0`` (in the set): each step minimises the quadratic that
+    holds on the current violated rows over the same set exactly (:func:`_cone_qp`), with
+    backtracking on the true cost. It does not depend on the command: it is computed once
+    per boundary; :func:`tie_set` then gives the set of its equals.
+    """
+    mu = 1e-12
+    v = np.zeros(3)
+    f = _violation_cost(A, b, v, mu)
+    for _ in range(_MAX_NEWTON_STEPS):
+        J = (A @ v - b) > 0.0
         AJ = A[J]
-        H = AJ.T @ AJ + mu * np.eye(d)
-        g = AJ.T @ b[J] + mu * x
-        cand = _ball_solve(H, g, R)
+        cand = _cone_qp(AJ.T @ AJ + mu * np.eye(3), AJ.T @ b[J], C, R)
         step = cand - v
-        t, f_new = 1.0, cost(cand)
-        while f_new > f + 1e-18 and t > 1e-6:
+        t, f_new = 1.0, _violation_cost(A, b, cand, mu)
+        while f_new > f + 1e-18 and t > 1e-8:
             t *= 0.5
             cand = v + t * step
-            f_new = cost(cand)
+            f_new = _violation_cost(A, b, cand, mu)
         if f_new > f + 1e-18:
             break
-        converged = float(np.abs(cand - v).max()) <= 1e-13 * max(1.0, R)
+        converged = float(np.abs(cand - v).max()) <= 1e-14 * max(1.0, R)
         v, f = cand, f_new
         if converged:
             break
-    return _into_ball(v, R)
+    return v
 
 
-def _ball_solve(H: np.ndarray, g: np.ndarray, R: float) -> np.ndarray:
-    """Minimiser of ``1/2 v'Hv - g'v`` within ``|v| <= R`` (H symmetric positive definite)."""
-    v = np.linalg.solve(H, g)
-    if float(v @ v) <= R * R:
-        return v
-    lam, Q = np.linalg.eigh(H)
-    q = Q.T @ g
-    lo, hi = 0.0, float(np.linalg.norm(g)) / max(R, 1e-300) + 1.0
-    for _ in range(200):
-        nu = 0.5 * (lo + hi)
-        n2 = float(np.sum((q / (lam + nu)) ** 2))
-        if n2 > R * R:
-            lo = nu
-        else:
-            hi = nu
-        if hi - lo <= 1e-15 * max(1.0, hi):
-            break
-    return _into_ball(Q @ (q / (lam + hi)), R)
+def tie_set(
+    A: np.ndarray, b: np.ndarray, C: np.ndarray, R: float, v0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rows ``(A', b')`` of every velocity as good as ``v0`` (:func:`least_violation`), so
+    that the command's nearest one among them is a projection; None when ``v0`` is the only
+    one.
+
+    All minimisers of a sum of ``(t)_+^2`` terms share the violation of each row violated at
+    one of them (the function is strictly convex on ``t > 0``): so they are the velocities of
+    ``{C v <= 0, |v| <= R}`` on which the violated rows take the values they take at ``v0``
+    (an affine subspace, written as two rows per direction of their span) and no other row is
+    violated.
+    """
+    viol = A @ v0 - b
+    tol = 1e-10 * max(1.0, R)
+    J0 = viol > tol
+    AJ = A[J0]
+    w, Q = np.linalg.eigh(AJ.T @ AJ)
+    span = Q[:, w > 1e-9 * max(float(w.max()), 1e-300)].T
+    if span.shape[0] == 3:
+        return None
+    c = span @ v0
+    eps = 1e-12 * max(1.0, R)
+    rest = ~J0
+    return (
+        np.concatenate((span, -span, A[rest], C)),
+        np.concatenate((c + eps, eps - c, np.maximum(b[rest], (A @ v0)[rest]),
+                        np.maximum(C @ v0, 0.0))),
+    )
 
 
 def relax_soft(A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray) -> np.ndarray:
@@ -319,8 +403,94 @@ def relax_soft(A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray) -> np.n
     for i in soft_idx[(A3[soft_idx] @ v0) > b[soft_idx] + 1e-12 * max(1.0, R)]:
         extreme, _, ok_i = _project_polytope_ball(-far * A3[i], A_h, b_h, R)
         if ok_i:
-            out[i] = max(b[i], float(A3[i] @ extreme))
+            out[i] = max(b[i], float(A3[i] @ extreme) + _RELAX_PAD * max(1.0, R))
     return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Admissible:
+    """The set the halfspace shape projects onto, fixed once per boundary (SPEC §2).
+
+    Which set that is depends on the boundary alone, not on the command, so it is settled
+    when the boundary is built and each tick is one exact projection onto it:
+
+    - ``regime = "projected"``: every row holds somewhere in the ball; the set is
+      ``{A v <= b, |v| <= R}`` itself;
+    - ``"yielded"``: the assumed rows conflict with the measured ones even after relaxing;
+      the set is the measured rows' alone;
+    - ``"infeasible"``: the measured rows conflict; the set is that of the velocities of least
+      total squared violation that approach no measured return inside ``d_sf``
+      (:func:`least_violation`, :func:`tie_set`), or the single ``point`` when only one is.
+
+    ``A``/``b`` are the rows of the set (rows that cannot bind within the ball, ``b_i >= R
+    |a_i|``, left out); ``R`` the radius.
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    R: float
+    regime: str
+    point: np.ndarray | None = None
+
+
+def _unbinding(A: np.ndarray, b: np.ndarray, R: float) -> np.ndarray:
+    """Rows that hold everywhere in the ball ``|v| <= R`` (``b_i >= R |a_i|``)."""
+    return b >= R * np.sqrt(np.einsum("ij,ij->i", A, A))
+
+
+def _within_ball(A: np.ndarray, b: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
+    keep = ~_unbinding(A, b, R)
+    return (A, b) if keep.all() else (A[keep], b[keep])
+
+
+def _nonempty(A: np.ndarray, b: np.ndarray, R: float) -> bool:
+    """True when some velocity of the ball satisfies every row."""
+    if A.shape[0] == 0 or float(b.min()) >= 0.0:
+        return True  # v = 0
+    return _project_polytope_ball(np.zeros(3), A, b, R)[2]
+
+
+def admissible_set(
+    A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray | None = None
+) -> Admissible:
+    """The :class:`Admissible` of 3-D rows ``A v <= b`` (``soft`` marks the assumed rows,
+    already relaxed: :func:`relax_soft`) within ``|v| <= R``."""
+    A = np.asarray(A, dtype=float).reshape(-1, 3)
+    b = np.asarray(b, dtype=float)
+    if R <= 0.0:
+        return Admissible(np.zeros((0, 3)), np.zeros(0), 0.0, PROJECTED, np.zeros(3))
+    A_all, b_all = _within_ball(A, b, R)
+    if _nonempty(A_all, b_all, R):
+        return Admissible(A_all, b_all, R, PROJECTED)
+    hard = np.ones(b.size, dtype=bool) if soft is None else ~np.asarray(soft, dtype=bool)
+    A_h, b_h = A[hard], b[hard]
+    if soft is not None and soft.any():
+        A_k, b_k = _within_ball(A_h, b_h, R)
+        if _nonempty(A_k, b_k, R):
+            return Admissible(A_k, b_k, R, YIELDED)
+    cone = planar_cone_rows(A_h[b_h < 0.0])
+    v0 = least_violation(A_h, b_h, cone, R)
+    rows = tie_set(A_h, b_h, cone, R, v0)
+    if rows is None:
+        return Admissible(np.zeros((0, 3)), np.zeros(0), R, INFEASIBLE, v0)
+    A_s, b_s = _within_ball(*rows, R)
+    return Admissible(A_s, b_s, R, INFEASIBLE, None if _nonempty(A_s, b_s, R) else v0)
+
+
+def project_admissible(
+    x: np.ndarray, adm: Admissible, hint: Sequence[int] = ()
+) -> Projection:
+    """The nearest point to ``x`` (3-vector) of ``adm``; ``hint``, the active rows of a
+    nearby earlier projection onto the same set (the previous tick), is tried first."""
+    if adm.point is not None:
+        return Projection(adm.point.copy(), (), adm.regime)
+    v, act, ok = _project_polytope_ball(x, adm.A, adm.b, adm.R, hint)
+    if not ok:  # rounding at the edge of a set that holds a point: never expected
+        v, act = _into_ball(np.zeros(3), adm.R), []
+    if adm.regime == PROJECTED:
+        free = not act and float(x @ x) <= adm.R * adm.R * (1.0 + 1e-12)
+        return Projection(x.copy() if free else v, tuple(act), FREE if free else PROJECTED)
+    return Projection(v, tuple(act), adm.regime)
 
 
 def project_halfspace(
@@ -334,49 +504,26 @@ def project_halfspace(
 ) -> Projection:
     """Nearest point to ``x`` in ``{A v <= b, |v| <= R}``, with the fallbacks of SPEC §2.
 
-    ``hint``, the active rows of a nearby earlier problem (the previous tick), is tried first.
     When the set is empty, ``soft`` rows (assumptions about unknown bearings) yield first:
     each conflicting one is raised to the least value the hard rows allow (:func:`relax_soft`;
     pass ``relaxed=True`` when ``b`` already went through it, as a Boundary's bounds do); if
-    they still conflict they are dropped; if the hard rows alone conflict, the result minimises
-    their total squared violation within the ball, never approaching the nearest return.
+    they still conflict they are dropped; if the hard rows alone conflict, the result
+    minimises their total squared violation within the ball and without approaching any hard
+    row with ``b_i < 0`` (a return inside ``d_sf``), then the distance to ``x``.
+    A one-off call; a boundary prepares its set once (:func:`admissible_set`).
     """
     x0 = np.asarray(x, dtype=float).reshape(-1)
-    x, A, d = _as3(x0, np.asarray(A, dtype=float))
+    x3, A3, d = _as3(x0, np.asarray(A, dtype=float))
     b = np.asarray(b, dtype=float)
-    p = _project_halfspace(x, A, b, R, soft, relaxed, hint)
-    return Projection(p.point[:d], p.active, p.status)
-
-
-def _project_halfspace(
-    x: np.ndarray,
-    A: np.ndarray,
-    b: np.ndarray,
-    R: float,
-    soft: np.ndarray | None,
-    relaxed: bool,
-    hint: Sequence[int] = (),
-) -> Projection:
-    if R <= 0.0:
-        return Projection(np.zeros_like(x), (), PROJECTED)
-    v, act, ok = _project_polytope_ball(x, A, b, R, hint)
-    if ok:
-        free = not act and float(x @ x) <= R * R * (1.0 + 1e-12)
-        return Projection(x.copy() if free else v, tuple(act), FREE if free else PROJECTED)
-    soft = np.zeros(A.shape[0], dtype=bool) if soft is None else soft
-    if soft.any() and not relaxed:
-        v, act, ok = _project_polytope_ball(x, A, relax_soft(A, b, R, soft), R)
-        if ok:
-            return Projection(v, tuple(act), YIELDED)
-    hard_idx = np.flatnonzero(~soft)
-    A_h, b_h = A[hard_idx], b[hard_idx]
-    if soft.any():
-        v_h, act_h, ok_h = _project_polytope_ball(x, A_h, b_h, R)
-        if ok_h:
-            return Projection(v_h, tuple(int(hard_idx[k]) for k in act_h), YIELDED)
-    v = least_violation(x, A_h, b_h, R)
-    k = int(np.argmin(b_h))
-    excess = float(A_h[k] @ v) - max(float(b_h[k]), 0.0)
-    if excess > 0.0:
-        v = v - excess * A_h[k]
-    return Projection(v, (), INFEASIBLE)
+    soft_mask = None if soft is None else np.asarray(soft, dtype=bool)
+    raised = None
+    if soft_mask is not None and soft_mask.any() and not relaxed:
+        b_relaxed = relax_soft(A3, b, R, soft_mask)
+        raised, b = b_relaxed > b, b_relaxed
+    p = project_admissible(x3, admissible_set(A3, b, R, soft_mask), hint)
+    status = p.status
+    if status == PROJECTED and raised is not None and raised.any():
+        tol = 1e-9 * max(1.0, R)
+        if np.any(A3[raised] @ p.point >= b[raised] - tol):
+            status = YIELDED  # a raised assumption binds
+    return Projection(p.point[:d], p.active, status)

@@ -411,15 +411,27 @@ def test_straight_up_is_only_limited_by_v_max(shape: str, unknown: str) -> None:
 
 
 def test_radial_3d_grid_leaves_directions_above_its_band_free() -> None:
-    # rows at -15, 0, 15 deg elevation, edges +-22.5 deg; every return inside d_sf
+    # rows at -15, 0, 15 deg elevation, edges +-22.5 deg; every return at 0.9 m (outside d_sf)
     grid = ScanGrid.from_fov(360.0, 36, rows=3, fov_el_deg=30.0)
-    B = build_boundary(Scan(grid, np.full(grid.shape, 0.3)), with_(shape="radial"))
+    B = build_boundary(Scan(grid, np.full(grid.shape, 0.9)), with_(shape="radial"))
     up = np.array([0.0, 0.0, 0.4])
     np.testing.assert_array_equal(modulate(up, B).v_star, up)
     steep = eta(0.3, math.radians(60.0)) * 0.4  # 60 deg elevation: outside the band
     np.testing.assert_allclose(modulate(steep, B).v_star, steep, atol=1e-15)
-    level = eta(0.3, 0.0) * 0.4  # inside: b(0.3) = -min(0.5 sqrt((1.6/1.1)^2 - 1), 0.5) < 0
-    assert modulate(level, B).v_star @ level < 0.0
+    level = eta(0.3, 0.0) * 0.4  # inside: b = 0.5 sqrt(1 - (1.6/1.7)^2) = 0.169 m/s
+    np.testing.assert_allclose(modulate(level, B).v_star, eta(0.3, 0.0) * 0.5 * math.sqrt(
+        1.0 - (1.6 / 1.7) ** 2), atol=1e-12)
+
+
+def test_radial_3d_squeeze_approaches_no_return_even_above_its_band() -> None:
+    # every return inside d_sf (0.3 m) on rows at -15, 0, 15 deg: straight up approaches the
+    # returns of the +15 deg row, so the squeeze rule holds it; nothing is left but hovering
+    grid = ScanGrid.from_fov(360.0, 36, rows=3, fov_el_deg=30.0)
+    B = build_boundary(Scan(grid, np.full(grid.shape, 0.3)), with_(shape="radial"))
+    assert B.squeezed
+    for v in (np.array([0.0, 0.0, 0.4]), eta(0.3, math.radians(60.0)) * 0.4,
+              eta(0.3, 0.0) * 0.4, np.zeros(3)):
+        np.testing.assert_allclose(modulate(v, B).v_star, 0.0, atol=1e-12)
 
 
 # --- coarse rows: interpolated bearings between returns ------------------------------------

@@ -252,18 +252,86 @@ def test_halfspace_yields_to_measured_returns_behind_a_270_scanner() -> None:
         np.testing.assert_allclose(m.v_star, [retreat, 0.0, 0.0], atol=1e-12)  # no faster
 
 
-def test_corridor_narrower_than_two_d_sf_stays_finite_and_moves_off_the_nearer_wall() -> None:
-    # walls at y = +0.5 and y = -0.7 m
+def test_corridor_narrower_than_two_d_sf_stays_finite_and_approaches_neither_wall() -> None:
+    # walls at y = +0.5 and y = -0.7 m, both inside d_sf: every bearing that sees either wall
+    # closer than d_sf forbids approaching it, so the vehicle holds (no lateral or forward
+    # motion: the forward bearings see the walls inside d_sf too); v_z passes
     s = np.sin(RING.azimuth_rad)
     ranges = np.where(s > 1e-9, 0.5 / np.where(s > 1e-9, s, 1.0),
                       np.where(s < -1e-9, -0.7 / np.where(s < -1e-9, s, 1.0), np.inf))[None]
     B = boundary(ranges)
+    inside = B.normals[~B.assumed & (B.bounds_mps < 0.0)]
     for v_ref in (np.zeros(3), v_at(0.0), v_at(90.0), v_at(-90.0), np.array([0.3, 0.3, 0.2])):
         m = modulate(v_ref, B)
         assert m.status == "infeasible"
         assert np.all(np.isfinite(m.v_star))
         assert np.linalg.norm(m.v_star) <= VM * (1.0 + 1e-12)
-        assert m.v_star @ B.nearest_bearing < 0.0  # away from the nearer wall (+y)
+        assert float((inside @ m.v_star).max()) <= 1e-12
+        np.testing.assert_allclose(m.v_star[:2], [0.0, 0.0], atol=1e-12)
+        assert m.v_star[2] == pytest.approx(v_ref[2], abs=1e-12)
+
+
+SQUEEZE_GRIDS = {"ring360": RING, "lidar270": LIDAR, "ring72": RING72,
+                 "grid3d": ScanGrid.from_fov(360.0, 36, 5, 60.0)}
+
+
+@given(
+    grid=st.sampled_from(sorted(SQUEEZE_GRIDS)),
+    shape=st.sampled_from(SHAPES),
+    seed=st.integers(0, 2**32 - 1),
+    spread=st.sampled_from([0.0, 0.05, 0.4]),
+    command=st.tuples(*[st.floats(-1e9, 1e9, allow_nan=False)] * 3),
+    scale=st.sampled_from([0.0, 1e-3, 0.3, 1.0, 1e9]),
+)
+def test_a_squeeze_never_approaches_a_return_inside_d_sf(
+    grid: str, shape: str, seed: int, spread: float, command: tuple, scale: float
+) -> None:
+    # every return inside d_sf (ties, near-ties, and a spread of ranges), any command
+    g = SQUEEZE_GRIDS[grid]
+    rng = np.random.default_rng(seed)
+    lam = 0.3 + spread * rng.random(g.shape) * (P.d_sf - 0.3 - 1e-3) / max(spread, 1e-300)
+    lam = np.where(spread == 0.0, 0.3, lam)
+    B = boundary(lam, shape, g)
+    v_ref = np.array(command) / max(1.0, float(np.abs(command).max())) * scale
+    m = modulate(v_ref, B)
+    inside = B.normals[~B.assumed & (B.bounds_mps < 0.0)]
+    assert inside.shape[0] > 0
+    assert np.all(np.isfinite(m.v_star))
+    assert float(np.linalg.norm(m.v_star)) <= VM * (1.0 + 1e-9)
+    assert float((inside @ m.v_star).max()) <= 1e-9
+
+
+def test_the_fuzz_campaigns_squeezes_approach_nothing() -> None:
+    # 1081 beams over 270 degrees all at 0.3 m with command (0.4, 0.1) used to give
+    # v* = (-0.19, 0.19): 0.27 m/s toward the return at +135 degrees
+    B = boundary(np.full(LIDAR.shape, 0.3), grid=LIDAR)
+    m = modulate(np.array([0.4, 0.1, 0.0]), B)
+    np.testing.assert_allclose(m.v_star, 0.0, atol=1e-12)
+    # a command of 1e9 m/s with two returns at 0.3335 m
+    r = np.full(RING.shape, np.inf)
+    r[0, [100, 250]] = 0.3335
+    for shape in SHAPES:
+        B = boundary(r, shape)
+        inside = B.normals[~B.assumed & (B.bounds_mps < 0.0)]
+        for az in range(0, 360, 10):
+            m = modulate(v_at(az, 1e9), B)
+            assert float((inside @ m.v_star).max()) <= 1e-9
+
+
+def test_equally_near_returns_are_not_broken_by_beam_order() -> None:
+    # a ring of equal returns: the nearest bearing is their mean (none here: the first beam
+    # then, for display), and a zero command inside d_sf does not discharge toward the
+    # opposite return of the first beam; with the returns in front of a 270-degree scanner the
+    # nearest bearing is straight ahead, not the first beam at -135 degrees
+    B = boundary(np.full(LIDAR.shape, 0.5), "radial", LIDAR)
+    np.testing.assert_allclose(B.nearest_bearing, [1.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(modulate(np.zeros(3), B).v_star, 0.0, atol=1e-12)
+    two = np.full(RING.shape, np.inf)
+    two[0, [150, 210]] = 0.5  # -30 and +30 degrees
+    B = boundary(two, "radial")
+    np.testing.assert_allclose(B.nearest_bearing, [1.0, 0.0, 0.0], atol=1e-9)
+    v = modulate(np.zeros(3), B).v_star
+    assert v[0] < 0.0 and abs(v[1]) <= 1e-12  # straight back, between the two
 
 
 # --- input forms ------------------------------------------------------------------------------
@@ -320,6 +388,8 @@ def test_radial_form_is_eq6_on_random_bins() -> None:
     lam = rng.choice([0.3, 0.7, 0.8, 0.9, 1.5, 3.0, np.inf], size=RING72.shape)
     B = boundary(lam, "radial", RING72)
     b_bins = signed_bound(lam[0], P)
+    inside = RING72.bearings()[0][b_bins < 0.0]
+    exact = 0
     for _ in range(300):
         az = rng.uniform(-180.0, 180.0)
         speed = rng.uniform(0.01, 1.0)
@@ -328,7 +398,17 @@ def test_radial_form_is_eq6_on_random_bins() -> None:
         expected = min(speed, float(b_bins[k])) * u
         expected *= min(1.0, VM / max(np.linalg.norm(expected), 1e-300))
         got = modulate(speed * u, B).v_star
-        np.testing.assert_allclose(got, expected, atol=1e-12)
+        if b_bins[k] >= 0.0 or float((inside @ expected).max()) <= 0.0:
+            np.testing.assert_allclose(got, expected, atol=1e-12)  # Eq. 6 as it stands
+            exact += 1
+        else:
+            # a discharge that would head toward another return inside d_sf: the nearest
+            # velocity that approaches none (SPEC §2, the squeeze rule)
+            assert float((inside @ got).max()) <= 1e-12
+            q = quadprog.solve_qp(np.eye(3) + 1e-12 * np.eye(3), expected, -inside.T,
+                                  np.zeros(inside.shape[0]))[0]
+            np.testing.assert_allclose(got, q, atol=1e-9)
+    assert exact >= 150
 
 
 # --- the workspace projection (Eq. 30) -------------------------------------------------------

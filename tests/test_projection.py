@@ -159,9 +159,9 @@ def test_soft_rows_yield_first(x: tuple) -> None:
     A = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     b = np.array([-0.3, 0.0])
     p = project_halfspace(np.array(x), A, b, R, np.array([False, True]))
-    if x == (0.0, 0.0, 0.0):
-        assert p.point[0] == -0.3  # exactly
-    assert p.point[0] == pytest.approx(-0.3, abs=1e-15)  # to rounding when the ball binds
+    # the soft row is raised 1e-9 beyond the least value (a thin slab, so that rounding cannot
+    # empty it): the retreat into the blind sector is the hard row's, to that margin
+    assert p.point[0] == pytest.approx(-0.3, abs=2e-9)
     assert p.status == "yielded"
     assert float(np.linalg.norm(p.point)) <= R * (1.0 + 1e-12)
     assert np.all(np.isfinite(p.point))
@@ -190,7 +190,7 @@ def corridor_rows() -> tuple[np.ndarray, np.ndarray, float, float]:
 @pytest.mark.parametrize(
     "x", [(0.0, 0.0, 0.0), (0.0, 0.5, 0.0), (0.0, -0.5, 0.0), (0.0, 3.0, 0.0), (0.3, 0.3, 0.2)]
 )
-def test_corridor_narrower_than_two_d_sf_is_least_violation(x: tuple) -> None:
+def test_corridor_narrower_than_two_d_sf_approaches_neither_wall(x: tuple) -> None:
     A, b, b_near, b_far = corridor_rows()
     assert b_near == pytest.approx(-0.35875, abs=1e-5)
     assert b_far == pytest.approx(-0.18559, abs=1e-5)
@@ -199,18 +199,32 @@ def test_corridor_narrower_than_two_d_sf_is_least_violation(x: tuple) -> None:
     v = p.point
     assert np.all(np.isfinite(v))
     assert float(np.linalg.norm(v)) <= R * (1.0 + 1e-12)
-    # minimise (v_y - b_near)_+^2 + (-v_y - b_far)_+^2: v_y = (b_near - b_far) / 2 = -0.08658,
-    # moving away from the nearer wall (+y), never toward it
-    assert v[1] == pytest.approx((b_near - b_far) / 2.0, abs=1e-7)
-    assert v[1] < 0.0
+    # both walls are inside d_sf: v_y <= 0 and -v_y <= 0 (approach neither), and within that
+    # (v_y - b_near)_+^2 + (-v_y - b_far)_+^2 is least at v_y = 0; the rest follows x
+    assert abs(v[1]) <= 1e-12
+    np.testing.assert_allclose(v[[0, 2]], np.array(x)[[0, 2]] * min(
+        1.0, R / max(float(np.linalg.norm(np.array(x)[[0, 2]])), 1e-300)), atol=1e-12)
 
 
 def test_corridor_keeps_motion_along_it() -> None:
-    A, b, b_near, b_far = corridor_rows()
-    vy = (b_near - b_far) / 2.0
-    # then the distance to x = (0.5, 0, 0) within the ball: v_x = sqrt(0.25 - v_y^2) = 0.49245
-    v = project_halfspace(np.array([0.5, 0.0, 0.0]), A, b, R).point
-    np.testing.assert_allclose(v, [math.sqrt(R * R - vy * vy), vy, 0.0], atol=1e-6)
+    A, b, _, _ = corridor_rows()
+    # the distance to x = (0.5, 0.1, 0) among the least-violation velocities: (0.5, 0, 0)
+    v = project_halfspace(np.array([0.5, 0.1, 0.0]), A, b, R).point
+    np.testing.assert_allclose(v, [0.5, 0.0, 0.0], atol=1e-12)
+
+
+def test_a_conflict_retreats_from_the_return_inside_d_sf_only() -> None:
+    # a return inside d_sf at +y asks v_y <= -0.45; one outside d_sf at -y allows -v_y <= 0.1:
+    # they conflict. Approaching the inside one is refused (v_y <= 0); approaching the outside
+    # one is not: (v_y + 0.45)_+^2 + (-v_y - 0.1)_+^2 is least at v_y = -0.275
+    A = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    p = project_halfspace(np.zeros(3), A, np.array([-0.45, 0.1]), R)
+    assert p.status == "infeasible"
+    np.testing.assert_allclose(p.point, [0.0, -0.275, 0.0], atol=1e-9)
+    # both inside d_sf: neither is approached, v_y = 0
+    p = project_halfspace(np.array([0.0, 0.4, 0.0]), A, np.array([-0.2, -0.3]), R)
+    assert p.status == "infeasible"
+    np.testing.assert_allclose(p.point, [0.0, 0.0, 0.0], atol=1e-12)
 
 
 @given(
@@ -236,10 +250,10 @@ def test_any_problem_never_raises_never_nan_stays_in_ball(
     if p.status in ("free", "projected"):
         assert float(np.max(A @ p.point - b)) <= 1e-9
     if p.status == "infeasible":
-        # the tightest hard row is never approached when it asks for a retreat
-        hard = ~soft
-        k = int(np.argmin(np.where(hard, b, np.inf)))
-        assert float(A[k] @ p.point) <= max(float(b[k]), 0.0) + 1e-9
+        # no hard row that asks for a retreat (a return inside d_sf) is approached
+        inside = ~soft & (b < 0.0)
+        if inside.any():
+            assert float(np.max(A[inside] @ p.point)) <= 1e-9
 
 
 @given(

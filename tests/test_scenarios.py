@@ -224,17 +224,16 @@ def test_box_overhead_3d_levels_off_d_sf_below_the_box() -> None:
     assert box is not None
 
 
-def test_narrow_corridor_centres_and_holds() -> None:
+def test_narrow_corridor_approaches_neither_wall_and_holds() -> None:
     result = _run("narrow_corridor.toml")
     s = result.summary
-    t, x, y = _col(result, "t"), _col(result, "x"), _col(result, "y")
+    x, y = _col(result, "x"), _col(result, "y")
     assert y[0] == pytest.approx(0.1)
-    assert abs(s["final_position"][1]) < 2e-3  # on the centre line
-    assert abs(y[t >= 3.0]).max() < 5e-3
-    assert np.abs(x).max() < 0.01  # holds: the forward bearings forbid going on
-    assert s["final_speed"] < 0.01
-    assert s["min_distance"] >= 0.5 - 1e-3  # never closer to a wall than at the start
-    assert _col(result, "clearance")[-1] == pytest.approx(0.6, abs=2e-3)
+    # every way on approaches a wall already inside d_sf: the vehicle holds where it starts
+    assert np.abs(y - 0.1).max() < 1e-9
+    assert np.abs(x).max() < 1e-9
+    assert s["final_speed"] < 1e-9
+    assert s["min_distance"] == pytest.approx(0.5, abs=1e-9)  # never closer than at the start
 
 
 def test_first_order_lag_overshoots_and_is_driven_back() -> None:
