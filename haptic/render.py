@@ -87,6 +87,8 @@ class AdmittanceRenderer:
         self.xi = np.zeros(3)
         self.xi_dot = np.zeros(3)
         self.command = np.zeros(3)
+        self.hint: tuple[int, ...] = ()
+        """The active rows of the last projection: tried first at the next tick."""
 
     def tare(self, raw_force_n: np.ndarray) -> None:
         """Take the current reading as zero force (at start and on request)."""
@@ -117,7 +119,8 @@ class AdmittanceRenderer:
             self.xi = self.xi + dt * self.xi_dot
         self.xi = clamp_norm(self.xi, self.spec.workspace_radius_m)
         v_ref = self.xi / gains.k_s
-        mod = modulate(v_ref, boundary)
+        mod = modulate(v_ref, boundary, self.hint)
+        self.hint = mod.active
         setpoint = _planar(mod.v_star, self.dims)
         xi_ref = gains.k_s * setpoint
         out = self.xi - xi_ref
@@ -167,6 +170,8 @@ class GodObjectRenderer:
         self.previous: np.ndarray | None = None
         self.force = np.zeros(3)
         self.limit_n = force_limit_n(haptic, spec)
+        self.hint: tuple[int, ...] = ()
+        """The active rows of the last projection: tried first at the next tick."""
 
     def reset(self, handle_m: np.ndarray) -> None:
         """Restart with forces off (engage again)."""
@@ -184,7 +189,8 @@ class GodObjectRenderer:
         vel = self.velocity((xi - prev) / dt)
         self.previous = xi
         v_ref = xi / gains.k_s
-        mod = modulate(v_ref, boundary)
+        mod = modulate(v_ref, boundary, self.hint)
+        self.hint = mod.active
         setpoint = _planar(mod.v_star, self.dims)
         proxy = gains.k_s * setpoint
         d = proxy - xi
