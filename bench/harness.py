@@ -16,7 +16,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
-from bench import device_bench, link_bench, loop_bench, micro, safety
+from bench import device_bench, guard_bench, link_bench, loop_bench, micro, safety
 from bench.timing import available_cpus, clean, tiny_mode
 from haptic.errors import UserError
 
@@ -89,6 +89,7 @@ register("can", device_bench.can_benchmark, device_bench.can_line)
 register("tick_us", loop_bench.tick_us_benchmark, loop_bench.tick_line)
 register("loop", loop_bench.loop_benchmark, loop_bench.loop_line)
 register("link", link_bench.link_benchmark, link_bench.link_line)
+register("guard", guard_bench.guard_benchmark, guard_bench.guard_line)
 
 
 def _selection(only: Iterable[str] | None) -> list[str]:

@@ -36,7 +36,6 @@ from haptic.app import (
     joystick_process,
     master,
     slack_work,
-    vehicle_process,
 )
 from haptic.config import load_all
 from haptic.console_link import ConsoleServer
@@ -44,6 +43,7 @@ from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.processes import interrupt_and_reap
 from haptic.reproduce import scenario_path
+from haptic.vehicle import vehicle_process
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript, TargetHand
 

@@ -1,9 +1,15 @@
 """Vehicle messages over zenoh (SPEC §7): versioned little-endian binary formats and key
 expressions. ``docs/wire.md`` shows the layouts byte by byte.
 
-Every message starts with the same 20-byte header: magic ``b"EBSM"``, version (1), kind, flags,
+Every message starts with the same 20-byte header: magic ``b"EBSM"``, version (2), kind, flags,
 the sender's stamp (ns) and a sequence number. Decoders never raise: a malformed message comes
 back as a :class:`Rejected` with its reason, which the receiver counts.
+
+Version 2 (the onboard guard, SPEC §9): set points carry the grant they were sent under and a
+16-byte keyed BLAKE2s tag over everything before it (the key came with the grant, in the reply
+to the master's query, so only the session that holds control can make a valid one); states
+carry the guard's status, the velocity it commands, the node's nearest range and the
+autopilot's kind, mode and armed state.
 """
 
 from __future__ import annotations
@@ -11,22 +17,36 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import hashlib
+import hmac
 import math
 import struct
 
 import numpy as np
 
 from ebsm.geometry import ScanGrid
+from ebsm.guard import STATUSES
 from ebsm.scan import Scan
 
 MAGIC = b"EBSM"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<4sBBHQI")
 SCAN_META = struct.Struct("<HHffffff")
-SETPOINT_BODY = struct.Struct("<Q3f3f")
-STATE_BODY = struct.Struct("<3f3ff")
+TAG_BYTES = 16
+SETPOINT_BODY = struct.Struct(f"<Q3f3fQ{TAG_BYTES}s")
+STATE_BODY = struct.Struct("<3f3ff3ffBBBB16s")
 MAX_BEAMS = 1 << 16
 MAX_SPEED_MPS = 100.0
+GRANT_KEY_BYTES = 32
+HALF_PI = 0.5 * math.pi
+ANGLE_SLACK_RAD = 1e-3
+"""Wire angles are float32: a grid may reach this far past a full turn or the poles."""
+
+GUARD_STATUSES = STATUSES
+"""The guard's statuses in wire order (``ebsm.guard``)."""
+AUTOPILOTS = ("none", "sim", "px4", "ardupilot", "ros2")
+"""Autopilot kinds in wire order."""
+ARMED_UNKNOWN = 2
 
 
 class Kind(enum.IntEnum):
@@ -53,6 +73,11 @@ class StateFlag(enum.IntFlag):
     HAS_POSITION = 1
     HOVERING = 2
     HAS_CLEARANCE = 4
+    SENSOR_STALE = 8
+    AUTOPILOT_ALIVE = 16
+    OFFBOARD = 32
+    """The autopilot is in the mode that flies our set points (PX4 OFFBOARD, ArduPilot GUIDED;
+    always for the simulated vehicle)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +92,9 @@ class ScanMessage:
 @dataclasses.dataclass(frozen=True)
 class SetpointMessage:
     """A velocity set point from the master: ``v_star`` (sent to the controller) and the
-    pilot's ``v_ref``, body frame, m/s; ``master_id`` names the master that sent it."""
+    pilot's ``v_ref``, body frame, m/s; ``master_id`` names the master that sent it, ``grant``
+    the control grant it was sent under. A decoded one also holds its ``tag`` and the bytes the
+    tag covers (``signed``), for :func:`setpoint_authentic`."""
 
     stamp_ns: int
     seq: int
@@ -75,12 +102,18 @@ class SetpointMessage:
     v_star: tuple[float, float, float]
     v_ref: tuple[float, float, float]
     flags: int = 0
+    grant: int = 0
+    tag: bytes = b""
+    signed: bytes = b""
 
 
 @dataclasses.dataclass(frozen=True)
 class StateMessage:
     """The vehicle's state: velocity (body frame, m/s), position (world frame, m, when
-    ``HAS_POSITION``) and the true clearance (m, simulated vehicles, when ``HAS_CLEARANCE``)."""
+    ``HAS_POSITION``) and the true clearance (m, simulated vehicles, when ``HAS_CLEARANCE``);
+    the onboard guard's ``v_cmd`` (body frame, m/s), ``guard`` status (one of
+    ``GUARD_STATUSES``) and the node's ``nearest_m`` range (+inf: none); the autopilot's kind
+    (one of ``AUTOPILOTS``), ``mode`` name and ``armed`` (0, 1, or ``ARMED_UNKNOWN``)."""
 
     stamp_ns: int
     seq: int
@@ -88,6 +121,12 @@ class StateMessage:
     position: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     clearance_m: float = math.nan
     flags: int = 0
+    v_cmd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    nearest_m: float = math.inf
+    guard: str = "no_setpoint"
+    autopilot: str = "none"
+    mode: str = ""
+    armed: int = ARMED_UNKNOWN
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,15 +168,44 @@ def encode_scan(msg: ScanMessage) -> bytes:
     return _header(Kind.SCAN, 0, msg.stamp_ns, msg.seq) + meta + ranges
 
 
-def encode_setpoint(msg: SetpointMessage) -> bytes:
-    """Wire bytes of a set point."""
-    body = SETPOINT_BODY.pack(msg.master_id & (2**64 - 1), *msg.v_star, *msg.v_ref)
-    return _header(Kind.SETPOINT, msg.flags, msg.stamp_ns, msg.seq) + body
+def setpoint_tag(key: bytes, signed: bytes) -> bytes:
+    """The keyed BLAKE2s tag (``TAG_BYTES``) of a set point's ``signed`` bytes."""
+    return hashlib.blake2s(signed, key=key, digest_size=TAG_BYTES).digest()
+
+
+def encode_setpoint(msg: SetpointMessage, key: bytes | None = None) -> bytes:
+    """Wire bytes of a set point, tagged with the grant's ``key`` (zeros without one: a tag
+    no vehicle accepts)."""
+    head = _header(Kind.SETPOINT, msg.flags, msg.stamp_ns, msg.seq) + SETPOINT_BODY.pack(
+        msg.master_id & (2**64 - 1), *msg.v_star, *msg.v_ref, msg.grant & (2**64 - 1), b""
+    )[: -TAG_BYTES]
+    return head + (setpoint_tag(key, head) if key else bytes(TAG_BYTES))
+
+
+def setpoint_authentic(msg: SetpointMessage, key: bytes) -> bool:
+    """True when a decoded set point's tag is the one ``key`` gives (constant time)."""
+    return bool(msg.tag) and hmac.compare_digest(msg.tag, setpoint_tag(key, msg.signed))
+
+
+def control_tag(key: bytes, action: str, grant: int, seq: int) -> str:
+    """The tag (hex) a holder puts in a ``renew`` or ``release`` request to its vehicle's
+    control queryable: the action, its grant and a sequence number above every one it used
+    before (set points included), under the grant's key."""
+    return setpoint_tag(key, action.encode() + struct.pack("<QI", grant & (2**64 - 1),
+                                                          seq & 0xFFFFFFFF)).hex()
+
+
+def _code(table: tuple[str, ...], name: str) -> int:
+    return table.index(name) if name in table else 0
 
 
 def encode_state(msg: StateMessage) -> bytes:
     """Wire bytes of a vehicle state."""
-    body = STATE_BODY.pack(*msg.velocity, *msg.position, msg.clearance_m)
+    armed = msg.armed if msg.armed in (0, 1) else ARMED_UNKNOWN
+    body = STATE_BODY.pack(*msg.velocity, *msg.position, msg.clearance_m, *msg.v_cmd,
+                           msg.nearest_m, _code(GUARD_STATUSES, msg.guard),
+                           _code(AUTOPILOTS, msg.autopilot), armed, 0,
+                           msg.mode.encode("ascii", "replace")[:16])
     return _header(Kind.STATE, msg.flags, msg.stamp_ns, msg.seq) + body
 
 
@@ -168,18 +236,41 @@ def decode(data: bytes | bytearray | memoryview, expect: Kind | None = None) -> 
     if kind == Kind.SCAN:
         return _decode_scan(body, stamp, seq)
     if kind == Kind.SETPOINT:
-        if len(body) != SETPOINT_BODY.size:
-            return Rejected("setpoint length")
-        master, *vals = SETPOINT_BODY.unpack(body)
-        if not all(math.isfinite(v) and abs(v) <= MAX_SPEED_MPS for v in vals):
-            return Rejected("setpoint values not finite or absurd")
-        return SetpointMessage(stamp, seq, master, tuple(vals[:3]), tuple(vals[3:]), flags)
+        return _decode_setpoint(buf, body, stamp, seq, flags)
+    return _decode_state(body, stamp, seq, flags)
+
+
+def _decode_setpoint(
+    buf: bytes, body: bytes, stamp: int, seq: int, flags: int
+) -> SetpointMessage | Rejected:
+    if len(body) != SETPOINT_BODY.size:
+        return Rejected("setpoint length")
+    master, *vals, grant, tag = SETPOINT_BODY.unpack(body)
+    if not all(math.isfinite(v) and abs(v) <= MAX_SPEED_MPS for v in vals):
+        return Rejected("setpoint values not finite or absurd")
+    return SetpointMessage(stamp, seq, master, tuple(vals[:3]), tuple(vals[3:]), flags, grant,
+                           tag, buf[: len(buf) - TAG_BYTES])
+
+
+def _decode_state(body: bytes, stamp: int, seq: int, flags: int) -> StateMessage | Rejected:
     if len(body) != STATE_BODY.size:
         return Rejected("state length")
     vals = STATE_BODY.unpack(body)
-    if not all(math.isfinite(v) for v in vals[:3]):
+    velocity, position, clearance = vals[0:3], vals[3:6], vals[6]
+    v_cmd, nearest, guard, autopilot, armed, _, mode = vals[7:10], *vals[10:]
+    if not all(math.isfinite(v) for v in (*velocity, *v_cmd)):
         return Rejected("state velocity not finite")
-    return StateMessage(stamp, seq, tuple(vals[:3]), tuple(vals[3:6]), vals[6], flags)
+    if flags & StateFlag.HAS_POSITION and not all(math.isfinite(v) for v in position):
+        return Rejected("state position not finite")
+    if flags & StateFlag.HAS_CLEARANCE and not math.isfinite(clearance):
+        return Rejected("state clearance not finite")
+    if math.isnan(nearest) or nearest < 0.0:
+        return Rejected("state nearest range invalid")
+    if guard >= len(GUARD_STATUSES) or autopilot >= len(AUTOPILOTS) or armed > ARMED_UNKNOWN:
+        return Rejected("state status unknown")
+    return StateMessage(stamp, seq, tuple(velocity), tuple(position), clearance, flags,
+                        tuple(v_cmd), nearest, GUARD_STATUSES[guard], AUTOPILOTS[autopilot],
+                        mode.rstrip(b"\0").decode("ascii", "replace"), armed)
 
 
 def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
@@ -193,8 +284,15 @@ def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
         return Rejected("scan length")
     if not all(math.isfinite(v) for v in (az0, daz, el0, de, rmin, rmax)):
         return Rejected("scan grid not finite")
-    if daz < 0 or de < 0 or beams * daz > 2 * math.pi + 1e-3 or rmin < 0 or rmax <= rmin:
+    if daz < 0 or de < 0 or rmin < 0 or rmax <= rmin:
         return Rejected("scan grid absurd")
+    if (beams > 1 and daz <= 0.0) or (rows > 1 and de <= 0.0):
+        return Rejected("scan grid degenerate (zero angle step)")
+    if beams * daz > 2 * math.pi + ANGLE_SLACK_RAD:
+        return Rejected("scan grid beyond a full turn")
+    if (abs(el0) > HALF_PI + ANGLE_SLACK_RAD
+            or abs(el0 + (rows - 1) * de) > HALF_PI + ANGLE_SLACK_RAD):
+        return Rejected("scan grid beyond the sphere")
     ranges = np.frombuffer(body, dtype="<f4", offset=SCAN_META.size).astype(float)
     grid = wire_grid(beams, rows, az0, daz, el0, de)
     return ScanMessage(stamp, seq, Scan(grid, ranges.reshape(rows, beams), rmin, rmax))
@@ -236,6 +334,11 @@ class Keys:
     def params(self) -> str:
         """The master's parameter queryable (read and set tunables)."""
         return f"{self.base}/params"
+
+    @property
+    def onboard(self) -> str:
+        """The onboard node's queryable: its ``[ebsm]`` (authoritative) and ``[onboard]``."""
+        return f"{self.base}/onboard"
 
     def alive(self, role: str, ident: str = "") -> str:
         """Liveliness token of a ``role`` ("master" or "vehicle")."""

@@ -94,9 +94,7 @@ class LinkParams:
     link_timeout_s: float = param(
         0.5, "s, the link counts as down when no scan or state arrived for this long", positive
     )
-    vehicle_setpoint_timeout_s: float = param(
-        0.3, "s, the vehicle hovers when no set point arrives within this", positive
-    )
+
 
     def __post_init__(self) -> None:
         if bool(self.tls_cert) != bool(self.tls_key):

@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import random
 import select
-import signal
 import socket
 import subprocess
 import sys
@@ -29,7 +27,6 @@ from typing import Any
 
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.lines import LineWriter
-from firmware_iface.zenoh_session import LinkParams
 from haptic.config import Config
 from haptic.console_link import ConsoleActions, ConsoleServer
 from haptic.devices import SIM_MASTER_WATCHDOG_MS, open_device
@@ -41,75 +38,11 @@ from haptic.params import TUNABLES, HapticParams
 from haptic.processes import interrupt_and_reap
 from haptic.recorder import Recorder
 from haptic.reload import ConfigWatcher
-from haptic.scenario import offline_scenario
 from haptic.telemetry import boundary_outline, scan_points, snapshot
-from sim_device.vehicle_node import VehicleNode
+from haptic.vehicle import master_link, signals_stop, simulated_vehicle
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 STATUS_PERIOD_S = 0.5
 RECORD_PERIOD_S = 0.05
-
-
-def _side(link: LinkParams, role: str, endpoints: str | None) -> LinkParams:
-    """``[link]`` for the side that ``role``s ("listen" or "connect"): on ``endpoints`` when
-    given (and nothing the other way), else on the loopback default when neither side is
-    configured, else as configured."""
-    other = "connect" if role == "listen" else "listen"
-    if endpoints is not None:
-        return dataclasses.replace(link, **{role: endpoints, other: ""})
-    if not link.listen and not link.connect:
-        return dataclasses.replace(link, **{role: DEFAULT_ENDPOINT})
-    return link
-
-
-def vehicle_link(link: LinkParams, listen: str | None = None) -> LinkParams:
-    """The vehicle's ``[link]``: it listens (``listen``, or the loopback default)."""
-    return _side(link, "listen", listen)
-
-
-def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
-    """The master's ``[link]``: it connects (``connect``, or the loopback default)."""
-    return _side(link, "connect", connect)
-
-
-@contextlib.contextmanager
-def _signals_stop(stop: threading.Event) -> Iterator[None]:
-    """SIGINT, SIGTERM and SIGHUP (the terminal closed) set ``stop`` (main thread only) for
-    the duration of the block."""
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def run_vehicle(cfg: Config, duration_s: float | None, listen: str | None = None,
-                quiet: bool = False) -> dict:
-    """``haptic vehicle-sim``: serve the scenario's vehicle until ``duration_s`` or a signal;
-    the run summary (SPEC §6)."""
-    link = vehicle_link(cfg.link, listen)
-    node = VehicleNode(link, offline_scenario(cfg), cfg.vehicle_node)
-    stop = threading.Event()
-    with _signals_stop(stop):
-        watcher = threading.Thread(target=lambda: (stop.wait(), node.stop()), daemon=True)
-        watcher.start()
-        announcer = threading.Thread(target=_announce_ready, args=(node, link, quiet),
-                                     daemon=True)
-        announcer.start()
-        try:
-            return node.run(duration_s)
-        finally:
-            stop.set()
-
-
-def _announce_ready(node: VehicleNode, link: LinkParams, quiet: bool) -> None:
-    if node.ready.wait(30.0) and not quiet:
-        print(f"vehicle-sim: ready, {link.keys.base} on {link.listen or link.connect}",
-              file=sys.stderr, flush=True)
 
 
 def _status_line(loop: HapticLoop, link: MasterLink) -> str:
@@ -361,7 +294,7 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
     stop = threading.Event()
     view = VehicleView()
     with contextlib.ExitStack() as stack:
-        stack.enter_context(_signals_stop(stop))
+        stack.enter_context(signals_stop(stop))
         loop, link = stack.enter_context(master(cfg, connect))
         recording = RecordingSlot(loop, cfg, record)
         stack.callback(recording.stop)
@@ -463,39 +396,6 @@ def free_tcp_port() -> int:
 
 
 @contextlib.contextmanager
-def vehicle_process(files: list[str], listen: str, duration_s: float | None) -> Iterator[
-    subprocess.Popen
-]:
-    """``haptic vehicle-sim`` as a child process, ready to serve (for ``duration_s``, or until
-    ended when None); always ended and reaped."""
-    duration = "inf" if duration_s is None else str(duration_s)
-    args = [sys.executable, "-m", "haptic.cli", "vehicle-sim", "--listen", listen,
-            "--duration", duration, "--json"]
-    for f in files:
-        args += ["--config", f]
-    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            env=os.environ | {"PYTHONUNBUFFERED": "1"})
-    try:
-        deadline = time.monotonic() + 30.0
-        line = ""
-        while time.monotonic() < deadline and "ready" not in line:
-            ready, _, _ = select.select([proc.stderr], [], [], 0.5)
-            if ready:
-                line = proc.stderr.readline()
-                if not line:
-                    break
-            if proc.poll() is not None:
-                break
-        if "ready" not in line:
-            err = (line + (proc.stderr.read() if proc.poll() is not None else "")).strip()
-            raise UserError(f"the simulated vehicle did not start: {err.splitlines()[-1:]}")
-        yield proc
-    finally:
-        interrupt_and_reap(proc, 5.0)
-
-
-@contextlib.contextmanager
 def joystick_process(files: list[str], link_path: str,
                      steer: bool = False) -> Iterator[tuple[str, LineWriter | None]]:
     """``haptic device emulate`` (serial protocol on a pseudo-terminal) as a child process with
@@ -522,9 +422,10 @@ def joystick_process(files: list[str], link_path: str,
 
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
-            record: str | None = None, serve_console: bool = False) -> dict:
-    """``haptic sim``: the simulated vehicle and the simulated joystick each in its own
-    process (so no Python thread competes with the loop), the master here; zenoh on a free
+            record: str | None = None, serve_console: bool = False, vehicle: str = "sim") -> dict:
+    """``haptic sim``: the vehicle side (``vehicle``: the simulated vehicle, or a PX4 or
+    ArduPilot double behind the onboard node) and the simulated joystick each in their own
+    processes (so no Python thread competes with the loop), the master here; zenoh on a free
     loopback port, the joystick on a pseudo-terminal with the scenario's scripted hand. With
     ``serve_console`` the console is served on stdin/stdout and steers the hand, and the run
     lasts until it quits (or ``duration_s``)."""
@@ -532,8 +433,8 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
     with joystick_process(files, link_path, steer=serve_console) as (port, steer), \
-            vehicle_process(files, endpoint, None if duration is None else duration + 30.0
-                            ) as proc:
+            simulated_vehicle(files, vehicle, endpoint,
+                              None if duration is None else duration + 30.0) as finish:
         device = dataclasses.replace(
             cfg.device_params, transport="serial", url=port, baud=1_000_000,
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
@@ -541,14 +442,8 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
         master_cfg = dataclasses.replace(cfg, device=device)
 
         def with_vehicle(master: dict) -> dict:
-            proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=10.0)
-            try:
-                vehicle = json.loads(out.strip().splitlines()[-1])
-            except (json.JSONDecodeError, IndexError):
-                raise UserError("the simulated vehicle gave no summary: "
-                                f"{err.strip()[-200:]}") from None
-            return vehicle | master | {"vehicle_link": vehicle.get("link", {})}
+            summary = finish()
+            return summary | master | {"vehicle_link": summary.get("link", {})}
 
         return run_master(master_cfg, duration, live, connect=endpoint, record=record,
                           serve_console=serve_console, steer=steer, finish=with_vehicle)

@@ -12,6 +12,7 @@ from haptic.config import Config, ConfigError, defaults, load, load_all, render_
 from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
 from haptic.output import write_csv
+from haptic.vehicle import VEHICLES
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -128,11 +129,35 @@ def _files(args: argparse.Namespace, default_scenario: str | None = None) -> lis
     return files
 
 
-def _cmd_vehicle_sim(args: argparse.Namespace) -> int:
-    from haptic.app import run_vehicle
+def _cmd_vehicle(args: argparse.Namespace) -> int:
+    from haptic.vehicle import run_vehicle
 
     cfg = load_all(_files(args))
-    summary = run_vehicle(cfg, args.duration, args.listen, quiet=False)
+    summary = run_vehicle(cfg, args.duration, args.listen, quiet=False,
+                          sim=args.command == "vehicle-sim")
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(_vehicle_line(summary))
+    return 0
+
+
+def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
+    from haptic.scenario import vehicle_scenario
+    from sim_device.autopilot import DoubleOptions, run_autopilot_sim
+
+    files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
+    cfg = load_all(files)
+    try:
+        # its range sensor scans at the scenario's [scanner] rate (at most 50 Hz)
+        ranges_hz = min(50.0, cfg.scanner.rate_hz) if cfg.scanner.rate_hz > 0 else 10.0
+        summary = run_autopilot_sim(args.flavour, vehicle_scenario(cfg), args.url,
+                                    args.duration, DoubleOptions(
+                                        ranges_hz=ranges_hz,
+                                        world_from_offboard=args.world_from_offboard),
+                                    quiet=False)
+    except OSError as exc:
+        raise UserError(f"haptic autopilot-sim: cannot open {args.url}: {exc}") from None
     if args.json:
         print(json.dumps(summary), flush=True)
     else:
@@ -148,7 +173,7 @@ def _console_ui(args: argparse.Namespace, command: str) -> int:
     argv = [sys.executable, "-m", "haptic.cli", command, "--headless", "--serve-console"]
     for f in args.config or []:
         argv += ["--config", f]
-    for flag in ("scenario", "duration", "record", "connect"):
+    for flag in ("scenario", "duration", "record", "connect", "vehicle"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag}", str(value)]
@@ -194,7 +219,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if _interactive(args):
         return _console_ui(args, "sim")
     summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
-                      record=args.record, serve_console=args.serve_console)
+                      record=args.record, serve_console=args.serve_console,
+                      vehicle=args.vehicle)
     if args.serve_console:
         return 0
     if args.json:
@@ -213,6 +239,17 @@ def _master_line(s: dict) -> str:
             f" us, {loop['overruns']} overruns); device {dev['frames_ok']} frames ok, "
             f"{dev['frames_bad']} bad, {dev['faults']} faults; link {link['setpoints']} set "
             f"points, {link['scans']} scans; least clearance seen {seen}")
+
+
+def _vehicle_line(s: dict) -> str:
+    """One line of an onboard node's run: the world's summary when it was simulated, and
+    what the guard did."""
+    guard = s.get("guard", {}).get("steps", {})
+    did = ", ".join(f"{k} {v}" for k, v in guard.items() if v) or "no steps"
+    link = s.get("link", {})
+    tail = (f"guard: {did}; {link.get('setpoints', 0)} set points accepted, "
+            f"{link.get('unauthenticated', 0)} unauthenticated, {link.get('ignored', 0)} ignored")
+    return (_summary_line(s) + "; " + tail) if "scenario" in s else tail
 
 
 def _summary_line(s: dict) -> str:
@@ -256,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
                   f"scenario TOML file (default {DEFAULT_SIM_SCENARIO})")
     sm.add_argument("--headless", action="store_true",
                     help="no console: the scenario's scripted pilot flies")
+    sm.add_argument("--vehicle", choices=VEHICLES, default="sim",
+                    help="the vehicle side: the simulated vehicle (default), or the onboard node "
+                    "flying a PX4 or ArduPilot autopilot double over MAVLink on 127.0.0.1")
     record_arg(sm)
     serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)
@@ -269,10 +309,29 @@ def build_parser() -> argparse.ArgumentParser:
     serve_arg(co)
     co.set_defaults(func=_cmd_console)
 
-    vs = run_args(sub.add_parser("vehicle-sim", help="the simulated vehicle as its own zenoh "
-                                 "node"), "scenario TOML file: world, vehicle, scanner")
-    vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
-    vs.set_defaults(func=_cmd_vehicle_sim)
+    for name, text in (("vehicle", "the onboard node for the vehicle's companion computer: the "
+                        "guard, the autopilot and sensor adapters of [onboard]"),
+                       ("vehicle-sim", "the onboard node with the simulated vehicle (haptic "
+                        "vehicle with [onboard] autopilot and sensor = sim)")):
+        vs = run_args(sub.add_parser(name, help=text),
+                      "scenario TOML file: world, vehicle, scanner (simulated adapters)")
+        vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
+        vs.set_defaults(func=_cmd_vehicle)
+
+    ap = run_args(sub.add_parser("autopilot-sim", help="a MAVLink autopilot double: a simulated "
+                                 "copter and range sensor speaking MAVLink 2 as PX4 or "
+                                 "ArduPilot do"),
+                  "scenario TOML file: world, vehicle, scanner (default, with no --config "
+                  f"either: {DEFAULT_SIM_SCENARIO})")
+    ap.add_argument("--flavour", choices=("px4", "ardupilot"), required=True,
+                    help="which autopilot to behave as")
+    ap.add_argument("--url", default="udpout:127.0.0.1:14540",
+                    help="pymavlink connection string (default udpout:127.0.0.1:14540, where "
+                    "the onboard node listens by default)")
+    ap.add_argument("--world-from-offboard", action="store_true",
+                    help="the scenario's clock (moving obstacles) starts when the autopilot "
+                    "first flies external set points (OFFBOARD / GUIDED), not at start")
+    ap.set_defaults(func=_cmd_autopilot_sim)
 
     pl = sub.add_parser("plot", help="PNG plots of a recorded session (MCAP)")
     pl.add_argument("recording", help="MCAP file written with --record")

@@ -16,13 +16,13 @@ from ebsm.params import EbsmParams, ParamError, from_table
 from firmware_iface.params import DeviceParams
 from firmware_iface.zenoh_session import LinkParams
 from haptic.params import HapticParams
+from onboard.params import MavlinkParams, OnboardParams
 from sim_device.params import (
     FaultParams,
     JoystickParams,
     OperatorParams,
     ScannerParams,
     ScenarioParams,
-    VehicleNodeParams,
     VehicleParams,
 )
 from sim_device.world import World, world_from_dicts
@@ -36,7 +36,8 @@ SECTIONS: dict[str, type] = {
     "link": LinkParams,
     "scanner": ScannerParams,
     "vehicle": VehicleParams,
-    "vehicle_node": VehicleNodeParams,
+    "onboard": OnboardParams,
+    "mavlink": MavlinkParams,
     "operator": OperatorParams,
 }
 SECTION_DOCS: dict[str, str] = {
@@ -47,7 +48,8 @@ SECTION_DOCS: dict[str, str] = {
     "joystick": "mechanics and sensors of the simulated joystick",
     "link": "the vehicle link over zenoh: endpoints, keys, rates, TLS",
     "scanner": "the simulated range sensor",
-    "vehicle_node": "the simulated vehicle as a zenoh node (haptic vehicle-sim, haptic sim)",
+    "onboard": "the onboard node on the vehicle (haptic vehicle, vehicle-sim): adapters and guard",
+    "mavlink": "the MAVLink autopilot of the onboard node (PX4, ArduPilot)",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
     "world": "obstacles (scenarios): [[world.obstacles]] tables, see examples/scenarios",
@@ -73,7 +75,8 @@ class Config:
     link: LinkParams
     scanner: ScannerParams
     vehicle: VehicleParams
-    vehicle_node: VehicleNodeParams
+    onboard: OnboardParams
+    mavlink: MavlinkParams
     operator: OperatorParams
     world: World
     has_scenario: bool
@@ -151,6 +154,13 @@ def parse(data: dict, source: str = "<config>") -> Config:
         raise ConfigError(
             f"{source}: [scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
         )
+    onboard = sections["onboard"]
+    if onboard.sensor != onboard.autopilot:
+        raise ConfigError(
+            f"{source}: [onboard] sensor = {onboard.sensor!r} needs autopilot = "
+            f"{onboard.sensor!r} (the simulated sensor needs the simulated vehicle, MAVLink "
+            f"ranges come from the MAVLink autopilot), got autopilot = {onboard.autopilot!r}"
+        )
     has_scenario = bool(set(tables) & {"world", "vehicle", "operator"}) or "duration" in top
     return Config(
         source,
@@ -163,7 +173,8 @@ def parse(data: dict, source: str = "<config>") -> Config:
         sections["link"],
         scanner,
         sections["vehicle"],
-        sections["vehicle_node"],
+        sections["onboard"],
+        sections["mavlink"],
         operator,
         world,
         has_scenario,

@@ -229,6 +229,13 @@ class ConsoleApp(App[dict | None]):
                     OK if state == "ok" else ("bold white on red" if state == "estop" else BAD))
         if snap.get("degraded"):
             text.append("   DEGRADED LOOP", "bold black on yellow")
+        vehicle = snap.get("vehicle") or {}
+        if vehicle.get("sensor_stale"):
+            text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
+        differs = (snap.get("link") or {}).get("ebsm_differences")
+        if differs:
+            text.append(f"   VEHICLE [ebsm] DIFFERS (its own rules): {'; '.join(differs)}",
+                        "bold black on yellow")
         if tele.get("recording"):
             text.append(f"   ● REC {tele['recording']}", "bold red")
         if tele.get("recording_error"):
@@ -247,7 +254,12 @@ class ConsoleApp(App[dict | None]):
                  f"E_d {_f(e['E_d'], '.3f')} J\n")
         v = snap.get("vehicle") or {}
         t.append(f"clearance {_f(v.get('clearance_m'), '.3f')} m  "
-                 f"least {_f(v.get('min_clearance_m'), '.3f')} m")
+                 f"least {_f(v.get('min_clearance_m'), '.3f')} m\n")
+        guard = v.get("guard")
+        t.append(f"onboard guard {guard or '—'}  v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
+                 f"nearest {_f(v.get('nearest_m'), '.2f')} m",
+                 BAD if guard == "sensor_stale" else (WARN if guard in ("discharge",
+                                                                         "no_setpoint") else OK))
         return t
 
     def render_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
@@ -290,6 +302,14 @@ class ConsoleApp(App[dict | None]):
             t.append(f"link {'up' if up else 'DOWN'}  vehicle {'alive' if alive else 'GONE'}  "
                      f"control {control}  latency p50 {_f(link['latency_us_p50'], '.0f')} / "
                      f"p99 {_f(link['latency_us_p99'], '.0f')} us\n", style)
+            v = snap.get("vehicle") or {}
+            kind = v.get("autopilot")
+            if kind:
+                armed = {True: "armed", False: "disarmed"}.get(v.get("armed"), "armed ?")
+                flying = v.get("offboard") and v.get("autopilot_alive")
+                t.append(f"autopilot {kind} {v.get('autopilot_mode') or '—'}  {armed}  "
+                         f"{'flies our set points' if flying else 'NOT flying our set points'}"
+                         "\n", OK if flying else WARN)
         age = snap.get("scan_age_s")
         stale = snap["state"] == "stale_scan"
         t.append(f"scan age {_f(None if age is None else age * 1e3, '.0f')} ms  "

@@ -8,10 +8,17 @@ as ``dropped``); a worker thread decodes it, builds the boundary and publishes i
 :class:`~haptic.loop.BoundaryMailbox`, stamped with the local receive time, so staleness is
 judged on the master's clock.
 
-Control arbitration: the master asks the vehicle's control queryable for control with its
-``master_id`` (every 0.5 s until it gets an answer, then renewing the grant every second and
-at once when the vehicle's liveliness token appears). Until granted it puts no set point; a
-refusal is final (``control_refused_reason`` says why) until :meth:`MasterLink.request_control`.
+Control arbitration (``onboard.control``): the master asks the vehicle's control queryable for
+control (every 0.5 s until it gets an answer, and at once when the vehicle's liveliness token
+appears). A grant comes with a key that only this session received: every set point is tagged
+with it, and the grant is renewed every second with a tagged request (a renewal the vehicle
+does not know, after it restarted, sends the master back to asking). Until granted it puts no
+set point; a refusal is final (``control_refused_reason`` says why) until
+:meth:`MasterLink.request_control`.
+
+The onboard node's ``[ebsm]`` is authoritative: the master reads it from the node's queryable
+when the vehicle appears, and ``ebsm_differences`` lists what its own config says otherwise
+(the console shows a banner).
 
 Latency (``latency_us``) is the scan's CLOCK_MONOTONIC stamp against the receive time, counted
 only when the vehicle reported the same clock (same kernel boot id, in its control reply):
@@ -147,7 +154,16 @@ class MasterLink:
         self._scan_stale = True
         self._vehicle_alive = False
         self._control = Control.PENDING
+        self._grant: tuple[int, bytes] | None = None
+        self._control_seq = 0
         self._refused: str | None = None
+        self.vehicle_params: dict[str, Any] | None = None
+        """What the onboard node's queryable said (its ``[ebsm]``, ``[onboard]``), once read."""
+        self.ebsm_differences: list[str] = []
+        """Where this master's ``[ebsm]`` differs from the onboard node's, which is
+        authoritative: ``"d_sf 0.8 (vehicle 1.0)"``; empty when they agree or it has not
+        answered yet."""
+        self._vehicle_asked = -math.inf
         self._ask_at = 0.0
         self._asked_at = -math.inf
         self._session: zenoh.Session | None = None
@@ -210,6 +226,7 @@ class MasterLink:
             if self._control is Control.GRANTED:
                 self._put(np.zeros(3), np.zeros(3), int(vm.SetpointFlag.ESTOP))
                 self._ask(session, "release", blocking=True)
+            self._grant = None
             for e in reversed(self._entities):
                 e.undeclare()
         except zenoh.ZError:
@@ -280,6 +297,7 @@ class MasterLink:
             "stale_events": c.stale_events,
             "control": self._control.value,
             "control_refused_reason": self._refused,
+            "ebsm_differences": self.ebsm_differences,
             "vehicle_alive": self._vehicle_alive,
             "link_up": self.link_up,
         }
@@ -339,6 +357,8 @@ class MasterLink:
         if alive and not self._vehicle_alive:
             with self._lock:
                 self._ask_at = 0.0
+                self.vehicle_params = None  # a new node: read its [ebsm] again
+                self.ebsm_differences = []
         self._vehicle_alive = alive
 
     def _sender(self) -> None:
@@ -380,12 +400,16 @@ class MasterLink:
             self._send_due()
 
     def _put(self, v_star: np.ndarray, v_ref: np.ndarray, flags: int) -> None:
+        grant = self._grant
+        if grant is None:
+            return
         msg = vm.SetpointMessage(
-            time.monotonic_ns(), self._seq, self.master_id, _vec3(v_star), _vec3(v_ref), flags
+            time.monotonic_ns(), self._seq, self.master_id, _vec3(v_star), _vec3(v_ref), flags,
+            grant[0],
         )
         self._seq += 1
         try:
-            self._publisher.put(vm.encode_setpoint(msg))
+            self._publisher.put(vm.encode_setpoint(msg, grant[1]))
         except zenoh.ZError:
             self._reject("setpoint: put failed")
             return
@@ -400,13 +424,28 @@ class MasterLink:
         session = self._session
         if session is None or self._control is Control.REFUSED:
             return
+        if self._vehicle_alive and self.vehicle_params is None and (
+                mono - self._vehicle_asked >= CONTROL_TIMEOUT_S):
+            self._vehicle_asked = mono
+            session.get(self.keys.onboard, self._on_onboard_reply, timeout=CONTROL_TIMEOUT_S)
         if mono >= self._ask_at and mono - self._asked_at >= CONTROL_TIMEOUT_S:
             self._asked_at = mono
-            self._ask(session, "acquire")
+            self._ask(session, "renew" if self._control is Control.GRANTED else "acquire")
+
+    def _request(self, action: str) -> bytes:
+        """A control request; ``renew`` and ``release`` carry the grant's tag over a fresh
+        sequence number (their own: a renewal may overtake set points on the way)."""
+        request: dict[str, Any] = {"master_id": self.master_id, "action": action}
+        grant = self._grant
+        if action != "acquire" and grant is not None:
+            seq, self._control_seq = self._control_seq, self._control_seq + 1
+            request |= {"grant": grant[0], "seq": seq,
+                        "tag": vm.control_tag(grant[1], action, grant[0], seq)}
+        return json.dumps(request).encode()
 
     def _ask(self, session: zenoh.Session, action: str, blocking: bool = False) -> None:
         """Query the vehicle's control queryable; replies arrive in :meth:`_on_control_reply`."""
-        payload = json.dumps({"master_id": self.master_id, "action": action}).encode()
+        payload = self._request(action)
         if blocking:
             for reply in session.get(self.keys.control, payload=payload, timeout=0.3):
                 self._on_control_reply(reply, action)
@@ -430,19 +469,45 @@ class MasterLink:
         except (ValueError, KeyError, TypeError):
             self._reject("control: reply malformed")
             return
-        if action != "acquire":
+        if action == "release":
             return
         self._same_clock = answer.get("clock_id") == self._clock_id
         with self._lock:
             self._asked_at = -math.inf
             if self._control is Control.REFUSED:
                 return
-            if granted:
+            if action == "renew":
+                if granted:
+                    self._ask_at = time.monotonic() + CONTROL_RENEW_S
+                else:  # the vehicle no longer knows this grant (it restarted): ask afresh
+                    self._control, self._grant, self._ask_at = Control.PENDING, None, 0.0
+                return
+            key = answer.get("key")
+            if granted and isinstance(key, str) and isinstance(answer.get("grant"), int):
+                try:
+                    self._grant = (int(answer["grant"]), bytes.fromhex(key))
+                except ValueError:
+                    self._reject("control: reply malformed")
+                    return
                 self._control = Control.GRANTED
                 self._ask_at = time.monotonic() + CONTROL_RENEW_S
             else:
                 self._control = Control.REFUSED
+                self._grant = None
                 self._refused = str(answer.get("reason") or "refused by the vehicle")
+
+    def _on_onboard_reply(self, reply: zenoh.Reply) -> None:
+        try:
+            answer = json.loads(reply.ok.payload.to_bytes()) if reply.ok is not None else None
+        except ValueError:
+            answer = None
+        if not isinstance(answer, dict) or not isinstance(answer.get("ebsm"), dict):
+            self._reject("onboard: reply malformed")
+            return
+        ours = dataclasses.asdict(self.ebsm)
+        self.ebsm_differences = [f"{k} {ours[k]!r} (vehicle {v!r})"
+                                 for k, v in answer["ebsm"].items() if k in ours and ours[k] != v]
+        self.vehicle_params = answer
 
     def _on_params(self, query: zenoh.Query) -> None:
         try:

@@ -57,11 +57,16 @@ _HEALTH = _obj(
     connected=_BOOL, ok=_BOOL, frames_ok=_INT, frames_bad=_INT, lost=_INT, faults=_INT,
     watchdog_trips=_INT, position_m=_VEC, sensed_force_n=_VEC, status=_INT, buttons=_INT,
 )
+_STRS = {"type": "array", "items": {"type": "string"}}
 _LINK = dict(
     up=_BOOL, vehicle_alive=_BOOL, control=_STR, scans=_INT, states=_INT, setpoints=_INT,
-    dropped=_INT, latency_us_p50=_NUM, latency_us_p99=_NUM,
+    dropped=_INT, latency_us_p50=_NUM, latency_us_p99=_NUM, ebsm_differences=_STRS,
 )
-_VEHICLE = dict(min_clearance_m=_NUM, clearance_m=_NUM, state_age_s=_NUM, position=_VEC)
+_VEHICLE = dict(
+    min_clearance_m=_NUM, clearance_m=_NUM, state_age_s=_NUM, position=_VEC, guard=_STR,
+    v_cmd=_VEC, nearest_m=_NUM, autopilot=_STR, autopilot_mode=_STR, armed=_BOOL,
+    sensor_stale=_BOOL, offboard=_BOOL, autopilot_alive=_BOOL,
+)
 _RENDER = dict(
     command_mode=_STR, handle_m=_VEC, proxy_m=_VEC, command=_VEC, force_n=_VEC, gain=_NUM,
     penetration_m=_NUM, modulation_status=_STR,

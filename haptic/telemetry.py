@@ -140,6 +140,7 @@ def _link(link: LinkLike) -> dict[str, Any]:
         "dropped": int(c.dropped),
         "latency_us_p50": p50,
         "latency_us_p99": p99,
+        "ebsm_differences": list(getattr(link, "ebsm_differences", ())),
     }
 
 
@@ -153,8 +154,9 @@ def _vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> dict
         out["position"] = None if pos is None else _vec(pos)
         mc = out.get("min_clearance_m")
         out["min_clearance_m"] = None if mc is None else _num(mc)
-    out["clearance_m"] = None
-    out["state_age_s"] = None
+    out |= dict.fromkeys(("clearance_m", "state_age_s", "guard", "v_cmd", "nearest_m",
+                          "autopilot", "autopilot_mode", "armed"))
+    out |= {"sensor_stale": False, "offboard": False, "autopilot_alive": False}
     latest = link.latest_state() if link is not None else None
     if latest is not None:
         state, received_s = latest
@@ -163,6 +165,14 @@ def _vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> dict
             out["clearance_m"] = _num(state.clearance_m)
         if out["position"] is None and state.flags & vm.StateFlag.HAS_POSITION:
             out["position"] = _vec(state.position)
+        out |= {
+            "guard": state.guard, "v_cmd": _vec(state.v_cmd), "nearest_m": _num(state.nearest_m),
+            "autopilot": state.autopilot, "autopilot_mode": state.mode,
+            "armed": None if state.armed == vm.ARMED_UNKNOWN else bool(state.armed),
+            "sensor_stale": bool(state.flags & vm.StateFlag.SENSOR_STALE),
+            "offboard": bool(state.flags & vm.StateFlag.OFFBOARD),
+            "autopilot_alive": bool(state.flags & vm.StateFlag.AUTOPILOT_ALIVE),
+        }
     return out
 
 

@@ -19,6 +19,7 @@ from ebsm.modulation import Modulation, modulate
 from ebsm.params import EbsmParams
 from sim_device.params import ScannerParams, VehicleParams
 from sim_device.scanner import Scanner
+from sim_device.summary import RunTracker
 from sim_device.vehicle import Vehicle, yaw_matrix
 from sim_device.world import World
 
@@ -122,9 +123,7 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
     min_range = math.inf
     memo_key: tuple | None = None
     mod: Modulation | None = None
-    clearance0 = sc.world.clearance(vehicle.position_m, 0.0) - radius
-    min_dist, min_time = clearance0, 0.0
-    path, max_speed = 0.0, 0.0
+    tracker = RunTracker(sc.world, vehicle.position_m, radius)
     yaw = math.radians(sc.vehicle.yaw_deg)
     for k in range(steps):
         t = k * sc.dt_s
@@ -149,27 +148,7 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
         trace[k, 10:13] = v_star_world
         trace[k, 13] = min_range
         trace[k, 14:17] = (mod.e_p, mod.e_k_hat, mod.e_d)
-        clearance = sc.world.clearance(vehicle.position_m, t + sc.dt_s) - radius
-        trace[k, 17] = clearance
-        if clearance < min_dist:
-            min_dist, min_time = clearance, t + sc.dt_s
-        path += float(np.linalg.norm(vehicle.position_m - before))
-        max_speed = max(max_speed, float(np.linalg.norm(vehicle.velocity_mps)))
-    summary = {
-        "scenario": sc.name,
-        "shape": sc.ebsm.shape,
-        "steps": steps,
-        "min_distance": _finite_or_none(min_dist),
-        "min_distance_time": round(min_time, 9),
-        "collision": bool(min_dist <= 0.0),
-        "final_position": [float(v) for v in vehicle.position_m],
-        "final_speed": float(np.linalg.norm(vehicle.velocity_mps)),
-        "path_length": path,
-        "max_speed": max_speed,
-    }
+        trace[k, 17] = tracker.step(before, vehicle.position_m, vehicle.velocity_mps,
+                                    t + sc.dt_s)
+    summary = tracker.summary(sc.name, sc.ebsm.shape, vehicle.position_m, vehicle.velocity_mps)
     return RunResult(trace, summary)
-
-
-def _finite_or_none(value: float) -> float | None:
-    """JSON has no infinity: an empty world reports ``null``."""
-    return float(value) if math.isfinite(value) else None

@@ -132,30 +132,3 @@ class JoystickParams:
     max_substep: float = param(
         0.0005, "s, longest integration substep of the handle mechanics", positive
     )
-
-
-@dataclasses.dataclass(frozen=True)
-class VehicleNodeParams:
-    """The simulated vehicle as a zenoh node (``sim_device.vehicle_node``): its real-time
-    physics loop, state rate and control arbitration."""
-
-    physics_hz: float = param(
-        250.0, "Hz, rate of the real-time physics step; 0 = 1 / dt of the scenario",
-        non_negative, at_most(10000.0),
-    )
-    spin_us: float = param(
-        0.0, "us, the physics loop sleeps until this long before a step, then spins (0: it "
-        "only sleeps, leaving the CPU to the master on small machines)",
-        non_negative, at_most(5000.0),
-    )
-    state_rate_hz: float = param(
-        100.0, "Hz, rate of the vehicle state messages (at most the physics rate)", positive
-    )
-    control_release_s: float = param(
-        2.0, "s, control is released when its holder sends no set point for this long",
-        positive,
-    )
-    max_lag_s: float = param(
-        0.25, "s, a physics loop further behind than this re-anchors its clock (counted)",
-        positive,
-    )

@@ -164,3 +164,17 @@ def test_link_reports_zenoh_beside_udp_and_cleans_up() -> None:
     for call in ("encode_setpoint", "decode_setpoint"):
         assert r["codec_us"][call]["p50"] > 0
     assert not any(t.name == "link-bench-udp" for t in threading.enumerate())
+
+
+def test_guard_structure_through_the_whole_system() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["guard"], tiny=True))
+    g = r["guard"]
+    assert g["modes"] == ["normal", "stopped"] and g["tolerance_m"] == 0.1
+    (scene,) = g["scenes"]
+    assert set(scene["runs"]) == {"normal", "stopped"}
+    for run in scene["runs"].values():
+        assert not run["collision"]
+        assert run["min_m"] == pytest.approx(scene["offline_m"] + run["diff_m"])
+        assert isinstance(run["within_tolerance"], bool) and isinstance(run["above_bound"], bool)
+    assert 0.0 < scene["lemma2_bound_m"] < scene["offline_m"]
+    assert isinstance(g["all_within_tolerance"], bool)

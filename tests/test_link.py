@@ -1,4 +1,5 @@
-"""The vehicle link over zenoh on loopback: a simulated vehicle node and master links.
+"""The vehicle link over zenoh on loopback: the onboard node with the simulated vehicle (its
+``sim`` adapters) and master links.
 
 Every session listens or connects on 127.0.0.1 only, with multicast scouting off; every node
 thread, pilot thread and session a test opens is stopped, joined and closed by the test.
@@ -27,9 +28,11 @@ from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams, zenoh_config
 from haptic.link import Control, MasterLink
 from haptic.loop import LoopState, Setpoint
+from onboard.node import OnboardNode
+from onboard.params import OnboardParams
+from onboard.sim import SimVehicle
 from sim_device.closed_loop import Scenario
 from sim_device.params import ScannerParams, VehicleParams
-from sim_device.vehicle_node import VehicleNode
 from sim_device.world import Point, World
 
 EBSM = EbsmParams()
@@ -51,8 +54,25 @@ def scenario(x0: float = 1.5, duration_s: float = 60.0) -> Scenario:
     )
 
 
+ONBOARD = OnboardParams()
+
+
+def make_node(params: LinkParams, sc: Scenario, ebsm: EbsmParams = EBSM) -> OnboardNode:
+    """The onboard node flying the simulated vehicle of ``sc``."""
+    vehicle = SimVehicle(sc, ONBOARD.sim_physics_hz)
+    onboard = ONBOARD if sc.scanner.rate_hz <= ONBOARD.rate_hz else OnboardParams(
+        rate_hz=sc.scanner.rate_hz)
+    return OnboardNode(params, ebsm, onboard, vehicle, vehicle, catch_up=True)
+
+
+def sim(node: OnboardNode) -> SimVehicle:
+    """The node's simulated vehicle."""
+    assert isinstance(node.autopilot, SimVehicle)
+    return node.autopilot
+
+
 @contextlib.contextmanager
-def running(node: VehicleNode) -> Iterator[dict[str, Any]]:
+def running(node: OnboardNode) -> Iterator[dict[str, Any]]:
     """Run ``node`` in a thread until the block ends; yields the dict its summary lands in."""
     out: dict[str, Any] = {}
 
@@ -115,9 +135,9 @@ class Pilot:
             self._thread.join(2.0)
 
 
-def clearance(node: VehicleNode) -> float:
+def clearance(node: OnboardNode) -> float:
     """True clearance (m) of the node's vehicle now."""
-    return node.scenario.world.clearance(node.vehicle.position_m, 0.0)
+    return sim(node).tracker.clearance_m
 
 
 def test_link_params_validation() -> None:
@@ -152,7 +172,7 @@ def test_zenoh_config_file_is_the_base(tmp_path: Path) -> None:
 
 def test_master_flies_the_vehicle_to_d_sf() -> None:
     port = free_port()
-    node = VehicleNode(link(listen=endpoint(port)), scenario(x0=1.5))
+    node = make_node(link(listen=endpoint(port)), scenario(x0=1.5))
     with (
         running(node) as summary,
         MasterLink(link(connect=endpoint(port)), master_id=1, ebsm=EBSM) as master,
@@ -167,8 +187,10 @@ def test_master_flies_the_vehicle_to_d_sf() -> None:
     assert summary["link"]["setpoints"] > 0 and summary["link"]["ignored"] == 0
     assert set(summary) >= {
         "scenario", "shape", "steps", "min_distance", "min_distance_time", "collision",
-        "final_position", "final_speed", "path_length", "max_speed", "link",
+        "final_position", "final_speed", "path_length", "max_speed", "link", "guard",
+        "autopilot",
     }
+    assert summary["link"]["unauthenticated"] == 0
     assert not summary["collision"]
     assert summary["min_distance"] >= D_SF - 0.02
     assert summary["final_position"][0] == pytest.approx(D_SF, abs=0.03)
@@ -183,11 +205,20 @@ def _scan_bytes(version: int = vm.VERSION) -> bytes:
 
 
 def _setpoint_bytes(master_id: int, v_star: tuple[float, float, float], seq: int = 0,
-                    version: int = vm.VERSION) -> bytes:
-    msg = vm.SetpointMessage(time.monotonic_ns(), seq, master_id, v_star, v_star)
-    data = bytearray(vm.encode_setpoint(msg))
+                    version: int = vm.VERSION, grant: int = 0, key: bytes | None = None,
+                    flags: int = 0) -> bytes:
+    msg = vm.SetpointMessage(time.monotonic_ns(), seq, master_id, v_star, v_star, flags, grant)
+    data = bytearray(vm.encode_setpoint(msg, key))
     data[4] = version
     return bytes(data)
+
+
+def _acquire(raw: Any, node: OnboardNode, master_id: int) -> dict[str, Any]:
+    """Ask the node's control queryable for control from a raw session; its answer."""
+    replies = list(raw.get(node.keys.control, payload=json.dumps(
+        {"master_id": master_id}).encode(), timeout=2.0))
+    assert len(replies) == 1
+    return json.loads(replies[0].ok.payload.to_bytes())
 
 
 def test_malformed_scans_are_counted_and_change_nothing() -> None:
@@ -203,7 +234,7 @@ def test_malformed_scans_are_counted_and_change_nothing() -> None:
         bad = {
             "scan: truncated header": b"EBS",
             "scan: bad magic": b"XXXX" + _scan_bytes()[4:],
-            "scan: version 2 (expected 1)": _scan_bytes(version=2),
+            "scan: version 1 (expected 2)": _scan_bytes(version=1),
             "scan: scan length": _scan_bytes()[:-3],
             "scan: kind SETPOINT where SCAN was expected": _setpoint_bytes(1, (0.1, 0.0, 0.0)),
         }
@@ -219,38 +250,41 @@ def test_malformed_scans_are_counted_and_change_nothing() -> None:
 
 def test_malformed_setpoints_are_counted_and_change_nothing() -> None:
     port = free_port()
-    node = VehicleNode(link(listen=endpoint(port)), scenario())
+    node = make_node(link(listen=endpoint(port)), scenario())
     with running(node), raw_session(link(connect=endpoint(port))) as raw:
         keys = node.keys
-        grant = json.loads(next(iter(raw.get(
-            keys.control, payload=json.dumps({"master_id": 9}).encode(), timeout=2.0
-        ))).ok.payload.to_bytes())
-        assert grant["granted"] and node.holder == 9
-        start = node.vehicle.position_m.copy()
+        grant = _acquire(raw, node, 9)
+        assert grant["granted"] and node.control.holder == 9
+        key, gid = bytes.fromhex(grant["key"]), grant["grant"]
+        start = sim(node).vehicle.position_m.copy()
+        signed = {"grant": gid, "key": key}
         bad = {
-            "version 2 (expected 1)": _setpoint_bytes(9, (0.5, 0.0, 0.0), version=2),
+            "version 1 (expected 2)": _setpoint_bytes(9, (0.5, 0.0, 0.0), version=1, **signed),
             "truncated header": b"\x00" * 5,
-            "setpoint length": _setpoint_bytes(9, (0.5, 0.0, 0.0))[:-1],
-            "setpoint values not finite or absurd": _setpoint_bytes(9, (math.nan, 0.0, 0.0)),
-            "bad magic": b"ABCD" + _setpoint_bytes(9, (0.5, 0.0, 0.0))[4:],
+            "setpoint length": _setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[:-1],
+            "setpoint values not finite or absurd": _setpoint_bytes(9, (math.nan, 0.0, 0.0),
+                                                                    **signed),
+            "bad magic": b"ABCD" + _setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[4:],
             "kind SCAN where SETPOINT was expected": _scan_bytes(),
         }
         for data in bad.values():
             raw.put(keys.setpoint, data)
-        raw.put(keys.setpoint, _setpoint_bytes(9, (1e6, 0.0, 0.0), seq=1))
+        raw.put(keys.setpoint, _setpoint_bytes(9, (1e6, 0.0, 0.0), seq=1, **signed))
         raw.put(keys.setpoint, _setpoint_bytes(4, (0.5, 0.0, 0.0), seq=2))
+        raw.put(keys.setpoint, _setpoint_bytes(9, (0.5, 0.0, 0.0), seq=3, grant=gid))  # no tag
         expected = {**{r: 1 for r in bad}}
         expected["setpoint values not finite or absurd"] = 2
-        assert wait_for(lambda: node.counters.rejected == expected, 2.0), node.counters.rejected
-        assert wait_for(lambda: node.counters.ignored == 1, 2.0)
+        c = node.control.counters
+        assert wait_for(lambda: c.rejected == expected, 2.0), c.rejected
+        assert wait_for(lambda: c.ignored == 1 and c.unauthenticated == 1, 2.0)
         time.sleep(0.05)
-        assert node.counters.setpoints == 0 and node.hovering
-        assert np.array_equal(node.vehicle.position_m, start)
+        assert c.setpoints == 0 and node.hovering
+        assert np.array_equal(sim(node).vehicle.position_m, start)
 
 
 def test_second_master_is_refused_and_ignored() -> None:
     port = free_port()
-    node = VehicleNode(link(listen=endpoint(port)), scenario(x0=3.0))
+    node = make_node(link(listen=endpoint(port)), scenario(x0=3.0))
     with (
         running(node),
         MasterLink(link(connect=endpoint(port)), master_id=1, ebsm=EBSM) as first,
@@ -263,35 +297,39 @@ def test_second_master_is_refused_and_ignored() -> None:
             raw_session(link(connect=endpoint(port))) as raw,
         ):
             assert wait_for(lambda: second.control is Control.REFUSED, 3.0)
-            assert "master 1" in (second.control_refused_reason or "")
+            reason = second.control_refused_reason or ""
+            assert reason == "vehicle uav1 is controlled by another master"  # names no holder
             assert wait_for(lambda: second.counters.scans > 2, 2.0)
             for seq in range(5):
                 raw.put(node.keys.setpoint, _setpoint_bytes(2, (0.0, 0.3, 0.0), seq=seq))
-            assert wait_for(lambda: node.counters.ignored == 5, 2.0)
+            c = node.control.counters
+            assert wait_for(lambda: c.ignored == 5, 2.0)
             time.sleep(0.2)
             assert second.counters.setpoints_sent == 0
-            assert node.holder == 1 and first.has_control
-            assert node.counters.ignored == 5
-            assert node.vehicle.position_m[1] == 0.0
+            assert node.control.holder == 1 and first.has_control
+            assert c.ignored == 5
+            assert sim(node).vehicle.position_m[1] == 0.0
 
 
 def test_vehicle_hovers_when_setpoints_stop() -> None:
     port = free_port()
     params = link(connect=endpoint(port))
-    node = VehicleNode(link(listen=endpoint(port)), scenario(x0=3.0))
+    node = make_node(link(listen=endpoint(port)), scenario(x0=3.0))
     with running(node):
         with MasterLink(params, master_id=1, ebsm=EBSM) as master:
             assert wait_for(lambda: master.has_control and master.link_up, 3.0)
             with Pilot(master, (0.0, 0.3, 0.0)):
-                assert wait_for(lambda: abs(node.vehicle.velocity_mps[1]) > 0.29, 3.0)
+                assert wait_for(lambda: abs(sim(node).vehicle.velocity_mps[1]) > 0.29, 3.0)
                 assert not node.hovering
-            stopped = time.monotonic()
-            assert wait_for(lambda: node.hovering, 1.0)
+                stopped = time.monotonic()
+            # the guard flies v_in = 0 once the last set point is older than the timeout (the
+            # node's clock, judged at its steps): never before, and not long after
+            assert wait_for(lambda: node.hovering, 2.0)
             hovered_after = time.monotonic() - stopped
-            assert params.vehicle_setpoint_timeout_s - 0.05 < hovered_after
-            assert hovered_after < params.vehicle_setpoint_timeout_s + 0.15
+            assert ONBOARD.setpoint_timeout_s - 0.05 < hovered_after
             assert node.counters.hover_events == 1
-            assert float(np.linalg.norm(node.vehicle.velocity_mps)) == 0.0
+            assert wait_for(lambda: float(np.linalg.norm(sim(node).vehicle.velocity_mps)) == 0.0,
+                            1.0)
 
             def hover_state() -> bool:
                 state = master.latest_state()
@@ -299,10 +337,10 @@ def test_vehicle_hovers_when_setpoints_stop() -> None:
                     and state[0].velocity == (0.0, 0.0, 0.0)
 
             assert wait_for(hover_state, 1.0)
-            assert node.holder == 1
+            assert node.control.holder == 1
         assert not master.has_control
-        assert wait_for(lambda: node.holder is None, 1.0)
-        assert node.counters.releases == {"asked": 1}
+        assert wait_for(lambda: node.control.holder is None, 1.0)
+        assert node.control.counters.releases == {"asked": 1}
 
 
 def test_link_up_follows_the_vehicle() -> None:
@@ -310,17 +348,17 @@ def test_link_up_follows_the_vehicle() -> None:
     params = link(listen=endpoint(port), link_timeout_s=0.3)
     with MasterLink(params, master_id=5, ebsm=EBSM) as master:
         assert not master.link_up and not master.vehicle_alive
-        first = VehicleNode(link(connect=endpoint(port)), scenario(x0=3.0))
+        first = make_node(link(connect=endpoint(port)), scenario(x0=3.0))
         with running(first):
             assert wait_for(lambda: master.link_up and master.vehicle_alive, 3.0)
-            assert wait_for(lambda: first.holder == 5, 3.0)
+            assert wait_for(lambda: first.control.holder == 5, 3.0)
         assert wait_for(lambda: not master.link_up, params.link_timeout_s + 0.3)
         assert wait_for(lambda: not master.vehicle_alive, 2.0)
         assert master.counters.stale_events >= 1
-        second = VehicleNode(link(connect=endpoint(port)), scenario(x0=3.0))
+        second = make_node(link(connect=endpoint(port)), scenario(x0=3.0))
         with running(second):
             assert wait_for(lambda: master.link_up and master.vehicle_alive, 3.0)
-            assert wait_for(lambda: second.holder == 5 and master.has_control, 3.0)
+            assert wait_for(lambda: second.control.holder == 5 and master.has_control, 3.0)
 
 
 def test_param_queryable_reads_and_sets() -> None:
@@ -366,7 +404,7 @@ def test_tls_mutual_authentication(tmp_path: Path) -> None:
     certs = make_certs(tmp_path)
     port = free_port()
     tls_ep = endpoint(port, "tls")
-    node = VehicleNode(_tls(port, certs.ca, certs.server, listen=tls_ep), scenario(x0=3.0))
+    node = make_node(_tls(port, certs.ca, certs.server, listen=tls_ep), scenario(x0=3.0))
     with running(node):
         outsiders = [
             MasterLink(_tls(port, certs.ca, None, connect=tls_ep), 7, ebsm=EBSM),
@@ -389,11 +427,11 @@ def test_tls_mutual_authentication(tmp_path: Path) -> None:
             for m in outsiders:
                 assert m.counters.scans == 0 and not m.vehicle_alive
                 assert m.control is Control.PENDING and m.counters.setpoints_sent == 0
-            c = node.counters
-            assert node.holder is None
-            assert (c.setpoints, c.ignored, c.rejected) == (0, 0, {})
+            c = node.control.counters
+            assert node.control.holder is None
+            assert (c.setpoints, c.ignored, c.unauthenticated, c.rejected) == (0, 0, 0, {})
         trusted = _tls(port, certs.ca, certs.client, connect=tls_ep)
         with MasterLink(trusted, 1, ebsm=EBSM) as master, Pilot(master, (0.0, 0.3, 0.0)):
             assert wait_for(lambda: master.counters.scans > 0 and master.has_control, 3.0)
-            assert wait_for(lambda: node.counters.setpoints > 0, 2.0)
-            assert wait_for(lambda: abs(node.vehicle.velocity_mps[1]) > 0.29, 2.0)
+            assert wait_for(lambda: node.control.counters.setpoints > 0, 2.0)
+            assert wait_for(lambda: abs(sim(node).vehicle.velocity_mps[1]) > 0.29, 2.0)

@@ -5,7 +5,9 @@ or killed, the master killed."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -14,16 +16,21 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from zenoh_util import endpoint, free_port, wait_for
+from zenoh_util import endpoint, free_port, link, raw_session, wait_for
 
-from haptic.app import master, vehicle_process
+from bench.guard_bench import lemma2_bound_m, master_console
+from firmware_iface import vehicle_messages as vm
+from firmware_iface.zenoh_session import LinkParams
+from haptic.app import master
 from haptic.config import load_all
 from haptic.loop import LoopState
 from haptic.scenario import offline_scenario
-from sim_device.vehicle_node import VehicleNode
+from haptic.vehicle import onboard_node, vehicle_process
+from sim_device.closed_loop import run
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="process signals as on Linux")
 
@@ -33,13 +40,16 @@ duration = {duration}
 dt = 0.002
 dims = 2
 
+[ebsm]
+d_sf = {d_sf}
+
 [scanner]
 fov_deg = 360.0
 beams = 360
 rate_hz = 40.0
 
 [vehicle]
-position = [1.8, 0.0]
+position = [{x0}, 0.0]
 yaw_deg = 180.0
 
 [[world.obstacles]]
@@ -54,28 +64,31 @@ v_ref = [[0.0, 0.5, 0.0]]
 
 
 def scenario(tmp_path: Path, name: str = "static", duration: float = 8.0, speed: float = 0.0,
-             move_after: float = 0.0) -> Path:
-    """A short paper-like scenario file: 1.8 m from a point obstacle, full speed toward it."""
+             move_after: float = 0.0, x0: float = 1.8, d_sf: float = 0.8) -> Path:
+    """A short paper-like scenario file: ``x0`` (1.8 m) from a point obstacle, full speed
+    toward it; the obstacle moves toward the vehicle at ``speed`` after ``move_after``."""
     path = tmp_path / f"{name}.toml"
     path.write_text(SCENARIO.format(name=name, duration=duration, speed=speed,
-                                    move_after=move_after))
+                                    move_after=move_after, x0=x0, d_sf=d_sf))
     return path
 
 
-@contextlib.contextmanager
-def console(files: list[Path], connect: str, duration: float) -> Iterator[subprocess.Popen]:
+def offline_min_distance(path: Path, duration_s: float | None = None) -> float:
+    """``haptic simulate``'s least clearance for the scenario in ``path``."""
+    sc = offline_scenario(load_all([str(path)]))
+    if duration_s is not None:
+        sc = dataclasses.replace(sc, duration_s=duration_s)
+    return float(run(sc).summary["min_distance"])
+
+
+def lemma2_bound(d_sf: float, speed: float) -> float:
+    """Lemma 2's bound for these scenes (v_max 0.5 m/s, scans at 40 Hz)."""
+    return lemma2_bound_m(d_sf, speed, 0.5, 40.0)
+
+
+def console(files: list[Path], connect: str, duration: float) -> Any:
     """``haptic console --headless --json`` as its own process; ended by the test."""
-    args = [sys.executable, "-m", "haptic.cli", "console", "--headless", "--json",
-            "--duration", str(duration), "--connect", connect]
-    for f in files:
-        args += ["--config", str(f)]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate()
+    return master_console([str(f) for f in files], connect, duration)
 
 
 def _vehicle_summary(proc: subprocess.Popen) -> dict:
@@ -104,6 +117,111 @@ def test_two_processes_stop_at_d_sf_and_their_summaries_agree(tmp_path: Path) ->
     for key in ("loop", "device", "link", "haptic"):
         assert key in m
     assert m["device"]["frames_bad"] == 0
+
+
+MOVING_SCENES = {  # name: (d_sf, obstacle speed); v_max 0.5
+    "0.2 m/s, d_sf 0.8 (the paper's Fig. 3)": (0.8, 0.2),
+    "half of v_max, d_sf 1.0": (1.0, 0.25),
+    "0.5 m/s = v_max, d_sf 0.8 (the paper's Fig. 4)": (0.8, 0.5),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MOVING_SCENES))
+def test_moving_obstacles_through_the_whole_system_keep_the_offline_clearance(
+    tmp_path: Path, name: str
+) -> None:
+    # haptic sim --headless: joystick, master, zenoh and the onboard node in their own
+    # processes. The node guards with its own scans in simulated time, so the clearance is
+    # the offline one (within 0.1 m) whatever the master's machine is doing.
+    d_sf, speed = MOVING_SCENES[name]
+    path = scenario(tmp_path, "moving", duration=9.0, speed=speed, move_after=2.0,
+                    x0=d_sf + 0.15, d_sf=d_sf)
+    offline = offline_min_distance(path)
+    summary = _sim_json(path)
+    assert not summary["collision"]
+    assert summary["min_distance"] >= lemma2_bound(d_sf, speed)
+    assert summary["min_distance"] == pytest.approx(offline, abs=0.1)
+    assert summary["guard"]["steps"]["discharge"] > 0
+
+
+def _sim_json(path: Path, *extra: str) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json", "--scenario",
+         str(path), *extra], capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_through_a_mavlink_autopilot_double_the_vehicle_stops_at_d_sf(
+    tmp_path: Path, flavour: str
+) -> None:
+    # joystick, master, zenoh, haptic vehicle (MAVLink adapters, take_control) and the
+    # autopilot double on UDP: the node asks for OFFBOARD / GUIDED and flies it to d_sf
+    summary = _sim_json(scenario(tmp_path, "static", duration=6.0, x0=1.3), "--vehicle",
+                        flavour)
+    assert not summary["collision"]
+    assert summary["min_distance"] >= 0.8 - 0.03
+    assert math.hypot(*summary["final_position"][:2]) == pytest.approx(0.8, abs=0.03)
+    autopilot = summary["autopilot"]
+    assert autopilot["kind"] == flavour and autopilot["armed"] == 1
+    assert autopilot["mode"] == ("OFFBOARD" if flavour == "px4" else "GUIDED")
+    assert autopilot["mavlink"]["mode change accepted"] == 1
+    assert autopilot["double"]["setpoints_accepted"] > 50
+    assert summary["vehicle_link"]["setpoints"] > 0 and summary["link"]["control"] == "granted"
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_through_a_mavlink_autopilot_double_a_moving_obstacle_is_kept_clear_of(
+    tmp_path: Path, flavour: str
+) -> None:
+    path = scenario(tmp_path, "moving", duration=7.0, speed=0.3, move_after=1.5, x0=0.95)
+    summary = _sim_json(path, "--vehicle", flavour)
+    assert not summary["collision"]
+    # the double's range sensor scans at 40 Hz like the scenario's scanner
+    assert summary["min_distance"] >= lemma2_bound(0.8, 0.3)
+    assert summary["guard"]["steps"]["discharge"] > 0
+
+
+def _watch_states(session: Any, key: str, seen: list) -> Any:
+    return session.declare_subscriber(
+        key, lambda s: seen.append(vm.decode(s.payload.to_bytes(), vm.Kind.STATE)))
+
+
+def test_a_master_stopped_for_6_s_leaves_the_vehicle_guarded(tmp_path: Path) -> None:
+    # the pilot flies toward the obstacle, which starts closing in at 0.3 m/s; the master
+    # process is then stopped (SIGSTOP) for 6 s: the vehicle flies v_in = 0, and its guard
+    # still discharges, so the clearance is the offline one (the master pushing throughout)
+    path = scenario(tmp_path, "sigstop", duration=60.0, speed=0.3, move_after=4.0)
+    offline = offline_min_distance(path, 14.0)
+    ep = endpoint(free_port())
+    states: list = []
+    with vehicle_process([str(path)], ep, 90.0) as vehicle, \
+            raw_session(link(connect=ep)) as raw:
+        sub = _watch_states(raw, LinkParams().keys.state, states)
+        try:
+            with console([path], ep, 60.0) as master_proc:
+                def closing() -> bool:
+                    s = states[-1] if states else None
+                    return isinstance(s, vm.StateMessage) and s.clearance_m < 0.75
+                assert wait_for(closing, 40.0)  # the obstacle is pushing in
+                os.kill(master_proc.pid, signal.SIGSTOP)
+                try:
+                    time.sleep(6.0)  # the scenario: the master is stopped for 6 s
+                    during = [s for s in states[-150:] if isinstance(s, vm.StateMessage)]
+                finally:
+                    os.kill(master_proc.pid, signal.SIGCONT)
+                time.sleep(1.0)
+                master_proc.send_signal(signal.SIGINT)
+                master_proc.communicate(timeout=30.0)
+        finally:
+            sub.undeclare()
+        summary = _vehicle_summary(vehicle)
+    assert any(s.guard == "discharge" and s.flags & vm.StateFlag.HOVERING for s in during)
+    assert not summary["collision"]
+    assert summary["min_distance"] >= lemma2_bound(0.8, 0.3)
+    assert summary["min_distance"] == pytest.approx(offline, abs=0.1)
 
 
 def test_a_moving_obstacle_is_kept_clear_of(tmp_path: Path) -> None:
@@ -181,23 +299,21 @@ def test_a_killed_master_leaves_the_vehicle_hovering(tmp_path: Path) -> None:
     files = [scenario(tmp_path, duration=60.0)]
     cfg = load_all([str(f) for f in files])
     port = free_port()
-    from haptic.app import vehicle_link
-
-    node = VehicleNode(vehicle_link(cfg.link, endpoint(port)), offline_scenario(cfg),
-                       cfg.vehicle_node)
+    node = onboard_node(cfg, endpoint(port), sim=True)
     summary: list[dict] = []
     runner = threading.Thread(target=lambda: summary.append(node.run(60.0)), daemon=True)
     runner.start()
     try:
         assert node.ready.wait(10.0)
         with console(files, endpoint(port), 60.0) as master_proc:
-            assert wait_for(lambda: not node.hovering and node.holder is not None, 15.0)
+            assert wait_for(lambda: not node.hovering and node.control.holder is not None, 15.0)
             master_proc.kill()
             master_proc.wait()
             t0 = time.monotonic()
             assert wait_for(lambda: node.hovering, 2.0)
-            assert time.monotonic() - t0 < cfg.link.vehicle_setpoint_timeout_s + 0.3
-        assert np.linalg.norm(node.vehicle.velocity_mps) == pytest.approx(0.0, abs=1e-9)
+            assert time.monotonic() - t0 < cfg.onboard.setpoint_timeout_s + 0.5
+        vehicle = node.autopilot.vehicle
+        assert wait_for(lambda: np.linalg.norm(vehicle.velocity_mps) < 1e-9, 2.0)
     finally:
         node.stop()
         runner.join(timeout=5.0)

@@ -1,0 +1,238 @@
+"""The vehicle side of the ``haptic`` command: ``haptic vehicle`` and ``vehicle-sim`` (the
+onboard node, ``onboard.node``) and ``haptic autopilot-sim`` (the MAVLink autopilot double),
+and starting them as child processes for ``haptic sim``."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from ebsm.geometry import ScanGrid
+from firmware_iface.zenoh_session import LinkParams
+from haptic.config import Config
+from haptic.errors import UserError
+from haptic.processes import interrupt_and_reap
+from haptic.scenario import vehicle_scenario
+from onboard.adapters import AutopilotAdapter, SensorAdapter
+from onboard.node import OnboardNode
+from onboard.sim import SimVehicle
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+READY_TIMEOUT_S = 30.0
+
+
+def _side(link: LinkParams, role: str, endpoints: str | None) -> LinkParams:
+    """``[link]`` for the side that ``role``s ("listen" or "connect"): on ``endpoints`` when
+    given (and nothing the other way), else on the loopback default when neither side is
+    configured, else as configured."""
+    other = "connect" if role == "listen" else "listen"
+    if endpoints is not None:
+        return dataclasses.replace(link, **{role: endpoints, other: ""})
+    if not link.listen and not link.connect:
+        return dataclasses.replace(link, **{role: DEFAULT_ENDPOINT})
+    return link
+
+
+def vehicle_link(link: LinkParams, listen: str | None = None) -> LinkParams:
+    """The vehicle's ``[link]``: it listens (``listen``, or the loopback default)."""
+    return _side(link, "listen", listen)
+
+
+def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
+    """The master's ``[link]``: it connects (``connect``, or the loopback default)."""
+    return _side(link, "connect", connect)
+
+
+@contextlib.contextmanager
+def signals_stop(stop: threading.Event) -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP (the terminal closed) set ``stop`` (main thread only) for
+    the duration of the block."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> OnboardNode:
+    """The onboard node of ``cfg``: its adapters per ``[onboard]`` (both ``sim`` when
+    ``sim``), the vehicle's side of ``[link]`` (listening on ``listen`` when given)."""
+    onboard = cfg.onboard
+    if sim:
+        onboard = dataclasses.replace(onboard, autopilot="sim", sensor="sim")
+    summary_grid = None
+    vehicle: SensorAdapter | AutopilotAdapter
+    if onboard.autopilot == "sim":
+        vehicle = SimVehicle(vehicle_scenario(cfg), onboard.sim_physics_hz)
+        s = cfg.scanner
+        # the guard steps at least as often as the simulated scanner scans
+        scan_hz = s.rate_hz if s.rate_hz > 0 else onboard.sim_physics_hz
+        onboard = dataclasses.replace(onboard, rate_hz=max(onboard.rate_hz, scan_hz))
+        if s.bins > 0:
+            summary_grid = ScanGrid.from_fov(s.fov_deg, s.bins, s.rows, s.fov_el_deg)
+    else:
+        from onboard.mavlink import MavlinkVehicle
+
+        try:
+            vehicle = MavlinkVehicle(cfg.mavlink, cfg.ebsm.scan_timeout,
+                                     ranges_in=onboard.sensor == "mavlink")
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{cfg.source}: [mavlink] signing_key {exc}") from None
+    assert isinstance(vehicle, SensorAdapter) and isinstance(vehicle, AutopilotAdapter)
+    return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, vehicle, vehicle,
+                       summary_grid, catch_up=onboard.autopilot == "sim")
+
+
+def run_vehicle(cfg: Config, duration_s: float | None, listen: str | None = None,
+                quiet: bool = False, sim: bool = False) -> dict:
+    """``haptic vehicle`` (``vehicle-sim`` with ``sim``): serve until ``duration_s`` or a
+    signal; the run summary (SPEC §6)."""
+    node = onboard_node(cfg, listen, sim)
+    stop = threading.Event()
+    with signals_stop(stop):
+        watcher = threading.Thread(target=lambda: (stop.wait(), node.stop()), daemon=True)
+        watcher.start()
+        name = "vehicle-sim" if sim else "vehicle"
+        announcer = threading.Thread(target=_announce_ready, args=(node, name, quiet),
+                                     daemon=True)
+        announcer.start()
+        try:
+            return node.run(duration_s)
+        finally:
+            stop.set()
+
+
+def _announce_ready(node: OnboardNode, name: str, quiet: bool) -> None:
+    if node.ready.wait(READY_TIMEOUT_S) and not quiet:
+        link = node.link
+        print(f"{name}: ready, {link.keys.base} on {link.listen or link.connect}",
+              file=sys.stderr, flush=True)
+
+
+def _await_ready(proc: subprocess.Popen, what: str) -> None:
+    """Wait for a child's ``...: ready`` line on stderr; UserError with its last words when
+    it ends or says nothing in time."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    line = ""
+    while time.monotonic() < deadline and "ready" not in line:
+        ready, _, _ = select.select([proc.stderr], [], [], 0.5)
+        if ready:
+            line = proc.stderr.readline()
+            if not line:
+                break
+        if proc.poll() is not None:
+            break
+    if "ready" not in line:
+        err = (line + (proc.stderr.read() if proc.poll() is not None else "")).strip()
+        raise UserError(f"{what} did not start: {err.splitlines()[-1:]}")
+
+
+def _child(args: list[str], files: list[str]) -> subprocess.Popen:
+    for f in files:
+        args += ["--config", f]
+    return subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"PYTHONUNBUFFERED": "1"})
+
+
+@contextlib.contextmanager
+def vehicle_process(files: list[str], listen: str, duration_s: float | None,
+                    command: str = "vehicle-sim") -> Iterator[subprocess.Popen]:
+    """``haptic vehicle-sim`` (or ``command``, e.g. ``vehicle`` with a MAVLink autopilot) as a
+    child process, ready to serve (for ``duration_s``, or until ended when None); always ended
+    and reaped."""
+    duration = "inf" if duration_s is None else str(duration_s)
+    proc = _child([sys.executable, "-m", "haptic.cli", command, "--listen", listen,
+                   "--duration", duration, "--json"], files)
+    try:
+        _await_ready(proc, "the onboard node")
+        yield proc
+    finally:
+        interrupt_and_reap(proc, 5.0)
+
+
+@contextlib.contextmanager
+def autopilot_process(files: list[str], flavour: str, url: str) -> Iterator[subprocess.Popen]:
+    """``haptic autopilot-sim`` (the MAVLink autopilot double) as a child process, ready, its
+    scene's clock started when the node has taken control; always ended and reaped."""
+    proc = _child([sys.executable, "-m", "haptic.cli", "autopilot-sim", "--flavour", flavour,
+                   "--url", url, "--json", "--world-from-offboard"], files)
+    try:
+        _await_ready(proc, f"the {flavour} autopilot double")
+        yield proc
+    finally:
+        interrupt_and_reap(proc, 5.0)
+
+
+VEHICLES = ("sim", "px4", "ardupilot")
+"""What ``haptic sim --vehicle`` flies: the simulated vehicle, or a MAVLink autopilot double
+behind the onboard node."""
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def summary_of(proc: subprocess.Popen, what: str) -> dict:
+    """Interrupt a child that prints its JSON summary last, and read that summary."""
+    import json
+
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=10.0)
+    try:
+        return json.loads(out.strip().splitlines()[-1])
+    except (json.JSONDecodeError, IndexError):
+        raise UserError(f"{what} gave no summary: {err.strip()[-200:]}") from None
+
+
+@contextlib.contextmanager
+def simulated_vehicle(files: list[str], kind: str, endpoint: str,
+                      duration_s: float | None) -> Iterator[Any]:
+    """The vehicle side of ``haptic sim`` in child processes, ready: ``sim`` is ``haptic
+    vehicle-sim``; ``px4`` and ``ardupilot`` are ``haptic vehicle`` with MAVLink adapters (and
+    ``take_control``) flying ``haptic autopilot-sim`` over UDP on 127.0.0.1. Yields a function
+    that ends them and returns the vehicle's summary (SPEC §6 from whoever simulates the
+    world, plus the node's ``link``, ``guard`` and ``autopilot``)."""
+    if kind == "sim":
+        with vehicle_process(files, endpoint, duration_s) as proc:
+            yield lambda: summary_of(proc, "the simulated vehicle")
+        return
+    import tempfile
+
+    port = free_udp_port()
+    with tempfile.TemporaryDirectory(prefix="haptic-sim-mavlink-") as tmp:
+        override = os.path.join(tmp, "mavlink.toml")
+        with open(override, "w", encoding="utf-8") as fh:
+            fh.write(f'[onboard]\nautopilot = "mavlink"\nsensor = "mavlink"\n\n[mavlink]\n'
+                     f'url = "udpin:127.0.0.1:{port}"\ntake_control = true\n'
+                     "setpoint_rate_hz = 50.0\n")
+        with autopilot_process(files, kind, f"udpout:127.0.0.1:{port}") as double, \
+                vehicle_process([*files, override], endpoint, duration_s, "vehicle") as node:
+
+            def finish() -> dict:
+                # the simulated world stops first: without its node it would fly unguarded
+                world = summary_of(double, f"the {kind} autopilot double")
+                onboard = summary_of(node, "the onboard node")
+                autopilot = onboard.get("autopilot", {}) | {"double": world.get("mavlink", {})}
+                return world | {k: onboard[k] for k in ("link", "guard") if k in onboard} | {
+                    "autopilot": autopilot}
+
+            yield finish

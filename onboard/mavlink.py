@@ -1,0 +1,368 @@
+"""The ``mavlink`` adapters of the onboard node: a PX4 or ArduPilot flight controller over
+MAVLink 2 (pymavlink), as autopilot and range sensor (SPEC §9; the facts behind each rule are
+in ``docs/frames.md`` and the README's "Flying a real vehicle").
+
+- We are an onboard controller: HEARTBEAT at 1 Hz as ``MAV_TYPE_ONBOARD_CONTROLLER`` /
+  ``MAV_AUTOPILOT_INVALID`` from component 191. The autopilot is the first system whose
+  HEARTBEAT names PX4 or ArduPilot (or ``target_system``); its flavour comes from that
+  HEARTBEAT, heartbeats of any other autopilot are counted and ignored.
+- Set points: ``SET_POSITION_TARGET_LOCAL_NED`` in ``MAV_FRAME_LOCAL_NED`` (both autopilots
+  take it), velocity only (``type_mask`` 0x0DC7), the guarded body velocity rotated by the
+  autopilot's yaw from ``ATTITUDE``, at ``setpoint_rate_hz``. Without a recent ATTITUDE the
+  yaw is unknown and the node sends zero velocity, which needs no rotation.
+- Ranges in: ``OBSTACLE_DISTANCE`` and ``DISTANCE_SENSOR`` from the autopilot's system
+  (``firmware_iface.mavlink_ranges``); ranges out: the node's scan as ``OBSTACLE_DISTANCE``
+  when the ranges come from elsewhere, so that the autopilot's own avoidance is a second layer.
+- Modes: never armed, taken off or switched unless ``take_control``; then, after streaming for
+  1 s, OFFBOARD (PX4, ``MAV_CMD_DO_SET_MODE`` 1, 6) or GUIDED (ArduPilot, 1, 4), and the answer
+  is reported. Optional MAVLink 2 signing both ways.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ebsm.scan import Scan
+from firmware_iface import mavlink_link as ml
+from firmware_iface.frames import body_flu_to_ned, ned_to_body_flu, ned_to_enu
+from firmware_iface.mavlink_ranges import (
+    RangeError,
+    SectorRing,
+    obstacle_distance_fields,
+    scan_from_obstacle_distance,
+)
+from onboard.adapters import (
+    ARMED_UNKNOWN,
+    AutopilotAdapter,
+    AutopilotStatus,
+    Reading,
+    SensorAdapter,
+)
+from onboard.params import MavlinkParams
+
+STREAM_BEFORE_MODE_S = 1.0
+MODE_RETRY_S = 2.0
+HEARTBEAT_PERIOD_S = 1.0
+REOPEN_S = 1.0
+NOT_AUTOPILOTS = (6, 18)  # MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER
+
+
+def _count(table: dict[str, int], reason: str) -> None:
+    table[reason] = table.get(reason, 0) + 1
+
+
+class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
+    """A flight controller on a pymavlink connection; ``ranges_in`` when the node's ranges
+    come from it (``[onboard] sensor = "mavlink"``)."""
+
+    def __init__(self, params: MavlinkParams, scan_timeout_s: float, ranges_in: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.params = params
+        self.ranges_in = ranges_in
+        self.clock = clock
+        self.key = ml.signing_key(params.signing_key) if params.signing_key else None
+        self.conn: Any = None
+        self.counts: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}
+        self._t0 = clock()
+        self._now = self._t0
+        self._target: tuple[int, int] | None = None
+        self._flavour = ""
+        self._mode = ""
+        self._custom_mode = 0
+        self._armed = ARMED_UNKNOWN
+        self._heartbeat_s = -math.inf
+        self._lost = False
+        self._yaw: float | None = None
+        self._yaw_s = -math.inf
+        self._velocity_ned: tuple[float, float, float] | None = None
+        self._position_ned: tuple[float, float, float] | None = None
+        self._v_cmd = np.zeros(3)
+        self._next_heartbeat = -math.inf
+        self._next_setpoint = -math.inf
+        self._next_obstacle = -math.inf
+        self._stream_since: float | None = None
+        self._mode_asked_s = -math.inf
+        self._note = ""
+        self._ring = SectorRing(scan_timeout_s)
+        self._ring_dirty = False
+        self._scan: Scan | None = None
+        self._scan_s = 0.0
+        self._seq = -1
+        self._out_scan: Scan | None = None
+        self._reopen_at = 0.0
+
+    def open(self) -> None:
+        """Open the connection (a serial device or a socket; errors retry in :meth:`poll`)."""
+        try:
+            self.conn = ml.connect(self.params.url, self.params.source_system,
+                                   self.params.source_component, self.params.baud, self.key)
+        except Exception as exc:
+            self.conn = None
+            self._note = f"cannot open {self.params.url}: {exc}"
+            _count(self.counts, "open failures")
+
+    def close(self) -> None:
+        """Send a last zero set point (when an autopilot is known) and close."""
+        conn = self.conn
+        if conn is not None and self._target is not None:
+            self._v_cmd = np.zeros(3)
+            with contextlib.suppress(Exception):
+                self._send_setpoint(self.clock())
+        self.conn = None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:
+                _count(self.counts, "close failures")
+
+    # --- receiving ------------------------------------------------------------------------
+
+    def poll(self, now_s: float, dt_s: float) -> None:
+        self._now = now_s
+        if self.conn is None:
+            if now_s >= self._reopen_at:
+                self._reopen_at = now_s + REOPEN_S
+                self.open()
+            return
+        try:
+            for msg in ml.drain(self.conn, self.params.max_messages_per_step):
+                self._handle(msg, now_s)
+            if self._ring_dirty:
+                self._ring_dirty = False
+                ring = self._ring.scan(now_s)
+                if ring is not None:
+                    self._new_scan(ring, now_s)
+            self._send_due(now_s)
+        except (OSError, ConnectionError) as exc:
+            self._note = f"link lost: {exc}"
+            _count(self.counts, "link errors")
+            self.close()
+
+    def _handle(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            reason = str(getattr(msg, "reason", "bad data"))
+            _count(self.rejected, "invalid signature" if "signature" in reason.lower()
+                   else "bad data")
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == (self.params.source_system, self.params.source_component):
+            return  # our own, echoed by a router
+        if kind == "HEARTBEAT":
+            self._heartbeat(msg, src, now)
+            return
+        if self._target is None:
+            _count(self.counts, "messages before the autopilot's heartbeat")
+            return
+        if src[0] != self._target[0]:
+            _count(self.counts, "messages from other systems")
+            return
+        handler = self._HANDLERS.get(kind)
+        if handler is not None:
+            try:
+                handler(self, msg, now)
+            except (ValueError, TypeError, OverflowError) as exc:
+                _count(self.rejected, f"{kind.lower()} unreadable ({type(exc).__name__})")
+
+    def _heartbeat(self, msg: Any, src: tuple[int, int], now: float) -> None:
+        if msg.autopilot not in ml.FLAVOURS or msg.type in NOT_AUTOPILOTS:
+            return  # a ground station, another companion, a gimbal...
+        wanted = self.params.target_system
+        if self._target is None and wanted in (0, src[0]):
+            self._target = src
+        if src != self._target:
+            _count(self.rejected, "heartbeat of a second autopilot")
+            return
+        if self._lost:
+            self._lost = False
+            _count(self.counts, "autopilot returned")
+        self._flavour = ml.FLAVOURS[msg.autopilot]
+        self._custom_mode = int(msg.custom_mode)
+        self._mode = ml.mode_name(self._flavour, self._custom_mode)
+        self._armed = 1 if msg.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED else 0
+        self._heartbeat_s = now
+        _count(self.counts, "heartbeats")
+
+    def _attitude(self, msg: Any, now: float) -> None:
+        yaw = float(msg.yaw)
+        if not math.isfinite(yaw):
+            _count(self.rejected, "attitude not finite")
+            return
+        self._yaw, self._yaw_s = yaw, now
+
+    def _local_position(self, msg: Any, now: float) -> None:
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        if not all(math.isfinite(v) for v in vals):
+            _count(self.rejected, "local position not finite")
+            return
+        self._position_ned = (float(msg.x), float(msg.y), float(msg.z))
+        self._velocity_ned = (float(msg.vx), float(msg.vy), float(msg.vz))
+
+    def _obstacle_distance(self, msg: Any, now: float) -> None:
+        if not self.ranges_in:
+            return
+        try:
+            scan, zeros = scan_from_obstacle_distance(
+                msg.distances, msg.increment, msg.increment_f, msg.angle_offset,
+                msg.min_distance, msg.max_distance, msg.frame, self._fresh_yaw(now))
+        except RangeError as exc:
+            _count(self.rejected, f"obstacle_distance: {exc}")
+            return
+        if zeros:
+            self.rejected["obstacle_distance: 0 cm readings"] = (
+                self.rejected.get("obstacle_distance: 0 cm readings", 0) + zeros)
+        self._new_scan(scan, now)
+
+    def _distance_sensor(self, msg: Any, now: float) -> None:
+        if not self.ranges_in:
+            return
+        try:
+            zeros = self._ring.update(msg.orientation, msg.current_distance, msg.min_distance,
+                                      msg.max_distance, now)
+        except RangeError as exc:
+            _count(self.rejected, f"distance_sensor: {exc}")
+            return
+        if zeros:
+            _count(self.rejected, "distance_sensor: 0 cm reading")
+        self._ring_dirty = True
+
+    def _command_ack(self, msg: Any, now: float) -> None:
+        if msg.command == ml.MAV_CMD_DO_SET_MODE:
+            result = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported",
+                      4: "failed"}.get(msg.result, f"result {msg.result}")
+            self._note = f"mode change {result}"
+            _count(self.counts, f"mode change {result}")
+
+    def _statustext(self, msg: Any, now: float) -> None:
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+        self._note = "autopilot: " + text.rstrip("\x00")
+
+    _HANDLERS: ClassVar[dict[str, Callable[[MavlinkVehicle, Any, float], None]]] = {
+        "ATTITUDE": _attitude,
+        "LOCAL_POSITION_NED": _local_position,
+        "OBSTACLE_DISTANCE": _obstacle_distance,
+        "DISTANCE_SENSOR": _distance_sensor,
+        "COMMAND_ACK": _command_ack,
+        "STATUSTEXT": _statustext,
+    }
+
+    def _new_scan(self, scan: Scan, now: float) -> None:
+        self._scan, self._scan_s = scan, now
+        self._seq += 1
+
+    def _fresh_yaw(self, now: float) -> float | None:
+        return self._yaw if now - self._yaw_s < self.params.attitude_timeout_s else None
+
+    # --- sending --------------------------------------------------------------------------
+
+    def _send_due(self, now: float) -> None:
+        mav = self.conn.mav
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+            mav.heartbeat_send(ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0,
+                               ml.MAV_STATE_ACTIVE)
+        if self._target is None:
+            return
+        alive = now - self._heartbeat_s < self.params.heartbeat_timeout_s
+        if not alive and not self._lost and math.isfinite(self._heartbeat_s):
+            self._lost = True
+            _count(self.counts, "autopilot lost")
+        if (self._out_scan is not None and self.params.obstacle_rate_hz > 0
+                and now >= self._next_obstacle):
+            self._next_obstacle = now + 1.0 / self.params.obstacle_rate_hz
+            fields = obstacle_distance_fields(self._out_scan)
+            mav.obstacle_distance_send(int((now - self._t0) * 1e6), 0, fields["distances"],
+                                       fields["increment"], fields["min_distance"],
+                                       fields["max_distance"], fields["increment_f"],
+                                       fields["angle_offset"], fields["frame"])
+            _count(self.counts, "obstacle_distance sent")
+        if self.params.take_control and alive:
+            self._take_control(now)
+
+    def _send_setpoint(self, now: float) -> None:
+        yaw = self._fresh_yaw(now)
+        v = self._v_cmd
+        if yaw is None:
+            if np.any(v):
+                _count(self.counts, "zero sent: yaw unknown")
+            ned = (0.0, 0.0, 0.0)
+        else:
+            ned = body_flu_to_ned((float(v[0]), float(v[1]), float(v[2])), yaw)
+        sysid, compid = self._target or (self.params.target_system, self.params.target_component)
+        self.conn.mav.set_position_target_local_ned_send(
+            int((now - self._t0) * 1000.0) & 0xFFFFFFFF, sysid, compid,
+            ml.MAV_FRAME_LOCAL_NED, ml.VELOCITY_ONLY_MASK, 0.0, 0.0, 0.0, *ned, 0.0, 0.0, 0.0,
+            0.0, 0.0)
+        if self._stream_since is None:
+            self._stream_since = now
+        _count(self.counts, "setpoints sent")
+
+    def _take_control(self, now: float) -> None:
+        if ml.offboard_mode(self._flavour, self._custom_mode):
+            return
+        streamed = self._stream_since is not None and now - self._stream_since >= (
+            STREAM_BEFORE_MODE_S)
+        if not streamed or now - self._mode_asked_s < MODE_RETRY_S:
+            return
+        self._mode_asked_s = now
+        main = ml.PX4_OFFBOARD if self._flavour == "px4" else ml.ARDUCOPTER_GUIDED
+        assert self._target is not None
+        self.conn.mav.command_long_send(self._target[0], self._target[1], ml.MAV_CMD_DO_SET_MODE,
+                                        0, ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, 0, 0, 0, 0,
+                                        0)
+        self._note = "OFFBOARD requested" if self._flavour == "px4" else "GUIDED requested"
+        _count(self.counts, "mode requests")
+
+    # --- the node's side ------------------------------------------------------------------
+
+    def reading(self) -> Reading | None:
+        if not self.ranges_in or self._scan is None:
+            return None
+        return Reading(self._scan, self._now - self._scan_s, self._seq)
+
+    def command(self, v_body_mps: np.ndarray, now_s: float) -> None:
+        """The guarded velocity; sent at once when a set point is due (not one step late)."""
+        self._v_cmd = np.asarray(v_body_mps, dtype=float).copy()
+        if self.conn is None or self._target is None or now_s < self._next_setpoint:
+            return
+        period = 1.0 / self.params.setpoint_rate_hz
+        # due on a fixed grid; a late step sends at once and the grid moves on
+        self._next_setpoint = max(self._next_setpoint + period, now_s + 0.5 * period)
+        try:
+            self._send_setpoint(now_s)
+        except (OSError, ConnectionError) as exc:
+            self._note = f"link lost: {exc}"
+            _count(self.counts, "link errors")
+            self.close()
+
+    def ranges_out(self, scan: Scan, now_s: float) -> None:
+        if not self.ranges_in:
+            self._out_scan = scan
+
+    def status(self) -> AutopilotStatus:
+        now = self._now
+        alive = self._target is not None and now - self._heartbeat_s < (
+            self.params.heartbeat_timeout_s)
+        yaw = self._fresh_yaw(now)
+        velocity = position = None
+        if self._velocity_ned is not None and yaw is not None:
+            velocity = ned_to_body_flu(self._velocity_ned, yaw)
+        if self._position_ned is not None:
+            position = ned_to_enu(self._position_ned)
+        return AutopilotStatus(
+            kind=self._flavour or "none", alive=alive, mode=self._mode, armed=self._armed,
+            offboard=alive and ml.offboard_mode(self._flavour, self._custom_mode),
+            velocity_body=velocity, position_world=position, note=self._note,
+        )
+
+    def stats(self) -> dict[str, Any]:
+        return {"mavlink": dict(self.counts), "mavlink_rejected": dict(self.rejected),
+                "note": self._note, "target": None if self._target is None else list(
+                    self._target)}

@@ -1,0 +1,278 @@
+"""The onboard node (``haptic vehicle``, SPEC §9): the guard where the sensor is.
+
+At ``[onboard] rate_hz`` the node polls its adapters, builds the boundary from its own freshest
+scan, and sends the autopilot ``v_cmd = guard(v_in, boundary)`` (``ebsm.guard``): the master's
+latest accepted set point while fresh, else 0, so that a hovering vehicle still discharges away
+from an obstacle that closes in; a stale scan of its own gives zero velocity. The master is one
+link and one busy PC away; the node does not depend on it for safety.
+
+Toward the master the node owns the zenoh side (SPEC §7): scan summaries out, set points in
+(``onboard.control``: control arbitration bound to the grant's key), state out (with the
+guard's status, ``v_cmd`` and the nearest range), liveliness, and a queryable with its
+``[ebsm]``, which is authoritative: the master compares its own with it at connect.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
+from ebsm.params import EbsmParams
+from ebsm.scan import Scan, summarize
+from firmware_iface import vehicle_messages as vm
+from firmware_iface.realtime import TickStats, run_fixed_rate
+from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
+from onboard.adapters import Adapter, AutopilotAdapter, SensorAdapter
+from onboard.control import ControlArbiter
+from onboard.params import OnboardParams
+
+ZERO3 = np.zeros(3)
+
+
+@dataclasses.dataclass
+class NodeCounters:
+    """What the node did (beyond the arbitration's own counts)."""
+
+    scans: int = 0
+    states: int = 0
+    hover_events: int = 0
+    boundary_failures: int = 0
+    guard: dict[str, int] = dataclasses.field(default_factory=lambda: dict.fromkeys(STATUSES, 0))
+
+
+class OnboardNode:
+    """One vehicle's guard and zenoh side; :meth:`run` blocks until :meth:`stop`, a duration
+    or an exception. ``catch_up`` (simulated adapters) replays missed steps in simulated time
+    instead of skipping them."""
+
+    def __init__(
+        self,
+        link: LinkParams,
+        ebsm: EbsmParams,
+        onboard: OnboardParams,
+        sensor: SensorAdapter,
+        autopilot: AutopilotAdapter,
+        summary_grid: ScanGrid | None = None,
+        catch_up: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.link = link
+        self.ebsm = ebsm
+        self.params = onboard
+        self.sensor = sensor
+        self.autopilot = autopilot
+        self.summary_grid = summary_grid
+        self.catch_up = catch_up
+        self.clock = clock
+        self.keys = link.keys
+        self.control = ControlArbiter(link.vehicle, onboard.control_release_s,
+                                      onboard.setpoint_timeout_s, clock)
+        self.counters = NodeCounters()
+        self.stats = TickStats(1.0 / onboard.rate_hz)
+        self.ready = threading.Event()
+        self._stop = threading.Event()
+        self._clock_id = clock_id()
+        self._boundary: Boundary | None = None
+        self._reading_seq = -1
+        self._last: GuardStep | None = None
+        self._had_setpoint = False
+        self._scan_seq = 0
+        self._state_seq = 0
+        self._state_every = max(1, round(onboard.rate_hz / onboard.state_rate_hz))
+        self._steps = 0
+        self._scan_pub: Any = None
+        self._state_pub: Any = None
+
+    @property
+    def adapters(self) -> list[Adapter]:
+        """The distinct adapters (one object may be sensor and autopilot)."""
+        return [self.sensor] if self.sensor is self.autopilot else [self.sensor, self.autopilot]
+
+    @property
+    def last_step(self) -> GuardStep | None:
+        """The guard's latest step."""
+        return self._last
+
+    @property
+    def hovering(self) -> bool:
+        """True while the guard has no fresh set point (v_in = 0)."""
+        last = self._last
+        return last is None or last.status in (NO_SETPOINT, SENSOR_STALE) or not self._had_setpoint
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return after the current step."""
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        """Serve for ``duration_s`` seconds (None or infinity: until :meth:`stop`); the summary
+        (SPEC §6 from a simulated vehicle, plus ``link``, ``guard`` and ``autopilot``)."""
+        duration = None if duration_s is None or not math.isfinite(duration_s) else duration_s
+        opened: list[Adapter] = []
+        try:
+            for adapter in self.adapters:
+                adapter.open()
+                opened.append(adapter)
+            with open_session(self.link) as session:
+                entities = self._declare(session)
+                self.ready.set()
+                try:
+                    self._loop(duration)
+                finally:
+                    self.ready.clear()
+                    self._safe_stop()
+                    for e in reversed(entities):
+                        e.undeclare()
+            return self.summary()
+        finally:
+            for adapter in reversed(opened):
+                adapter.close()
+
+    def _declare(self, session: zenoh.Session) -> list[Any]:
+        k = self.keys
+        live = session.liveliness()
+        pub = dict(express=True, priority=zenoh.Priority.REAL_TIME,
+                   congestion_control=zenoh.CongestionControl.DROP)
+        self._scan_pub = session.declare_publisher(k.scan, **pub)
+        self._state_pub = session.declare_publisher(k.state, **pub)
+        return [
+            self._scan_pub, self._state_pub,
+            session.declare_subscriber(k.setpoint, self._on_setpoint),
+            session.declare_queryable(k.control, self._on_control),
+            session.declare_queryable(k.onboard, self._on_onboard),
+            live.declare_subscriber(k.alive("master") + "/*", self._on_master_alive,
+                                    history=True),
+            live.declare_token(k.alive("vehicle")),
+        ]
+
+    def _loop(self, duration_s: float | None) -> None:
+        rate = self.params.rate_hz
+        catchup = round(self.params.sim_catchup_s * rate) if self.catch_up else 0
+        run_fixed_rate(self.step, rate, self._stop.is_set, 0.0, duration_s, self.stats,
+                       max_catchup=catchup, clock=self.clock)
+
+    def step(self, now_s: float, dt_s: float) -> GuardStep:
+        """One guard step at ``now_s`` (the node's clock) after ``dt_s`` of (simulated) time."""
+        for adapter in self.adapters:
+            adapter.poll(now_s, dt_s)
+        reading = self.sensor.reading()
+        if reading is not None and reading.seq != self._reading_seq:
+            self._reading_seq = reading.seq
+            self._new_scan(reading.scan, now_s)
+        fresh = reading is not None and reading.age_s < self.ebsm.scan_timeout
+        v_in = self.control.setpoint(now_s)
+        if v_in is None and self._had_setpoint:
+            self.counters.hover_events += 1
+        self._had_setpoint = v_in is not None
+        hint = () if self._last is None else self._last.active
+        result = guard(v_in, self._boundary if fresh else None, hint)
+        self.autopilot.command(result.v_cmd, now_s)
+        self._last = result
+        self.counters.guard[result.status] += 1
+        if self._steps % self._state_every == 0:
+            self._publish_state(result, now_s)
+        self._steps += 1
+        return result
+
+    def _new_scan(self, scan: Scan, now_s: float) -> None:
+        try:
+            self._boundary = build_boundary(scan, self.ebsm)
+        except Exception:
+            self._boundary = None
+            self.counters.boundary_failures += 1
+        summary = scan if self.summary_grid is None else summarize(scan, self.summary_grid)
+        msg = vm.ScanMessage(time.monotonic_ns(), self._scan_seq, summary)
+        self._scan_seq += 1
+        if self._scan_pub is not None:
+            self._scan_pub.put(vm.encode_scan(msg))
+        self.counters.scans += 1
+        self.autopilot.ranges_out(scan, now_s)
+
+    def _publish_state(self, result: GuardStep, now_s: float) -> None:
+        status = self.autopilot.status()
+        flags = 0
+        velocity = status.velocity_body or (0.0, 0.0, 0.0)
+        position = status.position_world or (math.nan, math.nan, math.nan)
+        if status.position_world is not None:
+            flags |= vm.StateFlag.HAS_POSITION
+        if math.isfinite(status.clearance_m):
+            flags |= vm.StateFlag.HAS_CLEARANCE
+        if result.status == SENSOR_STALE:
+            flags |= vm.StateFlag.SENSOR_STALE
+        if self.hovering:
+            flags |= vm.StateFlag.HOVERING
+        if status.alive:
+            flags |= vm.StateFlag.AUTOPILOT_ALIVE
+        if status.offboard:
+            flags |= vm.StateFlag.OFFBOARD
+        boundary = self._boundary
+        nearest = math.inf if boundary is None else boundary.nearest_lambda_m
+        msg = vm.StateMessage(
+            time.monotonic_ns(), self._state_seq, tuple(float(v) for v in velocity),
+            tuple(float(v) for v in position), float(status.clearance_m), int(flags),
+            tuple(float(v) for v in result.v_cmd), float(nearest), result.status,
+            status.kind, status.mode, status.armed,
+        )
+        self._state_seq += 1
+        if self._state_pub is not None:
+            self._state_pub.put(vm.encode_state(msg))
+        self.counters.states += 1
+
+    def _safe_stop(self) -> None:
+        """The last word to the autopilot: zero velocity, for one more step (if it is still
+        there to hear it)."""
+        with contextlib.suppress(Exception):
+            self.autopilot.command(ZERO3.copy(), self.clock())
+            for adapter in self.adapters:
+                adapter.poll(self.clock(), 1.0 / self.params.rate_hz)
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        self.control.on_setpoint(sample.payload.to_bytes(), self.clock())
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        answer = self.control.answer(payload)
+        answer.update(vehicle=self.link.vehicle, clock_id=self._clock_id)
+        query.reply(query.key_expr, json.dumps(answer).encode())
+
+    def _on_onboard(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.description()).encode())
+
+    def description(self) -> dict[str, Any]:
+        """What the onboard queryable answers: the node's ``[ebsm]`` (authoritative),
+        ``[onboard]`` and the wire version."""
+        return {"vehicle": self.link.vehicle, "version": vm.VERSION,
+                "ebsm": dataclasses.asdict(self.ebsm), "onboard": dataclasses.asdict(self.params)}
+
+    def _on_master_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.control.master_gone(str(sample.key_expr).rsplit("/", 1)[-1])
+
+    def summary(self) -> dict[str, Any]:
+        """SPEC §6 keys from a simulated vehicle's adapter, plus ``link`` (set points, scans,
+        states, arbitration), ``guard`` (steps per status) and ``autopilot``."""
+        c = self.counters
+        status = self.autopilot.status()
+        out: dict[str, Any] = {}
+        for adapter in self.adapters:
+            out |= adapter.summary()
+        return out | {
+            "link": self.control.stats() | {"scans": c.scans, "states": c.states,
+                                            "hover_events": c.hover_events},
+            "guard": {"steps": dict(c.guard), "rate_hz": self.stats.report().rate_hz,
+                      "boundary_failures": c.boundary_failures},
+            "autopilot": {"kind": status.kind, "mode": status.mode, "armed": status.armed,
+                          "alive": status.alive, "offboard": status.offboard}
+            | {k: v for a in self.adapters for k, v in a.stats().items()},
+        }
