@@ -17,8 +17,9 @@ Vec3 = tuple[float, float, float]
 
 
 def wrap_pi(angle_rad: float) -> float:
-    """``angle_rad`` in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+    """``angle_rad`` in [-pi, pi) (``%`` can round a hair below -pi up to +pi: folded back)."""
+    a = (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+    return a - 2.0 * math.pi if a >= math.pi else a
 
 
 def flu_to_frd(v: Vec3) -> Vec3:

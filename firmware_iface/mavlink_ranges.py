@@ -96,9 +96,11 @@ def scan_from_obstacle_distance(
         ranges = ranges[::-1]
         first, step = first + step * (n - 1), -step
     first = wrap_pi(first)
-    if n * step >= 2.0 * math.pi - 1e-9:  # a whole turn: start at the bin nearest -180 deg
-        shift = round((first + math.pi) / step) % n
-        ranges, first = np.roll(ranges, shift), wrap_pi(first - shift * step)
+    if n * step >= 2.0 * math.pi - 1e-9:  # a whole turn: start at the first bin from -180 deg
+        shift = math.floor((first + math.pi) / step + 1e-9) % n
+        ranges, first = np.roll(ranges, shift), first - shift * step
+        if first < -math.pi - 1e-9:
+            ranges, first = np.roll(ranges, -1), first + step
     grid = ScanGrid(first + step * np.arange(n), np.zeros(1))
     return Scan(grid, ranges[None, :], min_cm / 100.0, max_cm / 100.0), zeros
 

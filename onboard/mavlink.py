@@ -164,6 +164,10 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
         if src[0] != self._target[0]:
             _count(self.counts, "messages from other systems")
             return
+        if src != self._target and kind not in self._ANY_COMPONENT:
+            # the vehicle's attitude and position are the autopilot's word, not a gimbal's
+            _count(self.counts, f"{kind.lower()} from another component")
+            return
         handler = self._HANDLERS.get(kind)
         if handler is not None:
             try:
@@ -244,6 +248,10 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
         self._note = "autopilot: " + text.rstrip("\x00")
 
+    _ANY_COMPONENT: ClassVar[frozenset[str]] = frozenset(
+        {"OBSTACLE_DISTANCE", "DISTANCE_SENSOR", "STATUSTEXT"})
+    """What any component of the autopilot's system may say (range sensors, its texts)."""
+
     _HANDLERS: ClassVar[dict[str, Callable[[MavlinkVehicle, Any, float], None]]] = {
         "ATTITUDE": _attitude,
         "LOCAL_POSITION_NED": _local_position,
@@ -273,6 +281,7 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
         alive = now - self._heartbeat_s < self.params.heartbeat_timeout_s
         if not alive and not self._lost and math.isfinite(self._heartbeat_s):
             self._lost = True
+            self._stream_since = None  # a returning autopilot gets a fresh second of set points
             _count(self.counts, "autopilot lost")
         if (self._out_scan is not None and self.params.obstacle_rate_hz > 0
                 and now >= self._next_obstacle):
@@ -295,13 +304,14 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
             ned = (0.0, 0.0, 0.0)
         else:
             ned = body_flu_to_ned((float(v[0]), float(v[1]), float(v[2])), yaw)
-        sysid, compid = self._target or (self.params.target_system, self.params.target_component)
+        assert self._target is not None
+        sysid, compid = self._target
         self.conn.mav.set_position_target_local_ned_send(
             int((now - self._t0) * 1000.0) & 0xFFFFFFFF, sysid, compid,
             ml.MAV_FRAME_LOCAL_NED, ml.VELOCITY_ONLY_MASK, 0.0, 0.0, 0.0, *ned, 0.0, 0.0, 0.0,
             0.0, 0.0)
-        if self._stream_since is None:
-            self._stream_since = now
+        if self._stream_since is None and now - self._heartbeat_s < self.params.heartbeat_timeout_s:
+            self._stream_since = now  # streaming to an autopilot that hears us
         _count(self.counts, "setpoints sent")
 
     def _take_control(self, now: float) -> None:
