@@ -1,29 +1,30 @@
-"""Euclidean projection onto ``{v : A v <= b, |v| <= R}``, exact, for the halfspace shape.
+"""The halfspace shape's sets and projections (SPEC §2): the admissible set of a boundary,
+settled once per scan, and the exact Euclidean projection onto it each tick.
 
-The polytope part is a dual active-set method (Goldfarb and Idnani 1983) specialised to the
-identity Hessian: it starts from the unconstrained point and adds the most violated
-constraint until none is, so its cost is a few matrix-vector products over all bearings and
-tiny (at most 3 x 3) solves. The ball ``|v| <= R`` is handled exactly through the
-parametrisation ``argmin_{P∩B} |v - x| = proj_P(s x)`` for the ``s`` in (0, 1] at which the
-norm reaches ``R`` (the Lagrangian of the ball constraint scales the target point).
+The core, the projection onto ``{A v <= b, |v| <= R}``, is ``ebsm.polytope`` (a dual
+active-set method with the ball handled exactly) or its compiled twin ``ebsm._kernel``, which
+gives identical results. Here: which set a boundary projects onto (the set itself, the
+measured rows' when assumptions conflict, or the tie set of the least violation within the
+no-approach cone when measurements conflict), the yielding of assumptions, and the
+least-violation fallback.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Sequence
+from types import ModuleType
 
 import numpy as np
 
+from ebsm import polytope
 from ebsm.geometry import TWO_PI
 
 FREE, PROJECTED, YIELDED, INFEASIBLE = "free", "projected", "yielded", "infeasible"
-_MAX_STEPS = 400
 _MAX_NEWTON_STEPS = 50
 _MAX_ROOT_STEPS = 80
-_FAR = 1e3
-"""Commands beyond this many times the radius are projected at their own rounding scale."""
 _RELAX_PAD = 1e-9
 """m/s (relative to max(1, R)): a raised assumption is raised this much more than the least
 value the measurements allow, so that rounding cannot make the two conflict."""
@@ -43,144 +44,36 @@ class Projection:
     status: str
 
 
-def _dot(a: list[float], b: list[float]) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+def _kernel() -> ModuleType:
+    """The compiled twin of ``ebsm.polytope`` when built (``EBSM_KERNEL=python`` forces the
+    Python one: the two give identical results)."""
+    if os.environ.get("EBSM_KERNEL", "") != "python":
+        try:
+            from ebsm import _kernel as compiled
+        except ImportError:
+            pass
+        else:
+            return compiled
+    return polytope
 
 
-def _gram_solve(normals: list[list[float]], a: list[float]) -> list[float] | None:
-    """``(N N')^{-1} N a`` for at most three active normals (rows of N), in plain floats."""
-    return _gram_apply(normals, [_dot(n, a) for n in normals])
+KERNEL = _kernel()
+"""The projection's core in use: ``ebsm._kernel`` (compiled) or ``ebsm.polytope`` (Python)."""
 
 
-def _gram_apply(normals: list[list[float]], rhs: list[float]) -> list[float] | None:
-    """``(N N')^{-1} rhs`` for at most three normals (rows of N), in plain floats; None when
-    they are dependent."""
-    q = len(normals)
-    if q == 1:
-        g = _dot(normals[0], normals[0])
-        return [rhs[0] / g] if g > 0.0 else None
-    g = [[_dot(ni, nj) for nj in normals] for ni in normals]
-    if q == 2:
-        det = g[0][0] * g[1][1] - g[0][1] * g[1][0]
-        if abs(det) < 1e-300:
-            return None
-        return [
-            (rhs[0] * g[1][1] - g[0][1] * rhs[1]) / det,
-            (g[0][0] * rhs[1] - g[1][0] * rhs[0]) / det,
-        ]
-    c00 = g[1][1] * g[2][2] - g[1][2] * g[2][1]
-    c01 = g[1][2] * g[2][0] - g[1][0] * g[2][2]
-    c02 = g[1][0] * g[2][1] - g[1][1] * g[2][0]
-    det = g[0][0] * c00 + g[0][1] * c01 + g[0][2] * c02
-    if abs(det) < 1e-300:
-        return None
-    inv = [
-        [c00, g[0][2] * g[2][1] - g[0][1] * g[2][2], g[0][1] * g[1][2] - g[0][2] * g[1][1]],
-        [c01, g[0][0] * g[2][2] - g[0][2] * g[2][0], g[0][2] * g[1][0] - g[0][0] * g[1][2]],
-        [c02, g[0][1] * g[2][0] - g[0][0] * g[2][1], g[0][0] * g[1][1] - g[0][1] * g[1][0]],
-    ]
-    return [(inv[i][0] * rhs[0] + inv[i][1] * rhs[1] + inv[i][2] * rhs[2]) / det for i in range(3)]
-
-
-def _verify(
-    x: np.ndarray, A: np.ndarray, b: np.ndarray, rows: Sequence[int], tol: float
-) -> np.ndarray | None:
-    """The projection of ``x`` if ``rows`` is its active set (KKT: on their planes, multipliers
-    >= 0, every row satisfied), else None: one matrix-vector product for a good guess."""
-    if not rows or len(rows) > 3 or max(rows) >= A.shape[0]:
-        return None
-    w = x.tolist()
-    normals = [A[i].tolist() for i in rows]
-    u = _gram_apply(normals, [_dot(n, w) - float(b[i]) for n, i in zip(normals, rows, strict=True)])
-    if u is None or min(u) < -1e-12:
-        return None
-    v = np.array([w[k] - sum(u[j] * normals[j][k] for j in range(len(u))) for k in range(3)])
-    return v if float((A @ v - b).max()) <= tol else None
+def _rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(b, dtype=float)
 
 
 def _polytope(
     x: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float, hint: Sequence[int] = ()
 ) -> tuple[np.ndarray, list[int], bool]:
-    """``proj_P(x)`` for ``P = {v : A v <= b}`` (3-vectors); returns (point, active rows,
-    feasible). A ``hint`` (the active set of a nearby problem) is checked first; otherwise one
-    matrix-vector product per added constraint, the rest in plain floats."""
-    if A.shape[0] == 0:
-        return x.copy(), [], True
-    if hint:
-        warm = _verify(x, A, b, hint, tol)
-        if warm is not None:
-            return warm, list(hint), True
-    v = x.copy()
-    w = v.tolist()
-    act: list[int] = []
-    normals: list[list[float]] = []
-    u: list[float] = []
-    for _ in range(_MAX_STEPS):
-        viol = A @ v - b
-        p = int(viol.argmax())
-        if viol[p] <= tol:
-            return v, act, True
-        a = A[p].tolist()
-        bp = float(b[p])
-        u_p = 0.0
-        while True:
-            if normals:
-                r = _gram_solve(normals, a)
-                if r is None:
-                    return v, act, False
-                z = (
-                    [0.0, 0.0, 0.0]
-                    if len(normals) == 3
-                    else [a[k] - sum(r[j] * normals[j][k] for j in range(len(r))) for k in range(3)]
-                )
-            else:
-                r = []
-                z = a
-            zz = _dot(z, z)
-            t_full = (_dot(a, w) - bp) / zz if zz > 1e-18 else math.inf
-            t_drop, j_drop = math.inf, -1
-            for j, rj in enumerate(r):
-                if rj > 1e-15 and u[j] / rj < t_drop:
-                    t_drop, j_drop = u[j] / rj, j
-            if math.isinf(t_full) and math.isinf(t_drop):
-                return v, act, False
-            if t_full <= t_drop:
-                w = [w[k] - t_full * z[k] for k in range(3)]
-                u = [uj - t_full * rj for uj, rj in zip(u, r, strict=True)] + [u_p + t_full]
-                act.append(p)
-                normals.append(a)
-                break
-            if zz > 1e-18:
-                w = [w[k] - t_drop * z[k] for k in range(3)]
-            u = [uj - t_drop * rj for uj, rj in zip(u, r, strict=True)]
-            u_p += t_drop
-            del u[j_drop], act[j_drop], normals[j_drop]
-        v = np.array(w)
-    return v, act, False
-
-
-def _affine_root(
-    x: np.ndarray, A: np.ndarray, b: np.ndarray, act: list[int], R: float, lo: float, hi: float
-) -> float | None:
-    """The ``s`` in [lo, hi] at which ``|proj(s x)| = R`` if the active set ``act`` held."""
-    if act:
-        N = A[act]
-        G = N @ N.T
-        try:
-            w = x - N.T @ np.linalg.solve(G, N @ x)
-            c = N.T @ np.linalg.solve(G, b[act])
-        except np.linalg.LinAlgError:
-            return None
-    else:
-        w, c = x, np.zeros_like(x)
-    qa, qb, qc = float(w @ w), 2.0 * float(w @ c), float(c @ c) - R * R
-    if qa <= 1e-300:
-        return None
-    disc = qb * qb - 4.0 * qa * qc
-    if disc < 0:
-        return None
-    s = (-qb + math.sqrt(disc)) / (2.0 * qa)
-    return s if lo - 1e-12 <= s <= hi + 1e-12 else None
+    """``proj_P(x)`` for ``P = {v : A v <= b}`` (3-vectors, any row scale): (point, active
+    rows, feasible)."""
+    A, b = _rows(A, b)
+    v0, v1, v2, act, ok = KERNEL.polytope((float(x[0]), float(x[1]), float(x[2])), A, b, tol,
+                                          tuple(hint))
+    return np.array([v0, v1, v2]), list(act), ok
 
 
 def _as3(x: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -212,40 +105,10 @@ def project_polytope_ball(
 def _project_polytope_ball(
     x: np.ndarray, A: np.ndarray, b: np.ndarray, R: float, hint: Sequence[int] = ()
 ) -> tuple[np.ndarray, list[int], bool]:
-    tol = 1e-12 * max(1.0, R)
-    # far commands: v = x - t z carries rounding of the size of |x|, so judge it at that scale
-    big = float(np.abs(x).max()) / (_FAR * max(1.0, R))
-    v, act, ok = _polytope(x, A, b, tol * max(1.0, big), hint)
-    if not ok:
-        return v, act, False
-    if float(v @ v) <= R * R * (1.0 + 1e-12):
-        return v, act, True
-    lo, hi = 0.0, 1.0
-    best: np.ndarray | None = None
-    best_act: list[int] = []
-    root = _affine_root(x, A, b, act, R, lo, hi)
-    s = root if root is not None and lo < root < hi else 0.5
-    for _ in range(80):
-        vs, act_s, _ = _polytope(s * x, A, b, tol, act)
-        n = math.sqrt(float(vs @ vs))
-        if abs(n - R) <= 1e-10 * R:
-            return _into_ball(vs, R), act_s, True
-        if n > R:
-            hi = min(hi, s)
-        else:
-            lo = max(lo, s)
-            best, best_act = vs, act_s
-        if hi - lo < 1e-15:
-            break
-        act = act_s
-        root = _affine_root(x, A, b, act_s, R, lo, hi)
-        s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
-    if best is None:
-        v0, act0, _ = _polytope(np.zeros_like(x), A, b, tol)
-        if float(v0 @ v0) > R * R * (1.0 + 1e-9):
-            return v0, [], False
-        best, best_act = v0, act0
-    return _into_ball(best, R), best_act, True
+    A, b = _rows(A, b)
+    v0, v1, v2, act, ok = KERNEL.polytope_ball((float(x[0]), float(x[1]), float(x[2])), A, b,
+                                               float(R), tuple(hint))
+    return np.array([v0, v1, v2]), list(act), ok
 
 
 def _into_ball(v: np.ndarray, R: float) -> np.ndarray:

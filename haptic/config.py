@@ -155,7 +155,7 @@ def parse(data: dict, source: str = "<config>") -> Config:
             f"{source}: [scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
         )
     onboard = sections["onboard"]
-    if onboard.sensor != onboard.autopilot:
+    if onboard.sensor_kind != onboard.autopilot:
         raise ConfigError(
             f"{source}: [onboard] sensor = {onboard.sensor!r} needs autopilot = "
             f"{onboard.sensor!r} (the simulated sensor needs the simulated vehicle, MAVLink "

@@ -72,7 +72,7 @@ def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> O
     ``sim``), the vehicle's side of ``[link]`` (listening on ``listen`` when given)."""
     onboard = cfg.onboard
     if sim:
-        onboard = dataclasses.replace(onboard, autopilot="sim", sensor="sim")
+        onboard = dataclasses.replace(onboard, autopilot="sim", sensor="")
     summary_grid = None
     vehicle: SensorAdapter | AutopilotAdapter
     if onboard.autopilot == "sim":
@@ -88,7 +88,7 @@ def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> O
 
         try:
             vehicle = MavlinkVehicle(cfg.mavlink, cfg.ebsm.scan_timeout,
-                                     ranges_in=onboard.sensor == "mavlink")
+                                     ranges_in=onboard.sensor_kind == "mavlink")
         except (OSError, ValueError) as exc:
             raise UserError(f"{cfg.source}: [mavlink] signing_key {exc}") from None
     assert isinstance(vehicle, SensorAdapter) and isinstance(vehicle, AutopilotAdapter)
@@ -221,7 +221,7 @@ def simulated_vehicle(files: list[str], kind: str, endpoint: str,
     with tempfile.TemporaryDirectory(prefix="haptic-sim-mavlink-") as tmp:
         override = os.path.join(tmp, "mavlink.toml")
         with open(override, "w", encoding="utf-8") as fh:
-            fh.write(f'[onboard]\nautopilot = "mavlink"\nsensor = "mavlink"\n\n[mavlink]\n'
+            fh.write(f'[onboard]\nautopilot = "mavlink"\n\n[mavlink]\n'
                      f'url = "udpin:127.0.0.1:{port}"\ntake_control = true\n'
                      "setpoint_rate_hz = 50.0\n")
         with autopilot_process(files, kind, f"udpout:127.0.0.1:{port}") as double, \

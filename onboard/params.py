@@ -24,9 +24,10 @@ class OnboardParams:
         choices=ADAPTERS,
     )
     sensor: str = param(
-        "sim", 'where the ranges come from: "sim" (simulated scanner) | "mavlink" '
-        "(OBSTACLE_DISTANCE / DISTANCE_SENSOR from the autopilot)",
-        choices=ADAPTERS,
+        "", 'where the ranges come from: "" (the autopilot adapter\'s own: the simulated '
+        'scanner with sim, OBSTACLE_DISTANCE / DISTANCE_SENSOR with mavlink) | "sim" | '
+        '"mavlink"',
+        choices=("", *ADAPTERS),
     )
     rate_hz: float = param(
         50.0, "Hz, rate of the onboard guard (at least the scan rate)", at_least(1.0),
@@ -52,6 +53,11 @@ class OnboardParams:
         0.25, "s, a simulated vehicle that falls this far behind the clock (a starved process) "
         "catches up in simulated time, then skips ahead", positive,
     )
+
+    @property
+    def sensor_kind(self) -> str:
+        """The sensor adapter in use: ``sensor``, or the autopilot's when it is empty."""
+        return self.sensor or self.autopilot
 
 
 @dataclasses.dataclass(frozen=True)

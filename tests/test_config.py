@@ -304,8 +304,16 @@ def test_out_of_range_choice_is_refused(section: str | None, f: dataclasses.Fiel
     for choice in f.metadata["choices"]:
         assert f'"{choice}"' in msg
     for choice in f.metadata["choices"]:
-        cfg = parse(_doc(section, f.name, choice))
+        doc = _doc(section, f.name, choice)
+        if (section, f.name) == ("onboard", "sensor") and choice:
+            doc["onboard"]["autopilot"] = choice  # a sensor adapter comes with its autopilot's
+        cfg = parse(doc)
         assert getattr(_section_of(cfg, section), f.name) == choice
+
+
+def test_a_sensor_without_its_autopilot_is_refused() -> None:
+    msg = _error({"onboard": {"sensor": "mavlink"}})
+    assert msg.startswith("x.toml: [onboard] sensor = 'mavlink' needs autopilot = 'mavlink'")
 
 
 def test_shape_square_message() -> None:

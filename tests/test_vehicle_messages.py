@@ -69,7 +69,7 @@ def test_setpoint_and_state_round_trip() -> None:
     )
 
 
-def _header(kind: int = 2, version: int = 1, magic: bytes = b"EBSM") -> bytes:
+def _header(kind: int = 2, version: int = 2, magic: bytes = b"EBSM") -> bytes:
     return struct.pack("<4sBBHQI", magic, version, kind, 0, 1, 1)
 
 
@@ -77,13 +77,15 @@ def _header(kind: int = 2, version: int = 1, magic: bytes = b"EBSM") -> bytes:
     ("data", "reason"),
     [
         (b"", "truncated header"),
-        (b"EBSM\x01", "truncated header"),
+        (b"EBSM\x02", "truncated header"),
         (_header(magic=b"XXXX") + bytes(32), "bad magic"),
-        (_header(version=2) + bytes(32), "version 2 (expected 1)"),
+        (_header(version=1) + bytes(32), "version 1 (expected 2)"),
         (_header(kind=9) + bytes(32), "unknown kind 9"),
         (_header(kind=2) + bytes(31), "setpoint length"),
-        (_header(kind=2) + struct.pack("<Q3f3f", 1, math.nan, 0, 0, 0, 0, 0), "setpoint values"),
-        (_header(kind=2) + struct.pack("<Q3f3f", 1, 1e6, 0, 0, 0, 0, 0), "setpoint values"),
+        (_header(kind=2) + struct.pack("<Q3f3fQ16s", 1, math.nan, 0, 0, 0, 0, 0, 0, b""),
+         "setpoint values"),
+        (_header(kind=2) + struct.pack("<Q3f3fQ16s", 1, 1e6, 0, 0, 0, 0, 0, 0, b""),
+         "setpoint values"),
         (_header(kind=3) + bytes(3), "state length"),
         (_header(kind=1) + bytes(5), "truncated scan header"),
         (_header(kind=1) + struct.pack("<HHffffff", 0, 1, 0, 0, 0, 0, 0, 30), "scan size"),
@@ -116,7 +118,7 @@ def test_wrong_kind_for_the_key_is_rejected() -> None:
 @given(st.binary(max_size=200))
 def test_decode_never_raises(data: bytes) -> None:
     vm.decode(data)
-    vm.decode(b"EBSM\x01" + data)
+    vm.decode(b"EBSM\x02" + data)
 
 
 def test_uneven_grids_are_refused_on_encode() -> None:
