@@ -22,8 +22,8 @@ from ebsm.boundary import build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
-from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats, realtime_permitted
 from firmware_iface.transports import device_from_params
@@ -208,7 +208,7 @@ def _lockstep_costs(mode: str, ticks: int) -> np.ndarray:
     joystick = LockstepJoystick(channel, dev_params, hand=hand)
     joystick.open()
     now = [0.0]
-    device = Device(lambda: CanLink("virtual", channel, 1_000_000), dev_params.spec,
+    device = Device(lambda: MemoryLink(channel), dev_params.spec,
                     dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
     device.open()
     mailbox = BoundaryMailbox()

@@ -1,6 +1,7 @@
 /*
  * ebsm._kernel: the compiled twin of ebsm/polytope.py (the exact projection onto
- * {A v <= b} and {A v <= b, |v| <= R} in 3-D). Every floating-point operation is written in
+ * {A v <= b} and {A v <= b, |v| <= R} in 3-D) and of ebsm/beams.py (the per-beam part of a
+ * boundary build). Every floating-point operation is written in
  * the same order as there, ties go to the first row and every branch is the same, so the two
  * give identical results; build with -ffp-contract=off (no fused multiply-adds), as setup.py
  * does. A and b come through the buffer protocol (C-contiguous float64, no numpy headers).
@@ -322,6 +323,186 @@ static void polytope_ball(const double *x, const Rows *r, double R, const Py_ssi
     out->ok = 1;
 }
 
+/* --- the per-beam part of a boundary build (the twin of ebsm/beams.py) ---------------- */
+
+static double np_maximum(double a, double b) { return (a >= b || isnan(a)) ? a : b; }
+static double np_minimum(double a, double b) { return (a <= b || isnan(a)) ? a : b; }
+static double np_fmin(double a, double b) {
+    if (isnan(a)) return b;
+    if (isnan(b)) return a;
+    return a <= b ? a : b;
+}
+
+/* fill the runs of unknown beams of one row (positions pos[0..len) of lam/unk, in order,
+   the run bounded by the beams just outside: NaN where there is none) */
+static void fill_runs(double *lam, unsigned char *unk, const Py_ssize_t *pos, Py_ssize_t len,
+                      double max_beams) {
+    Py_ssize_t k = 0;
+    double limit = max_beams * (1.0 - 1e-9);
+    while (k < len) {
+        if (!unk[pos[k]]) {
+            k++;
+            continue;
+        }
+        Py_ssize_t s = k;
+        while (k < len && unk[pos[k]]) k++;
+        Py_ssize_t e = k; /* exclusive */
+        double left = s > 0 ? lam[pos[s - 1]] : NAN;
+        double right = e < len ? lam[pos[e]] : NAN;
+        double fill = np_fmin(left, right);
+        if ((double)(e - s) < limit && !isnan(fill)) {
+            for (Py_ssize_t i = s; i < e; i++) {
+                lam[pos[i]] = fill;
+                unk[pos[i]] = 0;
+            }
+        }
+    }
+}
+
+static PyObject *k_beam_bounds(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *r_o, *lam_o, *raw_o, *unk_o, *b_o;
+    Py_ssize_t rows;
+    double range_min, radius, d_sf, v_max, cap, fill_beams;
+    int full_circle;
+    if (!PyArg_ParseTuple(args, "OOOOOnddddddp", &r_o, &lam_o, &raw_o, &unk_o, &b_o, &rows,
+                          &range_min, &radius, &d_sf, &v_max, &cap, &fill_beams, &full_circle))
+        return NULL;
+    Py_buffer rb, lb, rawb, ub, bb;
+    if (PyObject_GetBuffer(r_o, &rb, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(lam_o, &lb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto e1;
+    if (PyObject_GetBuffer(raw_o, &rawb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto e2;
+    if (PyObject_GetBuffer(unk_o, &ub, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto e3;
+    if (PyObject_GetBuffer(b_o, &bb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto e4;
+    Py_ssize_t m = rb.len / (Py_ssize_t)sizeof(double);
+    if (rows <= 0 || m % rows || lb.len != rb.len || bb.len != rb.len || rawb.len != m ||
+        ub.len != m) {
+        PyErr_SetString(PyExc_ValueError, "beam_bounds: arrays of mismatched sizes");
+        goto e5;
+    }
+    const double *r = (const double *)rb.buf;
+    double *lam = (double *)lb.buf, *b = (double *)bb.buf;
+    unsigned char *raw = (unsigned char *)rawb.buf, *unk = (unsigned char *)ub.buf;
+    Py_ssize_t n = m / rows, rejected = 0;
+    Py_ssize_t *pos = (Py_ssize_t *)PyMem_Malloc((size_t)(n + 1) * sizeof(Py_ssize_t));
+    if (pos == NULL) {
+        PyErr_NoMemory();
+        goto e5;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double x = r[i];
+        int fin = isfinite(x);
+        int neg = fin && x < 0.0;
+        int u = isnan(x) || (fin && x < range_min) || neg;
+        double l = fin ? np_maximum(x - radius, 0.0) : (x < 0.0 ? 0.0 : x);
+        lam[i] = u ? NAN : l;
+        raw[i] = (unsigned char)u;
+        unk[i] = (unsigned char)u;
+        rejected += neg;
+    }
+    for (Py_ssize_t j = 0; j < rows; j++) {
+        double *rl = lam + j * n;
+        unsigned char *ru = unk + j * n;
+        Py_ssize_t first_known = -1, any = 0;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            if (ru[i]) any = 1;
+            else if (first_known < 0) first_known = i;
+        }
+        if (!any) continue;
+        if (full_circle && first_known >= 0 && (ru[0] || ru[n - 1])) {
+            /* the row read from its first known beam round to it again */
+            for (Py_ssize_t k = 0; k <= n; k++) pos[k] = (first_known + k) % n;
+            fill_runs(rl, ru, pos, n + 1, fill_beams);
+        } else {
+            for (Py_ssize_t k = 0; k < n; k++) pos[k] = k;
+            fill_runs(rl, ru, pos, n, fill_beams);
+        }
+    }
+    PyMem_Free(pos);
+    double two_d = 2.0 * d_sf;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double t = two_d / (lam[i] + d_sf);
+        double ratio = t * t;
+        double speed = v_max * sqrt(fabs(1.0 - ratio));
+        b[i] = ratio <= 1.0 ? speed : -np_minimum(speed, cap);
+    }
+    PyBuffer_Release(&bb);
+    PyBuffer_Release(&ub);
+    PyBuffer_Release(&rawb);
+    PyBuffer_Release(&lb);
+    PyBuffer_Release(&rb);
+    return PyLong_FromSsize_t(rejected);
+e5:
+    PyBuffer_Release(&bb);
+e4:
+    PyBuffer_Release(&ub);
+e3:
+    PyBuffer_Release(&rawb);
+e2:
+    PyBuffer_Release(&lb);
+e1:
+    PyBuffer_Release(&rb);
+    return NULL;
+}
+
+/* the measured rows (known, not free) in beam order, and the nearest clearance */
+static PyObject *k_known_rows(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *brg_o, *lam_o, *unk_o, *b_o, *on_o, *ol_o, *ob_o;
+    if (!PyArg_ParseTuple(args, "OOOOOOO", &brg_o, &lam_o, &unk_o, &b_o, &on_o, &ol_o, &ob_o))
+        return NULL;
+    Py_buffer brg, lb, ub, bb, onb, olb, obb;
+    PyObject *result = NULL;
+    if (PyObject_GetBuffer(brg_o, &brg, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(lam_o, &lb, PyBUF_C_CONTIGUOUS) < 0) goto f1;
+    if (PyObject_GetBuffer(unk_o, &ub, PyBUF_C_CONTIGUOUS) < 0) goto f2;
+    if (PyObject_GetBuffer(b_o, &bb, PyBUF_C_CONTIGUOUS) < 0) goto f3;
+    if (PyObject_GetBuffer(on_o, &onb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto f4;
+    if (PyObject_GetBuffer(ol_o, &olb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto f5;
+    if (PyObject_GetBuffer(ob_o, &obb, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto f6;
+    Py_ssize_t m = lb.len / (Py_ssize_t)sizeof(double);
+    if (brg.len != 3 * lb.len || ub.len != m || bb.len != lb.len || onb.len < 3 * lb.len ||
+        olb.len < lb.len || obb.len < lb.len) {
+        PyErr_SetString(PyExc_ValueError, "known_rows: arrays of mismatched sizes");
+        goto f7;
+    }
+    {
+        const double *bearings = (const double *)brg.buf, *lam = (const double *)lb.buf;
+        const double *b = (const double *)bb.buf;
+        const unsigned char *unk = (const unsigned char *)ub.buf;
+        double *on = (double *)onb.buf, *ol = (double *)olb.buf, *ob = (double *)obb.buf;
+        Py_ssize_t k = 0;
+        double nearest = INFINITY;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            double l = unk[i] ? INFINITY : lam[i];
+            if (l < nearest) nearest = l;
+            if (!(l < INFINITY)) continue;
+            on[3 * k] = bearings[3 * i];
+            on[3 * k + 1] = bearings[3 * i + 1];
+            on[3 * k + 2] = bearings[3 * i + 2];
+            ol[k] = lam[i];
+            ob[k] = b[i];
+            k++;
+        }
+        result = Py_BuildValue("nd", k, nearest);
+    }
+f7:
+    PyBuffer_Release(&obb);
+f6:
+    PyBuffer_Release(&olb);
+f5:
+    PyBuffer_Release(&onb);
+f4:
+    PyBuffer_Release(&bb);
+f3:
+    PyBuffer_Release(&ub);
+f2:
+    PyBuffer_Release(&lb);
+f1:
+    PyBuffer_Release(&brg);
+    return result;
+}
+
 /* --- Python glue --------------------------------------------------------------------- */
 
 static int get_rows(PyObject *A, PyObject *b, Py_buffer *ab, Py_buffer *bb, Rows *r) {
@@ -421,12 +602,18 @@ static PyMethodDef methods[] = {
      "polytope((x0, x1, x2), A, b, tol, hint=()) -> (v0, v1, v2, active, feasible)"},
     {"polytope_ball", k_polytope_ball, METH_VARARGS,
      "polytope_ball((x0, x1, x2), A, b, R, hint=()) -> (v0, v1, v2, active, feasible)"},
+    {"beam_bounds", k_beam_bounds, METH_VARARGS,
+     "beam_bounds(ranges, lam, raw_unknown, unknown, bounds, rows, range_min, radius, d_sf, "
+     "v_max, retreat_cap, fill_beams, full_circle) -> rejected (outputs written in place)"},
+    {"known_rows", k_known_rows, METH_VARARGS,
+     "known_rows(bearings, lam, unknown, bounds, out_normals, out_lam, out_bounds) -> "
+     "(count, nearest): the measured rows compacted in beam order"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "ebsm._kernel",
-    "The compiled twin of ebsm.polytope: identical results, bit for bit.", -1, methods,
+    "The compiled twins of ebsm.polytope and ebsm.beams: identical results.", -1, methods,
     NULL, NULL, NULL, NULL,
 };
 

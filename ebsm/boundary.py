@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from ebsm.beams import MeasuredRows, beam_bounds, measured_rows, runs
 from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
@@ -26,7 +27,7 @@ from ebsm.projection import (
     project_polytope_ball,
     relax_soft,
 )
-from ebsm.scan import Scan, clean_ranges
+from ebsm.scan import Scan
 
 MAX_PIECE_RAD = math.pi / 2.0
 # Adjacent beams of a row further apart than this get interpolated rows between them, no more
@@ -101,6 +102,12 @@ class Boundary:
         return planar_cone_rows(self.normals[inside]) if inside.any() else np.zeros((0, 3))
 
     @functools.cached_property
+    def has_yielded(self) -> bool:
+        """True when some row was raised (:attr:`yielded`): a projected set point may then be
+        held by an assumption that gave way."""
+        return bool(self.yielded.any())
+
+    @functools.cached_property
     def squeezed(self) -> bool:
         """True when every measured row lies inside ``d_sf`` (``b_i < 0``): no direction is
         both measured and clear."""
@@ -111,7 +118,8 @@ class Boundary:
     def admissible(self) -> Admissible:
         """The set of the halfspace shape (:class:`ebsm.projection.Admissible`); built with
         the boundary when the shape is halfspace, so no tick pays for it."""
-        return admissible_set(self.normals, self.bounds_mps, self.radius_mps, self.assumed)
+        return admissible_set(self.normals, self.bounds_mps, self.radius_mps, self.assumed,
+                              unit=True)
 
     @property
     def nearest_bound_mps(self) -> float:
@@ -158,35 +166,6 @@ def radial_bounds_mps(table: RadialTable, directions: np.ndarray, radius_mps: fl
     col = np.minimum(col, table.bounds_mps.shape[1] - 1)
     b = table.bounds_mps[row, col]
     return np.where(inside, np.minimum(b, radius_mps), radius_mps)
-
-
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end (exclusive) indices of the runs of True in a 1-D mask."""
-    padded = np.concatenate(([False], mask, [False])).astype(np.int8)
-    d = np.diff(padded)
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-
-
-def _fill_narrow(lam: np.ndarray, unknown: np.ndarray, max_beams: float) -> np.ndarray:
-    """Unknown mask after runs shorter than ``max_beams`` took their smallest valid neighbour
-    (written into ``lam`` in place); one row, runs do not wrap."""
-    starts, ends = _runs(unknown)
-    if starts.size == 0:
-        return unknown
-    n = lam.size
-    left = np.where(starts > 0, lam[np.maximum(starts - 1, 0)], np.nan)
-    right = np.where(ends < n, lam[np.minimum(ends, n - 1)], np.nan)
-    fill = np.fmin(left, right)
-    narrow = ((ends - starts) < max_beams * (1.0 - 1e-9)) & ~np.isnan(fill)
-    still = unknown.copy()
-    if narrow.any():
-        lengths = ends[narrow] - starts[narrow]
-        idx = np.repeat(starts[narrow], lengths) + (
-            np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-        )
-        lam[idx] = np.repeat(fill[narrow], lengths)
-        still[idx] = False
-    return still
 
 
 def _pieces(start_rad: float, width_rad: float) -> np.ndarray:
@@ -413,23 +392,6 @@ def _yield_to_beams(
     return raised, raised > bounds
 
 
-def _fill_rows(lam: np.ndarray, unknown: np.ndarray, grid: ScanGrid, fill_beams: float) -> None:
-    """Narrow unknown runs of every row take their smallest valid neighbour (in place); runs
-    wrap around a full circle."""
-    for j in np.flatnonzero(unknown.any(axis=1)):
-        row_lam, row_unk = lam[j], unknown[j]
-        if grid.full_circle and not row_unk.all() and (row_unk[0] or row_unk[-1]):
-            shift = int(np.flatnonzero(~row_unk)[0])
-            ext_lam = np.roll(row_lam, -shift)
-            ext_unk = np.roll(row_unk, -shift)
-            ext_lam = np.append(ext_lam, ext_lam[0])
-            ext_unk = _fill_narrow(ext_lam, np.append(ext_unk, False), fill_beams)
-            lam[j] = np.roll(ext_lam[:-1], shift)
-            unknown[j] = np.roll(ext_unk[:-1], shift)
-        else:
-            unknown[j] = _fill_narrow(row_lam, row_unk, fill_beams)
-
-
 def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
     """Policy "sector" inside the field of view: each wide unknown run is split into pieces no
     wider than 90 degrees holding an obstacle at ``unknown_range`` on their centre bearings."""
@@ -437,7 +399,7 @@ def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
     az = grid.azimuth_rad
     out = []
     for j in np.flatnonzero(unknown.any(axis=1)):
-        starts, ends = _runs(unknown[j])
+        starts, ends = runs(unknown[j])
         for s, e in zip(starts, ends, strict=True):
             out.append(eta(_pieces(az[s] - step / 2.0, (e - s) * step), grid.elevation_rad[j]))
     return np.concatenate(out).reshape(-1, 3) if out else np.zeros((0, 3))
@@ -447,29 +409,25 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
     """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
     grid = scan.grid
     layout = _layout(grid, params)
-    clean = clean_ranges(scan, params.vehicle_radius)
-    lam, unknown = clean.lambda_m, clean.unknown
-    if unknown.any():
-        lam, unknown = lam.copy(), unknown.copy()
-        _fill_rows(lam, unknown, grid, layout.fill_beams)
+    beams = beam_bounds(scan.ranges_m, scan.range_min_m, params.vehicle_radius, params.d_sf,
+                        params.v_max, params.retreat_cap, layout.fill_beams, grid.full_circle)
+    unknown = beams.unknown
     has_unknown = bool(unknown.any())
     bearings = grid.bearings()
-    masked = np.where(unknown, np.inf, lam)
-    known = masked < np.inf
-    normals = [bearings[known]]
-    lams = [lam[known]]
+    measured = measured_rows(bearings, beams)
+    normals = [measured.normals]
+    lams = [measured.lambda_m]
     n_beams = n_measured = lams[0].size
     extra_lam = None
     if layout.densify is not None and n_beams > 1:
         # a coarse grid: interpolated rows between adjacent returns (measured, never yielding)
         extra_normals, extra_lam = _densified_rows(
-            layout.densify, scan, clean.unknown, params.vehicle_radius
+            layout.densify, scan, beams.raw_unknown, params.vehicle_radius
         )
     extra_yielded = None
+    beam_b = beams.bounds_mps
     if extra_lam is not None and extra_lam.size:
-        both_b = signed_bound(np.concatenate((lam.reshape(-1), extra_lam)), params)
-        beam_b = both_b[: lam.size].reshape(lam.shape)
-        bounds = [beam_b[known], both_b[lam.size :]]
+        bounds = [measured.bounds_mps, signed_bound(extra_lam, params)]
         if min(bounds[0].min(), bounds[1].min()) < 0.0:  # else v = 0 satisfies every row
             bounds[1], extra_yielded = _yield_to_beams(
                 normals[0], bounds[0], extra_normals, bounds[1], params.v_max
@@ -478,8 +436,7 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         lams.append(extra_lam)
         n_measured += extra_lam.size
     else:
-        beam_b = signed_bound(lam, params)
-        bounds = [beam_b[known]]
+        bounds = [measured.bounds_mps]
     n_parts = len(normals)
     if params.unknown == "free":
         if has_unknown:
@@ -494,9 +451,7 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         n_assumed = sum(n.shape[0] for n in normals[n_parts:])
         lams.append(np.full(n_assumed, params.unknown_range_m))
         bounds.append(np.full(n_assumed, layout.unknown_b))
-    nearest_lambda, nearest_bearing = math.inf, np.array([1.0, 0.0, 0.0])
-    if n_beams:
-        nearest_lambda, nearest_bearing = _nearest(masked, bearings)
+    nearest_lambda, nearest_bearing = _nearest(measured)
     normals_all = np.concatenate(normals) if len(normals) > 1 else normals[0]
     bounds_all = np.concatenate(bounds) if len(bounds) > 1 else bounds[0]
     assumed = np.zeros(bounds_all.size, dtype=bool)
@@ -525,29 +480,27 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         yielded=yielded,
         nearest_lambda_m=nearest_lambda,
         nearest_bearing=nearest_bearing,
-        rejected=clean.rejected,
+        rejected=beams.rejected,
     )
     # settled now, not in the first tick that projects onto it
     _ = boundary.admissible if params.shape == "halfspace" else boundary.no_approach
     return boundary
 
 
-def _nearest(masked: np.ndarray, bearings: np.ndarray) -> tuple[float, np.ndarray]:
+def _nearest(measured: MeasuredRows) -> tuple[float, np.ndarray]:
     """The smallest clearance of a scan and its bearing; equally near returns (within 1e-9
     relative) give the direction of their mean bearing (the first of them when they cancel),
     so no tie is broken by beam order."""
-    flat = masked.reshape(-1)
-    k = int(np.argmin(flat))
-    lam = float(flat[k])
-    rows = bearings.reshape(-1, 3)
+    lam = measured.nearest_m
     if not math.isfinite(lam):
-        return lam, rows[k]
-    tied = flat <= lam + 1e-9 * max(1.0, lam)
-    if np.count_nonzero(tied) == 1:
-        return lam, rows[k]
+        return lam, np.array([1.0, 0.0, 0.0])
+    tied = np.flatnonzero(measured.lambda_m <= lam + 1e-9 * max(1.0, lam))
+    rows = measured.normals
+    if tied.size == 1:
+        return lam, rows[tied[0]]
     mean = rows[tied].sum(axis=0)
     norm = math.sqrt(float(mean @ mean))
-    return lam, (mean / norm if norm > 1e-9 else rows[k])
+    return lam, (mean / norm if norm > 1e-9 else rows[tied[0]])
 
 
 def _empty(params: EbsmParams, radius_mps: float) -> Boundary:

@@ -10,11 +10,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.projection import FREE, PROJECTED, YIELDED, project_admissible, project_polytope_ball
+from ebsm.vec3 import ZERO, Vec3, finite, scale, vec3
 
 DISCHARGE = "discharge"
 INVALID = "invalid_input"
@@ -45,16 +47,6 @@ class Modulation:
         return self.status != FREE
 
 
-def _as3(v: np.ndarray) -> tuple[np.ndarray, int]:
-    """A 3-vector from a 2- or 3-vector, and the original length."""
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.size == 3:
-        return a.copy(), 3
-    if a.size == 2:
-        return np.array([a[0], a[1], 0.0]), 2
-    raise ValueError(f"a velocity has 2 or 3 components, got {a.size}")
-
-
 def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
     """``v`` scaled down to length ``radius`` if longer."""
     n = math.sqrt(float(v @ v))
@@ -62,17 +54,17 @@ def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
 
 
 def modulate_halfspace(
-    v_ref: np.ndarray, boundary: Boundary, hint: Sequence[int] = ()
-) -> tuple[np.ndarray, str, tuple]:
+    v_ref: Vec3, boundary: Boundary, hint: Sequence[int] = ()
+) -> tuple[Vec3, str, tuple[int, ...]]:
     """``v* = argmin_{v in V} |v - v_ref|`` over the admissible set (SPEC §2, halfspace);
     ``hint`` (the active rows of the previous tick's projection) is tried first."""
-    p = project_admissible(v_ref, boundary.admissible, hint)
-    if p.status == PROJECTED and boundary.yielded.any():
+    v, active, status = project_admissible(v_ref, boundary.admissible, hint)
+    if status == PROJECTED and boundary.has_yielded:
         rows = np.flatnonzero(boundary.yielded)
         tol = 1e-9 * max(1.0, boundary.radius_mps)
-        if np.any(boundary.normals[rows] @ p.point >= boundary.bounds_mps[rows] - tol):
-            return p.point, YIELDED, p.active
-    return p.point, p.status, p.active
+        if np.any(boundary.normals[rows] @ np.array(v) >= boundary.bounds_mps[rows] - tol):
+            return v, YIELDED, active
+    return v, status, active
 
 
 def _no_approach(v: np.ndarray, boundary: Boundary) -> np.ndarray:
@@ -132,33 +124,56 @@ def _radial(v_ref: np.ndarray, boundary: Boundary) -> tuple[np.ndarray, str]:
     return v, (FREE if np.array_equal(v, x) else PROJECTED)
 
 
-def modulate(v_ref: np.ndarray, boundary: Boundary, hint: Sequence[int] = ()) -> Modulation:
-    """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame).
+class Modulated(NamedTuple):
+    """A :class:`Modulation` in plain floats (``v_star`` a 3-tuple): what the 1 kHz path
+    uses (:func:`modulate_floats`); :func:`modulate` hands the same with a numpy ``v_star``."""
 
-    ``hint``: the ``active`` rows of the previous modulation on this boundary (a warm start
-    for the halfspace projection; a caller that modulates nearby commands keeps it)."""
-    x, n = _as3(v_ref)
+    v_star: Vec3
+    status: str
+    active: tuple[int, ...]
+    e_p: float
+    e_k_hat: float
+    e_d: float
+
+    @property
+    def modulated(self) -> bool:
+        """True when the boundary changed the command."""
+        return self.status != FREE
+
+
+def modulate_floats(x: Vec3, boundary: Boundary, hint: Sequence[int] = ()) -> Modulated:
+    """Algorithm 1 for a command ``x`` given as a 3-tuple of floats (m/s, body frame): the
+    hot path of :func:`modulate`, with the same result."""
     status_override = None
-    big = float(np.abs(x).max())
-    if not math.isfinite(big):
-        x = np.zeros(3)
+    if not finite(x):
+        x = ZERO
         status_override = INVALID
-    elif big > HUGE_MPS:
-        x = x * (HUGE_MPS / big)
+    else:
+        big = max(abs(x[0]), abs(x[1]), abs(x[2]))
+        if big > HUGE_MPS:
+            x = scale(x, HUGE_MPS / big)
     if boundary.params.shape == "radial":
-        v, status, active = modulate_radial(x, boundary)
+        va, status, active = modulate_radial(np.array(x), boundary)
+        v: Vec3 = (float(va[0]), float(va[1]), float(va[2]))
     else:
         v, status, active = modulate_halfspace(x, boundary, hint)
     params = boundary.params
     e_p = boundary.nearest_e_p
-    return Modulation(
-        v_star=v[:n],
-        status=status_override or status,
-        active=active,
-        e_p=e_p,
-        e_k_hat=abs(params.e_max - e_p),
-        e_d=0.5 * params.mass * float(x @ x),
-    )
+    return Modulated(v, status_override or status, active, e_p, abs(params.e_max - e_p),
+                     0.5 * params.mass * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]))
+
+
+def modulate(v_ref: Sequence[float], boundary: Boundary, hint: Sequence[int] = ()
+             ) -> Modulation:
+    """Algorithm 1: the modulated velocity set point for command ``v_ref`` (m/s, body frame;
+    2 or 3 components, a tuple, list or array), returned with as many.
+
+    ``hint``: the ``active`` rows of the previous modulation on this boundary (a warm start
+    for the halfspace projection; a caller that modulates nearby commands keeps it)."""
+    flat = v_ref if isinstance(v_ref, tuple) else np.asarray(v_ref, dtype=float).reshape(-1)
+    m = modulate_floats(vec3(flat), boundary, hint)
+    return Modulation(np.array(m.v_star[: len(flat)]), m.status, m.active, m.e_p, m.e_k_hat,
+                      m.e_d)
 
 
 def project_workspace(xi_m: np.ndarray, boundary: Boundary, k_s: float) -> np.ndarray:
@@ -175,8 +190,10 @@ __all__ = [
     "DISCHARGE",
     "INVALID",
     "PROJECTED",
+    "Modulated",
     "Modulation",
     "modulate",
+    "modulate_floats",
     "modulate_halfspace",
     "modulate_radial",
     "project_workspace",

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from collections.abc import Sequence
 from types import ModuleType
 
@@ -21,6 +20,8 @@ import numpy as np
 
 from ebsm import polytope
 from ebsm.geometry import TWO_PI
+from ebsm.kernel import COMPILED
+from ebsm.vec3 import Vec3
 
 FREE, PROJECTED, YIELDED, INFEASIBLE = "free", "projected", "yielded", "infeasible"
 _MAX_NEWTON_STEPS = 50
@@ -44,20 +45,7 @@ class Projection:
     status: str
 
 
-def _kernel() -> ModuleType:
-    """The compiled twin of ``ebsm.polytope`` when built (``EBSM_KERNEL=python`` forces the
-    Python one: the two give identical results)."""
-    if os.environ.get("EBSM_KERNEL", "") != "python":
-        try:
-            from ebsm import _kernel as compiled
-        except ImportError:
-            pass
-        else:
-            return compiled
-    return polytope
-
-
-KERNEL = _kernel()
+KERNEL: ModuleType = COMPILED or polytope
 """The projection's core in use: ``ebsm._kernel`` (compiled) or ``ebsm.polytope`` (Python)."""
 
 
@@ -295,15 +283,26 @@ class Admissible:
     regime: str
     point: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "A", np.ascontiguousarray(self.A, dtype=float))
+        object.__setattr__(self, "b", np.ascontiguousarray(self.b, dtype=float))
 
-def _unbinding(A: np.ndarray, b: np.ndarray, R: float) -> np.ndarray:
-    """Rows that hold everywhere in the ball ``|v| <= R`` (``b_i >= R |a_i|``)."""
-    return b >= R * np.sqrt(np.einsum("ij,ij->i", A, A))
 
-
-def _within_ball(A: np.ndarray, b: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
-    keep = ~_unbinding(A, b, R)
-    return (A, b) if keep.all() else (A[keep], b[keep])
+def _within_ball(A: np.ndarray, b: np.ndarray, R: float, unit: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows that can bind within the ball ``|v| <= R`` (``b_i < R |a_i|``; ``unit``: the
+    rows are unit vectors, as a boundary's bearings are)."""
+    if b.size == 0:
+        return A, b
+    if unit:
+        if float(b.max()) < R:
+            return A, b
+        keep = b < R
+    else:
+        keep = b < R * np.sqrt(np.einsum("ij,ij->i", A, A))
+        if keep.all():
+            return A, b
+    return A[keep], b[keep]
 
 
 def _nonempty(A: np.ndarray, b: np.ndarray, R: float) -> bool:
@@ -314,21 +313,22 @@ def _nonempty(A: np.ndarray, b: np.ndarray, R: float) -> bool:
 
 
 def admissible_set(
-    A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray | None = None
+    A: np.ndarray, b: np.ndarray, R: float, soft: np.ndarray | None = None, unit: bool = False
 ) -> Admissible:
     """The :class:`Admissible` of 3-D rows ``A v <= b`` (``soft`` marks the assumed rows,
-    already relaxed: :func:`relax_soft`) within ``|v| <= R``."""
+    already relaxed: :func:`relax_soft`; ``unit``: the rows are unit vectors) within
+    ``|v| <= R``."""
     A = np.asarray(A, dtype=float).reshape(-1, 3)
     b = np.asarray(b, dtype=float)
     if R <= 0.0:
         return Admissible(np.zeros((0, 3)), np.zeros(0), 0.0, PROJECTED, np.zeros(3))
-    A_all, b_all = _within_ball(A, b, R)
+    A_all, b_all = _within_ball(A, b, R, unit)
     if _nonempty(A_all, b_all, R):
         return Admissible(A_all, b_all, R, PROJECTED)
     hard = np.ones(b.size, dtype=bool) if soft is None else ~np.asarray(soft, dtype=bool)
     A_h, b_h = A[hard], b[hard]
     if soft is not None and soft.any():
-        A_k, b_k = _within_ball(A_h, b_h, R)
+        A_k, b_k = _within_ball(A_h, b_h, R, unit)
         if _nonempty(A_k, b_k, R):
             return Admissible(A_k, b_k, R, YIELDED)
     cone = planar_cone_rows(A_h[b_h < 0.0])
@@ -341,19 +341,23 @@ def admissible_set(
 
 
 def project_admissible(
-    x: np.ndarray, adm: Admissible, hint: Sequence[int] = ()
-) -> Projection:
-    """The nearest point to ``x`` (3-vector) of ``adm``; ``hint``, the active rows of a
-    nearby earlier projection onto the same set (the previous tick), is tried first."""
-    if adm.point is not None:
-        return Projection(adm.point.copy(), (), adm.regime)
-    v, act, ok = _project_polytope_ball(x, adm.A, adm.b, adm.R, hint)
+    x: Vec3, adm: Admissible, hint: Sequence[int] = ()
+) -> tuple[Vec3, tuple[int, ...], str]:
+    """The nearest point to ``x`` (a 3-tuple of floats) of ``adm``, its active rows and its
+    status (``free``: ``x`` itself); ``hint``, the active rows of a nearby earlier projection
+    onto the same set (the previous tick), is tried first. The 1 kHz path: plain floats."""
+    point = adm.point
+    if point is not None:
+        return (float(point[0]), float(point[1]), float(point[2])), (), adm.regime
+    v0, v1, v2, act, ok = KERNEL.polytope_ball(x, adm.A, adm.b, adm.R, hint)
     if not ok:  # rounding at the edge of a set that holds a point: never expected
-        v, act = _into_ball(np.zeros(3), adm.R), []
+        return (0.0, 0.0, 0.0), (), adm.regime
     if adm.regime == PROJECTED:
-        free = not act and float(x @ x) <= adm.R * adm.R * (1.0 + 1e-12)
-        return Projection(x.copy() if free else v, tuple(act), FREE if free else PROJECTED)
-    return Projection(v, tuple(act), adm.regime)
+        R = adm.R
+        if not act and x[0] * x[0] + x[1] * x[1] + x[2] * x[2] <= R * R * (1.0 + 1e-12):
+            return x, act, FREE
+        return (v0, v1, v2), act, PROJECTED
+    return (v0, v1, v2), act, adm.regime
 
 
 def project_halfspace(
@@ -383,10 +387,12 @@ def project_halfspace(
     if soft_mask is not None and soft_mask.any() and not relaxed:
         b_relaxed = relax_soft(A3, b, R, soft_mask)
         raised, b = b_relaxed > b, b_relaxed
-    p = project_admissible(x3, admissible_set(A3, b, R, soft_mask), hint)
-    status = p.status
+    v, active, status = project_admissible(
+        (float(x3[0]), float(x3[1]), float(x3[2])), admissible_set(A3, b, R, soft_mask),
+        tuple(hint))
+    point = np.array(v)
     if status == PROJECTED and raised is not None and raised.any():
         tol = 1e-9 * max(1.0, R)
-        if np.any(A3[raised] @ p.point >= b[raised] - tol):
+        if np.any(A3[raised] @ point >= b[raised] - tol):
             status = YIELDED  # a raised assumption binds
-    return Projection(p.point[:d], p.active, status)
+    return Projection(point[:d], active, status)

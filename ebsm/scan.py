@@ -43,14 +43,13 @@ class CleanRanges:
 
 
 def clean_ranges(scan: Scan, vehicle_radius_m: float = 0.0) -> CleanRanges:
-    """Apply REP 117 and ``vehicle_radius`` to a scan's ranges (SPEC §2, invalid ranges)."""
-    r = scan.ranges_m
-    finite = np.isfinite(r)
-    negative = finite & (r < 0.0)
-    unknown = np.isnan(r) | (finite & (r < scan.range_min_m)) | negative
-    lam = np.where(finite, np.maximum(r - vehicle_radius_m, 0.0), np.where(r < 0.0, 0.0, r))
-    lam[unknown] = np.nan
-    return CleanRanges(lam, unknown, int(np.count_nonzero(negative)))
+    """Apply REP 117 and ``vehicle_radius`` to a scan's ranges (SPEC §2, invalid ranges): the
+    cleaning step of ``ebsm.beams`` (which boundaries use), without the filling of dropouts."""
+    from ebsm.beams import beam_bounds
+
+    b = beam_bounds(scan.ranges_m, scan.range_min_m, vehicle_radius_m, 1.0, 1.0, 1.0, 0.0,
+                    scan.grid.full_circle)
+    return CleanRanges(b.lambda_m, b.raw_unknown, b.rejected)
 
 
 def summarize(scan: Scan, summary_grid: ScanGrid) -> Scan:

@@ -7,10 +7,10 @@ types and physical units. Frame id = the DBC's base id + node id (CANopen style:
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import struct
+from typing import NamedTuple
 
 from firmware_iface.dbc import load_layouts
 
@@ -70,8 +70,7 @@ class NodeState(enum.IntEnum):
     FAULT = 3
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class StatePosition:
+class StatePosition(NamedTuple):
     """``DEVICE_STATE_POS``: handle position (m, device frame), status bits, sample counter."""
 
     position_m: tuple[float, float, float]
@@ -79,8 +78,7 @@ class StatePosition:
     counter: int
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class StateForce:
+class StateForce(NamedTuple):
     """``DEVICE_STATE_FORCE``: sensed handle force (N), buttons, the same sample counter."""
 
     force_n: tuple[float, float, float]
@@ -88,8 +86,7 @@ class StateForce:
     counter: int
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Command:
+class Command(NamedTuple):
     """``MASTER_COMMAND``: a mode and three values (m in POSITION mode, N in FORCE mode)."""
 
     mode: Mode
@@ -97,8 +94,7 @@ class Command:
     counter: int
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Heartbeat:
+class Heartbeat(NamedTuple):
     """``DEVICE_HEARTBEAT``: node state, protocol version, fault flags, uptime (ms)."""
 
     node_state: NodeState
@@ -125,6 +121,9 @@ def _fit_vector(values: tuple[float, float, float], lsb: float) -> tuple[float, 
     """A command vector scaled as a whole into the int16 range, so saturation keeps its
     direction (non-finite components are left to :func:`_raw`)."""
     limit = _RAW_MAX * lsb
+    a, b, c = values
+    if -limit <= a <= limit and -limit <= b <= limit and -limit <= c <= limit:
+        return values  # in range (and finite): the common case, without a generator
     big = max((abs(v) for v in values if math.isfinite(v)), default=0.0)
     if big <= limit:
         return values
@@ -140,6 +139,18 @@ def command_lsb(mode: Mode) -> float:
 def frame_id(base_id: int, node_id: int) -> int:
     """The CAN id of a message for a node."""
     return base_id + node_id
+
+
+def encode_command(mode: Mode, values: tuple[float, float, float], counter: int,
+                   node_id: int) -> tuple[int, bytes]:
+    """(CAN id, payload) of a ``MASTER_COMMAND``: :func:`encode` of a :class:`Command`
+    without building one (the loop sends one a tick)."""
+    if mode == Mode.IDLE:
+        return COMMAND_ID + node_id, _CMD.codec.pack(0, counter & 0xFF, 0, 0, 0)
+    lsb = POSITION_LSB_M if mode == Mode.POSITION else FORCE_LSB_N
+    x, y, z = _fit_vector(values, lsb)
+    return COMMAND_ID + node_id, _CMD.codec.pack(int(mode), counter & 0xFF, _raw(x, lsb),
+                                                 _raw(y, lsb), _raw(z, lsb))
 
 
 def encode(message: Message, node_id: int) -> tuple[int, bytes]:
@@ -165,11 +176,7 @@ def encode(message: Message, node_id: int) -> tuple[int, bytes]:
         )
         return STATE_FORCE_ID + node_id, data
     if isinstance(message, Command):
-        lsb = command_lsb(message.mode)
-        x, y, z = _fit_vector(message.values, lsb)
-        raw = (0, 0, 0) if message.mode == Mode.IDLE else (_raw(x, lsb), _raw(y, lsb), _raw(z, lsb))
-        data = _CMD.codec.pack(int(message.mode), message.counter & 0xFF, *raw)
-        return COMMAND_ID + node_id, data
+        return encode_command(message.mode, message.values, message.counter, node_id)
     if isinstance(message, Heartbeat):
         data = _HB.codec.pack(
             int(message.node_state),

@@ -15,6 +15,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
+from typing import NamedTuple
 
 from firmware_iface.can_protocol import (
     Command,
@@ -27,13 +28,14 @@ from firmware_iface.can_protocol import (
     Status,
     counter_gap,
     decode,
-    encode,
+    encode_command,
 )
 from firmware_iface.params import DeviceSpec
 
 SERIOUS_FAULTS = Fault.STUCK_SENSOR | Fault.OVER_TEMPERATURE
 """Heartbeat flags counted as faults; the watchdog trip is counted by the master's own
 watchdog, and force, workspace and bad-frame flags are informational."""
+_SERIOUS = int(SERIOUS_FAULTS)  # a plain int: enum flag arithmetic costs microseconds a tick
 
 
 class LinkLost(Exception):  # noqa: N818 (public name, used by every transport)
@@ -62,8 +64,7 @@ class FrameLink(ABC):
         """Send one frame without waiting; False when it had to be dropped."""
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class DeviceState:
+class DeviceState(NamedTuple):
     """The joystick's latest state: handle position (m) and sensed force (N) in the device
     frame, buttons, status bits, sample counter, and when it arrived (``received_s``, the
     master's monotonic clock)."""
@@ -137,6 +138,7 @@ class Device:
         self._last_pos_counter: int | None = None
         self._cmd_counter = 0
         self._link_bad_seen = 0
+        self._fresh = False
 
     def open(self) -> None:
         """Open the link; if that fails, keep trying in the background (``poll`` reports it)."""
@@ -174,8 +176,8 @@ class Device:
     def ok(self) -> bool:
         """True when connected, the state is fresh (the master watchdog is not tripped) and
         the device reports no serious fault (stuck sensor, over temperature)."""
-        return (self.health.connected and not self.health.watchdog
-                and not self.health.fault_flags & SERIOUS_FAULTS)
+        h = self.health
+        return h.connected and not h.watchdog and not h.fault_flags & _SERIOUS
 
     def poll(self, now_s: float | None = None) -> DeviceState | None:
         """Drain the arrived frames and run the watchdog; the latest state (None before any)."""
@@ -191,6 +193,9 @@ class Device:
                     self._handle(can_id, data, now)
             except LinkLost:
                 self._lose_link()
+            if self._fresh:
+                self._fresh = False
+                self._update_state(now)
             bad = link.bad_frames
             if bad != self._link_bad_seen:
                 self.health.frames_bad += bad - self._link_bad_seen
@@ -204,9 +209,8 @@ class Device:
         if link is None:
             self.health.commands_dropped += 1
             return False
-        cmd = Command(mode, values, self._cmd_counter)
+        can_id, data = encode_command(mode, values, self._cmd_counter, self.node_id)
         self._cmd_counter = (self._cmd_counter + 1) & 0xFF
-        can_id, data = encode(cmd, self.node_id)
         try:
             sent = link.write(can_id, data)
         except LinkLost:
@@ -250,6 +254,11 @@ class Device:
             self.health.states += 1
         else:
             self._force = msg
+        self._fresh = True
+
+    def _update_state(self, now: float) -> None:
+        """The state made of the newest position and its force (same sample counter; else
+        the last known force), once per poll."""
         pos = self._pos
         if pos is None:
             return

@@ -11,8 +11,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 
+from firmware_iface import memory_link
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.realtime import run_fixed_rate
 from firmware_iface.transports import device_from_params
 from haptic.config import Config
@@ -36,8 +38,8 @@ def open_device(
     cfg: Config, clock: Callable[[], float] = time.monotonic, hand: HandModel | None = None
 ) -> Iterator[tuple[Device, VirtualJoystick | None]]:
     """The configured device, opened; with ``transport = "sim"`` the simulated joystick runs
-    in a thread on a private virtual CAN bus (its hand from ``[operator]`` unless ``hand`` is
-    given). Everything is closed on exit."""
+    in a thread on a private memory wire (``firmware_iface.memory_link``; its hand from
+    ``[operator]`` unless ``hand`` is given). Everything is closed on exit."""
     params = cfg.device_params
     joystick: VirtualJoystick | None = None
     if params.transport == "sim":
@@ -48,11 +50,10 @@ def open_device(
         joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
                                    cfg.joystick)
         params = dataclasses.replace(
-            params, transport="can", interface="virtual", channel=channel,
-            master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
-        )
+            params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS))
     try:
-        device = device_from_params(params, clock)
+        device = device_from_params(
+            params, clock, (lambda: MemoryLink(channel)) if joystick is not None else None)
     except ValueError as exc:
         raise UserError(f"{cfg.source}: {exc}") from None
     try:
@@ -64,6 +65,7 @@ def open_device(
         device.close()
         if joystick is not None:
             joystick.stop()
+            memory_link.release(joystick.host.endpoint.path)
 
 
 def monitor(cfg: Config, seconds: float | None, live: bool,

@@ -1,49 +1,46 @@
-"""Small signal blocks of the haptic loop: low-pass, deadband, slew and norm limits."""
+"""Small signal blocks of the haptic loop on plain-float 3-vectors (``ebsm.vec3``): low-pass,
+deadband, slew limit and a ramped scalar."""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
+from ebsm.vec3 import ZERO, Vec3, add, clamp_norm, norm, scale, sub
 
 
-def clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    """``v`` scaled down to length ``limit`` if longer (same direction)."""
-    n = math.sqrt(float(v @ v))
-    return v * (limit / n) if n > limit else v
-
-
-def slew(previous: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+def slew(previous: Vec3, target: Vec3, max_step: float) -> Vec3:
     """``target`` approached from ``previous`` by a step no longer than ``max_step``."""
-    return previous + clamp_norm(target - previous, max_step)
+    return add(previous, clamp_norm(sub(target, previous), max_step))
 
 
-def deadband(v: np.ndarray, width: float) -> np.ndarray:
+def deadband(v: Vec3, width: float) -> Vec3:
     """Zero below ``width``, then shrunk by ``width`` so the output is continuous."""
-    n = math.sqrt(float(v @ v))
-    return v * ((n - width) / n) if n > width else np.zeros_like(v)
+    n = norm(v)
+    return scale(v, (n - width) / n) if n > width else ZERO
 
 
 class LowPass:
-    """First-order low-pass filter on a vector, cutoff in Hz, step ``dt_s`` seconds."""
+    """First-order low-pass filter on a 3-vector, cutoff in Hz, step ``dt_s`` seconds."""
 
-    def __init__(self, cutoff_hz: float, dt_s: float, dims: int = 3) -> None:
+    def __init__(self, cutoff_hz: float, dt_s: float) -> None:
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt_s)
-        self.value = np.zeros(dims)
+        self.value: Vec3 = ZERO
         self.primed = False
 
-    def reset(self, value: np.ndarray | None = None) -> None:
+    def reset(self, value: Vec3 | None = None) -> None:
         """Forget the history (start from ``value`` when given)."""
         self.primed = value is not None
-        self.value = np.zeros_like(self.value) if value is None else np.array(value, dtype=float)
+        self.value = ZERO if value is None else value
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
+    def __call__(self, x: Vec3) -> Vec3:
         """The filtered value after input ``x``."""
         if not self.primed:
-            self.value = np.array(x, dtype=float)
+            self.value = x
             self.primed = True
         else:
-            self.value = self.value + self.alpha * (x - self.value)
+            v, a = self.value, self.alpha
+            self.value = (v[0] + a * (x[0] - v[0]), v[1] + a * (x[1] - v[1]),
+                          v[2] + a * (x[2] - v[2]))
         return self.value
 
 
@@ -64,6 +61,8 @@ class Ramp:
     def step(self, dt_s: float) -> float:
         """Advance by ``dt_s`` and return the current value."""
         d = self.target - self.value
+        if d == 0.0:
+            return self.value
         step = self._rate * dt_s
         self.value = self.target if abs(d) <= step else self.value + math.copysign(step, d)
         return self.value

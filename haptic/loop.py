@@ -16,17 +16,17 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-
-import numpy as np
+from typing import NamedTuple
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
+from ebsm.vec3 import ZERO, Vec3, norm, planar
 from firmware_iface.can_protocol import Mode, Status
 from firmware_iface.device import Device, DeviceState
 from firmware_iface.realtime import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
 from haptic.filters import Ramp
 from haptic.params import HapticParams
-from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered
+from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered, Renderer
 
 GIL_SWITCH_S = 0.0002
 """While the loop runs, another Python thread holding the GIL must yield it within this (the
@@ -36,6 +36,11 @@ default 5 ms would make a woken loop wait that long behind a busy link or joysti
 RELEASE_CENTRE_FRACTION = 0.1
 """An e-stop release waits until the handle is this close to centre, as a fraction of full
 deflection ``k_s v_max``."""
+
+
+_UNTRUSTED = int(Status.FAULT | Status.WATCHDOG)
+"""Status bits of a device that cannot be trusted this tick (a plain int: enum flag arithmetic
+costs microseconds)."""
 
 
 class LoopState(enum.Enum):
@@ -48,13 +53,12 @@ class LoopState(enum.Enum):
     ESTOP = "estop"
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Setpoint:
+class Setpoint(NamedTuple):
     """The set point of one tick (body frame, m/s) with its flags (SPEC §7)."""
 
     stamp_s: float
-    v_star: np.ndarray
-    v_ref: np.ndarray
+    v_star: Vec3
+    v_ref: Vec3
     state: LoopState
     modulated: bool
 
@@ -128,16 +132,16 @@ class HapticLoop:
         """True after an e-stop release until the stick is back at centre (see :meth:`estop`)."""
         self._stop = threading.Event()
         self._needs_reset = True
-        self.tare_n = np.zeros(3)
+        self.tare_n: Vec3 = ZERO
         """The force sensor's zero, N (admittance; kept across mode switches)."""
         self._tare_request = haptic.mode == "admittance"
         self.mode = haptic.mode
         self.renderer = self._renderer(self.mode)
 
-    def _renderer(self, mode: str) -> AdmittanceRenderer | GodObjectRenderer:
+    def _renderer(self, mode: str) -> Renderer:
         if mode == "admittance":
             renderer = AdmittanceRenderer(self.haptic, self.device.spec, self.dims)
-            renderer.tare_n = self.tare_n.copy()
+            renderer.tare_n = self.tare_n
             return renderer
         return GodObjectRenderer(self.haptic, self.device.spec, self.dims)
 
@@ -203,7 +207,7 @@ class HapticLoop:
         reports, or its own watchdog idled the motors (forces must re-engage safely)."""
         if state is None or not self.device.ok:
             return True
-        return bool(state.status & (Status.FAULT | Status.WATCHDOG))
+        return bool(state.status & _UNTRUSTED)
 
     def _tick(self, now: float) -> Setpoint:
         dt = 1.0 / self.haptic.rate_hz
@@ -235,16 +239,14 @@ class HapticLoop:
             self.counters.exceptions += 1
             self._needs_reset = True
             return self._safe(now, LoopState.EXCEPTION)
-        self.device.send(rendered.mode, tuple(rendered.command))
+        self.device.send(rendered.mode, rendered.command)
         self.last = rendered
         self.counters.max_penetration_m = max(
             self.counters.max_penetration_m, rendered.penetration_m
         )
         if rendered.mode is Mode.FORCE:
-            self.counters.max_force_n = max(
-                self.counters.max_force_n, float(np.linalg.norm(rendered.command))
-            )
-        v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else np.zeros(3)
+            self.counters.max_force_n = max(self.counters.max_force_n, norm(rendered.command))
+        v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else ZERO
         return self._emit(
             now, v_star, rendered.v_ref_mps, loop_state, rendered.modulation.modulated
         )
@@ -253,33 +255,28 @@ class HapticLoop:
         """True when the handle is within ``RELEASE_CENTRE_FRACTION`` of full deflection
         (``k_s v_max``) of the centre."""
         reach = self.gains().k_s * self.ebsm.v_max
-        offset = np.asarray(state.position_m, dtype=float)[: self.dims]
-        return float(np.linalg.norm(offset)) <= RELEASE_CENTRE_FRACTION * reach
+        return norm(planar(state.position_m, self.dims)) <= RELEASE_CENTRE_FRACTION * reach
 
     def _render(self, state: DeviceState, boundary: Boundary) -> Rendered:
-        handle = np.asarray(state.position_m, dtype=float)
+        handle, force = state.position_m, state.force_n
         renderer = self.renderer
         if self._needs_reset:
             renderer.reset(handle)
             self._needs_reset = False
-        gains = self.gains()
-        if isinstance(renderer, AdmittanceRenderer):
-            force = np.asarray(state.force_n, dtype=float)
-            if self._tare_request:
-                renderer.tare(force)
-                self.tare_n = renderer.tare_n.copy()
-                self._tare_request = False
-            return renderer.step(handle, force, boundary, gains)
-        return renderer.step(handle, boundary, gains)
+        if self._tare_request and isinstance(renderer, AdmittanceRenderer):
+            renderer.tare(force)
+            self.tare_n = force
+            self._tare_request = False
+        return renderer.step(handle, force, boundary, self.gains())
 
     def _safe(self, now: float, state: LoopState) -> Setpoint:
         """Forces off and a zero set point (even when the device itself is what failed)."""
         with contextlib.suppress(Exception):
             self.device.send(Mode.IDLE, (0.0, 0.0, 0.0))
-        return self._emit(now, np.zeros(3), np.zeros(3), state, False)
+        return self._emit(now, ZERO, ZERO, state, False)
 
     def _emit(
-        self, now: float, v_star: np.ndarray, v_ref: np.ndarray, state: LoopState, modulated: bool
+        self, now: float, v_star: Vec3, v_ref: Vec3, state: LoopState, modulated: bool
     ) -> Setpoint:
         self.state = state
         sp = Setpoint(now, v_star, v_ref, state, modulated)

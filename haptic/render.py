@@ -1,33 +1,32 @@
 """Rendering the E-DKB on the joystick: admittance (Eq. 30) and god-object impedance (SPEC §2).
 
-Both renderers are clock-free state machines stepped once per tick with ``dt_s``; the loop
-feeds them device readings and the latest boundary. The set point always comes from
-``ebsm.modulation`` (one source of truth for the math): admittance sends
-``xi_ref / k_s = v*(xi / k_s)``, impedance ``p / k_s = v*(xi / k_s)``.
+Both renderers are clock-free state machines with one interface: :meth:`Renderer.step` takes
+the device's handle position and sensed force (metres, newtons, device frame) and the latest
+boundary, once per tick, and gives the device command and the set point. The set point always
+comes from ``ebsm.modulation`` (one source of truth for the math): admittance sends
+``xi_ref / k_s = v*(xi / k_s)``, impedance ``p / k_s = v*(xi / k_s)``. Vectors are 3-tuples of
+plain floats (``ebsm.vec3``): this is the 1 kHz path.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
-import numpy as np
+from abc import ABC, abstractmethod
+from typing import NamedTuple
 
 from ebsm.boundary import Boundary
-from ebsm.modulation import Modulation, modulate
+from ebsm.modulation import Modulated, modulate_floats
+from ebsm.vec3 import ZERO, Vec3, add, clamp_norm, dot, norm, planar, scale, sub
 from firmware_iface.can_protocol import Mode
 from firmware_iface.params import DeviceSpec
 from haptic.engage import Engage
-from haptic.filters import LowPass, clamp_norm, deadband, slew
+from haptic.filters import LowPass, deadband, slew
 from haptic.limits import force_limit_n
 from haptic.params import HapticParams
 
-ZERO3 = np.zeros(3)
 VELOCITY_CUTOFF_HZ = 100.0
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Gains:
+class Gains(NamedTuple):
     """The live tunables of one tick (ramped by the loop)."""
 
     k_s: float
@@ -35,37 +34,55 @@ class Gains:
     damping: float
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Rendered:
+class Rendered(NamedTuple):
     """One tick's output: the device command, the set point and what the console shows.
 
     ``handle_m`` is the virtual handle ``xi`` (admittance) or the device position (impedance),
     ``proxy_m`` the point on the boundary ``P_R(xi)``, ``force_n`` the hand's force (admittance)
     or the commanded force (impedance), ``penetration_m`` how far the handle is beyond the
-    boundary.
+    boundary. Vectors are 3-tuples (m, m/s, N).
     """
 
     mode: Mode
-    command: np.ndarray
-    setpoint_mps: np.ndarray
-    v_ref_mps: np.ndarray
-    handle_m: np.ndarray
-    proxy_m: np.ndarray
-    force_n: np.ndarray
+    command: Vec3
+    setpoint_mps: Vec3
+    v_ref_mps: Vec3
+    handle_m: Vec3
+    proxy_m: Vec3
+    force_n: Vec3
     penetration_m: float
     gain: float
-    modulation: Modulation
+    modulation: Modulated
 
 
-def _planar(v: np.ndarray, dims: int) -> np.ndarray:
-    """``v`` with z zeroed for a 2-D vehicle."""
-    if dims == 2:
-        v = v.copy()
-        v[2] = 0.0
-    return v
+class Renderer(ABC):
+    """What both renderings share: the device's limits, the safe engage and the projection's
+    warm start (the active rows of the last tick, tried first at the next)."""
+
+    def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
+        self.params = haptic
+        self.spec = spec
+        self.dims = dims
+        self.dt_s = 1.0 / haptic.rate_hz
+        self.engage = Engage(haptic.engage_ramp_s)
+        self.hint: tuple[int, ...] = ()
+
+    @abstractmethod
+    def reset(self, handle_m: Vec3) -> None:
+        """Restart from the device's handle position with forces off (engage again)."""
+
+    @abstractmethod
+    def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
+        """One tick: the device's handle position and sensed force in, a command out."""
+
+    def _modulate(self, v_ref: Vec3, boundary: Boundary) -> tuple[Vec3, Modulated]:
+        """The set point of ``v_ref`` (planar for a 2-D vehicle) and its modulation."""
+        mod = modulate_floats(v_ref, boundary, self.hint)
+        self.hint = mod.active
+        return planar(mod.v_star, self.dims), mod
 
 
-class AdmittanceRenderer:
+class AdmittanceRenderer(Renderer):
     """Force in, position out (Sect. 4, Eq. 30).
 
     The pilot's force ``f_h`` (low-pass, tare, deadband) drives virtual dynamics
@@ -77,80 +94,63 @@ class AdmittanceRenderer:
     """
 
     def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
-        self.params = haptic
-        self.spec = spec
-        self.dims = dims
-        self.dt_s = 1.0 / haptic.rate_hz
-        self.engage = Engage(haptic.engage_ramp_s)
+        super().__init__(haptic, spec, dims)
         self.filter = LowPass(haptic.force_cutoff_hz, self.dt_s)
-        self.tare_n = np.zeros(3)
-        self.xi = np.zeros(3)
-        self.xi_dot = np.zeros(3)
-        self.command = np.zeros(3)
-        self.hint: tuple[int, ...] = ()
-        """The active rows of the last projection: tried first at the next tick."""
+        self.tare_n: Vec3 = ZERO
+        self.xi: Vec3 = ZERO
+        self.xi_dot: Vec3 = ZERO
+        self.command: Vec3 = ZERO
 
-    def tare(self, raw_force_n: np.ndarray) -> None:
+    def tare(self, raw_force_n: Vec3) -> None:
         """Take the current reading as zero force (at start and on request)."""
-        self.tare_n = np.array(raw_force_n, dtype=float)
+        self.tare_n = raw_force_n
         self.filter.reset()
 
-    def reset(self, handle_m: np.ndarray) -> None:
-        """Restart from the device's handle position with forces off (engage again)."""
-        self.xi = _planar(np.array(handle_m, dtype=float), self.dims)
-        self.xi_dot = np.zeros(3)
-        self.command = np.array(handle_m, dtype=float)
+    def reset(self, handle_m: Vec3) -> None:
+        self.xi = planar(handle_m, self.dims)
+        self.xi_dot = ZERO
+        self.command = handle_m
         self.filter.reset()
         self.engage.reset()
 
-    def step(
-        self, handle_m: np.ndarray, raw_force_n: np.ndarray, boundary: Boundary, gains: Gains
-    ) -> Rendered:
-        """One tick: handle position and force readings in, position command out."""
+    def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
         p = self.params
         dt = self.dt_s
-        f_h = deadband(self.filter(raw_force_n - self.tare_n), p.deadband)
+        f_h = deadband(self.filter(sub(force_n, self.tare_n)), p.deadband)
         if self.engage.gain <= 0.0:
-            self.xi = _planar(np.array(handle_m, dtype=float), self.dims)
-            self.xi_dot = np.zeros(3)
+            xi = planar(handle_m, self.dims)
+            xi_dot = ZERO
         else:
-            acc = (f_h - p.virtual_damping * self.xi_dot - p.centering * self.xi) / p.virtual_mass
-            self.xi_dot = _planar(self.xi_dot + dt * acc, self.dims)
-            self.xi = self.xi + dt * self.xi_dot
-        self.xi = clamp_norm(self.xi, self.spec.workspace_radius_m)
-        v_ref = self.xi / gains.k_s
-        mod = modulate(v_ref, boundary, self.hint)
-        self.hint = mod.active
-        setpoint = _planar(mod.v_star, self.dims)
-        xi_ref = gains.k_s * setpoint
-        out = self.xi - xi_ref
-        depth = math.sqrt(float(out @ out))
+            xd, x = self.xi_dot, self.xi
+            m, b, k = p.virtual_mass, p.virtual_damping, p.centering
+            acc = ((f_h[0] - b * xd[0] - k * x[0]) / m, (f_h[1] - b * xd[1] - k * x[1]) / m,
+                   (f_h[2] - b * xd[2] - k * x[2]) / m)
+            xi_dot = planar(add(xd, scale(acc, dt)), self.dims)
+            xi = add(x, scale(xi_dot, dt))
+        xi = clamp_norm(xi, self.spec.workspace_radius_m)
+        k_s = gains.k_s
+        v_ref = scale(xi, 1.0 / k_s)
+        setpoint, mod = self._modulate(v_ref, boundary)
+        xi_ref = scale(setpoint, k_s)
+        out = sub(xi, xi_ref)
+        depth = norm(out)
         if depth > p.proxy_epsilon:
-            n = out / depth
-            self.xi_dot = self.xi_dot - max(0.0, float(self.xi_dot @ n)) * n
-            self.xi = xi_ref.copy()
-        handle = np.array(handle_m, dtype=float)
-        gain = self.engage.update(math.sqrt(float(f_h @ f_h)), dt)
-        target = handle + gain * (xi_ref - handle)
-        self.command = slew(self.command, target, p.position_slew * dt)
-        mode = Mode.POSITION if gain > 0.0 else Mode.IDLE
+            n = scale(out, 1.0 / depth)
+            xi_dot = sub(xi_dot, scale(n, max(0.0, dot(xi_dot, n))))
+            xi = xi_ref
+        self.xi, self.xi_dot = xi, xi_dot
+        gain = self.engage.update(norm(f_h), dt)
         if gain <= 0.0:
-            self.command = handle.copy()
-        return Rendered(
-            mode,
-            self.command.copy(),
-            setpoint,
-            v_ref,
-            self.xi.copy(),
-            xi_ref,
-            f_h,
-            depth,
-            gain,
-            mod,
-        )
+            self.command = handle_m
+            mode = Mode.IDLE
+        else:
+            target = add(handle_m, scale(sub(xi_ref, handle_m), gain))
+            self.command = slew(self.command, target, p.position_slew * dt)
+            mode = Mode.POSITION
+        return Rendered(mode, self.command, setpoint, v_ref, xi, xi_ref, f_h, depth, gain, mod)
 
 
-class GodObjectRenderer:
+class GodObjectRenderer(Renderer):
     """Position in, force out (Zilles and Salisbury 1995).
 
     The proxy is ``p = P_R(xi)``, on the boundary surface for both shapes (at most three
@@ -161,54 +161,46 @@ class GodObjectRenderer:
     """
 
     def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
-        self.params = haptic
-        self.spec = spec
-        self.dims = dims
-        self.dt_s = 1.0 / haptic.rate_hz
-        self.engage = Engage(haptic.engage_ramp_s)
+        super().__init__(haptic, spec, dims)
         self.velocity = LowPass(VELOCITY_CUTOFF_HZ, self.dt_s)
-        self.previous: np.ndarray | None = None
-        self.force = np.zeros(3)
+        self.previous: Vec3 | None = None
+        self.force: Vec3 = ZERO
         self.limit_n = force_limit_n(haptic, spec)
-        self.hint: tuple[int, ...] = ()
-        """The active rows of the last projection: tried first at the next tick."""
 
-    def reset(self, handle_m: np.ndarray) -> None:
-        """Restart with forces off (engage again)."""
-        self.previous = np.array(handle_m, dtype=float)
-        self.velocity.reset(np.zeros(3))
-        self.force = np.zeros(3)
+    def reset(self, handle_m: Vec3) -> None:
+        self.previous = handle_m
+        self.velocity.reset(ZERO)
+        self.force = ZERO
         self.engage.reset()
 
-    def step(self, handle_m: np.ndarray, boundary: Boundary, gains: Gains) -> Rendered:
-        """One tick: handle position in, force command out."""
+    def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
         p = self.params
         dt = self.dt_s
-        xi = np.array(handle_m, dtype=float)
+        xi = handle_m
         prev = xi if self.previous is None else self.previous
-        vel = self.velocity((xi - prev) / dt)
+        vel = self.velocity(scale(sub(xi, prev), 1.0 / dt))
         self.previous = xi
-        v_ref = xi / gains.k_s
-        mod = modulate(v_ref, boundary, self.hint)
-        self.hint = mod.active
-        setpoint = _planar(mod.v_star, self.dims)
-        proxy = gains.k_s * setpoint
-        d = proxy - xi
-        depth = math.sqrt(float(d @ d))
-        force = -p.centering * xi
+        v_ref = scale(xi, 1.0 / gains.k_s)
+        setpoint, mod = self._modulate(v_ref, boundary)
+        proxy = scale(setpoint, gains.k_s)
+        d = sub(proxy, xi)
+        depth = norm(d)
+        force = scale(xi, -p.centering)
         if depth > p.proxy_epsilon:
-            n = -d / depth
-            force = force + gains.stiffness * d - gains.damping * float(vel @ n) * n
+            n = scale(d, -1.0 / depth)
+            force = add(force, sub(scale(d, gains.stiffness),
+                                   scale(n, gains.damping * dot(vel, n))))
         else:
-            proxy = xi.copy()
+            proxy = xi
             depth = 0.0
         if self.dims == 2:
-            force[2] = -gains.stiffness * xi[2]
-        force = clamp_norm(force, self.limit_n)
-        gain = self.engage.update(math.sqrt(float(force @ force)), dt)
-        target = clamp_norm(gain * force, self.limit_n)
-        self.force = clamp_norm(slew(self.force, target, p.force_slew * dt), self.limit_n)
+            force = (force[0], force[1], -gains.stiffness * xi[2])
+        limit = self.limit_n
+        force = clamp_norm(force, limit)
+        gain = self.engage.update(norm(force), dt)
+        target = clamp_norm(scale(force, gain), limit)
+        self.force = clamp_norm(slew(self.force, target, p.force_slew * dt), limit)
         mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
-        return Rendered(
-            mode, self.force.copy(), setpoint, v_ref, xi, proxy, self.force.copy(), depth, gain, mod
-        )
+        return Rendered(mode, self.force, setpoint, v_ref, xi, proxy, self.force, depth, gain,
+                        mod)
+

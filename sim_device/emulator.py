@@ -20,6 +20,7 @@ from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from sim_device.endpoints import (
     Endpoint,
+    MemoryEndpoint,
     PtyPort,
     SerialPtyEndpoint,
     SlcanPtyEndpoint,
@@ -85,9 +86,14 @@ class FirmwareHost:
         self.close()
 
 
+WIRES = ("memory", "virtual")
+
+
 class LockstepJoystick(FirmwareHost):
-    """A simulated joystick on the python-can virtual bus ``channel``, stepped by the caller
-    (``tick(dt_s)``) for deterministic tests; the master side opens the same channel."""
+    """A simulated joystick on wire ``channel``, stepped by the caller (``tick(dt_s)``) for
+    deterministic tests; the master side opens the same channel: a memory wire
+    (``firmware_iface.memory_link.MemoryLink``, no copies; the default) or, with ``wire =
+    "virtual"``, a python-can virtual bus (``CanLink("virtual", channel)``)."""
 
     def __init__(
         self,
@@ -96,9 +102,14 @@ class LockstepJoystick(FirmwareHost):
         faults: FaultParams | None = None,
         hand: HandModel | None = None,
         joystick: JoystickParams | None = None,
+        wire: str = "memory",
     ) -> None:
         firmware = JoystickFirmware(device, joystick, hand, faults)
-        super().__init__(firmware, VirtualCanEndpoint(channel, faults), faults)
+        if wire not in WIRES:
+            raise ValueError(f"wire must be one of {', '.join(WIRES)}, got {wire!r}")
+        endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"
+                              else VirtualCanEndpoint(channel, faults))
+        super().__init__(firmware, endpoint, faults)
 
 
 def realtime_loop(
@@ -117,8 +128,8 @@ def realtime_loop(
 
 
 class VirtualJoystick:
-    """A simulated joystick on the python-can virtual bus ``channel``, running in its own
-    thread at ``rate_hz`` (sleeping to each deadline, no spinning, to leave the GIL to the
+    """A simulated joystick on wire ``channel`` (as :class:`LockstepJoystick`), running in its
+    own thread at ``rate_hz`` (sleeping to each deadline, no spinning, to leave the GIL to the
     master loop); ``start``/``stop`` or a ``with`` block. An exception that ends the thread is
     kept in ``error``."""
 
@@ -130,8 +141,9 @@ class VirtualJoystick:
         hand: HandModel | None = None,
         rate_hz: float = 1000.0,
         joystick: JoystickParams | None = None,
+        wire: str = "memory",
     ) -> None:
-        self.host = LockstepJoystick(channel, device, faults, hand, joystick)
+        self.host = LockstepJoystick(channel, device, faults, hand, joystick, wire)
         self.firmware = self.host.firmware
         self.rate_hz = rate_hz
         self.stats: TickStats | None = None

@@ -1,5 +1,7 @@
 """Wire endpoints of the simulated joystick firmware: where its frames go in and out.
 
+- :class:`MemoryEndpoint`: an in-process memory wire (no copies): the simulated joystick in
+  the master's own process, the loop's tests and benchmarks.
 - :class:`VirtualCanEndpoint`: a python-can ``virtual`` bus in this process.
 - :class:`PtyPort`: a pseudo-terminal in raw mode behind a stable symlink; on a simulated
   disconnect the master side closes (the reader gets EIO) and the symlink goes away, and on
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import can
 
+from firmware_iface import memory_link
 from firmware_iface.serial_protocol import MAX_BUFFER, Deframer, encode_frame
 from sim_device.faults import WireFaults, flip_bit, garble_slcan_line, truncate_frame
 from sim_device.params import FaultParams
@@ -127,6 +130,43 @@ class VirtualCanEndpoint(Endpoint):
             return
         for can_id, data in self.tx_faults.apply(now_s, frames):
             bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+
+class MemoryEndpoint(Endpoint):
+    """The firmware on an in-process memory wire ``channel`` (``firmware_iface.memory_link``):
+    frames handed over as they are, no copies; a corrupted frame arrives truncated."""
+
+    def __init__(self, channel: str, faults: FaultParams | None = None) -> None:
+        self.channel = channel
+        self.path = channel
+        params = faults or FaultParams()
+        self.tx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _TX, _frame_key)
+        self.rx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _RX, _frame_key)
+        self._wire: memory_link.MemoryWire | None = None
+
+    @property
+    def is_open(self) -> bool:
+        return self._wire is not None
+
+    def open(self) -> None:
+        self._wire = memory_link.wire(self.channel)
+
+    def close(self) -> None:
+        self._wire = None
+        self.tx_faults.clear()
+        self.rx_faults.clear()
+
+    def receive(self, now_s: float) -> list[Frame]:
+        w = self._wire
+        if w is None:
+            return []
+        return self.rx_faults.apply(now_s, memory_link.drain(w.to_device))
+
+    def send(self, now_s: float, frames: Iterable[Frame]) -> None:
+        w = self._wire
+        if w is None:
+            return
+        w.to_master.extend(self.tx_faults.apply(now_s, frames))
 
 
 class PtyPort:

@@ -307,7 +307,7 @@ def dual_rig() -> Iterator:
         channel = _channel()
         params = DeviceParams(transport="can", interface="virtual", channel=channel, kind="dual")
         now = [0.0]
-        joystick = LockstepJoystick(channel, params, hand=hand)
+        joystick = LockstepJoystick(channel, params, hand=hand, wire="virtual")
         joystick.open()
         device = device_from_params(params, clock=lambda: now[0])
         rig = DualRig(joystick, device, now)
@@ -615,7 +615,7 @@ def console(pipes: Pipes, scene: Boundary) -> Iterator[Console]:
     params = DeviceParams(transport="can", interface="virtual", channel=channel, kind="dual")
     now = [0.0]
     hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 2.0, 0.0, 0.0]])  # hands off, then push
-    joystick = LockstepJoystick(channel, params, hand=hand)
+    joystick = LockstepJoystick(channel, params, hand=hand, wire="virtual")
     joystick.open()
     device = device_from_params(params, clock=lambda: now[0])
     device.open()
@@ -882,7 +882,7 @@ def test_a_mode_switch_keeps_the_force_sensors_zero_and_takes_no_new_tare(
     tare of its own (the pilot may be pushing), and tare is refused in impedance."""
     console.ticks(50)
     loop = console.loop
-    zero = loop.tare_n.copy()
+    zero = loop.tare_n
     console.received()
     assert console.command({"cmd": "mode"})["ok"] and loop.mode == "impedance"
     refused = console.command({"cmd": "tare"})

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_iface.can_link import CanLink
 from firmware_iface.can_protocol import (
     COMMAND_ID,
     FORCE_LSB_N,
@@ -33,6 +32,7 @@ from firmware_iface.can_protocol import (
     encode,
 )
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.serial_protocol import Deframer, encode_frame
 from sim_device.emulator import LockstepJoystick, VirtualJoystick
@@ -67,7 +67,7 @@ class Rig:
         channel = _channel()
         self.joy = LockstepJoystick(channel, device, faults, hand, joystick)
         self.fw = self.joy.firmware
-        self.dev = Device(lambda: CanLink("virtual", channel), device.spec, node_id=NODE,
+        self.dev = Device(lambda: MemoryLink(channel), device.spec, node_id=NODE,
                           master_watchdog_s=0.004, clock=lambda: self.joy.time_s)
         self.heartbeats: list[Heartbeat] = []
 
@@ -480,7 +480,7 @@ def test_disconnect_silences_the_virtual_bus_then_it_comes_back(rig: MakeRig) ->
 def test_virtual_joystick_thread_serves_a_device() -> None:
     channel = _channel()
     with VirtualJoystick(channel, IMPEDANCE, rate_hz=1000.0) as joy:
-        dev = Device(lambda: CanLink("virtual", channel), IMPEDANCE.spec, node_id=NODE,
+        dev = Device(lambda: MemoryLink(channel), IMPEDANCE.spec, node_id=NODE,
                      master_watchdog_s=0.05)
         with dev:
             start = time.monotonic()

@@ -82,3 +82,56 @@ def test_ebsm_kernel_python_selects_the_python_twin() -> None:
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "ebsm._kernel"
+
+
+def _same_beams(a: object, b: object) -> bool:
+    for name in ("lambda_m", "bounds_mps"):
+        x, y = getattr(a, name), getattr(b, name)
+        if not (np.array_equal(np.isnan(x), np.isnan(y))
+                and np.array_equal(x[~np.isnan(x)], y[~np.isnan(y)])):
+            return False
+    return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("raw_unknown", "unknown")
+               ) and a.rejected == b.rejected
+
+
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    rows=st.sampled_from([1, 2, 5]),
+    beams=st.sampled_from([1, 2, 3, 8, 72, 360, 1081]),
+    nan_share=st.sampled_from([0.0, 0.05, 0.3, 1.0]),
+    bursts=st.integers(0, 4),
+    fill=st.sampled_from([0.0, 1.0, 3.5, 20.0]),
+    full_circle=st.booleans(),
+    range_min=st.sampled_from([0.0, 0.1]),
+    radius=st.sampled_from([0.0, 0.2]),
+)
+def test_the_beam_twins_agree(seed: int, rows: int, beams: int, nan_share: float, bursts: int,
+                              fill: float, full_circle: bool, range_min: float,
+                              radius: float) -> None:
+    from ebsm.beams import Beams, beam_bounds_numpy, measured_rows_numpy
+
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(-0.5, 5.0, (rows, beams))
+    u = rng.random((rows, beams))
+    r[u < nan_share] = np.nan
+    r[(u > 0.9) & (u < 0.93)] = np.inf
+    r[(u > 0.93) & (u < 0.95)] = -np.inf
+    for _ in range(bursts):
+        s = int(rng.integers(0, beams))
+        r[:, s : s + int(rng.integers(1, 12))] = np.nan
+    args = (r, range_min, radius, 0.8, 0.5, 0.5, fill, full_circle)
+    lam, bounds = np.empty_like(r), np.empty_like(r)
+    raw, unknown = np.empty(r.shape, bool), np.empty(r.shape, bool)
+    rejected = compiled.beam_bounds(r, lam, raw, unknown, bounds, rows, *args[1:])
+    ours = Beams(lam, raw, unknown, bounds, rejected)
+    reference = beam_bounds_numpy(*args)
+    assert _same_beams(ours, reference)
+    bearings = np.ascontiguousarray(rng.normal(size=(rows, beams, 3)))
+    n = lam.size
+    out_n, out_l, out_b = np.empty((n, 3)), np.empty(n), np.empty(n)
+    k, nearest = compiled.known_rows(bearings, lam, unknown, bounds, out_n, out_l, out_b)
+    want = measured_rows_numpy(bearings, reference)
+    assert nearest == want.nearest_m
+    np.testing.assert_array_equal(out_n[:k], want.normals)
+    np.testing.assert_array_equal(out_l[:k], want.lambda_m)
+    np.testing.assert_array_equal(out_b[:k], want.bounds_mps)

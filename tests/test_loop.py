@@ -16,9 +16,9 @@ from ebsm.geometry import ScanGrid
 from ebsm.modulation import modulate
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
-from firmware_iface.can_link import CanLink
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from haptic.engage import ENGAGE_FORCE_N, ENGAGE_TICKS
 from haptic.limits import check_limits, passivity_margin
@@ -105,7 +105,7 @@ def rig_factory() -> Iterator:
         joystick.open()
         now = [0.0]
         device = Device(
-            lambda: CanLink("virtual", channel, 1_000_000),
+            lambda: MemoryLink(channel),
             dev_params.spec,
             dev_params.node_id,
             master_watchdog_s=0.004,
@@ -185,8 +185,8 @@ def test_impedance_push_gives_stiffness_times_depth_along_the_normal(rig_factory
     rig.run(2500)
     last = rig.loop.last
     assert last.penetration_m > 1e-3
-    force = last.command
-    d = last.proxy_m - last.handle_m
+    force = np.array(last.command)
+    d = np.subtract(last.proxy_m, last.handle_m)
     assert np.linalg.norm(force) == pytest.approx(1000.0 * last.penetration_m, rel=2e-2)
     assert float(force @ d) / (np.linalg.norm(force) * np.linalg.norm(d)) > 0.999
 
@@ -216,12 +216,12 @@ def test_a_one_tick_jump_through_the_surface_does_not_pop_through() -> None:
     r.reset(np.zeros(3))
     gains = Gains(0.1, 1000.0, 0.0)
     for _ in range(10):
-        r.step(np.zeros(3), boundary, gains)
+        r.step(np.zeros(3), np.zeros(3), boundary, gains)
     r.engage.gain = 1.0
     inside = np.array([0.01, 0.0, 0.0])
-    r.step(inside, boundary, gains)
+    r.step(inside, np.zeros(3), boundary, gains)
     beyond = np.array([0.07, 0.0, 0.0])
-    out = r.step(beyond, boundary, gains)
+    out = r.step(beyond, np.zeros(3), boundary, gains)
     beta = 0.1 * signed_bound_ahead(boundary)
     assert out.proxy_m[0] == pytest.approx(beta, abs=1e-9)
     assert out.command[0] < 0.0  # pushed back, not through
@@ -239,8 +239,8 @@ def test_tangential_motion_in_contact_adds_no_damping() -> None:
         r.engage.gain = 1.0
         gains = Gains(0.1, 1000.0, damping)
         for k in range(200):
-            out = r.step(np.array([0.05, 0.0001 * k, 0.0]), boundary, gains)
-        forces[damping] = out.command
+            out = r.step(np.array([0.05, 0.0001 * k, 0.0]), np.zeros(3), boundary, gains)
+        forces[damping] = np.array(out.command)
     normal_part = forces[20.0] - forces[0.0]
     assert np.linalg.norm(normal_part) < 0.05 * np.linalg.norm(forces[0.0])
 
@@ -253,10 +253,11 @@ def test_requested_force_above_the_limit_is_scaled_to_exactly_the_limit() -> Non
     )
     r.reset(np.zeros(3))
     r.engage.gain = 1.0
-    out = r.step(np.array([0.06, 0.03, 0.0]), boundary, Gains(0.1, 5000.0, 0.0))
-    raw = 5000.0 * (out.proxy_m - np.array([0.06, 0.03, 0.0]))
+    out = r.step(np.array([0.06, 0.03, 0.0]), np.zeros(3), boundary, Gains(0.1, 5000.0, 0.0))
+    raw = 5000.0 * (np.array(out.proxy_m) - np.array([0.06, 0.03, 0.0]))
     assert np.linalg.norm(out.command) == pytest.approx(5.0, abs=1e-12)
-    np.testing.assert_allclose(out.command / 5.0, raw / np.linalg.norm(raw), atol=1e-12)
+    np.testing.assert_allclose(np.array(out.command) / 5.0, raw / np.linalg.norm(raw),
+                               atol=1e-12)
 
 
 # --- engage, faults, live tuning -------------------------------------------------------------
@@ -281,7 +282,7 @@ def test_starting_inside_the_boundary_gives_no_force_until_engage_holds(rig_fact
         requested = rig.loop.haptic.stiffness * last.penetration_m
         quiet = quiet + 1 if requested < ENGAGE_FORCE_N else 0
         if last.gain == 0.0:
-            assert last.mode is Mode.IDLE and np.all(rig.loop.setpoint.v_star == 0.0)
+            assert last.mode is Mode.IDLE and not np.any(rig.loop.setpoint.v_star)
         elif engaged_at is None:
             engaged_at = k
             assert quiet > ENGAGE_TICKS
@@ -297,7 +298,7 @@ def test_a_5ms_device_stall_raises_the_fault_path_and_zero_force(rig_factory) ->
     assert sps[-1].state is LoopState.OK and np.linalg.norm(sps[-1].v_star) > 0.1
     during = rig.run(20)
     faulted = [s for s in during if s.state is LoopState.DEVICE_FAULT]
-    assert faulted and all(np.all(s.v_star == 0.0) for s in faulted)
+    assert faulted and all(not np.any(s.v_star) for s in faulted)
     after = rig.run(800)
     assert after[-1].state is LoopState.OK
     assert rig.device.health.watchdog_trips >= 1
@@ -310,7 +311,7 @@ def test_a_stale_scan_collapses_the_boundary_and_recovers(rig_factory) -> None:
     assert rig.loop.setpoint.state is LoopState.OK
     sps = rig.run(400, publish=False)
     stale = [s for s in sps if s.state is LoopState.STALE_SCAN]
-    assert len(stale) >= 190 and all(np.all(s.v_star == 0.0) for s in stale)
+    assert len(stale) >= 190 and all(not np.any(s.v_star) for s in stale)
     assert np.linalg.norm(rig.loop.last.command) < 0.02  # the handle pulled toward centre
     assert rig.loop.counters.stale_events == 1
     rig.run(500)
@@ -332,7 +333,7 @@ def test_an_exception_in_rendering_ends_in_a_safe_state_and_recovers(
 
     monkeypatch.setattr(rig.loop.renderer, "step", flaky)
     sps = rig.run(3)
-    assert all(s.state is LoopState.EXCEPTION and np.all(s.v_star == 0.0) for s in sps)
+    assert all(s.state is LoopState.EXCEPTION and not np.any(s.v_star) for s in sps)
     rig.run(600)
     assert rig.loop.setpoint.state is LoopState.OK and rig.loop.counters.exceptions == 3
 
@@ -351,13 +352,13 @@ def test_live_changes_never_step_the_force_beyond_the_bound(
     rig.run(2500)
     assert rig.loop.last.penetration_m > 1e-3
     bound = rig.loop.haptic.force_slew * DT
-    previous = rig.loop.last.command.copy()
+    previous = np.array(rig.loop.last.command)
     rig.loop.set_gain(name, value)
     for _ in range(1000):
         rig.run(1)
-        step = float(np.linalg.norm(rig.loop.last.command - previous))
+        step = float(np.linalg.norm(np.subtract(rig.loop.last.command, previous)))
         assert step <= bound + 1e-12
-        previous = rig.loop.last.command.copy()
+        previous = np.array(rig.loop.last.command)
     assert getattr(rig.loop.gains(), name) == pytest.approx(value)
 
 
@@ -365,12 +366,12 @@ def test_live_k_s_change_never_steps_the_position_beyond_the_bound(rig_factory) 
     rig = rig_factory("admittance", point_ahead(1.2), ForceScript(later([[0.0, 6.0, 0.0, 0.0]])))
     rig.run(1500)
     bound = rig.loop.haptic.position_slew * DT
-    previous = rig.loop.last.command.copy()
+    previous = np.array(rig.loop.last.command)
     rig.loop.set_gain("k_s", 0.05)
     for _ in range(800):
         rig.run(1)
-        assert float(np.linalg.norm(rig.loop.last.command - previous)) <= bound + 1e-12
-        previous = rig.loop.last.command.copy()
+        assert float(np.linalg.norm(np.subtract(rig.loop.last.command, previous))) <= bound + 1e-12
+        previous = np.array(rig.loop.last.command)
 
 
 # --- one source of truth for the math ----------------------------------------------------------

@@ -10,8 +10,8 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
-from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.params import HapticParams
@@ -30,7 +30,7 @@ def _rig(faults: FaultParams | None = None):
     joystick = LockstepJoystick(channel, params, faults, hand)
     joystick.open()
     now = [0.0]
-    device = Device(lambda: CanLink("virtual", channel, 1_000_000), params.spec, params.node_id,
+    device = Device(lambda: MemoryLink(channel), params.spec, params.node_id,
                     master_watchdog_s=0.004, clock=lambda: now[0])
     device.open()
     mailbox = BoundaryMailbox()
@@ -62,7 +62,7 @@ def test_a_stuck_sensor_reported_by_the_device_zeroes_the_set_point() -> None:
         assert before[-1].state is LoopState.OK and np.linalg.norm(before[-1].v_star) > 0.05
         after = run(400)
         assert after[-1].state is LoopState.DEVICE_FAULT
-        assert np.all(after[-1].v_star == 0.0)
+        assert not np.any(after[-1].v_star)
     finally:
         close()
 
@@ -100,7 +100,7 @@ def test_an_exception_outside_rendering_is_counted_and_safe(monkeypatch) -> None
 
         monkeypatch.setattr(loop.device, "poll", flaky)
         sps = run(2)
-        assert all(s.state is LoopState.EXCEPTION and np.all(s.v_star == 0.0) for s in sps)
+        assert all(s.state is LoopState.EXCEPTION and not np.any(s.v_star) for s in sps)
         run(600)
         assert loop.setpoint.state is LoopState.OK and loop.counters.exceptions == 2
     finally:
@@ -117,7 +117,7 @@ def test_a_stop_before_run_is_not_lost() -> None:
         worker.join(timeout=3.0)
         assert not worker.is_alive() and time.monotonic() - t0 < 1.0
         assert loop.device.health.commands_sent >= 1
-        assert loop.setpoint is None or np.all(loop.setpoint.v_star == 0.0)
+        assert loop.setpoint is None or not np.any(loop.setpoint.v_star)
     finally:
         close()
 

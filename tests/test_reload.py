@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware_iface.can_link import CanLink
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from haptic.app import _set_tunable
 from haptic.config import load_all
 from haptic.loop import BoundaryMailbox, HapticLoop
@@ -34,7 +34,7 @@ def running(tmp_path: Path):
     channel = f"reload-{next(_CHANNELS)}"
     joystick = LockstepJoystick(channel, cfg.device_params)
     joystick.open()
-    device = Device(lambda: CanLink("virtual", channel, 1_000_000), cfg.device_params.spec)
+    device = Device(lambda: MemoryLink(channel), cfg.device_params.spec)
     device.open()
     loop = HapticLoop(cfg.haptic, cfg.ebsm, device, BoundaryMailbox(), dims=2)
     watcher = ConfigWatcher([cfg_path], cfg,

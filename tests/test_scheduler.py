@@ -11,9 +11,9 @@ import pytest
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
-from firmware_iface.can_link import CanLink
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from haptic.loop import BoundaryMailbox, HapticLoop
@@ -72,7 +72,7 @@ def _loop_on_virtual_joystick(rate_hz: float = 1000.0) -> tuple[HapticLoop, Virt
     channel = f"sched-{next(_CHANNELS)}"
     dev_params = DeviceParams()
     joystick = VirtualJoystick(channel, dev_params).start()
-    device = Device(lambda: CanLink("virtual", channel, 1_000_000), dev_params.spec,
+    device = Device(lambda: MemoryLink(channel), dev_params.spec,
                     dev_params.node_id, master_watchdog_s=0.05)
     device.open()
     mailbox = BoundaryMailbox()
@@ -110,7 +110,7 @@ def test_stop_ends_with_forces_off_and_a_zero_set_point() -> None:
         loop.stop()
         worker.join(timeout=2.0)
         assert not worker.is_alive()
-        assert np.all(loop.setpoint.v_star == 0.0)
+        assert not np.any(loop.setpoint.v_star)
         time.sleep(0.02)
         assert joystick.firmware.mode is Mode.IDLE and not joystick.firmware.motors_on
     finally:
