@@ -13,6 +13,21 @@
 #define MAX_STEPS 400
 #define ROOT_STEPS 80
 #define FAR 1e3
+#define UNBOUNDED ((Py_ssize_t)1 << 62)
+
+enum { EMPTY = 0, SOLVED = 1, OVER_BUDGET = 2 };
+
+/* row visits spent against a budget: every pass over the rows is paid before it runs */
+typedef struct {
+    Py_ssize_t budget;
+    Py_ssize_t visits;
+} Work;
+
+static int afford(Work *w, Py_ssize_t rows) {
+    if (w->visits + rows > w->budget) return 0;
+    w->visits += rows;
+    return 1;
+}
 
 typedef struct {
     const double *a; /* rows, m x 3 */
@@ -124,39 +139,49 @@ typedef struct {
     double v[3];
     Py_ssize_t act[3];
     int q;
-    int ok;
+    int ok; /* EMPTY, SOLVED or OVER_BUDGET */
 } Proj;
 
 static void polytope(const double *x, const Rows *r, double tol, const Py_ssize_t *hint,
-                     int nhint, Proj *out) {
+                     int nhint, Work *work, Proj *out) {
     double w[3] = {x[0], x[1], x[2]};
     out->q = 0;
     if (r->m == 0) {
         memcpy(out->v, w, sizeof w);
-        out->ok = 1;
+        out->ok = SOLVED;
         return;
     }
     if (nhint > 0) {
         double warm[3];
+        if (!afford(work, r->m)) {
+            memcpy(out->v, w, sizeof w);
+            out->ok = OVER_BUDGET;
+            return;
+        }
         if (verify(w, r, hint, nhint, tol, warm)) {
             memcpy(out->v, warm, sizeof warm);
             for (int j = 0; j < nhint; j++) out->act[j] = hint[j];
             out->q = nhint;
-            out->ok = 1;
+            out->ok = SOLVED;
             return;
         }
     }
     Py_ssize_t act[4];
     double normals[4][3], u[4];
     int q = 0;
+    int outcome = EMPTY;
     for (int step = 0; step < MAX_STEPS; step++) {
         double viol;
+        if (!afford(work, r->m)) {
+            outcome = OVER_BUDGET;
+            goto stop;
+        }
         Py_ssize_t p = worst(r, w, &viol);
         if (viol <= tol) {
             memcpy(out->v, w, sizeof w);
             for (int j = 0; j < q; j++) out->act[j] = act[j];
             out->q = q;
-            out->ok = 1;
+            out->ok = SOLVED;
             return;
         }
         double a[3];
@@ -169,7 +194,7 @@ static void polytope(const double *x, const Rows *r, double tol, const Py_ssize_
             if (q > 0) {
                 double rhs[3];
                 for (int j = 0; j < q; j++) rhs[j] = dot3(normals[j], a);
-                if (!gram_apply(normals, q, rhs, rr)) goto infeasible;
+                if (!gram_apply(normals, q, rhs, rr)) goto stop;
                 if (q == 3) {
                     z[0] = z[1] = z[2] = 0.0;
                 } else {
@@ -190,7 +215,7 @@ static void polytope(const double *x, const Rows *r, double tol, const Py_ssize_
                     j_drop = j;
                 }
             }
-            if (isinf(t_full) && isinf(t_drop)) goto infeasible;
+            if (isinf(t_full) && isinf(t_drop)) goto stop;
             if (t_full <= t_drop) {
                 for (int k = 0; k < 3; k++) w[k] = w[k] - t_full * z[k];
                 for (int j = 0; j < nr; j++) u[j] = u[j] - t_full * rr[j];
@@ -211,14 +236,14 @@ static void polytope(const double *x, const Rows *r, double tol, const Py_ssize_
             }
             q--;
         }
-        if (q > 3) goto infeasible; /* four active rows in 3-D: cannot be (rounding) */
+        if (q > 3) goto stop; /* four active rows in 3-D: cannot be (rounding) */
     }
-infeasible:
+stop:
     memcpy(out->v, w, sizeof w);
     if (q > 3) q = 3;
     for (int j = 0; j < q; j++) out->act[j] = act[j];
     out->q = q;
-    out->ok = 0;
+    out->ok = outcome;
 }
 
 static int affine_root(const double *x, const Rows *r, const Py_ssize_t *act, int q, double R,
@@ -269,11 +294,11 @@ static void into_ball(double *v, double R) {
 }
 
 static void polytope_ball(const double *x, const Rows *r, double R, const Py_ssize_t *hint,
-                          int nhint, Proj *out) {
+                          int nhint, Work *work, Proj *out) {
     double tol = 1e-12 * fmax(1.0, R);
     double big = fmax(fmax(fabs(x[0]), fabs(x[1])), fabs(x[2])) / (FAR * fmax(1.0, R));
-    polytope(x, r, tol * fmax(1.0, big), hint, nhint, out);
-    if (!out->ok) return;
+    polytope(x, r, tol * fmax(1.0, big), hint, nhint, work, out);
+    if (out->ok != SOLVED) return;
     const double *v = out->v;
     if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] <= R * R * (1.0 + 1e-12)) return;
     double lo = 0.0, hi = 1.0, s, root;
@@ -285,12 +310,16 @@ static void polytope_ball(const double *x, const Rows *r, double R, const Py_ssi
     s = (affine_root(x, r, act, q, R, lo, hi, &root) && lo < root && root < hi) ? root : 0.5;
     for (int step = 0; step < ROOT_STEPS; step++) {
         double sx[3] = {s * x[0], s * x[1], s * x[2]};
-        polytope(sx, r, tol, act, q, &cur);
+        polytope(sx, r, tol, act, q, work, &cur);
+        if (cur.ok == OVER_BUDGET) {
+            *out = cur;
+            return;
+        }
         double n = sqrt(cur.v[0] * cur.v[0] + cur.v[1] * cur.v[1] + cur.v[2] * cur.v[2]);
         if (fabs(n - R) <= 1e-10 * R) {
             *out = cur;
             into_ball(out->v, R);
-            out->ok = 1;
+            out->ok = SOLVED;
             return;
         }
         if (n > R) {
@@ -309,18 +338,43 @@ static void polytope_ball(const double *x, const Rows *r, double R, const Py_ssi
     }
     if (!have_best) {
         double zero[3] = {0.0, 0.0, 0.0};
-        polytope(zero, r, tol, NULL, 0, &best);
+        polytope(zero, r, tol, NULL, 0, work, &best);
+        if (best.ok == OVER_BUDGET) {
+            *out = best;
+            return;
+        }
         double *z = best.v;
         if (z[0] * z[0] + z[1] * z[1] + z[2] * z[2] > R * R * (1.0 + 1e-9)) {
             *out = best;
             out->q = 0;
-            out->ok = 0;
+            out->ok = EMPTY;
             return;
         }
     }
     *out = best;
     into_ball(out->v, R);
-    out->ok = 1;
+    out->ok = SOLVED;
+}
+
+/* the largest t in [0, 1] with A (p + t (x - p)) <= b (the twin of segment_reach) */
+static double segment_reach(const double *p, const double *x, const Rows *r) {
+    double d0 = x[0] - p[0], d1 = x[1] - p[1], d2 = x[2] - p[2];
+    double t = INFINITY;
+    int moving = 0, nan = 0;
+    for (Py_ssize_t i = 0; i < r->m; i++) {
+        const double *a = r->a + 3 * i;
+        double rate = a[0] * d0 + a[1] * d1 + a[2] * d2;
+        if (rate > 0.0) {
+            double room = r->b[i] - (a[0] * p[0] + a[1] * p[1] + a[2] * p[2]);
+            double ti = (room >= 0.0 || isnan(room) ? room : 0.0) / rate;
+            if (isnan(ti)) nan = 1;
+            if (!moving || ti < t) t = ti;
+            moving = 1;
+        }
+    }
+    if (!moving) return 1.0;
+    if (nan) return 0.0;
+    return t < 1.0 ? t : 1.0;
 }
 
 /* --- the per-beam part of a boundary build (the twin of ebsm/beams.py) ---------------- */
@@ -503,6 +557,32 @@ f1:
     return result;
 }
 
+/* the least and greatest of a float64 vector (NaN as numpy's min and max: it wins) */
+static PyObject *k_extent(PyObject *self, PyObject *arg) {
+    (void)self;
+    Py_buffer vb;
+    if (PyObject_GetBuffer(arg, &vb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    if (!vb.format || strcmp(vb.format, "d") != 0 || vb.len == 0) {
+        PyBuffer_Release(&vb);
+        PyErr_SetString(PyExc_ValueError, "extent: a non-empty C-contiguous float64 vector");
+        return NULL;
+    }
+    const double *v = (const double *)vb.buf;
+    Py_ssize_t n = vb.len / (Py_ssize_t)sizeof(double);
+    double lo = v[0], hi = v[0];
+    for (Py_ssize_t i = 1; i < n && !isnan(lo); i++) {
+        double x = v[i];
+        if (isnan(x)) {
+            lo = hi = x;
+            break;
+        }
+        if (x < lo) lo = x;
+        if (x > hi) hi = x;
+    }
+    PyBuffer_Release(&vb);
+    return Py_BuildValue("dd", lo, hi);
+}
+
 /* --- Python glue --------------------------------------------------------------------- */
 
 static int get_rows(PyObject *A, PyObject *b, Py_buffer *ab, Py_buffer *bb, Rows *r) {
@@ -550,18 +630,20 @@ static int get_hint(PyObject *hint, Py_ssize_t *out, int *n) {
     return 1;
 }
 
-static PyObject *result(const Proj *p) {
+static PyObject *result(const Proj *p, const Work *w) {
     PyObject *act = PyTuple_New(p->q);
     if (act == NULL) return NULL;
     for (int j = 0; j < p->q; j++) PyTuple_SET_ITEM(act, j, PyLong_FromSsize_t(p->act[j]));
-    return Py_BuildValue("dddNO", p->v[0], p->v[1], p->v[2], act, p->ok ? Py_True : Py_False);
+    return Py_BuildValue("dddNin", p->v[0], p->v[1], p->v[2], act, p->ok, w->visits);
 }
 
 static PyObject *k_polytope(PyObject *self, PyObject *args) {
     (void)self;
     double x[3], tol;
     PyObject *A, *b, *hint = NULL;
-    if (!PyArg_ParseTuple(args, "(ddd)OOd|O", &x[0], &x[1], &x[2], &A, &b, &tol, &hint))
+    Work work = {UNBOUNDED, 0};
+    if (!PyArg_ParseTuple(args, "(ddd)OOd|On", &x[0], &x[1], &x[2], &A, &b, &tol, &hint,
+                          &work.budget))
         return NULL;
     Py_buffer ab, bb;
     Rows r;
@@ -571,17 +653,19 @@ static PyObject *k_polytope(PyObject *self, PyObject *args) {
     if (!get_rows(A, b, &ab, &bb, &r)) return NULL;
     Proj p;
     if (nh > 3) nh = 0, h[0] = -1; /* an impossible hint is no hint, as in the twin */
-    polytope(x, &r, tol, h, nh, &p);
+    polytope(x, &r, tol, h, nh, &work, &p);
     PyBuffer_Release(&ab);
     PyBuffer_Release(&bb);
-    return result(&p);
+    return result(&p, &work);
 }
 
 static PyObject *k_polytope_ball(PyObject *self, PyObject *args) {
     (void)self;
     double x[3], R;
     PyObject *A, *b, *hint = NULL;
-    if (!PyArg_ParseTuple(args, "(ddd)OOd|O", &x[0], &x[1], &x[2], &A, &b, &R, &hint))
+    Work work = {UNBOUNDED, 0};
+    if (!PyArg_ParseTuple(args, "(ddd)OOd|On", &x[0], &x[1], &x[2], &A, &b, &R, &hint,
+                          &work.budget))
         return NULL;
     Py_buffer ab, bb;
     Rows r;
@@ -591,23 +675,45 @@ static PyObject *k_polytope_ball(PyObject *self, PyObject *args) {
     if (!get_rows(A, b, &ab, &bb, &r)) return NULL;
     Proj p;
     if (nh > 3) nh = 0, h[0] = -1;
-    polytope_ball(x, &r, R, h, nh, &p);
+    polytope_ball(x, &r, R, h, nh, &work, &p);
     PyBuffer_Release(&ab);
     PyBuffer_Release(&bb);
-    return result(&p);
+    return result(&p, &work);
+}
+
+static PyObject *k_segment_reach(PyObject *self, PyObject *args) {
+    (void)self;
+    double p[3], x[3];
+    PyObject *A, *b;
+    if (!PyArg_ParseTuple(args, "(ddd)(ddd)OO", &p[0], &p[1], &p[2], &x[0], &x[1], &x[2], &A,
+                          &b))
+        return NULL;
+    Py_buffer ab, bb;
+    Rows r;
+    if (!get_rows(A, b, &ab, &bb, &r)) return NULL;
+    double t = segment_reach(p, x, &r);
+    PyBuffer_Release(&ab);
+    PyBuffer_Release(&bb);
+    return PyFloat_FromDouble(t);
 }
 
 static PyMethodDef methods[] = {
     {"polytope", k_polytope, METH_VARARGS,
-     "polytope((x0, x1, x2), A, b, tol, hint=()) -> (v0, v1, v2, active, feasible)"},
+     "polytope((x0, x1, x2), A, b, tol, hint=(), budget=UNBOUNDED) -> (v0, v1, v2, active, "
+     "outcome, visits)"},
     {"polytope_ball", k_polytope_ball, METH_VARARGS,
-     "polytope_ball((x0, x1, x2), A, b, R, hint=()) -> (v0, v1, v2, active, feasible)"},
+     "polytope_ball((x0, x1, x2), A, b, R, hint=(), budget=UNBOUNDED) -> (v0, v1, v2, active, "
+     "outcome, visits)"},
+    {"segment_reach", k_segment_reach, METH_VARARGS,
+     "segment_reach((p0, p1, p2), (x0, x1, x2), A, b) -> the largest t in [0, 1] with "
+     "A (p + t (x - p)) <= b"},
     {"beam_bounds", k_beam_bounds, METH_VARARGS,
      "beam_bounds(ranges, lam, raw_unknown, unknown, bounds, rows, range_min, radius, d_sf, "
      "v_max, retreat_cap, fill_beams, full_circle) -> rejected (outputs written in place)"},
     {"known_rows", k_known_rows, METH_VARARGS,
      "known_rows(bearings, lam, unknown, bounds, out_normals, out_lam, out_bounds) -> "
      "(count, nearest): the measured rows compacted in beam order"},
+    {"extent", k_extent, METH_O, "extent(v) -> (min, max) of a float64 vector"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -17,6 +17,9 @@ import math
 import numpy as np
 
 from ebsm.beams import MeasuredRows, beam_bounds, measured_rows, runs
+from ebsm.budget import CALL_UNITS, Budget
+from ebsm.coarsen import MAX_SET_ROWS, merged_rows
+from ebsm.compact import Compact
 from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
 from ebsm.params import EbsmParams
@@ -35,12 +38,15 @@ MAX_PIECE_RAD = math.pi / 2.0
 DENSIFY_STEP_RAD = math.radians(1.0)
 # ...up to this gap: two returns further apart are no longer "a wall between two beams".
 DENSIFY_MAX_GAP_RAD = math.radians(30.0)
+# A grid that would need more interpolated rows than this is not densified (a 3-D grid of
+# hundreds of coarse rows: its set keeps every beam's bound, without the 1 % of SPEC §2).
+DENSIFY_MAX_ROWS = MAX_SET_ROWS
 # Ranges are floored here before their reciprocal (no overflow; the clearance is 0 anyway).
 _TINY_RANGE_M = 1e-300
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class RadialTable:
+class RadialTable(Compact):
     """Bounds over every direction, for the radial shape.
 
     Row ``j`` covers elevations ``el_edges[j]..el_edges[j+1]`` (a planar table has one row and
@@ -56,7 +62,7 @@ class RadialTable:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Boundary:
+class Boundary(Compact):
     """Admissible velocities ``{v : <v, eta_i> <= b_i, |v| <= radius}`` plus the radial table.
 
     ``normals`` (M, 3) are unit bearings, ``bounds_mps`` (M,) their signed bounds,
@@ -85,6 +91,8 @@ class Boundary:
         default_factory=lambda: np.array([1.0, 0.0, 0.0])
     )
     rejected: int = 0
+    prepared: Admissible | None = None
+    """The set of the halfspace shape when it was settled with the boundary (in its budget)."""
 
     @functools.cached_property
     def nearest_e_p(self) -> float:
@@ -117,7 +125,9 @@ class Boundary:
     @functools.cached_property
     def admissible(self) -> Admissible:
         """The set of the halfspace shape (:class:`ebsm.projection.Admissible`); built with
-        the boundary when the shape is halfspace, so no tick pays for it."""
+        the boundary when the shape is halfspace (:attr:`prepared`), so no tick pays for it."""
+        if self.prepared is not None:
+            return self.prepared
         return admissible_set(self.normals, self.bounds_mps, self.radius_mps, self.assumed,
                               unit=True)
 
@@ -304,7 +314,8 @@ def _densify_layout(grid: ScanGrid) -> _Densify | None:
 
     Cost: the bearings and weights are computed once per grid (cached); a build adds about
     20 us for a 72-beam scan (4x more measured rows at 5 degrees) and nothing for a grid of
-    1 degree or finer, for which this returns None.
+    1 degree or finer, for which this returns None, as for one that would need more than
+    ``DENSIFY_MAX_ROWS`` interpolated rows.
     """
     beams = grid.azimuth_rad.size
     if beams < 2:
@@ -320,7 +331,7 @@ def _densify_layout(grid: ScanGrid) -> _Densify | None:
     inserts = np.where(gap <= DENSIFY_MAX_GAP_RAD * (1.0 + 1e-9), np.maximum(inserts, 0), 0)
     counts = inserts.reshape(-1)
     total = int(counts.sum())
-    if total == 0:
+    if total == 0 or total > DENSIFY_MAX_ROWS:
         return None
     pair = np.repeat(np.arange(counts.size), counts)
     k = 1 + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
@@ -366,6 +377,7 @@ def _yield_to_beams(
     normals: np.ndarray,
     bounds: np.ndarray,
     radius_mps: float,
+    budget: Budget,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Bounds of the interpolated rows, raised where they would empty a set the beams' own rows
     leave non-empty, and which were raised (None when none was).
@@ -381,43 +393,55 @@ def _yield_to_beams(
     """
     zero = np.zeros(3)
     _, _, ok = project_polytope_ball(
-        zero, np.concatenate((beam_normals, normals)), np.concatenate((beam_b, bounds)), radius_mps
+        zero, np.concatenate((beam_normals, normals)), np.concatenate((beam_b, bounds)),
+        radius_mps, budget,
     )
     if ok:
         return bounds, None
-    v0, _, ok_beams = project_polytope_ball(zero, beam_normals, beam_b, radius_mps)
+    v0, _, ok_beams = project_polytope_ball(zero, beam_normals, beam_b, radius_mps, budget)
     if not ok_beams:
         return bounds, None
     raised = np.maximum(bounds, normals @ v0)
     return raised, raised > bounds
 
 
-def _sector_normals(unknown: np.ndarray, grid: ScanGrid) -> np.ndarray:
+def _sector_normals(unknown: np.ndarray, grid: ScanGrid, budget: Budget) -> np.ndarray:
     """Policy "sector" inside the field of view: each wide unknown run is split into pieces no
     wider than 90 degrees holding an obstacle at ``unknown_range`` on their centre bearings."""
     step = grid.azimuth_step_rad
     az = grid.azimuth_rad
     out = []
     for j in np.flatnonzero(unknown.any(axis=1)):
+        budget.pass_over(unknown.shape[1])
         starts, ends = runs(unknown[j])
         for s, e in zip(starts, ends, strict=True):
             out.append(eta(_pieces(az[s] - step / 2.0, (e - s) * step), grid.elevation_rad[j]))
     return np.concatenate(out).reshape(-1, 3) if out else np.zeros((0, 3))
 
 
-def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
-    """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2)."""
+def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None) -> Boundary:
+    """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2).
+
+    Its cost is bounded by construction: at most ``MAX_SET_ROWS`` measured and as many
+    assumed rows (:func:`ebsm.coarsen.merged_rows`), and every pass and projection paid from
+    ``budget`` (a fresh :class:`~ebsm.budget.Budget` when None); a scan that would overrun it
+    raises :class:`~ebsm.budget.OverBudgetError`.
+    """
+    budget = Budget() if budget is None else budget
     grid = scan.grid
     layout = _layout(grid, params)
+    budget.spend(8 * (grid.size + CALL_UNITS))  # the per-beam passes below
     beams = beam_bounds(scan.ranges_m, scan.range_min_m, params.vehicle_radius, params.d_sf,
                         params.v_max, params.retreat_cap, layout.fill_beams, grid.full_circle)
     unknown = beams.unknown
     has_unknown = bool(unknown.any())
     bearings = grid.bearings()
     measured = measured_rows(bearings, beams)
-    normals = [measured.normals]
-    lams = [measured.lambda_m]
-    n_beams = n_measured = lams[0].size
+    beam_normals, beam_bnd, beam_lam = merged_rows(
+        measured.normals, measured.bounds_mps, measured.lambda_m, params.v_max)
+    normals = [beam_normals]
+    lams = [beam_lam]
+    n_beams = n_measured = beam_lam.size
     extra_lam = None
     if layout.densify is not None and n_beams > 1:
         # a coarse grid: interpolated rows between adjacent returns (measured, never yielding)
@@ -427,30 +451,33 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
     extra_yielded = None
     beam_b = beams.bounds_mps
     if extra_lam is not None and extra_lam.size:
-        bounds = [measured.bounds_mps, signed_bound(extra_lam, params)]
+        bounds = [beam_bnd, signed_bound(extra_lam, params)]
         if min(bounds[0].min(), bounds[1].min()) < 0.0:  # else v = 0 satisfies every row
             bounds[1], extra_yielded = _yield_to_beams(
-                normals[0], bounds[0], extra_normals, bounds[1], params.v_max
+                normals[0], bounds[0], extra_normals, bounds[1], params.v_max, budget
             )
         normals.append(extra_normals)
         lams.append(extra_lam)
         n_measured += extra_lam.size
     else:
-        bounds = [measured.bounds_mps]
-    n_parts = len(normals)
+        bounds = [beam_bnd]
     if params.unknown == "free":
         if has_unknown:
             beam_b = np.where(unknown, params.v_max, beam_b)
     else:
+        assumed_normals = [layout.blind_normals]
         if has_unknown:
             beam_b = np.where(unknown, layout.unknown_b, beam_b)
-            normals.append(
-                bearings[unknown] if params.unknown == "strict" else _sector_normals(unknown, grid)
-            )
-        normals.append(layout.blind_normals)
-        n_assumed = sum(n.shape[0] for n in normals[n_parts:])
-        lams.append(np.full(n_assumed, params.unknown_range_m))
-        bounds.append(np.full(n_assumed, layout.unknown_b))
+            assumed_normals.insert(0, bearings[unknown] if params.unknown == "strict"
+                                   else _sector_normals(unknown, grid, budget))
+        a_normals = np.concatenate(assumed_normals)
+        a_bounds = np.full(a_normals.shape[0], layout.unknown_b)
+        a_normals, a_bounds, a_lam = merged_rows(
+            a_normals, a_bounds, np.full(a_normals.shape[0], params.unknown_range_m),
+            params.v_max)
+        normals.append(a_normals)
+        lams.append(a_lam)
+        bounds.append(a_bounds)
     nearest_lambda, nearest_bearing = _nearest(measured)
     normals_all = np.concatenate(normals) if len(normals) > 1 else normals[0]
     bounds_all = np.concatenate(bounds) if len(bounds) > 1 else bounds[0]
@@ -458,7 +485,7 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
     assumed[n_measured:] = True
     yielded = np.zeros(bounds_all.size, dtype=bool)
     if n_measured < bounds_all.size and bounds_all.min() < 0.0:
-        relaxed = relax_soft(normals_all, bounds_all, params.v_max, assumed)
+        relaxed = relax_soft(normals_all, bounds_all, params.v_max, assumed, budget)
         yielded = relaxed > bounds_all
         bounds_all = relaxed
     if extra_yielded is not None:
@@ -469,6 +496,9 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         layout.el_edges,
         grid.planar,
     )
+    prepared = (admissible_set(normals_all, bounds_all, params.v_max, assumed, unit=True,
+                               budget=budget)
+                if params.shape == "halfspace" else None)
     boundary = Boundary(
         params=params,
         normals=normals_all,
@@ -481,9 +511,10 @@ def build_boundary(scan: Scan, params: EbsmParams) -> Boundary:
         nearest_lambda_m=nearest_lambda,
         nearest_bearing=nearest_bearing,
         rejected=beams.rejected,
+        prepared=prepared,
     )
-    # settled now, not in the first tick that projects onto it
-    _ = boundary.admissible if params.shape == "halfspace" else boundary.no_approach
+    if prepared is None:  # settled now, not in the first tick that uses it
+        _ = boundary.no_approach
     return boundary
 
 

@@ -8,6 +8,7 @@ its validity rule are written in exactly one place.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -199,6 +200,11 @@ class EbsmParams:
     vehicle_radius: float = param(0.0, "m, subtracted from every range", non_negative)
     scan_timeout: float = param(0.2, "s, a scan older than this is stale", positive)
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickled as its values; unpickled equal to ones seen before, it is that same object
+        (parameters come with every boundary from the builder process)."""
+        return (_interned_ebsm, (tuple(getattr(self, f.name) for f in dataclasses.fields(self)),))
+
     @property
     def retreat_cap(self) -> float:
         """m/s, the effective retreat speed limit: ``min(max_retreat_speed, v_max)``."""
@@ -213,3 +219,8 @@ class EbsmParams:
     def e_max(self) -> float:
         """J, the energy ceiling ``E_max = 1/2 m v_max^2`` (Eq. 3)."""
         return 0.5 * self.mass * self.v_max**2
+
+
+@functools.lru_cache(maxsize=16)
+def _interned_ebsm(values: tuple[Any, ...]) -> EbsmParams:
+    return EbsmParams(*values)

@@ -26,9 +26,33 @@ MAX_STEPS = 400
 """Rows added at most in one polytope projection (a bound; real problems take a handful)."""
 ROOT_STEPS = 80
 """Scalings ``s`` tried at most when the ball binds."""
+UNBOUNDED = 2**62
+"""A visit budget that never runs out (one-off problems)."""
+
+EMPTY, SOLVED, OVER_BUDGET = 0, 1, 2
+"""Outcomes: the set is empty (the point is of no meaning), the projection was found, or it
+would have needed more row visits than its budget (the point is of no meaning either)."""
 
 Vec = tuple[float, float, float]
-Result = tuple[float, float, float, tuple[int, ...], bool]
+Result = tuple[float, float, float, tuple[int, ...], int, int]
+"""(v0, v1, v2, active rows, outcome, row visits spent)."""
+
+
+class _Work:
+    """Row visits spent against a budget: every pass over the rows is paid before it runs."""
+
+    __slots__ = ("budget", "visits")
+
+    def __init__(self, budget: int) -> None:
+        self.budget = budget
+        self.visits = 0
+
+    def afford(self, rows: int) -> bool:
+        """Pay for one pass over ``rows`` rows; False (nothing paid) when it would overrun."""
+        if self.visits + rows > self.budget:
+            return False
+        self.visits += rows
+        return True
 
 
 def _dot(a: Sequence[float], b: Sequence[float]) -> float:
@@ -94,24 +118,36 @@ def _verify(x: Vec, A: np.ndarray, b: np.ndarray, rows: Sequence[int], tol: floa
     return v if _worst(A, b, v)[1] <= tol else None
 
 
-def polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float,
-             hint: Sequence[int] = ()) -> Result:
-    """``proj_P(x)`` for ``P = {v : A v <= b}``: (v0, v1, v2, active rows, feasible); the
-    point is of no meaning when infeasible."""
+def polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float, hint: Sequence[int] = (),
+             budget: int = UNBOUNDED) -> Result:
+    """``proj_P(x)`` for ``P = {v : A v <= b}`` within ``budget`` row visits (each pass over
+    the rows costs their number): see :data:`Result`."""
+    work = _Work(budget)
+    v0, v1, v2, act, outcome = _polytope(x, A, b, tol, hint, work)
+    return v0, v1, v2, act, outcome, work.visits
+
+
+def _polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float, hint: Sequence[int],
+              work: _Work) -> tuple[float, float, float, tuple[int, ...], int]:
     w = [float(x[0]), float(x[1]), float(x[2])]
-    if A.shape[0] == 0:
-        return w[0], w[1], w[2], (), True
-    if hint:
+    m = A.shape[0]
+    if m == 0:
+        return w[0], w[1], w[2], (), SOLVED
+    if hint and len(hint) <= 3:  # a longer one is no active set in 3-D: ignored, unpaid
+        if not work.afford(m):
+            return w[0], w[1], w[2], (), OVER_BUDGET
         warm = _verify(w, A, b, hint, tol)
         if warm is not None:
-            return warm[0], warm[1], warm[2], tuple(hint), True
+            return warm[0], warm[1], warm[2], tuple(hint), SOLVED
     act: list[int] = []
     normals: list[list[float]] = []
     u: list[float] = []
     for _ in range(MAX_STEPS):
+        if not work.afford(m):
+            return w[0], w[1], w[2], tuple(act), OVER_BUDGET
         p, worst = _worst(A, b, w)
         if worst <= tol:
-            return w[0], w[1], w[2], tuple(act), True
+            return w[0], w[1], w[2], tuple(act), SOLVED
         a = [float(A[p, 0]), float(A[p, 1]), float(A[p, 2])]
         bp = float(b[p])
         u_p = 0.0
@@ -119,7 +155,7 @@ def polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float,
             if normals:
                 r = _gram_apply(normals, [_dot(n, a) for n in normals])
                 if r is None:
-                    return w[0], w[1], w[2], tuple(act), False
+                    return w[0], w[1], w[2], tuple(act), EMPTY
                 z = [0.0, 0.0, 0.0] if len(normals) == 3 else _combine(a, r, normals)
             else:
                 r = []
@@ -131,7 +167,7 @@ def polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float,
                 if r[j] > 1e-15 and u[j] / r[j] < t_drop:
                     t_drop, j_drop = u[j] / r[j], j
             if math.isinf(t_full) and math.isinf(t_drop):
-                return w[0], w[1], w[2], tuple(act), False
+                return w[0], w[1], w[2], tuple(act), EMPTY
             if t_full <= t_drop:
                 w = [w[k] - t_full * z[k] for k in range(3)]
                 u = [u[j] - t_full * r[j] for j in range(len(r))] + [u_p + t_full]
@@ -143,7 +179,7 @@ def polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float,
             u = [u[j] - t_drop * r[j] for j in range(len(r))]
             u_p = u_p + t_drop
             del u[j_drop], act[j_drop], normals[j_drop]
-    return w[0], w[1], w[2], tuple(act), False
+    return w[0], w[1], w[2], tuple(act), EMPTY
 
 
 def _affine_root(x: Vec, A: np.ndarray, b: np.ndarray, act: Sequence[int], R: float,
@@ -182,19 +218,26 @@ def _into_ball(v: Sequence[float], R: float) -> list[float]:
     return [v[0], v[1], v[2]]
 
 
-def polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float,
-                  hint: Sequence[int] = ()) -> Result:
-    """Exact ``proj`` onto ``{A v <= b} ∩ {|v| <= R}``: (v0, v1, v2, active rows, feasible);
-    the point is of no meaning when infeasible."""
+def polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float, hint: Sequence[int] = (),
+                  budget: int = UNBOUNDED) -> Result:
+    """Exact ``proj`` onto ``{A v <= b} ∩ {|v| <= R}`` within ``budget`` row visits over all
+    the polytope projections it takes: see :data:`Result`."""
+    work = _Work(budget)
+    v0, v1, v2, act, outcome = _polytope_ball(x, A, b, R, hint, work)
+    return v0, v1, v2, act, outcome, work.visits
+
+
+def _polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float, hint: Sequence[int],
+                   work: _Work) -> tuple[float, float, float, tuple[int, ...], int]:
     tol = 1e-12 * max(1.0, R)
     xs = (float(x[0]), float(x[1]), float(x[2]))
     big = max(abs(xs[0]), abs(xs[1]), abs(xs[2])) / (FAR * max(1.0, R))
     # far commands: v = x - t z carries rounding of the size of |x|, so judge it at that scale
-    v0, v1, v2, act, ok = polytope(xs, A, b, tol * max(1.0, big), hint)
-    if not ok:
-        return v0, v1, v2, act, False
+    v0, v1, v2, act, outcome = _polytope(xs, A, b, tol * max(1.0, big), hint, work)
+    if outcome != SOLVED:
+        return v0, v1, v2, act, outcome
     if v0 * v0 + v1 * v1 + v2 * v2 <= R * R * (1.0 + 1e-12):
-        return v0, v1, v2, act, True
+        return v0, v1, v2, act, SOLVED
     lo, hi = 0.0, 1.0
     best: list[float] | None = None
     best_act: tuple[int, ...] = ()
@@ -202,11 +245,13 @@ def polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float,
     s = root if root is not None and lo < root < hi else 0.5
     for _ in range(ROOT_STEPS):
         sx = (s * xs[0], s * xs[1], s * xs[2])
-        w0, w1, w2, act_s, _ = polytope(sx, A, b, tol, act)
+        w0, w1, w2, act_s, outcome = _polytope(sx, A, b, tol, act, work)
+        if outcome == OVER_BUDGET:
+            return w0, w1, w2, act_s, OVER_BUDGET
         n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if abs(n - R) <= 1e-10 * R:
             v = _into_ball((w0, w1, w2), R)
-            return v[0], v[1], v[2], act_s, True
+            return v[0], v[1], v[2], act_s, SOLVED
         if n > R:
             hi = min(hi, s)
         else:
@@ -218,12 +263,30 @@ def polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float,
         root = _affine_root(xs, A, b, act_s, R, lo, hi)
         s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
     if best is None:
-        z0, z1, z2, act0, _ = polytope((0.0, 0.0, 0.0), A, b, tol)
+        z0, z1, z2, act0, outcome = _polytope((0.0, 0.0, 0.0), A, b, tol, (), work)
+        if outcome == OVER_BUDGET:
+            return z0, z1, z2, act0, OVER_BUDGET
         if z0 * z0 + z1 * z1 + z2 * z2 > R * R * (1.0 + 1e-9):
-            return z0, z1, z2, (), False
+            return z0, z1, z2, (), EMPTY
         best, best_act = [z0, z1, z2], act0
     v = _into_ball(best, R)
-    return v[0], v[1], v[2], best_act, True
+    return v[0], v[1], v[2], best_act, SOLVED
+
+
+def segment_reach(p: Vec, x: Vec, A: np.ndarray, b: np.ndarray) -> float:
+    """The largest ``t`` in [0, 1] with ``A (p + t (x - p)) <= b``, for ``p`` a point of the
+    set (rows ``p`` violates by rounding count as tight; a NaN row gives 0): how far toward
+    ``x`` one can go from ``p`` and stay in the set, in one pass over the rows."""
+    d0, d1, d2 = x[0] - p[0], x[1] - p[1], x[2] - p[2]
+    rate = A[:, 0] * d0 + A[:, 1] * d1 + A[:, 2] * d2
+    room = b - (A[:, 0] * p[0] + A[:, 1] * p[1] + A[:, 2] * p[2])
+    moving = rate > 0.0
+    if not moving.any():
+        return 1.0
+    t = float((np.maximum(room[moving], 0.0) / rate[moving]).min())
+    if t != t:  # a NaN row: stay at p
+        return 0.0
+    return min(1.0, t)
 
 
 FAR = 1e3

@@ -19,7 +19,8 @@ compiled = pytest.importorskip("ebsm._kernel", reason="the kernel was not built 
 
 
 def _same(a: tuple, b: tuple) -> bool:
-    return a[3] == b[3] and a[4] == b[4] and all(
+    """Same point, active rows, outcome and row visits."""
+    return a[3:] == b[3:] and all(
         p == q or (math.isnan(p) and math.isnan(q)) for p, q in zip(a[:3], b[:3], strict=True))
 
 
@@ -44,13 +45,41 @@ def _problem(seed: int, m: int, unit: bool, planar: bool, scale: float
     scale=st.sampled_from([0.0, 1e-3, 0.4, 3.0, 1e6]),
     radius=st.sampled_from([1e-4, 0.5, 2.0]),
     hint=st.lists(st.integers(-2, 1100), max_size=4),
+    budget=st.sampled_from([0, 1, 7, 1081, 5000, python.UNBOUNDED]),
 )
 def test_the_twins_agree_bit_for_bit(seed: int, m: int, unit: bool, planar: bool, scale: float,
-                                     radius: float, hint: list[int]) -> None:
+                                     radius: float, hint: list[int], budget: int) -> None:
     x, A, b = _problem(seed, m, unit, planar, scale)
-    assert _same(python.polytope(x, A, b, 1e-12, hint), compiled.polytope(x, A, b, 1e-12, hint))
-    assert _same(python.polytope_ball(x, A, b, radius, hint),
-                 compiled.polytope_ball(x, A, b, radius, hint))
+    assert _same(python.polytope(x, A, b, 1e-12, hint, budget),
+                 compiled.polytope(x, A, b, 1e-12, hint, budget))
+    assert _same(python.polytope_ball(x, A, b, radius, hint, budget),
+                 compiled.polytope_ball(x, A, b, radius, hint, budget))
+    p = (0.0, 0.0, 0.0) if b.size == 0 or b.min() >= 0.0 else x
+    assert python.segment_reach(p, x[::-1], A, b) == compiled.segment_reach(p, x[::-1], A, b)
+
+
+@given(seed=st.integers(0, 2**32 - 1), m=st.sampled_from([1, 30, 1081]),
+       budget=st.integers(0, 20000))
+def test_no_projection_visits_more_rows_than_its_budget(seed: int, m: int, budget: int) -> None:
+    x, A, b = _problem(seed, m, True, seed % 2 == 0, 0.6)
+    for kernel in (python, compiled):
+        *_, outcome, visits = kernel.polytope_ball(x, A, b, 0.5, (), budget)
+        assert visits <= budget
+        full = kernel.polytope_ball(x, A, b, 0.5)
+        if outcome == python.OVER_BUDGET:
+            assert full[5] > budget  # it needed more
+        else:
+            assert full[:5] == kernel.polytope_ball(x, A, b, 0.5, (), budget)[:5]
+
+
+def test_segment_reach_stops_at_the_first_row_and_stays_at_a_nan_one() -> None:
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    b = np.array([0.25, 2.0])
+    for kernel in (python, compiled):
+        assert kernel.segment_reach((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), A, b) == 0.25
+        assert kernel.segment_reach((0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), A, b) == 1.0
+        assert kernel.segment_reach((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), A,
+                                    np.array([np.nan, 2.0])) == 0.0
 
 
 def test_a_warm_start_from_its_own_answer_agrees_too() -> None:
