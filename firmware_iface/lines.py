@@ -3,13 +3,16 @@
 The console and the simulated hand talk to the master process through pipes (SPEC §3): the
 master reads and writes them in its loop's slack, so neither side may wait. :class:`LineReader`
 returns the complete lines that have arrived; :class:`LineWriter` queues lines and writes what
-the pipe takes, dropping (and counting) droppable lines when the reader falls behind.
+the pipe takes, dropping (and counting) droppable lines when the reader falls behind
+(:class:`~firmware_iface.pipes.PipeWriter`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+
+from firmware_iface.pipes import PipeWriter
 
 READ_CHUNK_BYTES = 65536
 MAX_LINE_BYTES = 1 << 20
@@ -67,55 +70,11 @@ class LineReader:
         return out
 
 
-class LineWriter:
+class LineWriter(PipeWriter):
     """Lines queued to a non-blocking file descriptor; ``broken`` once the reader is gone."""
-
-    def __init__(self, fd: int, max_pending_bytes: int = 1 << 20) -> None:
-        self.fd = fd
-        self.max_pending_bytes = max_pending_bytes
-        self.broken = False
-        self.dropped = 0
-        self._pending = bytearray()
-        self._was_blocking = os.get_blocking(fd)
-        os.set_blocking(fd, False)
-
-    @property
-    def pending_bytes(self) -> int:
-        """Bytes queued and not yet taken by the pipe."""
-        return len(self._pending)
 
     def write(self, line: bytes, droppable: bool = True) -> bool:
         """Queue one line (no newline in it) and write what the pipe takes; False when it is
         lost: a droppable line while earlier ones still wait beyond ``max_pending_bytes``, or
         any line once the reader is gone."""
-        if self.broken:
-            return False
-        if droppable and len(self._pending) > self.max_pending_bytes:
-            self.dropped += 1
-            return False
-        self._pending += line
-        self._pending += b"\n"
-        self.flush()
-        return not self.broken
-
-    def flush(self) -> None:
-        """Write as much of the queue as the pipe takes now."""
-        while self._pending and not self.broken:
-            try:
-                n = os.write(self.fd, self._pending)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                self.broken = True
-                self._pending.clear()
-                return
-            del self._pending[:n]
-
-    def close(self) -> None:
-        """Close the descriptor, blocking again if it was (queued lines that the pipe did not
-        take are lost)."""
-        with contextlib.suppress(OSError):
-            os.set_blocking(self.fd, self._was_blocking)
-        with contextlib.suppress(OSError):
-            os.close(self.fd)
-        self.broken = True
+        return self.send((line, b"\n"), droppable)

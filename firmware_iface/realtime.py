@@ -81,12 +81,16 @@ class TickStats:
     def recent_lateness_us(self, n: int = 1000) -> tuple[float, float]:
         """Period error (start lateness) p99 and max over the last ``n`` ticks, us (cheap
         enough for a 10 Hz console: ``n`` values, not the whole ring)."""
-        k = min(self.count, n, self.lateness.size)
+        size = self.lateness.size
+        k = min(self.count, n, size)
         if k == 0:
             return 0.0, 0.0
-        idx = (self.count - 1 - np.arange(k)) % self.lateness.size
-        recent = self.lateness[idx]
-        return float(np.percentile(recent, 99.0)) * 1e6, float(recent.max()) * 1e6
+        end = self.count % size
+        start = end - k
+        recent = (self.lateness[start:end] if start >= 0
+                  else np.concatenate((self.lateness[start:], self.lateness[:end])))
+        rank = min(k - 1, math.ceil(0.99 * k) - 1)  # the nearest-rank p99
+        return float(np.partition(recent, rank)[rank]) * 1e6, float(recent.max()) * 1e6
 
     def report(self) -> TimingReport:
         """Percentiles over the ticks kept in the ring."""

@@ -36,7 +36,7 @@ from haptic.link import MasterLink
 from haptic.loop import HapticLoop
 from haptic.params import TUNABLES, HapticParams
 from haptic.processes import interrupt_and_reap
-from haptic.recorder import Recorder
+from haptic.recorder import RecordingProcess
 from haptic.reload import ConfigWatcher
 from haptic.telemetry import boundary_outline, scan_points, snapshot
 from haptic.vehicle import master_link, signals_stop, simulated_vehicle
@@ -137,19 +137,17 @@ class RecordingSlot:
         self.loop = loop
         self.cfg = cfg
         self.path = path
-        self.recorder: Recorder | None = None
-        with contextlib.suppress(ImportError):  # not at the keypress, in the loop's slack
-            import mcap.writer  # noqa: F401
+        self.recorder: RecordingProcess | None = None
 
     def start(self) -> str:
         """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
-        time to the millisecond). Opening it costs the loop's slack 0.2-0.8 ms, once."""
+        time to the millisecond), written by its own process (``haptic.recorder``)."""
         if self.recorder is not None:
             return f"recording to {self.recorder.path}"
         wall = time.time()
         path = self.path or (time.strftime("recordings/haptic-%Y%m%d-%H%M%S", time.localtime(wall))
                              + f"{wall % 1.0:.3f}"[1:] + ".mcap")
-        self.recorder = Recorder(path, self.loop.clock(), {"config": self.cfg.source})
+        self.recorder = RecordingProcess(path, self.loop.clock(), {"config": self.cfg.source})
         self.path = None
         return f"recording to {path}"
 
@@ -214,7 +212,7 @@ def slack_work(loop: HapticLoop, link: MasterLink, view: VehicleView,
         loop.guarded(link.service)
         now = loop.clock()
         if recording.recorder is not None and now >= due[0]:
-            due[0] = now + RECORD_PERIOD_S
+            due[0] = max(due[0] + RECORD_PERIOD_S, now - RECORD_PERIOD_S)  # 20 Hz on average
             loop.guarded(lambda: record(now))
         elif console is not None:
             loop.guarded(console.service)

@@ -7,7 +7,10 @@ every ``TELEMETRY_PERIOD_S`` (dropped, and counted, while the console lags) and 
 the console's commands between ticks; :class:`ConsoleClient` is the console's end, which starts
 the master as a child process or attaches to given pipes.
 
-Messages, master to console (one JSON object a line, ``type`` first):
+Messages, master to console (one JSON object a line, ``type`` first; ``telemetry``, many
+numbers ten times a second, goes as a line of ``P`` and a base64 pickle of the same object: JSON
+float formatting cost the loop's slack ~0.3 ms a message, the pickle ~0.03; the console is
+ours; :func:`decode_line` reads both):
 ``hello`` (version, dims, device kind and workspace, whether the hand is steered, config),
 ``telemetry`` (``snapshot`` of :func:`haptic.telemetry.snapshot`, ``outline`` seen from above,
 ``side`` outline for 3-D, ``scan`` points, ``recording`` path or null, ``console`` counters),
@@ -24,11 +27,13 @@ with ``ok`` false, and the master goes on.
 
 from __future__ import annotations
 
+import base64
 import collections
 import contextlib
 import dataclasses
 import json
 import math
+import pickle
 import subprocess
 import threading
 import time
@@ -37,12 +42,12 @@ from typing import IO, Any
 
 from firmware_iface.lines import LineReader, LineWriter
 from haptic.loop import HapticLoop
+from haptic.output import encode_json
 from haptic.processes import interrupt_and_reap
 from haptic.telemetry import (
     LinkLike,
     ViewLike,
     boundary_outline,
-    encode_json,
     scan_points,
     side_outline,
     snapshot,
@@ -62,6 +67,22 @@ stale pictures are of no use, and replies must not queue behind them)."""
 COMMANDS_PER_SLICE = 4
 """At most this many commands are carried out in one slice of slack (each is short); the
 rest wait for the next slices, in order."""
+
+
+def encode_pickled(message: dict[str, Any]) -> bytes:
+    """A message as one line of ``P`` and its base64 pickle (see the module's docstring)."""
+    return b"P" + base64.b64encode(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def decode_line(raw: bytes) -> dict[str, Any] | None:
+    """The message of one line from the master (JSON, or ``P`` and a pickle); None when it is
+    not one (a stray line: the console logs it)."""
+    line = raw.strip()
+    try:
+        msg = pickle.loads(base64.b64decode(line[1:])) if line[:1] == b"P" else json.loads(line)
+    except Exception:
+        return None
+    return msg if isinstance(msg, dict) else None
 
 
 @dataclasses.dataclass
@@ -167,7 +188,7 @@ class ConsoleServer:
             parts["side"] = side_outline(b, self._k_s()) if three_d else None
         else:
             self._parts = None
-            if self.writer.write(encode_json(self._message(parts))):
+            if self.writer.write(encode_pickled(self._message(parts))):
                 self.sent += 1
 
     def _k_s(self) -> float:
@@ -287,12 +308,11 @@ class ConsoleClient:
     def _read(self) -> None:
         try:
             for raw in self.rx:
-                try:
-                    msg = json.loads(raw)
-                except ValueError:
+                msg = decode_line(raw)
+                if msg is None:
                     self.log.append(raw.decode(errors="replace").rstrip())
                     continue
-                kind = msg.get("type") if isinstance(msg, dict) else None
+                kind = msg.get("type")
                 if kind == "telemetry":
                     self.telemetry = msg
                     self.telemetry_at = time.monotonic()

@@ -6,7 +6,9 @@ point at most once, so when the loop stops offering the vehicle's own timeout ta
 scan callback only swaps the payload into a one-slot mailbox (ring of 1, overwrites are counted
 as ``dropped``); a worker thread decodes it, builds the boundary and publishes it to the loop's
 :class:`~haptic.loop.BoundaryMailbox`, stamped with the local receive time, so staleness is
-judged on the master's clock.
+judged on the master's clock. Served from a real-time loop's slack (``in_loop``), the link has
+its scans built by a :class:`~haptic.builder.BoundaryBuilder` process instead: no scan is ever
+decoded or built in the loop's process.
 
 Control arbitration (``onboard.control``): the master asks the vehicle's control queryable for
 control (every 0.5 s until it gets an answer, and at once when the vehicle's liveliness token
@@ -27,7 +29,6 @@ stamps of two machines' monotonic clocks do not compare.
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import dataclasses
 import enum
@@ -41,26 +42,25 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from ebsm.boundary import build_boundary
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.budget import OverBudgetError
 from ebsm.params import EbsmParams
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
+from haptic.builder import BoundaryBuilder, Built
 from haptic.loop import BoundaryMailbox, LoopState, Setpoint
+from haptic.telemetry import attach_views
 
 CONTROL_RENEW_S = 1.0
 CONTROL_TIMEOUT_S = 0.5
-LATENCY_SAMPLES = 8192
+LATENCY_SAMPLES = 1024
+"""Scan latencies kept for the percentiles (the newest; ~10 s of scans at 100 Hz)."""
 _FLAGS = {
     LoopState.STALE_SCAN: vm.SetpointFlag.STALE,
     LoopState.ESTOP: vm.SetpointFlag.ESTOP,
     LoopState.DEVICE_FAULT: vm.SetpointFlag.DEVICE_FAULT,
     LoopState.EXCEPTION: vm.SetpointFlag.DEVICE_FAULT,
 }
-
-
-IN_LOOP_SCAN_BYTES = 64 * 1024
-"""Scans up to this size (about 16 000 beams) become boundaries in the loop's slack (~0.1 ms
-for 1081 beams); bigger ones, whose build takes milliseconds, go to a helper thread."""
 
 
 class Control(enum.Enum):
@@ -109,7 +109,7 @@ class MasterLink:
     given. ``clock`` (s) stamps received scans for the loop's staleness check. With
     ``in_loop`` the link starts no threads of its own: its owner calls :meth:`service` in the
     slack of its real-time loop, so no other Python thread competes with the loop for the GIL
-    (zenoh's callbacks only copy bytes).
+    (zenoh's callbacks only copy bytes), and its scans are built in a builder process.
     """
 
     def __init__(
@@ -137,12 +137,13 @@ class MasterLink:
         self._on_set = on_set
         self.in_loop = in_loop
         self._next_send = 0.0
-        self._big_scan: threading.Thread | None = None
+        self._builder: BoundaryBuilder | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._scan_ready = threading.Event()
         self._scan_slot: tuple[bytes, float, int] | None = None
-        self._latency_us: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self._latency_us = np.zeros(LATENCY_SAMPLES)
+        self._latency_count = 0
         self._clock_id = clock_id()
         self._same_clock = False
         self._offered: Setpoint | None = None
@@ -202,6 +203,8 @@ class MasterLink:
             if self._tunables is not None:
                 self._entities.append(session.declare_queryable(k.params, self._on_params))
             self._stop.clear()
+            if self.in_loop:
+                self._builder = self._closing.enter_context(BoundaryBuilder(self.ebsm))
             self._threads = [] if self.in_loop else [
                 threading.Thread(target=self._scan_worker, name="link-scan", daemon=True),
                 threading.Thread(target=self._sender, name="link-send", daemon=True),
@@ -237,6 +240,7 @@ class MasterLink:
             if self._control is Control.GRANTED:
                 self._control = Control.PENDING
             self._closing.close()
+            self._builder = None
 
     def offer(self, setpoint: Setpoint) -> None:
         """Hand over this tick's set point; cheap enough for every tick (one attribute write)."""
@@ -281,7 +285,7 @@ class MasterLink:
     def stats(self) -> dict[str, Any]:
         """The link's counters (SPEC §6 ``link`` keys plus states, rejections and control)."""
         c = self.counters
-        lat = np.array(self._latency_us) if self._latency_us else None
+        lat = self.latency_us()
         with self._lock:
             rejected = dict(c.rejected)
         return {
@@ -291,8 +295,8 @@ class MasterLink:
             "dropped": c.dropped,
             "rejected": rejected,
             "latency_us": {
-                "p50": None if lat is None else float(np.percentile(lat, 50)),
-                "p99": None if lat is None else float(np.percentile(lat, 99)),
+                "p50": lat[0],
+                "p99": lat[1],
             },
             "stale_events": c.stale_events,
             "control": self._control.value,
@@ -300,7 +304,18 @@ class MasterLink:
             "ebsm_differences": self.ebsm_differences,
             "vehicle_alive": self._vehicle_alive,
             "link_up": self.link_up,
+            "builder": None if self._builder is None else self._builder.stats(),
         }
+
+    def latency_us(self) -> tuple[float | None, float | None]:
+        """Scan latency p50 and p99 over the newest ``LATENCY_SAMPLES`` scans, us (None until
+        a scan came with a stamp on this machine's clock)."""
+        n = min(self._latency_count, LATENCY_SAMPLES)
+        if n == 0:
+            return None, None
+        ranks = (math.ceil(0.5 * n) - 1, math.ceil(0.99 * n) - 1)  # nearest rank
+        part = np.partition(self._latency_us[:n], ranks)
+        return float(part[ranks[0]]), float(part[ranks[1]])
 
     def _reject(self, reason: str) -> None:
         with self._lock:
@@ -331,12 +346,21 @@ class MasterLink:
             return
         try:
             boundary = build_boundary(msg.scan, self.ebsm)
+        except OverBudgetError:
+            self._reject("scan: over budget")
+            return
         except Exception as exc:
             self._reject(f"scan: boundary failed ({type(exc).__name__})")
             return
+        self._publish(boundary, msg.stamp_ns, received_s, received_ns)
+
+    def _publish(self, boundary: Boundary, stamp_ns: int, received_s: float,
+                 received_ns: int) -> None:
         self.mailbox.publish(boundary, received_s)
-        if self._same_clock and 0 <= received_ns - msg.stamp_ns < 10**10:
-            self._latency_us.append((received_ns - msg.stamp_ns) / 1e3)
+        if self._same_clock and 0 <= received_ns - stamp_ns < 10**10:
+            self._latency_us[self._latency_count % LATENCY_SAMPLES] = (
+                (received_ns - stamp_ns) / 1e3)
+            self._latency_count += 1
         self.counters.scans += 1
         self._last_scan_rx = received_s
         self._last_rx = max(self._last_rx, received_s)
@@ -381,23 +405,35 @@ class MasterLink:
 
     def service(self) -> None:
         """One slice of the link's work for an owner that runs it in its own thread's slack
-        time (the loop's, see ``in_loop``): build the boundary of a pending scan, put a due
-        set point. Bounded: at most one scan and one set point."""
-        with self._lock:
-            item, self._scan_slot = self._scan_slot, None
-        if item is not None:
-            if len(item[0]) <= IN_LOOP_SCAN_BYTES:
-                self._handle_scan(*item)
-            elif self._big_scan is None or not self._big_scan.is_alive():
-                self._big_scan = threading.Thread(target=self._handle_scan, args=item,
-                                                  name="link-big-scan", daemon=True)
-                self._big_scan.start()
-            else:
-                self.counters.dropped += 1
+        time (the loop's, see ``in_loop``): hand a pending scan to the builder, publish what
+        it built, put a due set point. Bounded: no scan is decoded or built here."""
+        builder = self._builder
+        if builder is not None:
+            self._serve_builder(builder)
         now = time.monotonic()
         if now >= self._next_send:
             self._next_send = max(self._next_send + 1.0 / self.params.setpoint_rate_hz, now)
             self._send_due()
+
+    def _serve_builder(self, builder: BoundaryBuilder) -> None:
+        for result in builder.results():
+            received_s, received_ns = result.ticket  # type: ignore[misc]
+            if isinstance(result, Built):
+                attach_views(result.boundary, result.views)
+                self._publish(result.boundary, result.stamp_ns, received_s, received_ns)
+            else:
+                self._reject(result.reason)
+        if builder.params is not self.ebsm:
+            builder.params = self.ebsm
+        if self._scan_slot is not None and not builder.busy:
+            with self._lock:
+                item, self._scan_slot = self._scan_slot, None
+            if item is not None and not builder.submit(item[0], item[1:]):
+                with self._lock:  # not taken (the builder restarts): keep it unless newer came
+                    if self._scan_slot is None:
+                        self._scan_slot = item
+        else:
+            builder.revive()
 
     def _put(self, v_star: np.ndarray, v_ref: np.ndarray, flags: int) -> None:
         grant = self._grant

@@ -3,25 +3,38 @@
 One :meth:`Recorder.record` per poll of the master's snapshot poller splits a
 :func:`haptic.telemetry.snapshot` (and a :func:`haptic.telemetry.boundary_outline`) into the
 channels of ``CHANNELS``; log and publish times are the snapshot's ``t`` on the master's clock,
-in ns. Chunks are small (``CHUNK_BYTES``, zstd) so that closing one never takes long. Measured
-on the 2-core development machine: a call costs ~100 us median (~180 us for a session whose
-numbers change every poll), p99 ~250 us when it closes a chunk; ~620 bytes a poll on disk
-(45 MB an hour at 20 Hz). A recording cut short (the master killed) loses its open chunk,
-about the last second; :func:`haptic.plot.read_recording` reads the rest.
+in ns. Chunks are small (``CHUNK_BYTES``, zstd). ~620 bytes a poll on disk (45 MB an hour at
+20 Hz). A recording cut short (the master killed) loses its open chunk, about the last second;
+:func:`haptic.plot.read_recording` reads the rest.
+
+The master does not write the file itself: encoding a poll costs ~0.1-0.2 ms, closing a chunk
+several (4.3 ms p99 on the slowest machine), and a full disk can block. :class:`RecordingProcess`
+hands each poll (a pickle, ~30 us) over a pipe to a writer process (``python -m
+haptic.recorder``) that runs the :class:`Recorder`. Nothing handed over is lost on a clean
+stop (:meth:`RecordingProcess.close` waits for the writer to finish the file); a poll the
+writer is too far behind to take is dropped and counted (``dropped``); a failing disk or a
+writer that died is reported (``error``) and never stalls the loop.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import importlib.util
 import json
+import os
+import pickle
+import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
 from haptic.errors import UserError
-from haptic.telemetry import encode_json
+from haptic.output import encode_json
 
 CHUNK_BYTES = 64 * 1024
 """Uncompressed size at which a chunk is compressed and written."""
@@ -216,3 +229,162 @@ class Recorder:
             return
         with contextlib.suppress(UserError):
             self.close()
+
+
+MAX_PENDING_BYTES = 1 << 20
+"""Polls queued toward the writer beyond this are dropped (counted): ~10 s of polls at 20 Hz,
+a writer that far behind is stuck (a disk that blocks)."""
+CLOSE_TIMEOUT_S = 30.0
+"""How long a clean stop waits for the writer to take every poll and finish the file."""
+
+
+class RecordingProcess:
+    """A recording written by a writer process; the master's end. :meth:`record` never blocks
+    (call it from the loop's slack); :meth:`close` finishes the file (it waits, and is called
+    once the loop is done or from a console command). ``counts`` (messages per channel) are
+    the writer's, known after :meth:`close`."""
+
+    def __init__(self, path: str | Path, started_s: float,
+                 metadata: dict[str, str] | None = None) -> None:
+        self.path = Path(path)
+        self.started_s = float(started_s)
+        self.counts = dict.fromkeys(CHANNELS, 0)
+        self.handed = 0
+        self.dropped = 0
+        self.error: str | None = None
+        if importlib.util.find_spec("mcap") is None:
+            raise UserError("recording needs the mcap package: pip install 'ebsm-haptics[plot]'")
+        _check_writable(self.path)
+        to_child_r, to_child_w = os.pipe()
+        to_parent_r, to_parent_w = os.pipe()
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "haptic.recorder", str(to_child_r), str(to_parent_w)],
+                pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
+                start_new_session=True)
+        finally:
+            os.close(to_child_r)
+            os.close(to_parent_w)
+        self._writer = PacketWriter(to_child_w, MAX_PENDING_BYTES)
+        self._reader = PacketReader(to_parent_r)
+        self._closed = False
+        self._writer.write(pickle.dumps(("open", str(self.path), self.started_s,
+                                         metadata or {})), droppable=False)
+
+    def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
+               scan: dict[str, Any] | None = None) -> None:
+        """Hand one poll to the writer (see :meth:`Recorder.record`); dropped (counted) while
+        the writer lags; ignored once closed or failed."""
+        if self._closed or self.error is not None:
+            return
+        self._notices()
+        packet = pickle.dumps(("poll", snapshot, outline, scan), protocol=pickle.HIGHEST_PROTOCOL)
+        if self._writer.write(packet):
+            self.handed += 1
+        elif self._writer.broken:
+            self.error = self.error or "recording stopped: its writer process is gone"
+        else:
+            self.dropped += 1
+
+    def _notices(self) -> None:
+        """Read what the writer reported (a failure), without waiting."""
+        for packet in self._reader.packets():
+            reply = pickle.loads(packet)
+            if reply[0] == "error" and self.error is None:
+                self.error = str(reply[1])
+        if self._reader.eof and self.error is None and not self._closed:
+            self.error = "recording stopped: its writer process is gone"
+
+    def close(self) -> None:
+        """Hand over what is still queued, finish the file and end the writer (waits up to
+        ``CLOSE_TIMEOUT_S``); safe to call twice; a one-line UserError when it failed."""
+        if self._closed:
+            return
+        self._closed = True
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
+        try:
+            os.set_blocking(self._writer.fd, True)
+            self._writer.flush()
+            if not self._writer.broken:
+                write_packet(self._writer.fd, pickle.dumps(("close",)))
+            os.set_blocking(self._reader.fd, True)
+            while time.monotonic() < deadline:
+                reply = read_packet(self._reader.fd)
+                if reply is None:
+                    self.error = self.error or "recording stopped: its writer process is gone"
+                    break
+                kind, *rest = pickle.loads(reply)
+                if kind == "error":
+                    self.error = self.error or str(rest[0])
+                elif kind == "closed":
+                    self.counts, error = rest
+                    self.error = self.error or error
+                    break
+        except OSError as exc:
+            self.error = self.error or f"recording stopped: {exc.strerror or exc}"
+        finally:
+            self._writer.close()
+            self._reader.close()
+            try:
+                self._proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        if self.dropped and self.error is None:
+            self.error = f"{self.dropped} polls dropped: the writer fell behind"
+        if self.error is not None:
+            raise UserError(f"{self.path}: {self.error}")
+
+
+def _check_writable(path: Path) -> None:
+    """A one-line UserError now, in the master, when ``path`` cannot be created."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("wb"):
+            pass
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write: {exc.strerror or exc}") from None
+
+
+def _serve(rx_fd: int, tx_fd: int) -> None:
+    """The writer: open, record every poll, close on request or when the master is gone."""
+    recorder: Recorder | None = None
+    reported = False
+    try:
+        while (packet := read_packet(rx_fd)) is not None:
+            kind, *rest = pickle.loads(packet)
+            if kind == "open":
+                try:
+                    recorder = Recorder(*rest)
+                except UserError as exc:
+                    text = str(exc).removeprefix(f"{rest[0]}: ")
+                    write_packet(tx_fd, pickle.dumps(("error", text)))
+                    reported = True
+            elif kind == "poll" and recorder is not None:
+                recorder.record(*rest)
+                if recorder.error is not None and not reported:
+                    write_packet(tx_fd, pickle.dumps(("error", recorder.error)))
+                    reported = True
+            elif kind == "close":
+                break
+    finally:
+        error = None
+        counts = dict.fromkeys(CHANNELS, 0)
+        if recorder is not None:
+            counts = dict(recorder.counts)
+            try:
+                recorder.close()
+            except UserError:
+                error = recorder.error
+        with contextlib.suppress(OSError):
+            write_packet(tx_fd, pickle.dumps(("closed", counts, error)))
+
+
+def main() -> None:
+    """``python -m haptic.recorder RX_FD TX_FD``: the writer process."""
+    with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
+        _serve(int(sys.argv[1]), int(sys.argv[2]))
+
+
+if __name__ == "__main__":
+    main()

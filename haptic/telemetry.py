@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import time
 import weakref
@@ -32,8 +31,13 @@ from firmware_iface import vehicle_messages as vm
 from haptic.loop import HapticLoop
 
 LATENCY_REFRESH_S = 1.0
-"""The link's latency percentiles (a sort over its last 8192 samples, ~0.5 ms) are taken at
-most this often, s; the counters are read at every snapshot."""
+"""The link's latency percentiles (a partition of its last 1024 samples) are taken at most this
+often, s; the counters are read at every snapshot."""
+_HAS_CLEARANCE = int(vm.StateFlag.HAS_CLEARANCE)
+_HAS_POSITION = int(vm.StateFlag.HAS_POSITION)
+_SENSOR_STALE = int(vm.StateFlag.SENSOR_STALE)
+_OFFBOARD = int(vm.StateFlag.OFFBOARD)
+_AUTOPILOT_ALIVE = int(vm.StateFlag.AUTOPILOT_ALIVE)
 
 _FACING = 1e-12
 """Rows whose normal makes ``a.u`` below this with a display bearing do not bound it."""
@@ -55,6 +59,8 @@ class LinkLike(Protocol):
 
     def stats(self) -> dict[str, Any]: ...
 
+    def latency_us(self) -> tuple[float | None, float | None]: ...
+
     def latest_state(self) -> tuple[vm.StateMessage, float] | None: ...
 
 
@@ -75,31 +81,15 @@ def _num(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _finite(x: Any) -> Any:
-    """``x`` with every non-finite float replaced by None, through dicts and lists."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    return x
-
-
-def encode_json(message: dict[str, Any]) -> bytes:
-    """A message as compact strict JSON, UTF-8 (non-finite numbers become null: JSON has no
-    NaN, and Foxglove's parser refuses it), one line: the recorder's and the console's."""
-    try:
-        text = json.dumps(message, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        text = json.dumps(_finite(message), separators=(",", ":"), allow_nan=False)
-    return text.encode()
-
-
 def _vec(v: Any) -> list[float | None] | None:
     """A vector as a JSON list of 3 numbers (a 2-vector gets z = 0), or None."""
     if v is None:
         return None
+    if isinstance(v, tuple) and len(v) == 3:  # the loop's plain-float vectors
+        out = [float(v[0]), float(v[1]), float(v[2])]
+        if math.isfinite(out[0] + out[1] + out[2]):
+            return out
+        return [_num(x) for x in out]
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.size == 2:
         a = np.array([a[0], a[1], 0.0])
@@ -114,11 +104,7 @@ def _link_latency(link: LinkLike) -> tuple[float | None, float | None]:
     cached = _latency.get(link)
     if cached is not None and wall - cached[0] < LATENCY_REFRESH_S:
         return cached[1], cached[2]
-    try:
-        lat = link.stats().get("latency_us", {})
-    except RuntimeError:  # its sample buffer changed while copied: keep the last figures
-        return (cached[1], cached[2]) if cached is not None else (None, None)
-    p50, p99 = lat.get("p50"), lat.get("p99")
+    p50, p99 = link.latency_us()
     p50 = None if p50 is None else _num(p50)
     p99 = None if p99 is None else _num(p99)
     _latency[link] = (wall, p50, p99)
@@ -161,17 +147,18 @@ def _vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> dict
     if latest is not None:
         state, received_s = latest
         out["state_age_s"] = _num(now_s - received_s)
-        if state.flags & vm.StateFlag.HAS_CLEARANCE:
+        flags = int(state.flags)
+        if flags & _HAS_CLEARANCE:
             out["clearance_m"] = _num(state.clearance_m)
-        if out["position"] is None and state.flags & vm.StateFlag.HAS_POSITION:
+        if out["position"] is None and flags & _HAS_POSITION:
             out["position"] = _vec(state.position)
         out |= {
             "guard": state.guard, "v_cmd": _vec(state.v_cmd), "nearest_m": _num(state.nearest_m),
             "autopilot": state.autopilot, "autopilot_mode": state.mode,
             "armed": None if state.armed == vm.ARMED_UNKNOWN else bool(state.armed),
-            "sensor_stale": bool(state.flags & vm.StateFlag.SENSOR_STALE),
-            "offboard": bool(state.flags & vm.StateFlag.OFFBOARD),
-            "autopilot_alive": bool(state.flags & vm.StateFlag.AUTOPILOT_ALIVE),
+            "sensor_stale": bool(flags & _SENSOR_STALE),
+            "offboard": bool(flags & _OFFBOARD),
+            "autopilot_alive": bool(flags & _AUTOPILOT_ALIVE),
         }
     return out
 
@@ -345,14 +332,66 @@ def outline_extent_m(boundary: Boundary, k_s: float, bearings: DisplayBearings) 
     return k_s * _extent_mps(boundary, bearings.u, bearings.azimuth_rad)
 
 
-def boundary_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
+OUTLINE_BEARINGS = 72
+SCAN_BINS = 120
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BoundaryViews:
+    """What the console and the recording draw of one boundary, independent of ``k_s``: the
+    extents (m/s) along the ``OUTLINE_BEARINGS`` display bearings from above and from the
+    side (None for a planar scan), and the scan's points (:func:`scan_points`). Made once per
+    boundary, where it is built (``haptic.builder``), so the loop's slack never computes
+    them; :func:`views_of` finds them."""
+
+    outline_mps: np.ndarray
+    side_mps: np.ndarray | None
+    scan: dict[str, Any]
+
+
+_views: weakref.WeakKeyDictionary[Boundary, BoundaryViews] = weakref.WeakKeyDictionary()
+
+
+def _side_bearings(n: int) -> np.ndarray:
+    theta = np.arange(n) * (TWO_PI / n)
+    return np.stack((np.cos(theta), np.zeros(n), np.sin(theta)), axis=1)
+
+
+def boundary_views(boundary: Boundary) -> BoundaryViews:
+    """The :class:`BoundaryViews` of ``boundary``, computed."""
+    bearings = display_bearings(OUTLINE_BEARINGS)
+    side = None
+    if not boundary.radial.planar:
+        side = _extent_mps(boundary, _side_bearings(OUTLINE_BEARINGS))
+    return BoundaryViews(_extent_mps(boundary, bearings.u, bearings.azimuth_rad), side,
+                         _scan_points(boundary, SCAN_BINS))
+
+
+def attach_views(boundary: Boundary, views: BoundaryViews) -> None:
+    """Remember ``views`` (made elsewhere) as those of ``boundary``."""
+    _views[boundary] = views
+
+
+def views_of(boundary: Boundary) -> BoundaryViews:
+    """The views of ``boundary``: those attached to it, else computed once and kept (for as
+    long as the boundary lives)."""
+    views = _views.get(boundary)
+    if views is None:
+        views = _views[boundary] = boundary_views(boundary)
+    return views
+
+
+def boundary_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS
+                     ) -> dict[str, Any]:
     """The E-DKB seen from above: its extent (m of joystick deflection, to 0.1 um) along ``n``
     evenly spaced horizontal bearings (degrees from body x, counter-clockwise), with the
     scan's nearest return; JSON-ready."""
     bearings = display_bearings(n)
-    extent = np.round(outline_extent_m(boundary, k_s, bearings), 7)
+    extent_mps = (views_of(boundary).outline_mps if n == OUTLINE_BEARINGS
+                  else _extent_mps(boundary, bearings.u, bearings.azimuth_rad))
+    extent = np.round(k_s * extent_mps, 7)
     lam = boundary.nearest_lambda_m
-    bearing = np.asarray(boundary.nearest_bearing, dtype=float)
+    bearing = boundary.nearest_bearing
     finite = math.isfinite(lam)
     params = boundary.params
     return {
@@ -368,26 +407,32 @@ def boundary_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, A
         "rejected": int(boundary.rejected),
         "nearest": {
             "lambda_m": float(lam) if finite else None,
-            "bearing": bearing.tolist() if finite else None,
+            "bearing": [float(bearing[0]), float(bearing[1]), float(bearing[2])]
+            if finite else None,
             "azimuth_rad": float(math.atan2(bearing[1], bearing[0])) if finite else None,
         },
     }
 
 
-def side_outline(boundary: Boundary, k_s: float, n: int = 72) -> dict[str, Any]:
+def side_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS) -> dict[str, Any]:
     """The E-DKB seen from the side (the body x-z plane, for 3-D): its extent (m of joystick
     deflection) along ``n`` bearings from body x toward body z (degrees); JSON-ready."""
-    theta = np.arange(n) * (TWO_PI / n)
-    u = np.stack((np.cos(theta), np.zeros(n), np.sin(theta)), axis=1)
-    extent = np.round(k_s * _extent_mps(boundary, u), 7)
+    side = views_of(boundary).side_mps if n == OUTLINE_BEARINGS else None
+    if side is None:
+        side = _extent_mps(boundary, _side_bearings(n))
+    extent = np.round(k_s * side, 7)
     return {"n": n, "bearing_deg": [360.0 * k / n for k in range(n)],
             "extent_m": extent.tolist(), "radius_m": float(k_s * boundary.radius_mps)}
 
 
-def scan_points(boundary: Boundary, bins: int = 120) -> dict[str, Any]:
+def scan_points(boundary: Boundary, bins: int = SCAN_BINS) -> dict[str, Any]:
     """The measured returns behind the boundary seen from above, the nearest per azimuth bin
     (``bins`` over a full turn): azimuth (rad, from body x counter-clockwise) and horizontal
     range (m) of each bin that holds a finite return; JSON-ready, for the console's scan."""
+    return views_of(boundary).scan if bins == SCAN_BINS else _scan_points(boundary, bins)
+
+
+def _scan_points(boundary: Boundary, bins: int) -> dict[str, Any]:
     measured = ~boundary.assumed & np.isfinite(boundary.lambda_m)
     a = boundary.normals[measured]
     lam = boundary.lambda_m[measured]

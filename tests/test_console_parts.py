@@ -31,7 +31,7 @@ from firmware_iface.transports import device_from_params
 from haptic.app import RecordingSlot, console_actions, console_hello
 from haptic.config import Config, defaults
 from haptic.console_draw import Canvas, scan_view, workspace_view
-from haptic.console_link import PROTOCOL_VERSION, ConsoleServer
+from haptic.console_link import PROTOCOL_VERSION, ConsoleServer, decode_line
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript, SteeredHand, TargetHand
@@ -592,7 +592,7 @@ class Console:
                 if not extra:
                     break
                 lines = extra
-            out += [json.loads(line) for line in lines]
+            out += [decode_line(line) for line in lines]
         return out
 
     def replies(self) -> list[dict]:

@@ -85,6 +85,9 @@ class FakeLink:
     def stats(self) -> dict:
         return {"latency_us": {"p50": 850.0, "p99": 1900.0}}
 
+    def latency_us(self) -> tuple[float | None, float | None]:
+        return 850.0, 1900.0
+
     def latest_state(self) -> tuple[vm.StateMessage, float] | None:
         return self._state
 
