@@ -3,7 +3,10 @@ and one JSON-ready report.
 
 A benchmark is a function ``(quick: bool) -> dict``; add one with :func:`register`. Inside a
 benchmark, :func:`bench.timing.size` tells the run size (``"tiny"`` in tests, ``"quick"``,
-``"full"``). The report has one key per benchmark run plus ``"meta"``.
+``"full"``). The report has one key per benchmark run, ``"calibration_us"`` (SPEC §8: the
+median of a fixed pure-Python workload, measured before, between and after the benchmarks; each
+benchmark also carries its own), ``"per_calibration"`` (every time of every benchmark divided
+by its calibration, so that figures of different machines compare) and ``"meta"``.
 """
 
 from __future__ import annotations
@@ -13,11 +16,20 @@ import sys
 import time
 from collections.abc import Callable, Iterable
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 import numpy as np
 
 from bench import device_bench, guard_bench, link_bench, loop_bench, micro, safety
-from bench.timing import available_cpus, clean, tiny_mode
+from bench.timing import (
+    CALIBRATION_CODE,
+    REFERENCE_CALIBRATION_US,
+    available_cpus,
+    calibration_us,
+    clean,
+    times_per_calibration,
+    tiny_mode,
+)
 from haptic.errors import UserError
 
 Benchmark = Callable[[bool], dict]
@@ -146,14 +158,27 @@ def run_benchmarks(
     report: dict = {}
     walls: dict[str, float] = {}
     t_start = time.perf_counter()
+    cals = [calibration_us()]
+    per_cal: dict[str, Any] = {}
     with tiny_mode(tiny):
         for name in names:
             t0 = time.perf_counter()
             result = clean(BENCHMARKS[name](quick or tiny))
             walls[name] = time.perf_counter() - t0
+            cals.append(calibration_us())
+            # this machine's speed around this benchmark, unless it measured its own
+            cal = result.setdefault("calibration_us", 0.5 * (cals[-2] + cals[-1]))
+            per_cal[name] = times_per_calibration(result, cal, name.endswith("_us")) or {}
             report[name] = result
             if log is not None:
-                log(f"{name}: {_line(name, result)} [{walls[name]:.1f} s]")
+                log(f"{name}: {_line(name, result)} [{walls[name]:.1f} s, calibration "
+                    f"{cal:.1f} us]")
+    report["calibration_us"] = float(np.median(cals))
+    report["per_calibration"] = per_cal
     report["meta"] = {**_meta(quick, tiny), "wall_s": time.perf_counter() - t_start,
-                      "benchmark_wall_s": walls}
+                      "benchmark_wall_s": walls, "calibration_us_samples": cals,
+                      "calibration": f"median of {CALIBRATION_CODE} (us) before, between and "
+                                     "after the benchmarks; per_calibration divides every "
+                                     "time (keys ending in _us) by the benchmark's own",
+                      "reference_calibration_us": REFERENCE_CALIBRATION_US}
     return report

@@ -21,8 +21,15 @@ from bench.timing import FULL, QUICK, TINY, percentiles_us, quiet_gc, size, time
 from ebsm.boundary import build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
-from ebsm.projection import project_halfspace
+from ebsm.projection import (
+    KERNEL,
+    Admissible,
+    admissible_set,
+    project_admissible,
+    project_halfspace,
+)
 from ebsm.scan import Scan
+from ebsm.vec3 import Vec3
 
 BOUNDARY_SIZES = (72, 1081, 16384, 65536)
 BOUNDARY_TARGET_US = 100.0
@@ -99,6 +106,11 @@ def _violating_command(rng: np.random.Generator, A: np.ndarray, b: np.ndarray,
     return None
 
 
+TICKS_PER_SCAN = 25
+"""Ticks of a 1 kHz loop per scan of a 40 Hz scanner: the per-scan preparation of the set is
+shared by that many projections."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Problem:
     """One projection problem: command ``x`` (m/s) onto ``{A v <= b, |v| <= R}``, ``soft``
@@ -110,9 +122,22 @@ class Problem:
     R: float
     soft: np.ndarray
 
+    def prepare(self) -> Admissible:
+        """The per-scan part: the set the projection goes onto (``admissible_set``)."""
+        return admissible_set(self.A, self.b, self.R, self.soft, unit=True)
+
+    @property
+    def x3(self) -> Vec3:
+        """The command as the loop hands it over: a 3-tuple of floats."""
+        return (float(self.x[0]), float(self.x[1]), float(self.x[2]))
+
+    def project(self, adm: Admissible, x3: Vec3) -> Vec3:
+        """The per-tick part: one exact projection onto the prepared set (no warm start)."""
+        return project_admissible(x3, adm)[0]
+
     def ours(self) -> np.ndarray:
-        """The halfspace projection under test (bounds from a Boundary: soft rows relaxed)."""
-        return project_halfspace(self.x, self.A, self.b, self.R, self.soft, relaxed=True).point
+        """The halfspace projection under test, preparation included (a one-off call)."""
+        return np.array(self.project(self.prepare(), self.x3))
 
 
 def projection_problems(rng: np.random.Generator, scenes: int, per_scene: int,
@@ -162,6 +187,7 @@ def projection_us(quick: bool) -> dict:
     scenes, per_scene, repeats = PROJECTION_SIZES[size(quick)]
     G = np.eye(3)
     samples: tuple[list[int], list[int]] = ([], [])
+    prep_ns: list[int] = []
     fallback_ns: list[int] = []
     fallback_status: dict[str, int] = {}
     statuses: dict[str, int] = {}
@@ -191,9 +217,15 @@ def projection_us(quick: bool) -> dict:
         _count(statuses, project_halfspace(pb.x, pb.A, pb.b, pb.R, pb.soft).status)
         max_diff = max(max_diff, float(np.max(np.abs(pb.ours() - ref))))
         rows.append(pb.A.shape[0])
-        _interleaved_ns((pb.ours, reference), repeats, samples)
-    ours_stats = percentiles_us(samples[0]) if rows else {}
+        adm, x3 = pb.prepare(), pb.x3
+        prep_ns.extend(time_calls_ns(pb.prepare, repeats, warmup=1))
+        _interleaved_ns((lambda pb=pb, adm=adm, x3=x3: pb.project(adm, x3), reference),
+                        repeats, samples)
+    tick_stats = percentiles_us(samples[0]) if rows else {}
+    prep_stats = percentiles_us(prep_ns) if rows else {}
     ref_stats = percentiles_us(samples[1]) if rows else {}
+    ours_stats = ({k: tick_stats[k] + prep_stats[k] / TICKS_PER_SCAN for k in tick_stats}
+                  if rows else {})
     speedup = ref_stats["p50"] / ours_stats["p50"] if rows else math.nan
     return {
         "problems": "random feasible scenes, ball inactive at the reference",
@@ -204,6 +236,11 @@ def projection_us(quick: bool) -> dict:
         "skipped": skipped,
         "ours_status": statuses,
         "ours_us": ours_stats,
+        "ours": f"one projection onto the prepared set (cold, no warm start) plus 1/"
+                f"{TICKS_PER_SCAN} of its preparation (ticks of a 1 kHz loop per 40 Hz scan)",
+        "ours_projection_us": tick_stats,
+        "ours_preparation_us": prep_stats,
+        "kernel": KERNEL.__name__,
         "reference_us": ref_stats,
         "speedup": speedup,
         "target_speedup": SPEEDUP_TARGET,

@@ -7,6 +7,7 @@ import contextvars
 import gc
 import math
 import os
+import re
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -92,3 +93,53 @@ def clean(value: Any) -> Any:
         f = float(value)
         return f if math.isfinite(f) else None
     return value
+
+
+REFERENCE_CALIBRATION_US = 26.0
+"""``calibration_us`` on the slowest machine the targets are set for (SPEC §8): a figure
+measured here counts as ``value * REFERENCE_CALIBRATION_US / calibration_us`` there."""
+CALIBRATION_CODE = "sum(range(1000))"
+
+
+def calibration_us(repeats: int = 31, number: int = 50) -> float:
+    """The calibration workload (SPEC §8): the median time of ``sum(range(1000))``, us (a
+    fixed pure-Python loop: a figure divided by it compares across machines)."""
+    code = compile(CALIBRATION_CODE, "<calibration>", "eval")
+    times = []
+    with quiet_gc():
+        for _ in range(repeats):
+            t0 = time.perf_counter_ns()
+            for _ in range(number):
+                eval(code)
+            times.append((time.perf_counter_ns() - t0) / number)
+    return float(np.median(times)) / 1e3
+
+
+def at_reference_us(value_us: float, cal_us: float) -> float:
+    """A time measured beside ``cal_us`` as it would be on the reference machine (SPEC §8)."""
+    return value_us * REFERENCE_CALIBRATION_US / cal_us
+
+
+_STAT = re.compile(r"p\d+|max|min|mean")
+
+
+def times_per_calibration(result: Any, cal_us: float, timed: bool = False) -> Any:
+    """The time figures of ``result`` divided by ``cal_us``, mirrored with their keys (None
+    where a branch holds no time): numbers under a key ending in ``_us``, where the statistics
+    (``p50``, ``p99``, ``max``...) and keys ending in ``_us`` are times and other numbers
+    (counts) are not."""
+    if isinstance(result, dict):
+        out = {}
+        for k, v in result.items():
+            key = str(k)
+            is_time = key.endswith("_us") or (timed and _STAT.fullmatch(key) is not None)
+            if isinstance(v, dict):
+                sub = times_per_calibration(v, cal_us, timed or key.endswith("_us"))
+            elif is_time and isinstance(v, int | float) and not isinstance(v, bool):
+                sub = float(v) / cal_us
+            else:
+                sub = None
+            if sub is not None and sub != {}:
+                out[key] = sub
+        return out or None
+    return None

@@ -35,8 +35,11 @@ def test_unknown_benchmark_raises_and_lists_the_known_ones() -> None:
 
 def test_boundary_us_structure() -> None:
     r = strict_json(run_benchmarks(quick=True, only=["boundary_us"], tiny=True))
-    assert set(r) == {"boundary_us", "meta"}
+    assert set(r) == {"boundary_us", "calibration_us", "per_calibration", "meta"}
     b = r["boundary_us"]
+    assert r["calibration_us"] > 0 and b["calibration_us"] > 0
+    assert r["per_calibration"]["boundary_us"]["1081"]["p50"] == pytest.approx(
+        b["1081"]["p50"] / b["calibration_us"])
     for n in ("72", "1081", "16384", "65536"):
         assert {"p50", "p99", "ns_per_bearing", "constraints"} <= set(b[n])
         assert 0 < b[n]["p50"] <= b[n]["p99"]
@@ -83,7 +86,8 @@ def test_meta_and_one_log_line_per_benchmark() -> None:
     lines: list[str] = []
     r = run_benchmarks(quick=True, only=["projection_us", "boundary_us"], log=lines.append,
                        tiny=True)
-    assert list(r) == ["boundary_us", "projection_us", "meta"]
+    assert list(r) == ["boundary_us", "projection_us", "calibration_us", "per_calibration",
+                       "meta"]
     assert [line.split(":")[0] for line in lines] == ["boundary_us", "projection_us"]
     meta = r["meta"]
     assert {"python", "numpy", "machine", "quick", "wall_s"} <= set(meta)
@@ -95,7 +99,8 @@ def test_registered_benchmark_runs_and_logs(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setitem(harness.BENCHMARKS, "dummy", lambda quick: {"quick": quick, "x": math.inf})
     lines: list[str] = []
     r = strict_json(run_benchmarks(quick=False, only=["dummy"], log=lines.append))
-    assert r["dummy"] == {"quick": False, "x": None}
+    assert r["dummy"] == {"quick": False, "x": None, "calibration_us": r["dummy"]["calibration_us"]}
+    assert r["dummy"]["calibration_us"] > 0
     assert lines and lines[0].startswith("dummy: ")
     with pytest.raises(ValueError, match="reserved"):
         harness.register("meta", lambda quick: {})
@@ -104,7 +109,7 @@ def test_registered_benchmark_runs_and_logs(monkeypatch: pytest.MonkeyPatch) -> 
 def test_cli_bench_prints_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--quick", "--json", "--only", "boundary_us"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert {"boundary_us", "meta"} == set(report)
+    assert {"boundary_us", "calibration_us", "per_calibration", "meta"} == set(report)
 
 
 def test_cli_unknown_benchmark_is_a_one_line_error(capsys: pytest.CaptureFixture[str]) -> None:
