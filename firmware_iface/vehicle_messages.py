@@ -41,6 +41,9 @@ GRANT_KEY_BYTES = 32
 HALF_PI = 0.5 * math.pi
 ANGLE_SLACK_RAD = 1e-3
 """Wire angles are float32: a grid may reach this far past a full turn or the poles."""
+MIN_ANGLE_STEP_RAD = 1e-5
+"""A grid's steps below this are degenerate: beams that share a bearing (a full turn of the
+most beams a scan may have is 10 times coarser)."""
 
 GUARD_STATUSES = STATUSES
 """The guard's statuses in wire order (``ebsm.guard``)."""
@@ -218,6 +221,14 @@ def wire_grid(beams: int, rows: int, az0: float, daz: float, el0: float, de: flo
     return ScanGrid(az.astype(float), el.astype(float))
 
 
+def header_seq(data: bytes) -> int | None:
+    """The sequence number of a message's header, unchecked beyond its length (None when too
+    short): what a receiver that hands the message on undecoded counts gaps with."""
+    if len(data) < HEADER.size:
+        return None
+    return int(HEADER.unpack_from(data)[5])
+
+
 def decode(data: bytes | bytearray | memoryview, expect: Kind | None = None) -> Message | Rejected:
     """The message in ``data``, or :class:`Rejected` with the reason; never raises."""
     buf = bytes(data)
@@ -286,8 +297,8 @@ def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
         return Rejected("scan grid not finite")
     if daz < 0 or de < 0 or rmin < 0 or rmax <= rmin:
         return Rejected("scan grid absurd")
-    if (beams > 1 and daz <= 0.0) or (rows > 1 and de <= 0.0):
-        return Rejected("scan grid degenerate (zero angle step)")
+    if (beams > 1 and daz < MIN_ANGLE_STEP_RAD) or (rows > 1 and de < MIN_ANGLE_STEP_RAD):
+        return Rejected("scan grid degenerate (angle step below 1e-5 rad)")
     if beams * daz > 2 * math.pi + ANGLE_SLACK_RAD:
         return Rejected("scan grid beyond a full turn")
     if (abs(el0) > HALF_PI + ANGLE_SLACK_RAD

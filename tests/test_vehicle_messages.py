@@ -101,6 +101,27 @@ def _header(kind: int = 2, version: int = 2, magic: bytes = b"EBSM") -> bytes:
             _header(kind=1) + struct.pack("<HHffffff", 1, 1, 0, -1, 0, 0, 0, 30) + bytes(4),
             "scan grid absurd",
         ),
+        # the fuzz campaign's 6.4 KB scan: 2 beams x 800 rows, zero steps, all -inf
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 2, 800, 0, 0, 0, 0, 0, 30)
+            + struct.pack("<1600f", *[-math.inf] * 1600),
+            "scan grid degenerate",
+        ),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 2, 800, 0, 0.01, 0, 1e-6, 0, 30)
+            + bytes(6400),
+            "scan grid degenerate",
+        ),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 1081, 1, 0, 0.01, 0, 0, 0, 30)
+            + bytes(4324),
+            "scan grid beyond a full turn",
+        ),
+        (
+            _header(kind=1) + struct.pack("<HHffffff", 1, 64, 0, 0, 1.0, 0.1, 0, 30)
+            + bytes(256),
+            "scan grid beyond the sphere",
+        ),
     ],
 )
 def test_malformed_messages_are_rejected_with_a_reason(data: bytes, reason: str) -> None:
