@@ -474,18 +474,20 @@ static PyObject *k_beam_bounds(PyObject *self, PyObject *args) {
     }
     PyMem_Free(pos);
     double two_d = 2.0 * d_sf;
+    Py_ssize_t unknown = 0;
     for (Py_ssize_t i = 0; i < m; i++) {
         double t = two_d / (lam[i] + d_sf);
         double ratio = t * t;
         double speed = v_max * sqrt(fabs(1.0 - ratio));
         b[i] = ratio <= 1.0 ? speed : -np_minimum(speed, cap);
+        unknown += unk[i];
     }
     PyBuffer_Release(&bb);
     PyBuffer_Release(&ub);
     PyBuffer_Release(&rawb);
     PyBuffer_Release(&lb);
     PyBuffer_Release(&rb);
-    return PyLong_FromSsize_t(rejected);
+    return Py_BuildValue("nn", rejected, unknown);
 e5:
     PyBuffer_Release(&bb);
 e4:
@@ -499,7 +501,8 @@ e1:
     return NULL;
 }
 
-/* the measured rows (known, not free) in beam order, and the nearest clearance */
+/* the measured rows (known, not free) in beam order, the nearest clearance, and the returns
+   as near as it (within 1e-9 relative): how many, the first, their bearings' sum in order */
 static PyObject *k_known_rows(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *brg_o, *lam_o, *unk_o, *b_o, *on_o, *ol_o, *ob_o;
@@ -538,7 +541,20 @@ static PyObject *k_known_rows(PyObject *self, PyObject *args) {
             ob[k] = b[i];
             k++;
         }
-        result = Py_BuildValue("nd", k, nearest);
+        Py_ssize_t tied = 0, first = -1;
+        double sx = 0.0, sy = 0.0, sz = 0.0;
+        if (nearest < INFINITY) {
+            double limit = nearest + 1e-9 * fmax(1.0, nearest);
+            for (Py_ssize_t i = 0; i < k; i++) {
+                if (!(ol[i] <= limit)) continue;
+                if (first < 0) first = i;
+                tied++;
+                sx = sx + on[3 * i];
+                sy = sy + on[3 * i + 1];
+                sz = sz + on[3 * i + 2];
+            }
+        }
+        result = Py_BuildValue("ndnn(ddd)", k, nearest, tied, first, sx, sy, sz);
     }
 f7:
     PyBuffer_Release(&obb);
@@ -709,10 +725,12 @@ static PyMethodDef methods[] = {
      "A (p + t (x - p)) <= b"},
     {"beam_bounds", k_beam_bounds, METH_VARARGS,
      "beam_bounds(ranges, lam, raw_unknown, unknown, bounds, rows, range_min, radius, d_sf, "
-     "v_max, retreat_cap, fill_beams, full_circle) -> rejected (outputs written in place)"},
+     "v_max, retreat_cap, fill_beams, full_circle) -> (rejected, unknown) (outputs written in "
+     "place)"},
     {"known_rows", k_known_rows, METH_VARARGS,
      "known_rows(bearings, lam, unknown, bounds, out_normals, out_lam, out_bounds) -> "
-     "(count, nearest): the measured rows compacted in beam order"},
+     "(count, nearest, tied, first_tied, (sum of the tied bearings)): the measured rows "
+     "compacted in beam order"},
     {"extent", k_extent, METH_O, "extent(v) -> (min, max) of a float64 vector"},
     {NULL, NULL, 0, NULL},
 };

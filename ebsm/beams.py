@@ -26,11 +26,14 @@ class Beams:
     after narrow runs took their smallest valid neighbour, ``bounds_mps`` the signed bound of
     each beam's clearance (NaN where unknown), ``rejected`` the negative finite ranges."""
 
+
     lambda_m: np.ndarray
     raw_unknown: np.ndarray
     unknown: np.ndarray
     bounds_mps: np.ndarray
     rejected: int
+    unknown_count: int
+    """Beams still unknown after the filling (``unknown.sum()``)."""
 
 
 def runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,7 +101,8 @@ def beam_bounds_numpy(ranges_m: np.ndarray, range_min_m: float, vehicle_radius_m
     ratio = np.square(t)
     speed = v_max_mps * np.sqrt(np.abs(1.0 - ratio))
     bounds = np.where(ratio <= 1.0, speed, -np.minimum(speed, retreat_cap_mps))
-    return Beams(lam, raw_unknown, unknown, bounds, int(np.count_nonzero(negative)))
+    return Beams(lam, raw_unknown, unknown, bounds, int(np.count_nonzero(negative)),
+                 int(np.count_nonzero(unknown)))
 
 
 def beam_bounds(ranges_m: np.ndarray, range_min_m: float, vehicle_radius_m: float,
@@ -115,34 +119,45 @@ def beam_bounds(ranges_m: np.ndarray, range_min_m: float, vehicle_radius_m: floa
     bounds = np.empty_like(r)
     raw_unknown = np.empty(r.shape, dtype=np.bool_)
     unknown = np.empty(r.shape, dtype=np.bool_)
-    rejected = COMPILED.beam_bounds(r, lam, raw_unknown, unknown, bounds, r.shape[0],
-                                     float(range_min_m), float(vehicle_radius_m), float(d_sf_m),
-                                     float(v_max_mps), float(retreat_cap_mps), float(fill_beams),
-                                     bool(full_circle))
-    return Beams(lam, raw_unknown, unknown, bounds, rejected)
+    rejected, unknown_count = COMPILED.beam_bounds(
+        r, lam, raw_unknown, unknown, bounds, r.shape[0], float(range_min_m),
+        float(vehicle_radius_m), float(d_sf_m), float(v_max_mps), float(retreat_cap_mps),
+        float(fill_beams), bool(full_circle))
+    return Beams(lam, raw_unknown, unknown, bounds, rejected, unknown_count)
 
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class MeasuredRows:
     """The beams that measured something (known and not free), in beam order: their bearings
-    ``normals`` (k, 3), clearances ``lambda_m`` and bounds ``bounds_mps``; and the nearest
-    clearance of the scan (``+inf``: none)."""
+    ``normals`` (k, 3), clearances ``lambda_m`` and bounds ``bounds_mps``; the nearest
+    clearance of the scan (``+inf``: none) and the returns as near as it (within 1e-9
+    relative): how many (``tied``), the first of them (``first_tied``, an index of the rows)
+    and the sum of their bearings in beam order (``tied_sum``)."""
 
     normals: np.ndarray
     lambda_m: np.ndarray
     bounds_mps: np.ndarray
     nearest_m: float
+    tied: int = 0
+    first_tied: int = -1
+    tied_sum: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def measured_rows_numpy(bearings: np.ndarray, beams: Beams) -> MeasuredRows:
     """The reference implementation (numpy) of :func:`measured_rows`."""
     masked = np.where(beams.unknown, np.inf, beams.lambda_m).reshape(-1)
     known = masked < np.inf
-    return MeasuredRows(np.compress(known, bearings.reshape(-1, 3), axis=0),
-                        np.compress(known, beams.lambda_m.reshape(-1)),
-                        np.compress(known, beams.bounds_mps.reshape(-1)),
-                        float(masked.min()) if masked.size else np.inf)
+    normals = np.compress(known, bearings.reshape(-1, 3), axis=0)
+    lam = np.compress(known, beams.lambda_m.reshape(-1))
+    nearest = float(masked.min()) if masked.size else np.inf
+    rows = MeasuredRows(normals, lam, np.compress(known, beams.bounds_mps.reshape(-1)), nearest)
+    if not nearest < np.inf:
+        return rows
+    tied = np.flatnonzero(lam <= nearest + 1e-9 * max(1.0, nearest))
+    total = np.cumsum(normals[tied], axis=0)[-1]  # summed in order, as the compiled twin does
+    return dataclasses.replace(rows, tied=int(tied.size), first_tied=int(tied[0]),
+                               tied_sum=(float(total[0]), float(total[1]), float(total[2])))
 
 
 def measured_rows(bearings: np.ndarray, beams: Beams) -> MeasuredRows:
@@ -151,6 +166,7 @@ def measured_rows(bearings: np.ndarray, beams: Beams) -> MeasuredRows:
         return measured_rows_numpy(bearings, beams)
     n = beams.lambda_m.size
     normals, lam, bounds = np.empty((n, 3)), np.empty(n), np.empty(n)
-    k, nearest = COMPILED.known_rows(np.ascontiguousarray(bearings), beams.lambda_m,
-                                     beams.unknown, beams.bounds_mps, normals, lam, bounds)
-    return MeasuredRows(normals[:k], lam[:k], bounds[:k], nearest)
+    k, nearest, tied, first, total = COMPILED.known_rows(
+        np.ascontiguousarray(bearings), beams.lambda_m, beams.unknown, beams.bounds_mps,
+        normals, lam, bounds)
+    return MeasuredRows(normals[:k], lam[:k], bounds[:k], nearest, tied, first, total)

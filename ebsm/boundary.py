@@ -17,8 +17,8 @@ import math
 import numpy as np
 
 from ebsm.beams import MeasuredRows, beam_bounds, measured_rows, runs
-from ebsm.budget import CALL_UNITS, Budget
-from ebsm.coarsen import MAX_SET_ROWS, merged_rows
+from ebsm.budget import BEAM_UNITS, CALL_UNITS, Budget
+from ebsm.coarsen import MAX_SET_ROWS, merged_rows, merged_sectors
 from ebsm.compact import Compact
 from ebsm.energy import potential_ratio, signed_bound
 from ebsm.geometry import TWO_PI, ScanGrid, azimuth_elevation, eta
@@ -159,7 +159,8 @@ class Boundary(Compact):
 
 def radial_bounds_mps(table: RadialTable, directions: np.ndarray, radius_mps: float) -> np.ndarray:
     """Bounds ``b(u)`` for unit directions (K, 3); directions outside the elevation band of the
-    table are unconstrained by the scan (``radius_mps``)."""
+    table are unconstrained by the scan (``radius_mps``). Each is found by bisection in its
+    row's sectors (a table of tens of thousands of sectors costs a tick microseconds)."""
     az, el = azimuth_elevation(directions)
     if table.planar:
         row = np.zeros(az.shape, dtype=int)
@@ -169,10 +170,12 @@ def radial_bounds_mps(table: RadialTable, directions: np.ndarray, radius_mps: fl
             np.searchsorted(table.el_edges, el, side="right") - 1, 0, table.el_edges.size - 2
         )
         inside = (el >= table.el_edges[0]) & (el <= table.el_edges[-1])
-    a0 = table.az_edges[row, 0]
-    rel = (az - a0) % TWO_PI
-    rel_edges = table.az_edges[row] - a0[:, None]
-    col = (rel[:, None] >= rel_edges[:, 1:]).sum(axis=1)
+    col = np.empty(az.shape, dtype=int)
+    for j in np.unique(row):
+        here = row == j
+        edges = table.az_edges[j]
+        a0 = edges[0]
+        col[here] = np.searchsorted(edges[1:] - a0, (az[here] - a0) % TWO_PI, side="right")
     col = np.minimum(col, table.bounds_mps.shape[1] - 1)
     b = table.bounds_mps[row, col]
     return np.where(inside, np.minimum(b, radius_mps), radius_mps)
@@ -208,6 +211,7 @@ class _Layout:
     fill_beams: float
     unknown_b: float
     blind_normals: np.ndarray
+    blind_rows: tuple[np.ndarray, np.ndarray, np.ndarray]
     table_edges: np.ndarray
     blind_bounds: np.ndarray
     el_edges: np.ndarray
@@ -225,7 +229,9 @@ def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
     centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
     blind_edges = blind_start + np.arange(centres.size + 1) * (blind_width / max(centres.size, 1))
     if params.unknown == "strict" and centres.size:
-        n = max(2, math.ceil(blind_width / step) + 1)
+        # the blind arc at the beam spacing, no finer than DENSIFY_STEP_RAD (a 1-degree facet
+        # sticks out 0.004 % past its bound; a crafted grid of tiny steps asks for millions)
+        n = max(2, math.ceil(blind_width / max(step, DENSIFY_STEP_RAD)) + 1)
         arc = blind_start + np.linspace(0.0, blind_width, n)
     elif params.unknown == "sector":
         arc = centres
@@ -234,10 +240,14 @@ def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
     phi, theta = np.meshgrid(grid.elevation_rad, arc, indexing="ij")
     blind_b = params.v_max if params.unknown == "free" else unknown_b
     rows = grid.shape[0]
+    blind_normals = eta(theta, phi).reshape(-1, 3)
+    n_blind = blind_normals.shape[0]
     return _Layout(
         fill_beams=math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0,
         unknown_b=unknown_b,
-        blind_normals=eta(theta, phi).reshape(-1, 3),
+        blind_normals=blind_normals,
+        blind_rows=merged_rows(blind_normals, np.full(n_blind, unknown_b),
+                               np.full(n_blind, params.unknown_range_m), params.v_max),
         table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
         blind_bounds=np.full((rows, centres.size), blind_b),
         el_edges=grid.elevation_edges(),
@@ -430,11 +440,11 @@ def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None)
     budget = Budget() if budget is None else budget
     grid = scan.grid
     layout = _layout(grid, params)
-    budget.spend(8 * (grid.size + CALL_UNITS))  # the per-beam passes below
+    budget.spend(BEAM_UNITS * grid.size + 8 * CALL_UNITS)  # the per-beam part below
     beams = beam_bounds(scan.ranges_m, scan.range_min_m, params.vehicle_radius, params.d_sf,
                         params.v_max, params.retreat_cap, layout.fill_beams, grid.full_circle)
     unknown = beams.unknown
-    has_unknown = bool(unknown.any())
+    has_unknown = beams.unknown_count > 0
     bearings = grid.bearings()
     measured = measured_rows(bearings, beams)
     beam_normals, beam_bnd, beam_lam = merged_rows(
@@ -465,16 +475,15 @@ def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None)
         if has_unknown:
             beam_b = np.where(unknown, params.v_max, beam_b)
     else:
-        assumed_normals = [layout.blind_normals]
+        a_normals, a_bounds, a_lam = layout.blind_rows  # the assumed rows without unknown beams
         if has_unknown:
             beam_b = np.where(unknown, layout.unknown_b, beam_b)
-            assumed_normals.insert(0, bearings[unknown] if params.unknown == "strict"
-                                   else _sector_normals(unknown, grid, budget))
-        a_normals = np.concatenate(assumed_normals)
-        a_bounds = np.full(a_normals.shape[0], layout.unknown_b)
-        a_normals, a_bounds, a_lam = merged_rows(
-            a_normals, a_bounds, np.full(a_normals.shape[0], params.unknown_range_m),
-            params.v_max)
+            a_normals = np.concatenate((bearings[unknown] if params.unknown == "strict"
+                                        else _sector_normals(unknown, grid, budget),
+                                        layout.blind_normals))
+            a_normals, a_bounds, a_lam = merged_rows(
+                a_normals, np.full(a_normals.shape[0], layout.unknown_b),
+                np.full(a_normals.shape[0], params.unknown_range_m), params.v_max)
         normals.append(a_normals)
         lams.append(a_lam)
         bounds.append(a_bounds)
@@ -491,8 +500,7 @@ def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None)
     if extra_yielded is not None:
         yielded[n_beams:n_measured] |= extra_yielded
     table = RadialTable(
-        layout.table_edges,
-        np.concatenate((beam_b, layout.blind_bounds), axis=1),
+        *merged_sectors(layout.table_edges, np.concatenate((beam_b, layout.blind_bounds), axis=1)),
         layout.el_edges,
         grid.planar,
     )
@@ -525,13 +533,12 @@ def _nearest(measured: MeasuredRows) -> tuple[float, np.ndarray]:
     lam = measured.nearest_m
     if not math.isfinite(lam):
         return lam, np.array([1.0, 0.0, 0.0])
-    tied = np.flatnonzero(measured.lambda_m <= lam + 1e-9 * max(1.0, lam))
-    rows = measured.normals
-    if tied.size == 1:
-        return lam, rows[tied[0]]
-    mean = rows[tied].sum(axis=0)
-    norm = math.sqrt(float(mean @ mean))
-    return lam, (mean / norm if norm > 1e-9 else rows[tied[0]])
+    first = measured.normals[measured.first_tied]
+    if measured.tied == 1:
+        return lam, first
+    sx, sy, sz = measured.tied_sum
+    norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+    return lam, (np.array([sx / norm, sy / norm, sz / norm]) if norm > 1e-9 else first)
 
 
 def _empty(params: EbsmParams, radius_mps: float) -> Boundary:

@@ -1,5 +1,6 @@
 """Fewer constraint rows, never a larger admissible set: how a scan of tens of thousands of
-beams becomes a boundary a 1 kHz tick can project onto within its budget.
+beams becomes a boundary a 1 kHz tick can project onto within its budget (and a radial table
+of as few sectors, :func:`merged_sectors`).
 
 Rows ``<v, eta_i> <= b_i`` of unit bearings are merged in runs of ``k`` consecutive rows (beam
 order: neighbours in azimuth) into one row ``<v, c> <= b'`` with ``c`` the run's mean bearing
@@ -16,7 +17,10 @@ import math
 import numpy as np
 
 MAX_SET_ROWS = 2048
-"""Rows of each kind (measured, assumed) a boundary keeps at most; more are merged."""
+"""Rows of each kind a boundary keeps at most (beams' and assumed rows: more are merged; the
+interpolated rows of a coarse grid: more are not made)."""
+MAX_BOUNDARY_ROWS = 3 * MAX_SET_ROWS
+"""Rows a boundary has at most."""
 
 
 def merged_rows(
@@ -50,3 +54,20 @@ def merged_rows(
 def _padded(a: np.ndarray, pad: int) -> np.ndarray:
     """``a`` with its last row repeated ``pad`` more times."""
     return np.concatenate((a, np.repeat(a[-1:], pad, axis=0))) if pad else a
+
+
+def merged_sectors(edges: np.ndarray, bounds_mps: np.ndarray, max_sectors: int = MAX_SET_ROWS
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """A radial table's sector edges (rows, n + 1) and bounds (rows, n) with at most
+    ``max_sectors`` sectors a row: runs of ``k`` adjacent sectors become one with the least
+    of their bounds (never more permissive); unchanged when there are no more than that."""
+    n = bounds_mps.shape[1]
+    if n <= max_sectors:
+        return edges, bounds_mps
+    k = math.ceil(n / max_sectors)
+    groups = math.ceil(n / k)
+    pad = groups * k - n
+    padded = np.concatenate((bounds_mps, np.repeat(bounds_mps[:, -1:], pad, axis=1)), axis=1)
+    merged = padded.reshape(bounds_mps.shape[0], groups, k).min(axis=2)
+    cut = np.append(np.arange(0, n, k), n)
+    return np.ascontiguousarray(edges[:, cut]), merged

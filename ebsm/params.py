@@ -200,6 +200,15 @@ class EbsmParams:
     vehicle_radius: float = param(0.0, "m, subtracted from every range", non_negative)
     scan_timeout: float = param(0.2, "s, a scan older than this is stale", positive)
 
+    def __hash__(self) -> int:
+        """The hash of the values, computed once (every boundary build looks its layout up by
+        the grid and these parameters)."""
+        cached = self.__dict__.get("_hash")
+        if cached is None:
+            cached = hash(tuple(getattr(self, f.name) for f in dataclasses.fields(self)))
+            object.__setattr__(self, "_hash", cached)
+        return cached
+
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         """Pickled as its values; unpickled equal to ones seen before, it is that same object
         (parameters come with every boundary from the builder process)."""

@@ -218,7 +218,7 @@ def least_violation(A: np.ndarray, b: np.ndarray, C: np.ndarray, R: float,
     f = _violation_cost(A, b, v, mu, budget)
     for _ in range(_MAX_NEWTON_STEPS):
         if budget is not None:
-            budget.spend(3 * (A.shape[0] + CALL_UNITS))  # the violated rows and their normal
+            budget.pass_over(A.shape[0], 3)  # the violated rows and their normal matrix
         J = (A @ v - b) > 0.0
         AJ = A[J]
         cand = _cone_qp(AJ.T @ AJ + mu * np.eye(3), AJ.T @ b[J], C, R, budget)
@@ -252,7 +252,7 @@ def tie_set(
     violated.
     """
     if budget is not None:
-        budget.spend(4 * (A.shape[0] + CALL_UNITS) + C.shape[0])
+        budget.pass_over(A.shape[0] + C.shape[0], 4)
     viol = A @ v0 - b
     tol = 1e-10 * max(1.0, R)
     J0 = viol > tol
@@ -393,6 +393,10 @@ def admissible_set(
     b = np.asarray(b, dtype=float)
     if R <= 0.0:
         return Admissible(np.zeros((0, 3)), np.zeros(0), 0.0, PROJECTED, np.zeros(3))
+    lo, hi = _extent(b) if b.size else (0.0, 0.0)
+    if lo >= 0.0:  # v = 0 holds every row: the common case, in one pass
+        A_all, b_all = (A, b) if unit and hi < R else _within_ball(A, b, R, unit)
+        return Admissible(A_all, b_all, R, PROJECTED)
     A_all, b_all = _within_ball(A, b, R, unit)
     anchor = _least_norm(A_all, b_all, R, budget)
     if anchor is not None:

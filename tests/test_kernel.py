@@ -3,6 +3,7 @@ results, bit for bit, on any problem: the same point, the same active rows, the 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -120,7 +121,7 @@ def _same_beams(a: object, b: object) -> bool:
                 and np.array_equal(x[~np.isnan(x)], y[~np.isnan(y)])):
             return False
     return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("raw_unknown", "unknown")
-               ) and a.rejected == b.rejected
+               ) and a.rejected == b.rejected and a.unknown_count == b.unknown_count
 
 
 @given(
@@ -151,16 +152,22 @@ def test_the_beam_twins_agree(seed: int, rows: int, beams: int, nan_share: float
     args = (r, range_min, radius, 0.8, 0.5, 0.5, fill, full_circle)
     lam, bounds = np.empty_like(r), np.empty_like(r)
     raw, unknown = np.empty(r.shape, bool), np.empty(r.shape, bool)
-    rejected = compiled.beam_bounds(r, lam, raw, unknown, bounds, rows, *args[1:])
-    ours = Beams(lam, raw, unknown, bounds, rejected)
+    rejected, unknown_count = compiled.beam_bounds(r, lam, raw, unknown, bounds, rows,
+                                                   *args[1:])
+    ours = Beams(lam, raw, unknown, bounds, rejected, unknown_count)
     reference = beam_bounds_numpy(*args)
     assert _same_beams(ours, reference)
     bearings = np.ascontiguousarray(rng.normal(size=(rows, beams, 3)))
     n = lam.size
     out_n, out_l, out_b = np.empty((n, 3)), np.empty(n), np.empty(n)
-    k, nearest = compiled.known_rows(bearings, lam, unknown, bounds, out_n, out_l, out_b)
+    if seed % 3 == 0:  # ties: every return at one clearance
+        lam = np.where(np.isnan(lam), lam, np.where(np.isfinite(lam), 1.25, lam))
+        reference = dataclasses.replace(reference, lambda_m=lam)
+    k, nearest, tied, first, total = compiled.known_rows(bearings, lam, unknown, bounds, out_n,
+                                                         out_l, out_b)
     want = measured_rows_numpy(bearings, reference)
     assert nearest == want.nearest_m
+    assert (tied, first, total) == (want.tied, want.first_tied, want.tied_sum)
     np.testing.assert_array_equal(out_n[:k], want.normals)
     np.testing.assert_array_equal(out_l[:k], want.lambda_m)
     np.testing.assert_array_equal(out_b[:k], want.bounds_mps)
