@@ -54,10 +54,12 @@ def register(name: str, fn: Benchmark, summary: Summary | None = None) -> None:
 
 def _boundary_line(r: dict) -> str:
     """The log line of ``boundary_us``."""
-    return (f"1081 bearings p50 {r['1081']['p50']:.0f} us p99 {r['1081']['p99']:.0f} us "
-            f"(target {r['target_us']:g}: {'met' if r['meets_target'] else 'MISSED'}), "
+    return (f"1081 bearings p50 {r['1081']['p50']:.0f} us p99 {r['1081']['p99']:.0f} us, "
+            f"{r['at_reference_us']['1081']:.0f} us at the reference machine (target "
+            f"{r['target_us']:g}: {'met' if r['meets_target'] else 'MISSED'}), "
             f"65536 p50 {r['65536']['p50']:.0f} us, ratio 65536/1081 "
-            f"{r['ratio_65536_to_1081']:.1f} (linear {r['ratio_if_linear']:.1f})")
+            f"{r['ratio_65536_to_1081']:.1f} (linear {r['ratio_if_linear']:.1f}); worst crafted "
+            f"scan {r['adversarial']['worst_us'] / 1e3:.1f} ms")
 
 
 def _projection_line(r: dict) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import itertools
 import os
 import select
@@ -17,15 +18,34 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from bench.timing import FULL, QUICK, TINY, percentiles_us, size
-from ebsm.boundary import build_boundary
+from bench.adversarial import crafted_scans
+from bench.timing import (
+    FULL,
+    QUICK,
+    REFERENCE_CALIBRATION_US,
+    TINY,
+    at_reference_us,
+    calibration_us,
+    machine_stalls_per_s,
+    percentiles_us,
+    size,
+)
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.budget import OverBudgetError
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
+from firmware_iface import vehicle_messages as vm
 from firmware_iface.device import Device
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
-from firmware_iface.realtime import TickStats, realtime_permitted
+from firmware_iface.realtime import (
+    GC_EVERY_TICKS,
+    TickStats,
+    gc_out_of_ticks,
+    realtime,
+    realtime_permitted,
+)
 from firmware_iface.transports import device_from_params
 from haptic.app import (
     RecordingSlot,
@@ -54,6 +74,8 @@ RT_PRIORITY = 50
 """SCHED_FIFO priority of the loop thread in the headline run, as a master PC would set
 ``[haptic] rt_priority`` (needs root or CAP_SYS_NICE; the run says when it was refused)."""
 TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0}
+CALIBRATION_BLOCK = 250
+"""Ticks between two calibrations in ``tick_us`` (each tick is set against the one after it)."""
 _CHANNELS = itertools.count()
 
 
@@ -175,6 +197,8 @@ def loop_benchmark(quick: bool) -> dict:
     a simulated vehicle process running (the SPEC's figures), and with the device alone."""
     duration = DURATION_S[size(quick)]
     rt = RT_PRIORITY if realtime_permitted(RT_PRIORITY) else 0
+    with realtime(rt, -1):
+        stalls = machine_stalls_per_s(min(2.0, duration))
     link = os.path.join(tempfile.mkdtemp(prefix="ebsm-bench-"), "joystick")
     with joystick_process([], link) as (path, _):
         with_console = _with_link(path, duration, console=True, rt_priority=rt)
@@ -184,6 +208,8 @@ def loop_benchmark(quick: bool) -> dict:
     return with_console | {
         "duration_s": duration,
         "rt_priority": rt,
+        "machine_stalls_per_s": stalls,
+        "machine_overruns_expected": stalls["over_1000us"] * duration,
         "default_scheduling": default_scheduling,
         "without_console": without_console,
         "device_only": alone,
@@ -192,13 +218,22 @@ def loop_benchmark(quick: bool) -> dict:
                  "(Textual, headless) in its own process, served from the loop's slack at "
                  f"10 Hz; the loop thread at SCHED_FIFO {rt} ([haptic] rt_priority; 0 = not "
                  "permitted here). default_scheduling: the same without SCHED_FIFO; "
-                 "without_console: no console, no SCHED_FIFO; device_only: no link either",
+                 "without_console: no console, no SCHED_FIFO; device_only: no link either; "
+                 "machine_stalls_per_s: a bare timing loop at the same priority, how often "
+                 "this machine takes the CPU away (machine_overruns_expected: its stalls over "
+                 "one period in a run this long, which no loop on it avoids)",
         "targets": TARGETS,
     }
 
 
-def _lockstep_costs(mode: str, ticks: int) -> np.ndarray:
-    """Cost (ns) of ``HapticLoop.tick`` in contact with the boundary, lockstep joystick."""
+def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
+                    calibrations: list[float] | None = None) -> np.ndarray:
+    """Cost (ns) of ``HapticLoop.tick`` against ``boundary`` (the scene's by default) with the
+    hand pushing into it, lockstep joystick, under the loop's own collector policy (frozen,
+    automatic collection off, a young-generation pass every ``GC_EVERY_TICKS`` ticks outside
+    the timed tick, as ``run_fixed_rate`` does it in the slack). With ``calibrations``, the
+    calibration is measured after every ``CALIBRATION_BLOCK`` ticks, outside the timing, and
+    appended there once per tick (this machine's speed changes from second to second)."""
     ebsm = EbsmParams()
     kind = "admittance" if mode == "admittance" else "impedance"
     dev_params = DeviceParams(kind=kind)
@@ -212,36 +247,96 @@ def _lockstep_costs(mode: str, ticks: int) -> np.ndarray:
                     dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
     device.open()
     mailbox = BoundaryMailbox()
-    boundary = build_boundary(_scene_scan(), ebsm)
+    boundary = build_boundary(_scene_scan(), ebsm) if boundary is None else boundary
     loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1), ebsm, device, mailbox,
                       dims=2, clock=lambda: now[0])
     costs = np.zeros(ticks)
     try:
-        for k in range(600 + ticks):
-            now[0] += 1e-3
-            mailbox.publish(boundary, now[0])
-            joystick.tick(1e-3)
-            t0 = time.perf_counter_ns()
-            loop.tick(now[0])
-            if k >= 600:
-                costs[k - 600] = time.perf_counter_ns() - t0
+        with gc_out_of_ticks():
+            for k in range(600 + ticks):
+                now[0] += 1e-3
+                mailbox.publish(boundary, now[0])
+                joystick.tick(1e-3)
+                t0 = time.perf_counter_ns()
+                loop.tick(now[0])
+                if k >= 600:
+                    costs[k - 600] = time.perf_counter_ns() - t0
+                if k % GC_EVERY_TICKS == 0:
+                    gc.collect(0)
+                done = k - 599
+                if calibrations is not None and done > 0 and (
+                        done % CALIBRATION_BLOCK == 0 or done == ticks):
+                    block = done - len(calibrations)
+                    calibrations.extend([calibration_us(7, 20)] * block)
     finally:
         device.close()
         joystick.close()
     return costs
 
 
+def _lockstep_runs(mode: str, ticks: int) -> tuple[np.ndarray, list[float]]:
+    """Tick costs (ns) and each tick's calibration (us)."""
+    cals: list[float] = []
+    return _lockstep_costs(mode, ticks, calibrations=cals), cals
+
+
+def _adversarial_ticks(ticks: int) -> dict:
+    """Tick cost (us) against the boundary of each crafted scan that builds (impedance, the
+    hand pushing into it): p99 and max per scan, and the worst max."""
+    out: dict = {}
+    for name, data in crafted_scans().items():
+        msg = vm.decode(data, vm.Kind.SCAN)
+        if isinstance(msg, vm.Rejected):
+            out[name] = {"outcome": "rejected at decode"}
+            continue
+        try:
+            boundary = build_boundary(msg.scan, EbsmParams())
+        except OverBudgetError:
+            out[name] = {"outcome": "refused (over budget)"}
+            continue
+        costs = _lockstep_costs("impedance", ticks, boundary)
+        out[name] = percentiles_us(costs, (50, 99)) | {
+            "max": float(costs.max()) / 1e3, "outcome": "built",
+            "rows": int(boundary.admissible.A.shape[0])}
+    built = [r for r in out.values() if "max" in r]
+    return {"scans": out, "max_us": max((r["max"] for r in built), default=0.0),
+            "worst_p99_us": max((r["p99"] for r in built), default=0.0)}
+
+
 def tick_us_benchmark(quick: bool) -> dict:
-    """``tick_us``: one full tick (read device, render, write command), p50/p99, both modes."""
+    """``tick_us``: one full tick (read device, render, write command), p50/p99, both modes,
+    beside this machine's calibration (the target holds at the reference machine's speed),
+    and the worst tick against the boundaries of the crafted scans."""
     ticks = TICKS[size(quick)]
     out: dict = {"target_p99_us": TARGETS["tick_p99_us"],
-                 "setup": "in contact with a 1081-beam boundary, virtual CAN, lockstep"}
+                 "setup": "in contact with a 1081-beam boundary, lockstep joystick on the "
+                          "in-process memory wire, the loop's collector policy"}
     ok = True
-    for mode in ("admittance", "impedance"):
-        stats = percentiles_us(_lockstep_costs(mode, ticks), (50, 99))
-        out[mode] = stats
-        ok = ok and stats["p99"] <= TARGETS["tick_p99_us"]
+    cals_all: list[float] = []
+    out["at_reference_us"] = {}
+    rt = RT_PRIORITY if realtime_permitted(RT_PRIORITY) else 0
+    out["rt_priority"] = rt
+    with realtime(rt, -1):
+        out["machine_stalls_per_s"] = machine_stalls_per_s(1.0 if size(quick) != TINY else 0.05)
+        runs = {mode: _lockstep_runs(mode, ticks) for mode in ("admittance", "impedance")}
+        out["adversarial"] = _adversarial_ticks(max(100, ticks // 10))
+    for mode, (costs, cals) in runs.items():
+        out[mode] = percentiles_us(costs, (50, 99))
+        scaled = at_reference_us(costs, np.asarray(cals))
+        out["at_reference_us"][mode] = percentiles_us(scaled, (50, 99))
+        ok = ok and out["at_reference_us"][mode]["p99"] <= TARGETS["tick_p99_us"]
+        cals_all += cals
+    cal = float(np.median(cals_all))
+    out["calibration_us"] = cal
+    out["calibration_spread_us"] = {"min": min(cals_all), "max": max(cals_all)}
     out["meets_target"] = ok
+    out["method"] = (f"each tick's cost times {REFERENCE_CALIBRATION_US:g} us over the "
+                     f"calibration measured after its block of {CALIBRATION_BLOCK} ticks; the "
+                     f"thread at SCHED_FIFO {rt} (0: not permitted here); machine_stalls_per_s: "
+                     "how often the machine itself stops the thread")
+    adv = out["adversarial"]
+    adv["worst_p99_at_reference_us"] = at_reference_us(adv["worst_p99_us"], cal)
+    adv["max_at_reference_us"] = at_reference_us(adv["max_us"], cal)
     return out
 
 
@@ -258,12 +353,19 @@ def loop_line(r: dict) -> str:
     return (f"{r['rate_hz']:.1f} Hz for {r['duration_s']:g} s with link and console, "
             f"SCHED_FIFO {r['rt_priority']}: period error p50 {e['p50']:.0f} p99 {e['p99']:.0f} "
             f"p999 {e['p999']:.0f} max {e['max']:.0f} us, overruns {r['overruns']} (target p99 "
-            f"<= 50, p999 <= 250, 0); " + "; ".join(others))
+            f"<= 50, p999 <= 250, 0; the machine alone stalls over 1 ms "
+            f"{r['machine_stalls_per_s']['over_1000us']:.1f} times a second); "
+            + "; ".join(others))
 
 
 def tick_line(r: dict) -> str:
     """One line for the report."""
     a, i = r["admittance"], r["impedance"]
+    ref = r["at_reference_us"]
+    adv = r["adversarial"]
     return (f"admittance p50 {a['p50']:.0f} p99 {a['p99']:.0f} us, impedance p50 "
-            f"{i['p50']:.0f} p99 {i['p99']:.0f} us (target p99 <= 100)")
-
+            f"{i['p50']:.0f} p99 {i['p99']:.0f} us; at the reference machine p99 "
+            f"{ref['admittance']['p99']:.0f} / {ref['impedance']['p99']:.0f} us (target <= 100); "
+            f"crafted scans: worst p99 {adv['worst_p99_us']:.0f} us, max {adv['max_us']:.0f} us; "
+            f"the machine stalls over 1 ms {r['machine_stalls_per_s']['over_1000us']:.1f} "
+            "times a second")

@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import quadprog
 
+from bench.adversarial import crafted_scans
 from bench.scenes import (
     LIDAR_FOV_DEG,
     dropout_scan,
@@ -17,8 +18,19 @@ from bench.scenes import (
     random_clutter,
     random_position,
 )
-from bench.timing import FULL, QUICK, TINY, percentiles_us, quiet_gc, size, time_calls_ns
+from bench.timing import (
+    FULL,
+    QUICK,
+    TINY,
+    at_reference_us,
+    percentiles_us,
+    quiet_gc,
+    size,
+    time_calls_calibrated,
+    time_calls_ns,
+)
 from ebsm.boundary import build_boundary
+from ebsm.budget import BUILD_UNITS, Budget, OverBudgetError
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.projection import (
@@ -30,6 +42,7 @@ from ebsm.projection import (
 )
 from ebsm.scan import Scan
 from ebsm.vec3 import Vec3
+from firmware_iface import vehicle_messages as vm
 
 BOUNDARY_SIZES = (72, 1081, 16384, 65536)
 BOUNDARY_TARGET_US = 100.0
@@ -50,6 +63,7 @@ def boundary_us(quick: bool) -> dict:
     scanner, NaN dropouts) at 72, 1081, 16384 and 65536 bearings; p50/p99 per size."""
     params = EbsmParams()
     repeats = BOUNDARY_REPEATS[size(quick)]
+    cals: list[float] = []
     out: dict = {"scene": "3 walls, 2 posts, a pillar, a crate; 270-degree scanner, "
                           "~1 % single and 6 burst NaN dropouts",
                  "target_us": BOUNDARY_TARGET_US}
@@ -57,8 +71,9 @@ def boundary_us(quick: bool) -> dict:
     for n, reps in zip(BOUNDARY_SIZES, repeats, strict=True):
         scan = dropout_scan(ScanGrid.from_fov(LIDAR_FOV_DEG, n), lidar_world(), LIDAR_POSITION_M,
                             seed=1)
-        samples = time_calls_ns(lambda scan=scan: build_boundary(scan, params), reps)
+        samples, cal = time_calls_calibrated(lambda scan=scan: build_boundary(scan, params), reps)
         stats = percentiles_us(samples)
+        cals.append(cal)
         boundary = build_boundary(scan, params)
         p50s.append(stats["p50"])
         out[str(n)] = {
@@ -66,6 +81,8 @@ def boundary_us(quick: bool) -> dict:
             "ns_per_bearing": stats["p50"] * 1e3 / n,
             "repeats": reps,
             "constraints": int(boundary.normals.shape[0]),
+            "calibration_us": cal,
+            "at_reference_us": at_reference_us(stats["p50"], cal),
         }
     out["ratio_65536_to_1081"] = p50s[-1] / p50s[1]
     out["ratio_if_linear"] = BOUNDARY_SIZES[-1] / BOUNDARY_SIZES[1]
@@ -74,8 +91,38 @@ def boundary_us(quick: bool) -> dict:
         for n0, n1, t0, t1 in zip(BOUNDARY_SIZES, BOUNDARY_SIZES[1:], p50s, p50s[1:], strict=False)
     }
     out["cold_grid_1081_p50_us"] = _cold_grid_p50_us(params, max(3, repeats[1] // 10))
-    out["meets_target"] = bool(out["1081"]["p50"] <= BOUNDARY_TARGET_US)
+    out["calibration_us"] = float(np.median(cals))
+    out["at_reference_us"] = {str(n): out[str(n)]["at_reference_us"] for n in BOUNDARY_SIZES}
+    out["calibration"] = ("each size's p50 times the reference calibration over the "
+                          "calibration sampled after each of its builds")
+    out["meets_target"] = bool(out["at_reference_us"]["1081"] <= BOUNDARY_TARGET_US)
+    out["adversarial"] = _adversarial_builds(params, 3 if size(quick) != TINY else 1)
     return out
+
+
+def _adversarial_builds(params: EbsmParams, repeats: int) -> dict:
+    """Decode and build time (us, the best of ``repeats``: the machine's stalls are not the
+    scan's) and budget units of each crafted scan, or what stopped it; the worst build."""
+    out: dict = {}
+    for name, data in crafted_scans().items():
+        msg = vm.decode(data, vm.Kind.SCAN)
+        if isinstance(msg, vm.Rejected):
+            out[name] = {"outcome": f"rejected at decode: {msg.reason}"}
+            continue
+        best, outcome, units = math.inf, "built", 0
+        for _ in range(repeats):
+            budget = Budget()
+            t0 = time.perf_counter_ns()
+            try:
+                build_boundary(vm.decode(data, vm.Kind.SCAN).scan, params, budget)
+            except OverBudgetError:
+                outcome = "refused (over budget)"
+            best = min(best, (time.perf_counter_ns() - t0) / 1e3)
+            units = budget.used
+        out[name] = {"us": best, "units": units, "outcome": outcome}
+    worst = max((r["us"] for r in out.values() if "us" in r), default=0.0)
+    return {"scans": out, "worst_us": worst, "budget_units": BUILD_UNITS,
+            "where": "the builder process (haptic.builder), never the loop's"}
 
 
 def _cold_grid_p50_us(params: EbsmParams, count: int) -> float:

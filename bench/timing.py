@@ -71,6 +71,30 @@ def time_calls_ns(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> np.nd
     return out
 
 
+def time_calls_calibrated(fn: Callable[[], Any], repeats: int, warmup: int = 2
+                          ) -> tuple[np.ndarray, float]:
+    """Durations (ns) of ``repeats`` calls of ``fn``, each followed by a calibration sample
+    (:data:`CALIBRATION_CODE` 10 times, untimed for ``fn``), and the calibration (us, median
+    of those samples): measured over the same seconds as the calls, as this machine's speed
+    drifts."""
+    for _ in range(warmup):
+        fn()
+    code = compile(CALIBRATION_CODE, "<calibration>", "eval")
+    out = np.empty(repeats, dtype=np.int64)
+    cal = np.empty(repeats)
+    clock = time.perf_counter_ns
+    with quiet_gc():
+        for k in range(repeats):
+            t0 = clock()
+            fn()
+            t1 = clock()
+            for _ in range(10):
+                eval(code)
+            out[k] = t1 - t0
+            cal[k] = (clock() - t1) / 10
+    return out, float(np.median(cal)) / 1e3
+
+
 def percentiles_us(samples_ns: Sequence[int] | np.ndarray, qs: Sequence[float] = (50, 99)) -> dict:
     """Percentiles ``p50``, ``p99``... of durations given in ns, in microseconds."""
     a = np.asarray(samples_ns, dtype=float) / 1e3
@@ -143,3 +167,30 @@ def times_per_calibration(result: Any, cal_us: float, timed: bool = False) -> An
                 out[key] = sub
         return out or None
     return None
+
+
+STALL_THRESHOLDS_US = (50, 250, 1000)
+
+
+def machine_stalls_per_s(seconds: float = 1.0) -> dict[str, float]:
+    """How often this machine takes the CPU away: gaps between consecutive clock reads of a
+    tight loop longer than 50 us, 250 us and 1 ms, per second (the calling thread's
+    scheduling, so run it at the priority of what it is compared with). On a quiet machine
+    these are near zero; a busy virtual machine shows gaps of milliseconds several times a
+    second, which no loop running on it can avoid."""
+    clock = time.perf_counter
+    counts = dict.fromkeys(STALL_THRESHOLDS_US, 0)
+    thresholds = [t * 1e-6 for t in STALL_THRESHOLDS_US]
+    with quiet_gc():
+        start = prev = clock()
+        end = start + seconds
+        while prev < end:
+            now = clock()
+            gap = now - prev
+            if gap > thresholds[0]:
+                for t_us, t_s in zip(STALL_THRESHOLDS_US, thresholds, strict=True):
+                    if gap > t_s:
+                        counts[t_us] += 1
+            prev = now
+    span = prev - start
+    return {f"over_{t}us": counts[t] / span for t in STALL_THRESHOLDS_US}
