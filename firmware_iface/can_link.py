@@ -24,10 +24,13 @@ full. What python-can's interfaces do with that, and what this module does about
     drops the frame when it is not writable. python-can's ``send`` then drains the port
     (``tcdrain``): immediate on a pseudo-terminal, about the frame's USB transfer time on a USB
     adapter, about 2 ms per frame on a real 115200-baud UART.
+  * python-can 4.6 reads the port a byte at a time (a read and a select per byte, about 0.8
+    of a core at the joystick's 2000 frames/s on the development machine); the link uses
+    :class:`BulkSlcanBus`, the same bus reading what is waiting in one call (0.15 of a core).
   * python-can's parser raises ``ValueError`` on a garbled line (bad hex, short line): counted
-    in ``bad_frames``, and reading goes on. A non-UTF-8 byte makes python-can 4.6 raise
-    ``CanOperationError`` and keep the byte in its line buffer, which would fail every later
-    read: the link counts the line and clears that buffer.
+    in ``bad_frames``, and reading goes on. A non-UTF-8 byte raises ``CanOperationError``; the
+    bulk reader has already taken that line off its buffer, so the next line reads normally
+    (python-can's own reader keeps the byte, and the link then clears its buffer).
   * acknowledgements (``\\r``, ``z\\r``) make ``recv`` return None with more frames waiting: the
     link keeps reading while the port has bytes waiting.
 
@@ -46,12 +49,17 @@ from typing import Any
 
 import can
 import serial
+from can.exceptions import error_check
+from can.interfaces.slcan import slcanBus
 
 from firmware_iface.device import FrameLink, LinkLost
 
 log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_READ = 256
+MAX_SLCAN_LINE = 256
+"""Bytes; the longest slcan line (a CAN FD frame) is under 150. Longer without a terminator is
+garbage: dropped, counted as one bad frame."""
 _FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
 _GONE_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EIO, errno.EBADF,
                           errno.EPIPE, errno.ENOENT, errno.ESHUTDOWN, errno.ENOTCONN})
@@ -98,6 +106,43 @@ def _writable(fd: int) -> bool:
     return bool(select.select([], [fd], [], 0.0)[1])
 
 
+class BulkSlcanBus(slcanBus):
+    """python-can's slcan bus with one change: :meth:`_read` takes every byte waiting on the
+    port in one read and hands out a line at a time, instead of a read per byte. Parsing,
+    writing and configuration stay python-can's."""
+
+    def _read(self, timeout: float | None) -> str | None:
+        """The next whole line (with its ``\r`` or ``\a``), None when none came in
+        ``timeout`` seconds (0: what has arrived; None: wait)."""
+        deadline = serial.Timeout(timeout)
+        with error_check("Could not read from serial device"):
+            while True:
+                line = self._next_line()
+                if line is not None:
+                    return line
+                port = self.serialPortOrig
+                chunk = port.read(max(1, port.in_waiting))
+                if chunk:
+                    self._buffer.extend(chunk)
+                elif deadline.expired():
+                    return None
+
+    def _next_line(self) -> str | None:
+        """The first complete line taken off the buffer; raises ``ValueError`` for an overlong
+        one (dropped) and ``UnicodeDecodeError`` for a non-UTF-8 one (also taken off)."""
+        buf = self._buffer
+        ends = [i for i in (buf.find(self._OK), buf.find(self._ERROR)) if i >= 0]
+        if not ends:
+            if len(buf) > MAX_SLCAN_LINE:
+                buf.clear()
+                raise ValueError("slcan line too long")
+            return None
+        end = min(ends) + 1
+        raw = bytes(buf[:end])
+        del buf[:end]
+        return raw.decode()
+
+
 class CanLink(FrameLink):
     """Frames on a python-can bus: ``interface`` and ``channel`` as python-can names them,
     ``bitrate`` in bit/s (None leaves it to the interface), ``options`` passed to ``can.Bus``."""
@@ -129,7 +174,10 @@ class CanLink(FrameLink):
         kwargs = dict(self.options)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
-        bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+        if self.interface == "slcan":
+            bus: can.BusABC = BulkSlcanBus(self.channel, **kwargs)
+        else:
+            bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
         port = getattr(bus, "serialPortOrig", None)
         try:
             self._fd = port.fileno() if port is not None else None
@@ -205,7 +253,10 @@ class CanLink(FrameLink):
 
     @staticmethod
     def _reset_parser(bus: can.BusABC) -> None:
-        """Forget a partial line the slcan parser kept after a decoding error."""
+        """Forget a partial line python-can's slcan parser kept after a decoding error (the bulk
+        reader has taken the bad line off already, and what follows it is good)."""
+        if isinstance(bus, BulkSlcanBus):
+            return
         buffer = getattr(bus, "_buffer", None)
         if isinstance(buffer, bytearray):
             buffer.clear()
