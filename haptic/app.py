@@ -115,15 +115,22 @@ def master(cfg: Config, connect: str | None = None) -> Iterator[tuple[HapticLoop
 
 def _watch(loop: HapticLoop, link: MasterLink, view: VehicleView, live: bool,
            stop: threading.Event, watcher: ConfigWatcher | None = None) -> None:
-    """The slow side of the master: the vehicle view at 20 Hz, the status line and the config
-    reload at 2 Hz."""
+    """The slow side of the master: the vehicle view at 20 Hz, the status line, the config
+    reload and the machine check's verdict (once, when the rate does not hold) at 2 Hz."""
     k = 0
+    told = False
     while not stop.wait(0.05):
         view.update(link)
         k += 1
         if k % round(STATUS_PERIOD_S / 0.05):
             continue
-        for line in watcher.poll() if watcher is not None else ():
+        lines = list(watcher.poll()) if watcher is not None else []
+        machine = None if told else loop.check_machine()
+        if machine is not None:
+            told = True
+            if machine.note is not None:
+                lines.append(machine.note)
+        for line in lines:
             print(("\n" if live else "") + f"haptic: {line}", file=sys.stderr, flush=True)
         if live:
             print("\r" + _status_line(loop, link), end="", file=sys.stderr, flush=True)
@@ -138,6 +145,8 @@ class RecordingSlot:
         self.cfg = cfg
         self.path = path
         self.recorder: RecordingProcess | None = None
+        self.finished: RecordingProcess | None = None
+        """The last recording that was stopped."""
 
     def start(self) -> str:
         """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
@@ -157,8 +166,22 @@ class RecordingSlot:
         recorder, self.recorder = self.recorder, None
         if recorder is None:
             return "not recording"
+        self.finished = recorder
         recorder.close()
         return f"recorded {sum(recorder.counts.values())} messages to {recorder.path}"
+
+    def stop_and_report(self) -> dict[str, Any]:
+        """Finish the open recording and say what the last one holds: its path, the polls
+        handed to its writer and dropped, the messages per channel, and any failure."""
+        error = None
+        try:
+            self.stop()
+        except UserError as exc:
+            error = str(exc)
+        rec = self.finished
+        assert rec is not None
+        return {"path": str(rec.path), "polls": rec.handed, "dropped": rec.dropped,
+                "messages": dict(rec.counts), "error": error}
 
     def toggle(self) -> str:
         """Start when stopped, stop when recording (the console's key: a failure is the
@@ -315,6 +338,10 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
             loop.run(duration_s, idle=slack_work(loop, link, view, recording, console))
             view.update(link)
             summary = master_summary(loop, link) | {"vehicle": view.as_dict()}
+            if recording.recorder is not None or recording.finished is not None:
+                summary["recording"] = recording.stop_and_report()
+                if summary["recording"]["error"]:
+                    print(f"haptic: {summary['recording']['error']}", file=sys.stderr)
             if finish is not None:
                 summary = finish(summary)
         finally:
@@ -378,9 +405,11 @@ def master_summary(loop: HapticLoop, link: MasterLink) -> dict:
                    "lost": h.lost, "watchdog_trips": h.watchdog_trips,
                    "reconnects": h.reconnects},
         "link": link_stats | {"stale_events": loop.counters.stale_events},
+        "machine": None if (m := loop.check_machine()) is None else m.as_dict(),
         "haptic": {"max_force_n": loop.counters.max_force_n,
                    "max_penetration_m": loop.counters.max_penetration_m,
                    "stale_ticks": loop.counters.stale_ticks,
+                   "waiting_ticks": loop.counters.waiting_ticks,
                    "device_fault_ticks": loop.counters.device_fault_ticks,
                    "exceptions": loop.counters.exceptions},
     }

@@ -24,6 +24,7 @@ import dataclasses
 import math
 import os
 import pickle
+import select
 import subprocess
 import sys
 import time
@@ -33,12 +34,15 @@ from ebsm.budget import Budget, OverBudgetError
 from ebsm.params import EbsmParams
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
-from haptic.processes import interrupt_and_reap
+from haptic.processes import interrupt_and_reap, lower_priority
 from haptic.telemetry import BoundaryViews, boundary_views
 
 RESTART_PERIOD_S = 1.0
 """A dead builder is started again at most this often (one that cannot start must not make the
 loop's slack spawn processes on every tick)."""
+READY_TIMEOUT_S = 20.0
+"""How long :meth:`BoundaryBuilder.wait_ready` waits for the child (its imports, on a busy
+machine)."""
 STOP_TIMEOUT_S = 2.0
 """How long the child may take to end once its input closed (a build in progress finishes)."""
 MAX_PENDING_BYTES = 1 << 20
@@ -123,6 +127,23 @@ class BoundaryBuilder:
         self._ready = False
         self._sent_params = None
         self._in_flight = None
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        """Block until the child is ready (before the loop runs: the first scans would
+        otherwise wait for its start); False when it did not get ready in time."""
+        reader = self._reader
+        if reader is None:
+            return False
+        deadline = time.monotonic() + timeout_s
+        while not self._ready and not reader.eof and time.monotonic() < deadline:
+            select.select([reader.fd], [], [], max(0.0, deadline - time.monotonic()))
+            self._take_ready(reader)
+        return self._ready
+
+    def _take_ready(self, reader: PacketReader) -> None:
+        for packet in reader.packets():
+            if pickle.loads(packet)[0] == "ready":
+                self._ready = True
 
     @property
     def busy(self) -> bool:
@@ -227,6 +248,7 @@ def _serve(rx_fd: int, tx_fd: int) -> None:
 def main() -> None:
     """``python -m haptic.builder RX_FD TX_FD``."""
     rx_fd, tx_fd = int(sys.argv[1]), int(sys.argv[2])
+    lower_priority()
     with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
         _serve(rx_fd, tx_fd)
 

@@ -12,7 +12,6 @@ hand.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
@@ -28,11 +27,9 @@ from textual.widgets import Footer, Header, Static
 
 from haptic.console_draw import scan_view, workspace_view
 from haptic.console_link import ConsoleClient
+from haptic.processes import lower_priority
 
 REFRESH_S = 0.1
-CONSOLE_NICE = 10
-"""The console lowers its own CPU priority by this much (after starting the master, which
-keeps its own): on a busy machine drawing the screen waits, the 1 kHz loop does not."""
 TELEMETRY_LATE_S = 1.0
 """Telemetry older than this turns the banner red: what the panels show is out of date."""
 TUNE_STEP = 1.1
@@ -133,6 +130,8 @@ class ConsoleApp(App[dict | None]):
         self.quit_after_s = quit_after_s
         self.exit_with_master = exit_with_master
         self.shown: dict[str, Any] | None = None
+        self.shown_count = 0
+        """How many telemetry messages had arrived when the one shown did."""
         """The telemetry message the panels show now (tests read it)."""
         self.messages: list[tuple[bool, str]] = []
         self.hand_target: np.ndarray | None = None
@@ -186,6 +185,7 @@ class ConsoleApp(App[dict | None]):
         tele = self.client.telemetry
         if tele is not None and tele is not self.shown:
             self.shown = tele
+            self.shown_count = self.client.telemetry_count
             self._draw(tele)
         if self.client.closed.is_set():
             if self.exit_with_master:
@@ -376,18 +376,12 @@ class ConsoleApp(App[dict | None]):
         self.exit(None)
 
 
-def _lower_priority() -> None:
-    """Make this process yield the CPU to the master's loop (``CONSOLE_NICE``)."""
-    with contextlib.suppress(OSError):
-        os.nice(CONSOLE_NICE)
-
-
 def run_console(argv: list[str], exit_with_master: bool = False) -> dict | None:
     """Start the master (``argv``, serving the console) as a child, run the console until the
     pilot quits (or, with ``exit_with_master``, the master's run ends); the master's run
     summary, or None."""
     client = ConsoleClient.spawn(argv)
-    _lower_priority()
+    lower_priority()  # after starting the master, which keeps its own
     try:
         ConsoleApp(client, exit_with_master=exit_with_master).run()
     finally:
@@ -406,7 +400,7 @@ def attach(rx_fd: int, tx_fd: int, seconds: float | None = None,
     """Run the console on a master that serves it on the given pipe descriptors (the
     ``loop`` benchmark's console), for ``seconds`` or until the pilot quits."""
     client = ConsoleClient(os.fdopen(rx_fd, "rb"), os.fdopen(tx_fd, "wb"))
-    _lower_priority()
+    lower_priority()
     try:
         ConsoleApp(client, quit_after_s=seconds).run(headless=headless)
     finally:

@@ -8,7 +8,9 @@ as ``dropped``); a worker thread decodes it, builds the boundary and publishes i
 :class:`~haptic.loop.BoundaryMailbox`, stamped with the local receive time, so staleness is
 judged on the master's clock. Served from a real-time loop's slack (``in_loop``), the link has
 its scans built by a :class:`~haptic.builder.BoundaryBuilder` process instead: no scan is ever
-decoded or built in the loop's process.
+decoded or built in the loop's process, and zenoh's threads never run Python: scans and states
+wait in zenoh's own one-sample ring buffers until the slack takes them (a scan the next one
+overwrote is counted from the gap in sequence numbers).
 
 Control arbitration (``onboard.control``): the master asks the vehicle's control queryable for
 control (every 0.5 s until it gets an answer, and at once when the vehicle's liveliness token
@@ -138,6 +140,8 @@ class MasterLink:
         self.in_loop = in_loop
         self._next_send = 0.0
         self._builder: BoundaryBuilder | None = None
+        self._rings: tuple[Any, Any] | None = None
+        self._scan_seq: int | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._scan_ready = threading.Event()
@@ -193,10 +197,17 @@ class MasterLink:
                 congestion_control=zenoh.CongestionControl.DROP,
             )
             live = session.liveliness()
+            if self.in_loop:  # polled from the slack: no Python runs on zenoh's threads
+                scans = session.declare_subscriber(k.scan, zenoh.handlers.RingChannel(1))
+                states = session.declare_subscriber(k.state, zenoh.handlers.RingChannel(1))
+                self._rings = (scans, states)
+            else:
+                scans = session.declare_subscriber(k.scan, self._on_scan)
+                states = session.declare_subscriber(k.state, self._on_state)
             self._entities = [
                 self._publisher,
-                session.declare_subscriber(k.scan, self._on_scan),
-                session.declare_subscriber(k.state, self._on_state),
+                scans,
+                states,
                 live.declare_token(k.alive("master", str(self.master_id))),
                 live.declare_subscriber(k.alive("vehicle"), self._on_vehicle_alive, history=True),
             ]
@@ -205,6 +216,7 @@ class MasterLink:
             self._stop.clear()
             if self.in_loop:
                 self._builder = self._closing.enter_context(BoundaryBuilder(self.ebsm))
+                self._builder.wait_ready()
             self._threads = [] if self.in_loop else [
                 threading.Thread(target=self._scan_worker, name="link-scan", daemon=True),
                 threading.Thread(target=self._sender, name="link-send", daemon=True),
@@ -236,6 +248,7 @@ class MasterLink:
             pass
         finally:
             self._entities = []
+            self._rings = None
             self._publisher = None
             if self._control is Control.GRANTED:
                 self._control = Control.PENDING
@@ -324,9 +337,13 @@ class MasterLink:
     def _on_scan(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         item = (data, self.clock(), time.monotonic_ns())
+        seq = vm.header_seq(data)
         with self._lock:
             if self._scan_slot is not None:
                 self.counters.dropped += 1
+            elif seq is not None and self._rings is not None and self._scan_seq is not None:
+                self.counters.dropped += max(0, (seq - self._scan_seq - 1) % 2**32)
+            self._scan_seq = seq
             self._scan_slot = item
         self._scan_ready.set()
 
@@ -407,6 +424,14 @@ class MasterLink:
         """One slice of the link's work for an owner that runs it in its own thread's slack
         time (the loop's, see ``in_loop``): hand a pending scan to the builder, publish what
         it built, put a due set point. Bounded: no scan is decoded or built here."""
+        rings = self._rings
+        if rings is not None:
+            sample = rings[0].try_recv()
+            if sample is not None:
+                self._on_scan(sample)
+            sample = rings[1].try_recv()
+            if sample is not None:
+                self._on_state(sample)
         builder = self._builder
         if builder is not None:
             self._serve_builder(builder)

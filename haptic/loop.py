@@ -23,8 +23,15 @@ from ebsm.params import EbsmParams
 from ebsm.vec3 import ZERO, Vec3, norm, planar
 from firmware_iface.can_protocol import Mode, Status
 from firmware_iface.device import Device, DeviceState
-from firmware_iface.realtime import TickStats, gc_out_of_ticks, realtime, run_fixed_rate
+from firmware_iface.realtime import (
+    TickStats,
+    gc_out_of_ticks,
+    realtime,
+    run_fixed_rate,
+    spin_s,
+)
 from haptic.filters import Ramp
+from haptic.machine import CHECK_TICKS, WARMUP_TICKS, MachineCheck, machine_check
 from haptic.params import HapticParams
 from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered, Renderer
 
@@ -86,11 +93,14 @@ class BoundaryMailbox:
 
 @dataclasses.dataclass
 class LoopCounters:
-    """Event counts of a run."""
+    """Event counts of a run: ``stale_events`` counts the times the scan went stale after one
+    was fresh, ``stale_ticks`` those ticks, ``waiting_ticks`` the ticks before the first scan
+    (also zero set points, but no fault: the vehicle had not been heard yet)."""
 
     ticks: int = 0
     stale_ticks: int = 0
     stale_events: int = 0
+    waiting_ticks: int = 0
     device_fault_ticks: int = 0
     exceptions: int = 0
     max_force_n: float = 0.0
@@ -132,6 +142,8 @@ class HapticLoop:
         """True after an e-stop release until the stick is back at centre (see :meth:`estop`)."""
         self._stop = threading.Event()
         self._needs_reset = True
+        self.machine: MachineCheck | None = None
+        """The verdict of :meth:`check_machine` once made."""
         self.tare_n: Vec3 = ZERO
         """The force sensor's zero, N (admittance; kept across mode switches)."""
         self._tare_request = haptic.mode == "admittance"
@@ -230,9 +242,12 @@ class HapticLoop:
         boundary = latest[0] if fresh and latest is not None else self.collapsed
         loop_state = LoopState.OK if fresh else LoopState.STALE_SCAN
         if not fresh:
-            self.counters.stale_ticks += 1
-            if self.state is not LoopState.STALE_SCAN:
-                self.counters.stale_events += 1
+            if latest is None:
+                self.counters.waiting_ticks += 1
+            else:
+                self.counters.stale_ticks += 1
+                if self.state is not LoopState.STALE_SCAN:
+                    self.counters.stale_events += 1
         try:
             rendered = self._render(state, boundary)
         except Exception:
@@ -298,6 +313,14 @@ class HapticLoop:
         except Exception:
             self.counters.exceptions += 1
 
+    def check_machine(self) -> MachineCheck | None:
+        """Whether this machine holds ``rate_hz``, judged on ``CHECK_TICKS`` ticks after the
+        run's first ``WARMUP_TICKS`` (None before them); computed once, by whoever asks first
+        (the app's slow thread, the summary), never in a tick."""
+        if self.machine is None and self.stats.count >= WARMUP_TICKS + CHECK_TICKS:
+            self.machine = machine_check(self.stats, self.haptic.rate_hz)
+        return self.machine
+
     def stop(self) -> None:
         """Ask :meth:`run` to return after the current tick (also before it started)."""
         self._stop.set()
@@ -310,12 +333,13 @@ class HapticLoop:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_S)
         try:
-            with realtime(self.haptic.rt_priority, self.haptic.cpu), gc_out_of_ticks():
+            rt = realtime(self.haptic.rt_priority, self.haptic.cpu)
+            with rt as fifo, gc_out_of_ticks():
                 run_fixed_rate(
                     lambda _t, _dt: self.tick(self.clock()),
                     self.haptic.rate_hz,
                     self._stop.is_set,
-                    self.haptic.spin_us * 1e-6,
+                    spin_s(self.haptic.spin_us, fifo),
                     duration_s,
                     self.stats,
                     idle=None if idle is None else lambda: self.guarded(idle),

@@ -64,12 +64,17 @@ class HapticParams:
         400.0, "Hz, below this loop rate the loop reports degraded", positive
     )
     spin_us: float = param(
-        300.0,
-        "us, the scheduler busy-waits this long before each deadline",
-        non_negative,
+        -1.0,
+        "us, the scheduler busy-waits this long before each deadline: -1 = auto (100 under "
+        "SCHED_FIFO, whose sleeps end on time; 300 otherwise)",
+        at_least(-1.0),
         at_most(5000.0),
     )
     rt_priority: int = param(
-        0, "SCHED_FIFO priority to ask for (0 = don't)", at_least(0), at_most(99)
+        -1,
+        "SCHED_FIFO priority of the loop thread: -1 = 50 where the OS permits it (root or "
+        "CAP_SYS_NICE), else normal scheduling; 0 = never; 1-99 = ask for it",
+        at_least(-1),
+        at_most(99),
     )
     cpu: int = param(-1, "pin the loop to this CPU (-1 = don't)", at_least(-1))

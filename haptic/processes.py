@@ -1,10 +1,31 @@
-"""Ending child processes (the simulated joystick, the simulated vehicle, the master under a
-console) so that none outlives its parent."""
+"""The master's helper processes: ending them (the simulated joystick, the simulated vehicle,
+the master under a console) so that none outlives its parent, and keeping them behind the loop
+for the CPU."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import subprocess
+
+from firmware_iface.realtime import AUTO_PRIORITY, realtime_permitted
+
+HELPER_NICE = 10
+"""The console, the boundary builder and the recording's writer lower their own CPU priority by
+this much where the loop runs at normal scheduling: on a busy machine their work waits, the
+1 kHz loop does not."""
+
+
+def lower_priority() -> None:
+    """Make this process yield the CPU to the master's loop (``HELPER_NICE``), unless the loop
+    runs under SCHED_FIFO (where the OS permits it, ``rt_priority = -1``): that loop preempts
+    every normal process anyway, and a niced helper would only lose to other programs (a busy
+    machine's console frozen, its scans built late)."""
+    if realtime_permitted(AUTO_PRIORITY):
+        return
+    with contextlib.suppress(OSError):
+        os.nice(HELPER_NICE)
 
 
 def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:

@@ -35,6 +35,7 @@ from typing import Any
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
 from haptic.errors import UserError
 from haptic.output import encode_json
+from haptic.processes import lower_priority
 
 CHUNK_BYTES = 64 * 1024
 """Uncompressed size at which a chunk is compressed and written."""
@@ -382,6 +383,7 @@ def _serve(rx_fd: int, tx_fd: int) -> None:
 
 def main() -> None:
     """``python -m haptic.recorder RX_FD TX_FD``: the writer process."""
+    lower_priority()
     with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
         _serve(int(sys.argv[1]), int(sys.argv[2]))
 

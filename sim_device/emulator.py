@@ -17,7 +17,13 @@ from collections.abc import Callable
 
 from firmware_iface.lines import LineReader
 from firmware_iface.params import DeviceParams
-from firmware_iface.realtime import TickStats, run_fixed_rate
+from firmware_iface.realtime import (
+    AUTO_PRIORITY,
+    TickStats,
+    realtime,
+    realtime_permitted,
+    run_fixed_rate,
+)
 from sim_device.endpoints import (
     Endpoint,
     MemoryEndpoint,
@@ -110,6 +116,11 @@ class LockstepJoystick(FirmwareHost):
         endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"
                               else VirtualCanEndpoint(channel, faults))
         super().__init__(firmware, endpoint, faults)
+
+
+EMULATOR_PRIORITY = AUTO_PRIORITY - 1
+"""The emulator's SCHED_FIFO priority where the OS permits it (just below a master loop's): it
+stands for firmware on its own processor, which a busy PC does not delay."""
 
 
 def realtime_loop(
@@ -238,7 +249,12 @@ def run_emulator(
         host.open()
         print_fn(port.path)
         sys.stdout.flush()
-        return realtime_loop(host.tick, rate_hz, stop, spin_s, idle=idle)
+        prioritised = realtime_permitted(EMULATOR_PRIORITY)
+        with realtime(EMULATOR_PRIORITY if prioritised else 0, -1):
+            # at real-time priority its sleeps end on time: no spinning (a busy machine may run
+            # several simulations; their spinning would take the CPU from everything else)
+            return realtime_loop(host.tick, rate_hz, stop, 0.0 if prioritised else spin_s,
+                                 idle=idle)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]

@@ -113,9 +113,9 @@ def _snap(app: ConsoleApp) -> dict[str, Any]:
 
 
 def _fresh(app: ConsoleApp) -> Callable[[], bool]:
-    """True once a telemetry message newer than the one shown at the call has been shown."""
+    """True once a telemetry message that arrived after the call is on screen."""
     seen = app.client.telemetry_count
-    return lambda: app.client.telemetry_count > seen + 1 and app.shown is app.client.telemetry
+    return lambda: app.shown_count > seen
 
 
 def _panel(app: ConsoleApp, wid: str) -> str:

@@ -320,6 +320,24 @@ def test_a_killed_master_leaves_the_vehicle_hovering(tmp_path: Path) -> None:
     assert summary and not summary[0]["collision"]
 
 
+def test_a_500_hz_loop_flies_end_to_end(tmp_path: Path) -> None:
+    config = tmp_path / "rate.toml"
+    config.write_text("[haptic]\nrate_hz = 500.0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json", "--duration", "5",
+         "--config", str(config), "--scenario", str(scenario(tmp_path, duration=5.0))],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["machine"]["rate_hz"] == 500.0  # judged against the configured period
+    assert summary["loop"]["tick_us"]["p50"] > 0 and summary["haptic"]["exceptions"] == 0
+    assert summary["device"]["frames_bad"] == 0 and summary["device"]["frames_ok"] > 0
+    assert summary["link"]["control"] == "granted" and summary["link"]["setpoints"] > 0
+    assert not summary["collision"]
+    assert summary["min_distance"] >= 0.8 - 0.02  # d_sf, as at 1 kHz
+
+
 def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
@@ -338,7 +356,13 @@ def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> Non
               for c in stats.channels.values()}
     assert set(counts) == {"/telemetry", "/boundary", "/scan", "/setpoint", "/device", "/link",
                            "/vehicle"}
-    assert all(n > 40 for n in counts.values())  # 20 Hz for ~4 s
+    report = summary["recording"]
+    assert report["error"] is None and report["dropped"] == 0 and report["polls"] > 0
+    # every poll handed to the writer is in the file, on every channel a poll always has
+    assert report["messages"] == counts
+    for topic in ("/telemetry", "/setpoint", "/device", "/link", "/vehicle"):
+        assert counts[topic] == report["polls"]
+    assert 0 < counts["/boundary"] <= report["polls"]
     out = subprocess.run([sys.executable, "-m", "haptic.cli", "plot", str(rec), "--out",
                           str(tmp_path / "plots")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
