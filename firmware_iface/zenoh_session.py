@@ -37,7 +37,8 @@ def endpoints(text: str) -> list[str]:
     return [e.strip() for e in text.split(",") if e.strip()]
 
 
-def _endpoint_list(value: Any) -> str | None:
+def endpoints_problem(value: Any) -> str | None:
+    """Why ``value`` is not a comma-separated list of zenoh endpoints (None when it is)."""
     for e in endpoints(value):
         if not _ENDPOINT.match(e):
             return f'must be comma-separated endpoints like "tcp/127.0.0.1:7447", got {e!r}'
@@ -67,11 +68,11 @@ class LinkParams:
     listen: str = param(
         "",
         'comma-separated endpoints to listen on, e.g. "tcp/0.0.0.0:7447"; empty = listen on none',
-        _endpoint_list,
+        endpoints_problem,
     )
     connect: str = param(
         "", 'comma-separated endpoints to connect to, e.g. "tcp/192.168.1.10:7447"',
-        _endpoint_list,
+        endpoints_problem,
     )
     vehicle: str = param("uav1", "vehicle id: the keys are {prefix}/{vehicle}/...", _key_chunk)
     prefix: str = param("ebsm", "key expression prefix", _key_prefix)

@@ -17,6 +17,7 @@ from firmware_iface.params import DeviceParams
 from firmware_iface.zenoh_session import LinkParams
 from haptic.params import HapticParams
 from onboard.params import MavlinkParams, OnboardParams
+from onboard.ros2_params import Ros2Params
 from sim_device.params import (
     FaultParams,
     JoystickParams,
@@ -38,6 +39,7 @@ SECTIONS: dict[str, type] = {
     "vehicle": VehicleParams,
     "onboard": OnboardParams,
     "mavlink": MavlinkParams,
+    "ros2": Ros2Params,
     "operator": OperatorParams,
 }
 SECTION_DOCS: dict[str, str] = {
@@ -50,6 +52,8 @@ SECTION_DOCS: dict[str, str] = {
     "scanner": "the simulated range sensor",
     "onboard": "the onboard node on the vehicle (haptic vehicle, vehicle-sim): adapters and guard",
     "mavlink": "the MAVLink autopilot of the onboard node (PX4, ArduPilot)",
+    "ros2": "the ROS 2 robot of the onboard node, through rmw_zenoh's wire (LaserScan in, "
+            "Twist out)",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
     "world": "obstacles (scenarios): [[world.obstacles]] tables, see examples/scenarios",
@@ -77,6 +81,7 @@ class Config:
     vehicle: VehicleParams
     onboard: OnboardParams
     mavlink: MavlinkParams
+    ros2: Ros2Params
     operator: OperatorParams
     world: World
     has_scenario: bool
@@ -175,6 +180,7 @@ def parse(data: dict, source: str = "<config>") -> Config:
         sections["vehicle"],
         sections["onboard"],
         sections["mavlink"],
+        sections["ros2"],
         operator,
         world,
         has_scenario,

@@ -6,7 +6,7 @@ import dataclasses
 
 from ebsm.params import at_least, at_most, param, positive
 
-ADAPTERS = ("sim", "mavlink")
+ADAPTERS = ("sim", "mavlink", "ros2")
 
 
 def _url(value: str) -> str | None:
@@ -20,13 +20,14 @@ class OnboardParams:
     """The onboard node: which autopilot and sensor it speaks to, and how its guard runs."""
 
     autopilot: str = param(
-        "sim", 'the autopilot adapter: "sim" (simulated vehicle) | "mavlink" (PX4, ArduPilot)',
+        "sim", 'the autopilot adapter: "sim" (simulated vehicle) | "mavlink" (PX4, ArduPilot) '
+        '| "ros2" (Twist on [ros2] cmd_vel_topic)',
         choices=ADAPTERS,
     )
     sensor: str = param(
         "", 'where the ranges come from: "" (the autopilot adapter\'s own: the simulated '
-        'scanner with sim, OBSTACLE_DISTANCE / DISTANCE_SENSOR with mavlink) | "sim" | '
-        '"mavlink"',
+        'scanner with sim, OBSTACLE_DISTANCE / DISTANCE_SENSOR with mavlink, LaserScan with '
+        'ros2) | "sim" | "mavlink" | "ros2"',
         choices=("", *ADAPTERS),
     )
     rate_hz: float = param(
