@@ -13,7 +13,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from haptic.errors import UserError
-from haptic.recorder import CHANNELS, SESSION_METADATA
+from haptic.recorder import JSON_CHANNELS, SESSION_METADATA
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -54,8 +54,8 @@ def _read_indexed(fh: BinaryIO) -> Recording:
     from mcap.reader import make_reader
 
     reader = make_reader(fh)
-    messages: dict[str, list[dict[str, Any]]] = {topic: [] for topic in CHANNELS}
-    for _schema, channel, message in reader.iter_messages(topics=list(CHANNELS)):
+    messages: dict[str, list[dict[str, Any]]] = {topic: [] for topic in JSON_CHANNELS}
+    for _schema, channel, message in reader.iter_messages(topics=list(JSON_CHANNELS)):
         messages[channel.topic].append(json.loads(message.data))
     started = None
     for meta in reader.iter_metadata():
@@ -70,7 +70,7 @@ def _read_linear(fh: BinaryIO) -> Recording:
     from mcap.records import Channel, Message, Metadata
     from mcap.stream_reader import StreamReader
 
-    messages: dict[str, list[dict[str, Any]]] = {topic: [] for topic in CHANNELS}
+    messages: dict[str, list[dict[str, Any]]] = {topic: [] for topic in JSON_CHANNELS}
     topics: dict[int, str] = {}
     started = None
     with contextlib.suppress(Exception):

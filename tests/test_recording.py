@@ -1,5 +1,6 @@
 """Session recording: snapshots of a lockstep loop written to MCAP, read back with the mcap
-reader, plotted; the E-DKB outline against numbers worked out by hand (no zenoh, no processes)."""
+reader (the ROS 2 channels decoded with rosbags), plotted; the E-DKB outline against numbers
+worked out by hand (no zenoh; one test through the writer process)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from ebsm.boundary import Boundary, build_boundary, radial_bounds_mps
 from ebsm.energy import potential_energy, signed_bound
@@ -30,8 +32,17 @@ from haptic.errors import UserError
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.plot import plot_recording, read_recording
-from haptic.recorder import CHANNELS, SCHEMAS, Recorder
+from haptic.recorder import (
+    CHANNELS,
+    JSON_CHANNELS,
+    ROS2_TYPES,
+    SCHEMAS,
+    Recorder,
+    RecordingProcess,
+    scan_ranges,
+)
 from haptic.telemetry import (
+    SCAN_BINS,
     boundary_outline,
     display_bearings,
     outline_extent_m,
@@ -50,6 +61,10 @@ POLL_TICKS = 50
 TICKS = 600
 LINK_FROM_POLL = 4
 _CHANNELS = itertools.count()
+TS = get_typestore(Stores.ROS2_JAZZY)
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+ROS_SCAN, ROS_SETPOINT = "/ros/scan", "/ros/setpoint"
 
 
 def wall_ahead(distance_m: float, params: EbsmParams = EBSM) -> Boundary:
@@ -164,7 +179,8 @@ def strict(name: str) -> None:
 
 
 def read_back(path: Path) -> tuple[dict, dict[str, list], dict[str, list[tuple[int, int]]]]:
-    """Summary channels by topic, decoded messages and (log, publish) times per topic."""
+    """Summary channels by topic, decoded messages (JSON; the ROS 2 channels' CDR with rosbags,
+    as the type their schema names) and (log, publish) times per topic."""
     messages: dict[str, list] = {t: [] for t in CHANNELS}
     times: dict[str, list[tuple[int, int]]] = {t: [] for t in CHANNELS}
     with path.open("rb") as fh:
@@ -172,10 +188,20 @@ def read_back(path: Path) -> tuple[dict, dict[str, list], dict[str, list[tuple[i
         summary = reader.get_summary()
         assert summary is not None
         channels = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
-        for _schema, channel, message in reader.iter_messages():
-            messages[channel.topic].append(json.loads(message.data, parse_constant=strict))
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "cdr":
+                decoded = TS.deserialize_cdr(message.data, schema.name)
+            else:
+                decoded = json.loads(message.data, parse_constant=strict)
+            messages[channel.topic].append(decoded)
             times[channel.topic].append((message.log_time, message.publish_time))
     return channels, messages, times
+
+
+def stamp_ns(msg: object) -> int:
+    """A ROS message's header stamp, ns."""
+    stamp = msg.header.stamp  # type: ignore[attr-defined]
+    return int(stamp.sec) * 10**9 + int(stamp.nanosec)
 
 
 def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> None:
@@ -184,9 +210,14 @@ def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> 
     polls = TICKS // POLL_TICKS
     linked = polls - LINK_FROM_POLL
     expected = {"/telemetry": polls, "/boundary": polls, "/scan": polls, "/setpoint": polls,
-                "/device": polls, "/link": linked, "/vehicle": linked}
+                "/device": polls, "/link": linked, "/vehicle": linked, ROS_SCAN: polls,
+                ROS_SETPOINT: polls}
     assert {t: len(m) for t, m in messages.items()} == expected
-    for topic, (channel, schema) in channels.items():
+    for topic in ROS2_TYPES:
+        assert times[topic] == times["/telemetry"]
+        assert [(stamp_ns(m), stamp_ns(m)) for m in messages[topic]] == times[topic]
+    for topic in JSON_CHANNELS:
+        channel, schema = channels[topic]
         assert channel.message_encoding == "json"
         assert schema.encoding == "jsonschema"
         js = json.loads(schema.data)
@@ -238,8 +269,8 @@ def conforms(value: object, schema: dict, where: str) -> None:
 
 def test_every_message_fits_a_schema_foxglove_reads(session: Session) -> None:
     channels, messages, _ = read_back(session.path)
-    for topic, (_channel, schema) in channels.items():
-        js = json.loads(schema.data)
+    for topic in JSON_CHANNELS:
+        js = json.loads(channels[topic][1].data)
         check_foxglove_schema(js, topic)
         for m in messages[topic]:
             conforms(m, js, topic)
@@ -285,6 +316,102 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     assert bnd["nearest"]["lambda_m"] == pytest.approx(1.2)
 
 
+# --- the ROS 2 channels -------------------------------------------------------------------
+
+
+def test_the_ros2_channels_follow_the_mcap_ros2_profile(session: Session) -> None:
+    channels, _, _ = read_back(session.path)
+    assert {t: channels[t][1].name for t in ROS2_TYPES} == {ROS_SCAN: LASER_SCAN,
+                                                            ROS_SETPOINT: TWIST_STAMPED}
+    for topic, ros_type in ROS2_TYPES.items():
+        channel, schema = channels[topic]
+        assert channel.message_encoding == "cdr" and schema.encoding == "ros2msg"
+        text = schema.data.decode()
+        assert text == TS.generate_msgdef(ros_type, ros_version=2)[0]
+        assert text.startswith("std_msgs/Header header\n")
+        assert "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n" in text
+        assert "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n" in text
+        # what a ros2msg reader does with it: the type and its dependencies back
+        parsed = get_types_from_msg(text, ros_type)
+        assert {ros_type, "std_msgs/msg/Header", "builtin_interfaces/msg/Time"} <= set(parsed)
+    assert "\nMSG: geometry_msgs/Vector3\nfloat64 x\n" in channels[ROS_SETPOINT][1].data.decode()
+
+
+def test_the_ros_scan_is_the_scans_points_on_a_full_turn(session: Session) -> None:
+    _, messages, times = read_back(session.path)
+    step = 2 * math.pi / SCAN_BINS
+    for points, scan, (log_ns, _) in zip(messages["/scan"], messages[ROS_SCAN],
+                                          times[ROS_SCAN], strict=True):
+        assert type(scan).__name__ == "sensor_msgs__msg__LaserScan"
+        assert scan.header.frame_id == "base_link" and stamp_ns(scan) == log_ns
+        assert scan.angle_min == pytest.approx(-math.pi + step / 2, abs=1e-6)
+        assert scan.angle_increment == pytest.approx(step, abs=1e-7)
+        assert scan.angle_max == pytest.approx(math.pi - step / 2, abs=1e-6)
+        beams = round((scan.angle_max - scan.angle_min) / scan.angle_increment) + 1
+        assert len(scan.ranges) == beams == SCAN_BINS and len(scan.intensities) == 0
+        assert scan.range_min == 0.0 and math.isfinite(scan.range_max)
+        ranges = np.asarray(scan.ranges, dtype=float)
+        assert np.isposinf(ranges[~np.isfinite(ranges)]).all()  # REP 117: no return
+        assert ranges[np.isfinite(ranges)].max() < scan.range_max
+        # each of the scan's points is the range of the beam at its azimuth
+        assert len(points["azimuth_rad"]) == np.isfinite(ranges).sum() > 0
+        for az, r in zip(points["azimuth_rad"], points["range_m"], strict=True):
+            i = round((az - scan.angle_min) / scan.angle_increment)
+            assert scan.angle_min + i * scan.angle_increment == pytest.approx(az, abs=1e-4)
+            assert ranges[i] == pytest.approx(r, rel=1e-6)
+        # the wall 1.2 m ahead: nearest straight ahead, nothing behind
+        azimuths = scan.angle_min + np.arange(beams) * scan.angle_increment
+        assert ranges.min() == pytest.approx(1.2, abs=1e-4)
+        assert abs(azimuths[np.argmin(ranges)]) < step
+        assert np.isinf(ranges[np.cos(azimuths) < 0.0]).all()
+
+
+def test_the_ros_setpoint_is_v_star_as_a_twist_stamped(session: Session) -> None:
+    _, messages, times = read_back(session.path)
+    for sp, twist, (log_ns, _) in zip(messages["/setpoint"], messages[ROS_SETPOINT],
+                                       times[ROS_SETPOINT], strict=True):
+        assert type(twist).__name__ == "geometry_msgs__msg__TwistStamped"
+        assert twist.header.frame_id == "base_link"
+        assert stamp_ns(twist) == log_ns == round(sp["t"] * 1e9)
+        lin, ang = twist.twist.linear, twist.twist.angular
+        assert [lin.x, lin.y, lin.z] == sp["v_star"]  # float64: exact
+        assert [ang.x, ang.y, ang.z] == [0.0, 0.0, 0.0]
+    assert messages[ROS_SETPOINT][-1].twist.linear.x == session.snapshots[-1]["v_star"][0] > 0.0
+
+
+def test_scan_ranges_keep_the_nearest_point_per_bin() -> None:
+    points = {"azimuth_rad": [0.1, 0.2, -math.pi, math.pi, math.pi - 0.01, -0.1, math.nan],
+              "range_m": [2.0, 1.5, 3.0, 2.5, 4.0, 0.7, 1.0]}
+    got = scan_ranges(points, bins=8)
+    assert got.dtype == np.float32 and got.shape == (8,)
+    want = np.full(8, np.inf)
+    want[4] = 1.5  # [0, step): 0.1 and 0.2
+    want[3] = 0.7  # [-step, 0)
+    want[0] = 2.5  # -pi and +pi are one bearing
+    want[7] = 4.0
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    assert np.isposinf(scan_ranges({"azimuth_rad": [], "range_m": []})).all()
+    assert np.isposinf(scan_ranges({"azimuth_rad": [0.0, 1.0], "range_m": [1.0]}, 8)).all()
+
+
+def test_a_recording_process_writes_the_ros2_channels_in_its_writer(tmp_path: Path) -> None:
+    path = tmp_path / "proc.mcap"
+    proc = RecordingProcess(path, started_s=0.0)
+    points = {"azimuth_rad": [0.0262], "range_m": [1.25]}
+    for k in range(5):
+        proc.record({"t": 0.05 * k, "state": "ok", "v_star": [0.1 * k, -0.05, 0.0]},
+                    None, points if k % 2 else None)
+    proc.close()
+    assert proc.error is None and proc.dropped == 0 and proc.handed == 5
+    assert proc.counts[ROS_SETPOINT] == 5 and proc.counts[ROS_SCAN] == 2
+    channels, messages, _ = read_back(path)
+    assert set(channels) == set(CHANNELS)
+    assert [m.twist.linear.x for m in messages[ROS_SETPOINT]] == [0.1 * k for k in range(5)]
+    assert [stamp_ns(m) for m in messages[ROS_SCAN]] == [50_000_000, 150_000_000]
+    ranges = np.asarray(messages[ROS_SCAN][0].ranges)
+    assert np.isfinite(ranges).sum() == 1 and ranges[SCAN_BINS // 2] == np.float32(1.25)
+
+
 def test_plot_writes_the_figures(session: Session, tmp_path: Path) -> None:
     pngs = plot_recording(session.path, tmp_path / "plots")
     assert [p.name for p in pngs] == ["distance.png", "health.png"]
@@ -293,6 +420,7 @@ def test_plot_writes_the_figures(session: Session, tmp_path: Path) -> None:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rec = read_recording(session.path)
     assert rec.started_s == 0.0 and len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS
+    assert set(rec.messages) == set(JSON_CHANNELS)  # the CDR channels are not plotted
 
 
 def test_an_unfinished_recording_still_reads(session: Session, tmp_path: Path) -> None:
@@ -301,8 +429,9 @@ def test_an_unfinished_recording_still_reads(session: Session, tmp_path: Path) -
     cut.write_bytes(data[: len(data) - 200])  # footer and part of the summary gone
     with cut.open("rb") as fh, pytest.raises(McapError):  # the index is gone
         list(make_reader(fh).iter_messages())
-    rec = read_recording(cut)
+    rec = read_recording(cut)  # front to back, past the CDR messages
     assert len(rec.messages["/telemetry"]) == TICKS // POLL_TICKS and rec.started_s == 0.0
+    assert len(rec.messages["/scan"]) == len(rec.messages["/vehicle"]) + LINK_FROM_POLL
 
 
 def test_a_recording_cut_mid_chunk_reads_up_to_the_cut(tmp_path: Path) -> None:
@@ -328,7 +457,7 @@ def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_p
     _, messages, _ = read_back(path)
     assert {t: len(m) for t, m in messages.items()} == {
         "/telemetry": 2, "/boundary": 0, "/scan": 0, "/setpoint": 2, "/device": 2, "/link": 0,
-        "/vehicle": 0,
+        "/vehicle": 0, ROS_SCAN: 0, ROS_SETPOINT: 0,  # no scan, no set point yet
     }
     first = messages["/telemetry"][0]
     assert first["handle_m"] is None and first["energies"]["E_p"] is None
@@ -339,11 +468,14 @@ def test_non_finite_numbers_are_recorded_as_null(tmp_path: Path) -> None:
     path = tmp_path / "nan.mcap"
     with Recorder(path, started_s=0.0) as rec:
         rec.record({"t": 1.0, "gain": math.nan, "loop": {"rate_hz": math.inf},
-                    "v_ref": [0.1, -math.inf, 0.0]})
+                    "v_ref": [0.1, -math.inf, 0.0], "v_star": [0.1, None, math.inf]})
     _, messages, _ = read_back(path)
     tel = messages["/telemetry"][0]
     assert tel["gain"] is None and tel["loop"]["rate_hz"] is None
     assert tel["v_ref"] == [0.1, None, 0.0] and messages["/setpoint"][0]["v_ref"] == tel["v_ref"]
+    assert tel["v_star"] == [0.1, None, None]
+    lin = messages[ROS_SETPOINT][0].twist.linear  # CDR floats: unknown is NaN
+    assert lin.x == 0.1 and math.isnan(lin.y) and lin.z == math.inf
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
