@@ -165,6 +165,42 @@ def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ros2_sim(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from firmware_iface.zenoh_session import endpoints_problem
+    from haptic.scenario import vehicle_scenario
+    from sim_device.ros2_robot import RobotOptions, run_ros2_sim
+
+    files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
+    cfg = load_all(files)
+    r = cfg.ros2
+    # by default it listens where the onboard node's [ros2] connect looks for rmw_zenohd
+    listen = r.connect if args.listen is None else args.listen
+    connect = args.connect or ""
+    for flag, value in (("--listen", listen), ("--connect", connect)):
+        problem = endpoints_problem(value)
+        if problem:
+            raise UserError(f"haptic ros2-sim: {flag} {problem}")
+    try:
+        options = RobotOptions(domain_id=r.domain_id, namespace=r.namespace,
+                               scan_topic=r.scan_topic, cmd_vel_topic=r.cmd_vel_topic,
+                               cmd_vel_type=r.cmd_vel_type)
+        summary = run_ros2_sim(vehicle_scenario(cfg), connect, listen, args.duration, options)
+    except ValueError as exc:
+        raise UserError(f"haptic ros2-sim: {exc}") from None
+    except zenoh.ZError as exc:
+        where = " and ".join(e for e in (listen, connect) if e)
+        reason = (str(exc).splitlines() or [repr(exc)])[0][:200]
+        raise UserError(f"haptic ros2-sim: cannot open a zenoh session on {where}: "
+                        f"{reason}") from None
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(_summary_line(summary))
+    return 0
+
+
 def _console_ui(args: argparse.Namespace, command: str) -> int:
     """The operator console: this process runs the UI, the master runs as a child serving
     it (``--serve-console``) with the same arguments."""
@@ -295,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="no console: the scenario's scripted pilot flies")
     sm.add_argument("--vehicle", choices=VEHICLES, default="sim",
                     help="the vehicle side: the simulated vehicle (default), or the onboard node "
-                    "flying a PX4 or ArduPilot autopilot double over MAVLink on 127.0.0.1")
+                    "flying a PX4 or ArduPilot autopilot double over MAVLink, or a ROS 2 robot "
+                    "double over rmw_zenoh's wire, on 127.0.0.1")
     record_arg(sm)
     serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)
@@ -310,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.set_defaults(func=_cmd_console)
 
     for name, text in (("vehicle", "the onboard node for the vehicle's companion computer: the "
-                        "guard, the autopilot and sensor adapters of [onboard]"),
+                        "guard, the autopilot and sensor adapters of [onboard] (sim, mavlink, ros2)"),
                        ("vehicle-sim", "the onboard node with the simulated vehicle (haptic "
                         "vehicle with [onboard] autopilot and sensor = sim)")):
         vs = run_args(sub.add_parser(name, help=text),
@@ -332,6 +369,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the scenario's clock (moving obstacles) starts when the autopilot "
                     "first flies external set points (OFFBOARD / GUIDED), not at start")
     ap.set_defaults(func=_cmd_autopilot_sim)
+
+    rs = run_args(sub.add_parser("ros2-sim", help="a ROS 2 robot double: a simulated vehicle "
+                                 "publishing LaserScan and flying Twist on /cmd_vel over "
+                                 "rmw_zenoh's wire (no ROS install)"),
+                  "scenario TOML file: world, vehicle, scanner (default, with no --config "
+                  f"either: {DEFAULT_SIM_SCENARIO})")
+    rs.add_argument("--listen", help="zenoh endpoints to listen on as a peer (default: [ros2] "
+                    "connect, where haptic vehicle looks for rmw_zenohd)")
+    rs.add_argument("--connect", help="zenoh endpoints to connect to (a router; default none)")
+    rs.set_defaults(func=_cmd_ros2_sim)
 
     pl = sub.add_parser("plot", help="PNG plots of a recorded session (MCAP)")
     pl.add_argument("recording", help="MCAP file written with --record")

@@ -24,6 +24,7 @@ from haptic.processes import interrupt_and_reap
 from haptic.scenario import vehicle_scenario
 from onboard.adapters import AutopilotAdapter, SensorAdapter
 from onboard.node import OnboardNode
+from onboard.params import OnboardParams
 from onboard.sim import SimVehicle
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -73,27 +74,52 @@ def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> O
     onboard = cfg.onboard
     if sim:
         onboard = dataclasses.replace(onboard, autopilot="sim", sensor="")
+    if onboard.autopilot != "sim":
+        if onboard.sensor == "sim":
+            raise UserError(f'{cfg.source}: [onboard] sensor = "sim" needs autopilot = "sim" '
+                            "(the simulated scanner flies with the simulated vehicle)")
+        sensor, autopilot = _real_adapters(cfg, onboard)
+        return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, sensor,
+                           autopilot, None, catch_up=False)
+    if onboard.sensor_kind != "sim":
+        raise UserError(f'{cfg.source}: [onboard] autopilot = "sim" takes its ranges from the '
+                        f'simulated scanner (sensor = "" or "sim", not "{onboard.sensor}")')
+    vehicle = SimVehicle(vehicle_scenario(cfg), onboard.sim_physics_hz)
+    s = cfg.scanner
+    # the guard steps at least as often as the simulated scanner scans
+    scan_hz = s.rate_hz if s.rate_hz > 0 else onboard.sim_physics_hz
+    onboard = dataclasses.replace(onboard, rate_hz=max(onboard.rate_hz, scan_hz))
     summary_grid = None
-    vehicle: SensorAdapter | AutopilotAdapter
-    if onboard.autopilot == "sim":
-        vehicle = SimVehicle(vehicle_scenario(cfg), onboard.sim_physics_hz)
-        s = cfg.scanner
-        # the guard steps at least as often as the simulated scanner scans
-        scan_hz = s.rate_hz if s.rate_hz > 0 else onboard.sim_physics_hz
-        onboard = dataclasses.replace(onboard, rate_hz=max(onboard.rate_hz, scan_hz))
-        if s.bins > 0:
-            summary_grid = ScanGrid.from_fov(s.fov_deg, s.bins, s.rows, s.fov_el_deg)
-    else:
+    if s.bins > 0:
+        summary_grid = ScanGrid.from_fov(s.fov_deg, s.bins, s.rows, s.fov_el_deg)
+    return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, vehicle, vehicle,
+                       summary_grid, catch_up=True)
+
+
+def _real_adapters(cfg: Config, onboard: OnboardParams) -> tuple[SensorAdapter,
+                                                                  AutopilotAdapter]:
+    """The sensor and autopilot adapters of ``[onboard]`` for a real vehicle (``mavlink``,
+    ``ros2``); one object when both roles are the same kind."""
+    sensor_kind = onboard.sensor_kind
+    made: dict[str, Any] = {}
+    if "mavlink" in (onboard.autopilot, sensor_kind):
+        if onboard.autopilot != "mavlink":
+            raise UserError(f'{cfg.source}: [onboard] sensor = "mavlink" needs autopilot = '
+                            '"mavlink" (the ranges come from the autopilot it flies)')
         from onboard.mavlink import MavlinkVehicle
 
         try:
-            vehicle = MavlinkVehicle(cfg.mavlink, cfg.ebsm.scan_timeout,
-                                     ranges_in=onboard.sensor_kind == "mavlink")
+            made["mavlink"] = MavlinkVehicle(cfg.mavlink, cfg.ebsm.scan_timeout,
+                                             ranges_in=sensor_kind == "mavlink")
         except (OSError, ValueError) as exc:
             raise UserError(f"{cfg.source}: [mavlink] signing_key {exc}") from None
-    assert isinstance(vehicle, SensorAdapter) and isinstance(vehicle, AutopilotAdapter)
-    return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, vehicle, vehicle,
-                       summary_grid, catch_up=onboard.autopilot == "sim")
+    if "ros2" in (onboard.autopilot, sensor_kind):
+        from onboard.ros2 import Ros2Vehicle
+
+        made["ros2"] = Ros2Vehicle(cfg.ros2, cfg.ebsm.scan_timeout,
+                                   sensor=sensor_kind == "ros2",
+                                   autopilot=onboard.autopilot == "ros2")
+    return made[sensor_kind], made[onboard.autopilot]
 
 
 def run_vehicle(cfg: Config, duration_s: float | None, listen: str | None = None,
@@ -177,9 +203,23 @@ def autopilot_process(files: list[str], flavour: str, url: str) -> Iterator[subp
         interrupt_and_reap(proc, 5.0)
 
 
-VEHICLES = ("sim", "px4", "ardupilot")
+@contextlib.contextmanager
+def ros2_robot_process(files: list[str], listen: str) -> Iterator[subprocess.Popen]:
+    """``haptic ros2-sim`` (the ROS 2 robot double) as a child process listening on
+    ``listen``, ready, its scene's clock started by the first velocity command; always ended
+    and reaped."""
+    proc = _child([sys.executable, "-m", "haptic.cli", "ros2-sim", "--listen", listen,
+                   "--json"], files)
+    try:
+        _await_ready(proc, "the ROS 2 robot double")
+        yield proc
+    finally:
+        interrupt_and_reap(proc, 5.0)
+
+
+VEHICLES = ("sim", "px4", "ardupilot", "ros2")
 """What ``haptic sim --vehicle`` flies: the simulated vehicle, or a MAVLink autopilot double
-behind the onboard node."""
+or a ROS 2 robot double behind the onboard node."""
 
 
 def free_udp_port() -> int:
@@ -187,6 +227,15 @@ def free_udp_port() -> int:
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
@@ -208,30 +257,46 @@ def simulated_vehicle(files: list[str], kind: str, endpoint: str,
                       duration_s: float | None) -> Iterator[Any]:
     """The vehicle side of ``haptic sim`` in child processes, ready: ``sim`` is ``haptic
     vehicle-sim``; ``px4`` and ``ardupilot`` are ``haptic vehicle`` with MAVLink adapters (and
-    ``take_control``) flying ``haptic autopilot-sim`` over UDP on 127.0.0.1. Yields a function
-    that ends them and returns the vehicle's summary (SPEC §6 from whoever simulates the
-    world, plus the node's ``link``, ``guard`` and ``autopilot``)."""
+    ``take_control``) flying ``haptic autopilot-sim`` over UDP on 127.0.0.1; ``ros2`` is
+    ``haptic vehicle`` with the ROS 2 adapters (a zenoh client) flying ``haptic ros2-sim``
+    (a zenoh peer listening on a free TCP port of 127.0.0.1). Yields a function that ends them
+    and returns the vehicle's summary (SPEC §6 from whoever simulates the world, plus the
+    node's ``link``, ``guard`` and ``autopilot``, the double's counters under ``autopilot``
+    ``double``)."""
     if kind == "sim":
         with vehicle_process(files, endpoint, duration_s) as proc:
             yield lambda: summary_of(proc, "the simulated vehicle")
         return
+    if kind not in VEHICLES:
+        raise UserError(f"unknown vehicle {kind!r} (one of {', '.join(VEHICLES)})")
     import tempfile
 
-    port = free_udp_port()
-    with tempfile.TemporaryDirectory(prefix="haptic-sim-mavlink-") as tmp:
-        override = os.path.join(tmp, "mavlink.toml")
+    if kind == "ros2":
+        ros2_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        # client mode (listen empty) reaches the double's peer as it would reach rmw_zenohd
+        override_text = (f'[onboard]\nautopilot = "ros2"\nsensor = ""\n\n[ros2]\n'
+                         f'connect = "{ros2_ep}"\nlisten = ""\n')
+        double_cm = ros2_robot_process(files, ros2_ep)
+        what, counters = "the ROS 2 robot double", "ros2"
+    else:
+        port = free_udp_port()
+        override_text = (f'[onboard]\nautopilot = "mavlink"\n\n[mavlink]\n'
+                         f'url = "udpin:127.0.0.1:{port}"\ntake_control = true\n'
+                         "setpoint_rate_hz = 50.0\n")
+        double_cm = autopilot_process(files, kind, f"udpout:127.0.0.1:{port}")
+        what, counters = f"the {kind} autopilot double", "mavlink"
+    with tempfile.TemporaryDirectory(prefix=f"haptic-sim-{kind}-") as tmp:
+        override = os.path.join(tmp, f"{kind}.toml")
         with open(override, "w", encoding="utf-8") as fh:
-            fh.write(f'[onboard]\nautopilot = "mavlink"\n\n[mavlink]\n'
-                     f'url = "udpin:127.0.0.1:{port}"\ntake_control = true\n'
-                     "setpoint_rate_hz = 50.0\n")
-        with autopilot_process(files, kind, f"udpout:127.0.0.1:{port}") as double, \
+            fh.write(override_text)
+        with double_cm as double, \
                 vehicle_process([*files, override], endpoint, duration_s, "vehicle") as node:
 
             def finish() -> dict:
                 # the simulated world stops first: without its node it would fly unguarded
-                world = summary_of(double, f"the {kind} autopilot double")
+                world = summary_of(double, what)
                 onboard = summary_of(node, "the onboard node")
-                autopilot = onboard.get("autopilot", {}) | {"double": world.get("mavlink", {})}
+                autopilot = onboard.get("autopilot", {}) | {"double": world.get(counters, {})}
                 return world | {k: onboard[k] for k in ("link", "guard") if k in onboard} | {
                     "autopilot": autopilot}
 
