@@ -347,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.set_defaults(func=_cmd_console)
 
     for name, text in (("vehicle", "the onboard node for the vehicle's companion computer: the "
-                        "guard, the autopilot and sensor adapters of [onboard] (sim, mavlink, ros2)"),
+                        "guard, the autopilot and sensor adapters of [onboard] (sim, mavlink, "
+                        "ros2)"),
                        ("vehicle-sim", "the onboard node with the simulated vehicle (haptic "
                         "vehicle with [onboard] autopilot and sensor = sim)")):
         vs = run_args(sub.add_parser(name, help=text),
