@@ -28,6 +28,7 @@ from firmware_iface.zenoh_session import LinkParams
 from haptic.app import master
 from haptic.config import load_all
 from haptic.loop import LoopState
+from haptic.recorder import CHANNELS
 from haptic.scenario import offline_scenario
 from haptic.vehicle import onboard_node, vehicle_process
 from sim_device.closed_loop import run
@@ -354,8 +355,7 @@ def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> Non
         stats = make_reader(fh).get_summary()
     counts = {c.topic: stats.statistics.channel_message_counts[c.id]
               for c in stats.channels.values()}
-    assert set(counts) == {"/telemetry", "/boundary", "/scan", "/setpoint", "/device", "/link",
-                           "/vehicle"}
+    assert set(counts) == set(CHANNELS)
     report = summary["recording"]
     assert report["error"] is None and report["dropped"] == 0 and report["polls"] > 0
     # every poll handed to the writer is in the file, on every channel a poll always has
@@ -363,6 +363,8 @@ def test_a_recorded_sim_run_holds_every_channel_and_plots(tmp_path: Path) -> Non
     for topic in ("/telemetry", "/setpoint", "/device", "/link", "/vehicle"):
         assert counts[topic] == report["polls"]
     assert 0 < counts["/boundary"] <= report["polls"]
+    assert counts["/ros/scan"] == counts["/scan"] > 0
+    assert 0 < counts["/ros/setpoint"] <= report["polls"]
     out = subprocess.run([sys.executable, "-m", "haptic.cli", "plot", str(rec), "--out",
                           str(tmp_path / "plots")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
