@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable
 from typing import NamedTuple
 
 from firmware_iface.can_protocol import (
+    PROTOCOL_VERSION,
     Command,
     DecodeError,
     Fault,
@@ -97,8 +98,13 @@ class DeviceHealth:
     fault_flags: int = 0
     commands_sent: int = 0
     commands_dropped: int = 0
+    wrong_version: int = 0
+    """Heartbeats of a protocol version other than ``PROTOCOL_VERSION`` (refused)."""
     connected: bool = False
     watchdog: bool = True
+    version_ok: bool = True
+    """False from a heartbeat of another protocol version until one of ours: its frames may
+    mean something else, so the device is not ok (forces off, zero set point)."""
 
     def as_dict(self) -> dict:
         """The counters as a JSON-ready dict."""
@@ -174,10 +180,11 @@ class Device:
 
     @property
     def ok(self) -> bool:
-        """True when connected, the state is fresh (the master watchdog is not tripped) and
-        the device reports no serious fault (stuck sensor, over temperature)."""
+        """True when connected, the state is fresh (the master watchdog is not tripped), the
+        device reports no serious fault (stuck sensor, over temperature) and its last heartbeat
+        spoke our protocol version."""
         h = self.health
-        return h.connected and not h.watchdog and not h.fault_flags & _SERIOUS
+        return h.connected and not h.watchdog and not h.fault_flags & _SERIOUS and h.version_ok
 
     def poll(self, now_s: float | None = None) -> DeviceState | None:
         """Drain the arrived frames and run the watchdog; the latest state (None before any)."""
@@ -236,6 +243,13 @@ class Device:
         if self._on_frame is not None:
             self._on_frame(can_id, data, True)
         if isinstance(msg, Heartbeat):
+            if msg.protocol_version != PROTOCOL_VERSION:
+                self.health.wrong_version += 1
+                if self.health.version_ok:
+                    self.health.faults += 1
+                self.health.version_ok = False
+                return
+            self.health.version_ok = True
             if msg.fault_flags & ~self.health.fault_flags & SERIOUS_FAULTS:
                 self.health.faults += 1
             self.health.fault_flags = msg.fault_flags

@@ -200,7 +200,17 @@ def load(path: str | Path) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
-    return parse(data, str(p))
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid TOML: nested too deeply") from None
+    try:
+        return parse(data, str(p))
+    except ConfigError:
+        raise
+    except (ArithmeticError, RecursionError, ValueError, TypeError) as exc:
+        # a value no check foresaw (an integer too large for a float, ...): still the
+        # file's one-line error, never a traceback
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{p}: invalid value: {reason}") from None
 
 
 def _merge(base: dict, top: dict) -> dict:

@@ -341,7 +341,7 @@ class ConsoleApp(App[dict | None]):
                           "factor": TUNE_STEP if direction > 0 else 1.0 / TUNE_STEP})
 
     def action_estop(self, engaged: bool) -> None:
-        self.client.send({"cmd": "estop", "engaged": engaged})
+        self.client.send({"cmd": "estop"} if engaged else {"cmd": "release"})
 
     def action_record(self) -> None:
         self.client.send({"cmd": "record"})

@@ -18,11 +18,14 @@ ours; :func:`decode_line` reads both):
 
 Commands, console to master: ``{"cmd": "mode"}`` (switch admittance / impedance, validated
 against the device), ``{"cmd": "tune", "name": "k_s", "factor": 1.1}`` (or ``"value"``;
-validated, ramped), ``{"cmd": "estop", "engaged": true}``, ``{"cmd": "record"}`` (start or stop
-recording), ``{"cmd": "steer", "target": [x, y, z]}`` (or ``null``: hands off; the simulated
-hand of ``haptic sim``), ``{"cmd": "tare"}``, ``{"cmd": "ready"}`` (the console's first
-line, once it draws), ``{"cmd": "quit"}``. A line that is not a known command gets a reply
-with ``ok`` false, and the master goes on.
+validated, ramped), ``{"cmd": "estop"}`` (engage; ``"engaged"``, if given, must be true),
+``{"cmd": "release"}`` (the only way out of an e-stop), ``{"cmd": "record"}`` (start or stop
+recording), ``{"cmd": "steer", "target": [x, y, z]}`` (2 or 3 finite numbers, m, each within
+the workspace radius; or ``null``: hands off; the simulated hand of ``haptic sim``),
+``{"cmd": "tare"}``, ``{"cmd": "ready"}`` (the console's first line, once it draws),
+``{"cmd": "quit"}``. A line that is not a known command gets a reply
+with ``ok`` false, and the master goes on; fields are typed strictly (a flag is a JSON boolean,
+a number a JSON number: ``[]`` is not false, ``"123"`` not a target).
 """
 
 from __future__ import annotations
@@ -83,6 +86,48 @@ def decode_line(raw: bytes) -> dict[str, Any] | None:
     except Exception:
         return None
     return msg if isinstance(msg, dict) else None
+
+
+def _is_number(value: Any) -> bool:
+    """A JSON number (a bool is not one, though Python counts it as an int)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _field(cmd: dict[str, Any], key: str, kind: type, default: Any = ...) -> Any:
+    """``cmd[key]`` when it is of ``kind`` (``[]`` is not ``false``, ``"1"`` not a number);
+    ``default`` when absent (required when there is none)."""
+    if key not in cmd:
+        if default is ...:
+            raise ValueError(f"missing {key!r}")
+        return default
+    value = cmd[key]
+    if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+        raise ValueError(f"{key} must be a {'boolean' if kind is bool else kind.__name__}, "
+                         f"got {json.dumps(value)[:40]}")
+    return value
+
+
+def _number(cmd: dict[str, Any], key: str) -> float | None:
+    """``cmd[key]`` as a finite number, None when absent or null."""
+    value = cmd.get(key)
+    if value is None:
+        return None
+    if not _is_number(value) or not math.isfinite(value):
+        raise ValueError(f"{key} must be a finite number, got {json.dumps(value)[:40]}")
+    return float(value)
+
+
+def _target_m(target: Any, workspace_radius_m: float) -> list[float]:
+    """A steer target: a list of 2 or 3 finite numbers (m; z = 0 when 2) within the
+    workspace's bounding box (each axis within ``workspace_radius_m``, as the console steps)."""
+    if not (isinstance(target, list) and len(target) in (2, 3)
+            and all(_is_number(x) and math.isfinite(x) for x in target)):
+        raise ValueError("steer: target must be a list of 2 or 3 finite numbers, metres")
+    xyz = [float(x) for x in target] + [0.0] * (3 - len(target))
+    if any(abs(x) > workspace_radius_m * (1.0 + 1e-9) for x in xyz):
+        raise ValueError(f"steer: target outside the workspace (each axis within "
+                         f"{workspace_radius_m:g} m)")
+    return xyz
 
 
 @dataclasses.dataclass
@@ -221,13 +266,17 @@ class ConsoleServer:
         a = self.actions
         if name == "mode":
             other = "impedance" if self.loop.mode == "admittance" else "admittance"
-            return a.set_mode(str(cmd.get("value") or other))
+            value = _field(cmd, "value", str, other)
+            return a.set_mode(value or other)
         if name == "tune":
-            value, factor = cmd.get("value"), cmd.get("factor")
-            return a.tune(str(cmd["name"]), None if value is None else float(value),
-                          None if factor is None else float(factor))
+            value, factor = _number(cmd, "value"), _number(cmd, "factor")
+            return a.tune(_field(cmd, "name", str), value, factor)
         if name == "estop":
-            return a.estop(bool(cmd.get("engaged", True)))
+            if not _field(cmd, "engaged", bool, True):
+                raise ValueError('estop: only the "release" command releases the e-stop')
+            return a.estop(True)
+        if name == "release":
+            return a.estop(False)
         if name == "record":
             return a.record()
         if name == "steer":
@@ -236,10 +285,7 @@ class ConsoleServer:
             target = cmd.get("target")
             if target is None:
                 return a.steer(None)
-            xyz = [float(x) for x in target]
-            if len(xyz) != 3 or not all(math.isfinite(x) for x in xyz):
-                raise ValueError("steer: target must be three finite numbers, metres")
-            return a.steer(xyz)
+            return a.steer(_target_m(target, self.loop.device.spec.workspace_radius_m))
         if name == "ready":
             return "console ready"
         if name == "tare":

@@ -590,3 +590,18 @@ def test_non_utf8_file_is_one_line(tmp_path: Path) -> None:
     path = tmp_path / "binary.toml"
     path.write_bytes(b"\xff\xfe\x00name = 1\n")
     _load_error(path)
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("[haptic]\nrate_hz = 1" + "0" * 400 + "\n", "invalid value"),
+    ("[operator]\nv_ref = " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply"),
+], ids=["huge-int", "deep-nesting"])
+def test_what_no_check_foresaw_is_still_the_files_one_line_error(
+    tmp_path: Path, text: str, reason: str
+) -> None:
+    path = tmp_path / "crafted.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: ") and reason in message and "\n" not in message

@@ -18,6 +18,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from rich.text import Text
 
 from ebsm.boundary import Boundary, build_boundary
@@ -28,6 +30,7 @@ from firmware_iface.device import Device
 from firmware_iface.lines import LineReader, LineWriter
 from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
+from haptic import console_link
 from haptic.app import RecordingSlot, console_actions, console_hello
 from haptic.config import Config, defaults
 from haptic.console_draw import Canvas, scan_view, workspace_view
@@ -720,7 +723,7 @@ def test_estop_zeroes_the_set_point_and_release_recovers(console: Console) -> No
 
     # Released while the hand still holds the stick ahead: the set point stays zero (it
     # must not jump to full speed) until the stick is back at centre.
-    reply = console.command({"cmd": "estop", "engaged": False})
+    reply = console.command({"cmd": "release"})
     assert reply["ok"] is True and "centre the stick" in reply["text"]
     console.ticks(200)
     assert loop.state is LoopState.ESTOP and loop.release_pending
@@ -732,7 +735,7 @@ def test_estop_zeroes_the_set_point_and_release_recovers(console: Console) -> No
             break
     assert loop.state is LoopState.OK and not loop.release_pending
     assert np.linalg.norm(console.device.state.position_m) <= 0.1 * 0.1 * loop.ebsm.v_max
-    assert console.command({"cmd": "estop", "engaged": False})["text"] == "not in e-stop"
+    assert console.command({"cmd": "release"})["text"] == "not in e-stop"
 
 
 def test_mode_switches_the_loop_between_admittance_and_impedance(console: Console) -> None:
@@ -915,7 +918,7 @@ def test_tunables_are_checked_as_they_will_settle_not_as_they_stand(console: Con
     assert loop.gain_target("k_s") == pytest.approx(0.95 * k_max)
 
 
-@pytest.mark.parametrize("target", [[0.01, 0.0], [0.01, 0.0, float("nan")], ["x", 0, 0]])
+@pytest.mark.parametrize("target", [[0.01], [0.01, 0.0, float("nan")], ["x", 0, 0]])
 def test_a_bad_steer_target_is_refused_on_the_master(console: Console, target: list) -> None:
     sent: list = []
     console.server.actions.steer = lambda xyz: sent.append(xyz) or "ok"
@@ -963,3 +966,72 @@ def test_a_message_due_starts_from_parts_offered_while_they_are_fresh(
         console.server.service()
     telemetry = [m for m in console.received() if m["type"] == "telemetry"]
     assert len(telemetry) == 1 and "offered" not in telemetry[0]["snapshot"]
+
+
+def test_an_estop_is_released_only_by_the_release_command(console: Console) -> None:
+    console.ticks(50)
+    console.received()
+    assert console.command({"cmd": "estop"})["ok"] is True
+    for bad in ({"cmd": "estop", "engaged": []}, {"cmd": "estop", "engaged": False},
+                {"cmd": "estop", "engaged": 0}, {"cmd": "estop", "engaged": "false"}):
+        reply = console.command(bad)
+        assert reply["ok"] is False, bad
+        assert console.loop.estopped
+    reply = console.command({"cmd": "release"})
+    assert reply["ok"] is True and "centre the stick" in reply["text"]
+    assert console.server.rejected == 4
+
+
+@pytest.mark.parametrize("target", [
+    "123", [1e308, 0.0, 0.0], [0.01], [0.0, 0.0, 0.0, 0.0], [True, 0.0], [0.01, "0", 0.0],
+    [math.nan, 0.0], [0.0, math.inf], {"x": 0.0}, 0.01, [0.2, 0.0, 0.0],
+], ids=["string", "1e308", "one", "four", "bool", "str-item", "nan", "inf", "object", "scalar",
+        "outside"])
+def test_a_steer_target_is_2_or_3_finite_numbers_within_the_workspace(target: object) -> None:
+    with pytest.raises(ValueError, match="steer: target"):
+        console_link._target_m(target, 0.075)
+
+
+def test_a_steer_target_of_two_numbers_has_z_zero() -> None:
+    assert console_link._target_m([0.01, -0.075], 0.075) == [0.01, -0.075, 0.0]
+    assert console_link._target_m([0, 0, 0.05], 0.075) == [0.0, 0.0, 0.05]
+
+
+@pytest.mark.parametrize("cmd", [
+    {"cmd": "tune", "name": "k_s", "value": "0.1"}, {"cmd": "tune", "name": "k_s", "value": True},
+    {"cmd": "tune", "name": "k_s", "factor": [1.1]}, {"cmd": "tune", "name": 3, "factor": 1.1},
+    {"cmd": "tune", "name": "k_s", "value": 1e400}, {"cmd": "mode", "value": 1},
+], ids=["str-value", "bool-value", "list-factor", "int-name", "inf-value", "int-mode"])
+def test_command_fields_are_typed_strictly(console: Console, cmd: dict) -> None:
+    console.received()
+    targets = {k: console.loop.gain_target(k) for k in ("k_s", "stiffness", "damping")}
+    mode = console.loop.mode
+    reply = console.command(cmd)
+    assert reply["ok"] is False and reply["text"]
+    assert {k: console.loop.gain_target(k) for k in targets} == targets
+    assert console.loop.mode == mode
+
+
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
+                                                                max_size=4),
+    max_leaves=12)
+COMMANDS = st.fixed_dictionaries(
+    {"cmd": st.sampled_from(["mode", "tune", "estop", "record", "steer", "tare", "ready", "x"])},
+    optional={"engaged": JSON_VALUES, "name": st.sampled_from(["k_s", "stiffness", "nope"])
+              | JSON_VALUES, "value": JSON_VALUES, "factor": JSON_VALUES,
+              "target": JSON_VALUES})
+
+
+@settings(max_examples=300, derandomize=True, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cmd=COMMANDS)
+def test_no_command_raises_or_releases_the_estop(console: Console, cmd: dict) -> None:
+    console.received()
+    console.loop.estop(True)
+    console.send(json.dumps(cmd).encode())
+    console.server.service()
+    replies = console.replies()
+    assert len(replies) == 1 and isinstance(replies[0]["ok"], bool)
+    assert console.loop.estopped

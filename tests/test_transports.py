@@ -205,6 +205,26 @@ def test_master_watchdog_trips_and_clears_on_an_injected_clock() -> None:
         assert dev.heartbeat is not None and dev.heartbeat.uptime_ms == 1234
 
 
+def test_a_heartbeat_of_another_protocol_version_is_refused_and_faults_the_device() -> None:
+    clock = FakeClock(100.0)
+    with virtual_pair(clock=clock, master_watchdog_s=0.004) as (peer, dev):
+        send(peer, state_frames(0))
+        dev.poll()
+        assert dev.ok
+        send(peer, [cp.encode(cp.Heartbeat(cp.NodeState.ACTIVE, 2, 0, 50), NODE),
+                    *state_frames(1)])
+        dev.poll()
+        assert not dev.ok and dev.health.wrong_version == 1 and dev.health.faults == 1
+        assert dev.heartbeat is None  # not taken as the device's word
+        send(peer, [cp.encode(cp.Heartbeat(cp.NodeState.ACTIVE, 0, 0, 60), NODE)])
+        dev.poll()
+        assert dev.health.wrong_version == 2 and dev.health.faults == 1  # one fault, two refusals
+        send(peer, [cp.encode(cp.Heartbeat(cp.NodeState.ACTIVE, cp.PROTOCOL_VERSION, 0, 70),
+                              NODE), *state_frames(2)])
+        dev.poll()
+        assert dev.ok and dev.heartbeat is not None and dev.heartbeat.uptime_ms == 70
+
+
 def test_virtual_bus_closed_under_the_link_reconnects() -> None:
     channel = channel_name()
     peer = can.Bus(interface="virtual", channel=channel)
