@@ -172,8 +172,10 @@ def from_table(cls: type, table: dict, dims: int = 2) -> Any:
 class EbsmParams:
     """The method's parameters (SPEC §2, §5 ``[ebsm]``)."""
 
-    v_max: float = param(0.5, "m/s, maximum speed of the vehicle (Eq. 3)", positive)
-    d_sf: float = param(0.8, "m, safety distance: clearance from the hull (Eq. 2)", positive)
+    v_max: float = param(0.5, "m/s, maximum speed of the vehicle (Eq. 3)", positive,
+                         at_most(50.0))
+    d_sf: float = param(0.8, "m, safety distance: clearance from the hull (Eq. 2)", positive,
+                        at_most(100.0))
     mass: float = param(1.0, "kg, vehicle mass m (isotropic inertia M_s = m I)", positive)
     shape: str = param(
         "halfspace",

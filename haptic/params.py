@@ -19,8 +19,10 @@ class HapticParams:
         "(position-sensing, force-controlled, god-object proxy)",
         choices=("admittance", "impedance"),
     )
-    k_s: float = param(0.1, "m of joystick deflection per m/s of velocity (Eq. 29)", positive)
-    rate_hz: float = param(1000.0, "Hz, rate of the haptic loop", positive, at_most(10000.0))
+    k_s: float = param(0.1, "m of joystick deflection per m/s of velocity (Eq. 29)", positive,
+                       at_least(1e-4))
+    rate_hz: float = param(1000.0, "Hz, rate of the haptic loop", at_least(1.0),
+                           at_most(10000.0))
     stiffness: float = param(1000.0, "N/m, boundary wall stiffness K (impedance)", positive)
     damping: float = param(
         2.0,

@@ -5,7 +5,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from ebsm.params import at_least, at_most, non_negative, param, positive
+from ebsm.params import ParamError, at_least, at_most, non_negative, param, positive
+from firmware_iface.vehicle_messages import MAX_BEAMS
+
+MAX_STEPS = 1e8
+"""Steps an offline simulation may take (duration / dt): beyond it a run takes days."""
 
 
 def _count(value: int) -> str | None:
@@ -26,12 +30,18 @@ class ScannerParams:
     )
     range_min: float = param(0.0, "m, closer returns read -inf (REP 117)", non_negative)
     range_max: float = param(30.0, "m, farther returns read +inf (REP 117)", positive)
-    rate_hz: float = param(40.0, "Hz, scan rate; 0 = every simulation step", non_negative)
+    rate_hz: float = param(40.0, "Hz, scan rate; 0 = every simulation step", non_negative,
+                           at_most(10000.0))
     noise_std: float = param(0.0, "m, Gaussian range noise", non_negative)
     seed: int = param(0, "seed of the range noise", at_least(0))
     bins: int = param(
         0, "azimuth bins of the scan summary sent to the master; 0 = every beam", at_least(0)
     )
+
+    def __post_init__(self) -> None:
+        if self.beams * self.rows > MAX_BEAMS:
+            raise ParamError("beams", f"x rows must be at most {MAX_BEAMS} (what a scan message "
+                             f"carries), got {self.beams} x {self.rows}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +88,11 @@ class ScenarioParams:
     dims: int = param(
         2, "2 or 3: vectors of the scenario have this many components", at_least(2), at_most(3)
     )
+
+    def __post_init__(self) -> None:
+        if self.duration / self.dt > MAX_STEPS:
+            raise ParamError("duration", f"/ dt must be at most {MAX_STEPS:.0e} steps, got "
+                             f"{self.duration / self.dt:.3g}")
 
 
 def _probability(value: float) -> str | None:

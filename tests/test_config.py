@@ -605,3 +605,25 @@ def test_what_no_check_foresaw_is_still_the_files_one_line_error(
         load(path)
     message = str(err.value)
     assert message.startswith(f"{path}: ") and reason in message and "\n" not in message
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("[ebsm]\nd_sf = 1e308\n", "[ebsm] d_sf must be <= 100"),
+    ("[ebsm]\nv_max = 1e308\n", "[ebsm] v_max must be <= 50"),
+    ("duration = 1e9\n", "duration / dt must be at most 1e+08 steps"),
+    ("dt = 1e-300\n", "duration / dt must be at most 1e+08 steps"),
+    ("[scanner]\nbeams = 100000000\n", "[scanner] beams x rows must be at most 65536"),
+    ("[scanner]\nbeams = 65536\nrows = 64\n", "[scanner] beams x rows must be at most 65536"),
+    ("[haptic]\nk_s = 1e-300\n", "[haptic] k_s must be >= 0.0001"),
+    ("[haptic]\nrate_hz = 0.5\n", "[haptic] rate_hz must be >= 1"),
+    ("[haptic]\nrate_hz = 20000.0\n", "[haptic] rate_hz must be <= 10000"),
+], ids=["d_sf", "v_max", "duration", "dt", "beams", "beams-rows", "k_s", "slow-rate",
+        "fast-rate"])
+def test_physically_implausible_values_are_one_line_errors(
+    tmp_path: Path, text: str, reason: str
+) -> None:
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load(path)
+    assert str(err.value).startswith(f"{path}: {reason}") and "\n" not in str(err.value)

@@ -148,7 +148,7 @@ def test_meaning_has_doc_choices_and_rules(rows: dict, heading: str) -> None:
 
 
 def test_rules_in_rows(rows: dict) -> None:
-    assert rows["[ebsm]"]["v_max"][2].endswith("*number, > 0*")
+    assert rows["[ebsm]"]["v_max"][2].endswith("*number, > 0, <= 50*")
     assert "> 0, <= 360" in rows["[scanner]"]["fov_deg"][2]
     assert ">= 10000, <= 8000000" in rows["[device]"]["bitrate"][2]
     assert rows["[operator]"]["v_ref"][1] == NONE
