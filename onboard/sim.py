@@ -18,10 +18,9 @@ import numpy as np
 
 from ebsm.scan import Scan
 from onboard.adapters import AutopilotAdapter, AutopilotStatus, Reading, SensorAdapter
-from sim_device.closed_loop import Scenario, scan_grid
-from sim_device.scanner import Scanner
+from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
 from sim_device.summary import RunTracker
-from sim_device.vehicle import Vehicle, yaw_matrix
+from sim_device.vehicle import yaw_matrix
 
 
 class SimVehicle(SensorAdapter, AutopilotAdapter):
@@ -32,11 +31,8 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         self.scenario = sc
         self.physics_hz = physics_hz
         s = sc.scanner
-        self.scanner = Scanner(scan_grid(s), s.range_min, s.range_max, s.noise_std, s.seed)
-        pos, vel = np.zeros(3), np.zeros(3)
-        pos[: sc.dims] = sc.vehicle.position[: sc.dims]
-        vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
-        self.vehicle = Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+        self.scanner = scenario_scanner(sc)
+        self.vehicle = scenario_vehicle(sc)
         self.yaw_rad = math.radians(sc.vehicle.yaw_deg)
         self._rot = yaw_matrix(self.yaw_rad)
         self.tracker = RunTracker(sc.world, self.vehicle.position_m, sc.ebsm.vehicle_radius)

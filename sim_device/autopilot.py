@@ -38,7 +38,6 @@ value) and a disarmed one holds where it is.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import signal
 import sys
@@ -59,10 +58,9 @@ from firmware_iface.mavlink_ranges import (
     obstacle_distance_fields,
     scan_from_obstacle_distance,
 )
-from sim_device.closed_loop import Scenario, scan_grid
-from sim_device.scanner import Scanner
+from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
+from sim_device.pacing import PaceCounters, run_paced
 from sim_device.summary import RunTracker
-from sim_device.vehicle import Vehicle
 
 FLAVOURS = ("px4", "ardupilot")
 DEFAULT_URL = "udpout:127.0.0.1:14540"
@@ -295,12 +293,8 @@ class AutopilotDouble:
         self._lock = threading.Lock()
         self.dt_s = 1.0 / opts.physics_hz
         sc = scenario
-        self.scanner = Scanner(scan_grid(sc.scanner), sc.scanner.range_min,
-                               sc.scanner.range_max, sc.scanner.noise_std, sc.scanner.seed)
-        pos, vel = np.zeros(3), np.zeros(3)
-        pos[: sc.dims] = sc.vehicle.position[: sc.dims]
-        vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
-        self.vehicle = Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+        self.scanner = scenario_scanner(sc)
+        self.vehicle = scenario_vehicle(sc)
         self.yaw_enu_rad = math.radians(sc.vehicle.yaw_deg)
         self.yaw_ned_rad = ned_yaw(self.yaw_enu_rad)
         self.tracker = RunTracker(sc.world, self.vehicle.position_m, sc.ebsm.vehicle_radius)
@@ -308,9 +302,7 @@ class AutopilotDouble:
         self._world_t0: float | None = None if opts.world_from_offboard else 0.0
         if self._offboard():
             self._world_t0 = 0.0
-        self.steps = 0
-        self.overruns = 0
-        self.reanchors = 0
+        self.pace = PaceCounters()
         self._conn: Any = None
         self._command_ned: np.ndarray | None = None  # the velocity set point flown, or hold
         self._setpoint_s = -math.inf  # PX4: last proof of life; ArduPilot: last velocity
@@ -370,37 +362,18 @@ class AutopilotDouble:
             summary = self.tracker.summary(self.scenario.name, self.scenario.ebsm.shape,
                                            self.vehicle.position_m, self.vehicle.velocity_mps)
         summary["mavlink"] = self.stats()
-        summary["loop"] = {"rate_hz": o.physics_hz, "steps": self.steps,
-                           "sim_time_s": self.t_s, "overruns": self.overruns,
-                           "reanchors": self.reanchors}
+        summary["loop"] = self.pace.summary(o.physics_hz, self.t_s)
         return summary
 
     # --- the loop -------------------------------------------------------------------------
 
     def _loop(self, duration_s: float | None) -> None:
-        dt = self.dt_s
-        if duration_s is None or not math.isfinite(duration_s):
-            ticks: Any = itertools.count()
-        else:
-            ticks = range(max(0, round(duration_s / dt)))
-        t0 = self.clock()
-        for k in ticks:
-            deadline = t0 + k * dt
-            now = self.clock()
-            if deadline > now:
-                if self._stop.wait(deadline - now):
-                    break
-                now = self.clock()
-            elif self._stop.is_set():
-                break
-            lag = now - deadline
-            if lag > dt:
-                self.overruns += 1
-            if lag > self.options.max_lag_s:
-                t0 = now - k * dt  # too far behind to catch up: start the schedule again
-                self.reanchors += 1
-            with self._lock:
-                self._step(k * dt)
+        run_paced(self._locked_step, self.dt_s, duration_s, self._stop, self.clock,
+                  self.options.max_lag_s, self.pace)
+
+    def _locked_step(self, t: float) -> None:
+        with self._lock:
+            self._step(t)
 
     def _step(self, t: float) -> None:
         """One physics step at simulated time ``t``: take what arrived, apply the
@@ -414,7 +387,6 @@ class AutopilotDouble:
         self.vehicle.step(self._target_world(), dt)
         self.tracker.step(before, self.vehicle.position_m, self.vehicle.velocity_mps,
                           self.world_time(t + dt))
-        self.steps += 1
         self.t_s = t + dt
 
     def _target_world(self) -> np.ndarray:

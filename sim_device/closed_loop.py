@@ -88,6 +88,22 @@ def scan_grid(params: ScannerParams) -> ScanGrid:
     return ScanGrid.from_fov(params.fov_deg, params.beams, params.rows, params.fov_el_deg)
 
 
+def scenario_scanner(scenario: Scenario) -> Scanner:
+    """The simulated range sensor of a scenario's ``[scanner]``."""
+    s = scenario.scanner
+    return Scanner(scan_grid(s), s.range_min, s.range_max, s.noise_std, s.seed)
+
+
+def scenario_vehicle(scenario: Scenario) -> Vehicle:
+    """The simulated vehicle of a scenario's ``[vehicle]``, where it starts (world
+    frame, the scenario's ``dims`` components, the rest zero)."""
+    sc = scenario
+    pos, vel = np.zeros(3), np.zeros(3)
+    pos[: sc.dims] = sc.vehicle.position[: sc.dims]
+    vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
+    return Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+
+
 Modulator = Callable[[np.ndarray, Boundary], Modulation]
 
 
@@ -99,18 +115,8 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
     """
     sc = scenario
     steps = round(sc.duration_s / sc.dt_s)
-    scanner = Scanner(
-        scan_grid(sc.scanner),
-        sc.scanner.range_min,
-        sc.scanner.range_max,
-        sc.scanner.noise_std,
-        sc.scanner.seed,
-    )
-    pos = np.zeros(3)
-    pos[: sc.dims] = sc.vehicle.position[: sc.dims]
-    vel = np.zeros(3)
-    vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
-    vehicle = Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+    scanner = scenario_scanner(sc)
+    vehicle = scenario_vehicle(sc)
     rot = yaw_matrix(math.radians(sc.vehicle.yaw_deg))
     schedule = Schedule(sc.v_ref_rows, sc.dims)
     scan_every = (

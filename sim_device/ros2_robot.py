@@ -31,7 +31,6 @@ odometry or TF published.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import signal
 import sys
@@ -42,11 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from sim_device.closed_loop import Scenario, scan_grid
+from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
+from sim_device.pacing import PaceCounters, run_paced
 from sim_device.ros2_double import Ros2Double, TwistReceived
-from sim_device.scanner import Scanner
 from sim_device.summary import RunTracker
-from sim_device.vehicle import Vehicle, yaw_matrix
+from sim_device.vehicle import yaw_matrix
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where ``haptic ros2-sim`` listens by default: where the onboard node's ``[ros2] connect``
@@ -140,17 +139,14 @@ class Ros2Robot:
                                  opts.scan_topic, opts.cmd_vel_topic, opts.cmd_vel_type,
                                  opts.frame_id)
         s = sc.scanner
-        self.scanner = Scanner(scan_grid(s), s.range_min, s.range_max, s.noise_std, s.seed)
+        self.scanner = scenario_scanner(sc)
         az = self.scanner.grid.azimuth_rad
         self.angle_min_rad = float(az[0])
         self.angle_increment_rad = float(az[1] - az[0]) if az.size > 1 else 0.0
         scan_hz = opts.scan_hz or s.rate_hz or DEFAULT_SCAN_HZ
         self.scan_hz = min(scan_hz, opts.physics_hz)
         self.dt_s = 1.0 / opts.physics_hz
-        pos, vel = np.zeros(3), np.zeros(3)
-        pos[: sc.dims] = sc.vehicle.position[: sc.dims]
-        vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
-        self.vehicle = Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+        self.vehicle = scenario_vehicle(sc)
         self.yaw_rad = math.radians(sc.vehicle.yaw_deg)
         self._rot = yaw_matrix(self.yaw_rad)
         self.tracker = RunTracker(sc.world, self.vehicle.position_m, sc.ebsm.vehicle_radius)
@@ -159,9 +155,7 @@ class Ros2Robot:
         self._stop = stop_event if stop_event is not None else threading.Event()
         self._lock = threading.Lock()
         self.t_s = 0.0
-        self.steps = 0
-        self.overruns = 0
-        self.reanchors = 0
+        self.pace = PaceCounters()
         self._world_t0: float | None = None if opts.world_from_first_twist else 0.0
         self._next_scan = 0
         self._twists_seen = 0
@@ -232,36 +226,14 @@ class Ros2Robot:
             summary = self.tracker.summary(sc.name, sc.ebsm.shape, self.vehicle.position_m,
                                            self.vehicle.velocity_mps)
         summary["ros2"] = self.stats()
-        summary["loop"] = {"rate_hz": self.options.physics_hz, "steps": self.steps,
-                           "sim_time_s": self.t_s, "overruns": self.overruns,
-                           "reanchors": self.reanchors}
+        summary["loop"] = self.pace.summary(self.options.physics_hz, self.t_s)
         return summary
 
     # --- the loop -------------------------------------------------------------------------
 
     def _loop(self, duration_s: float | None) -> None:
-        dt = self.dt_s
-        if duration_s is None or not math.isfinite(duration_s):
-            ticks: Any = itertools.count()
-        else:
-            ticks = range(max(0, round(duration_s / dt)))
-        t0 = self.clock()
-        for k in ticks:
-            deadline = t0 + k * dt
-            now = self.clock()
-            if deadline > now:
-                if self._stop.wait(deadline - now):
-                    break
-                now = self.clock()
-            elif self._stop.is_set():
-                break
-            lag = now - deadline
-            if lag > dt:
-                self.overruns += 1
-            if lag > self.options.max_lag_s:
-                t0 = now - k * dt  # too far behind to catch up: start the schedule again
-                self.reanchors += 1
-            self._step(k * dt)
+        run_paced(self._step, self.dt_s, duration_s, self._stop, self.clock,
+                  self.options.max_lag_s, self.pace)
 
     def _step(self, t: float) -> None:
         """One physics step at simulated time ``t``: take the newest command, apply the
@@ -282,7 +254,6 @@ class Ros2Robot:
             self.vehicle.step(target, self.dt_s)
             self.tracker.step(before, self.vehicle.position_m, self.vehicle.velocity_mps,
                               self.world_time(t + self.dt_s))
-            self.steps += 1
             self.t_s = t + self.dt_s
 
     def _take_twist(self, t: float) -> None:
