@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import os
 import pickle
 import select
 import subprocess
@@ -34,7 +33,7 @@ from ebsm.budget import Budget, OverBudgetError
 from ebsm.params import EbsmParams
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
-from haptic.processes import interrupt_and_reap, lower_priority
+from haptic.processes import interrupt_and_reap, lower_priority, spawn_piped
 from haptic.telemetry import BoundaryViews, boundary_views
 
 RESTART_PERIOD_S = 1.0
@@ -112,16 +111,7 @@ class BoundaryBuilder:
     def start(self) -> None:
         """Start the child (it is ready a few hundred milliseconds later)."""
         self._started_at = time.monotonic()
-        to_child_r, to_child_w = os.pipe()
-        to_parent_r, to_parent_w = os.pipe()
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "haptic.builder", str(to_child_r), str(to_parent_w)],
-                pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
-                start_new_session=True)  # the terminal's Ctrl-C is the master's to handle
-        finally:
-            os.close(to_child_r)
-            os.close(to_parent_w)
+        self._proc, to_child_w, to_parent_r = spawn_piped("haptic.builder")
         self._reader = PacketReader(to_parent_r)
         self._writer = PacketWriter(to_child_w, MAX_PENDING_BYTES)
         self._ready = False

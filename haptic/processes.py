@@ -8,6 +8,7 @@ import contextlib
 import os
 import signal
 import subprocess
+import sys
 
 from firmware_iface.realtime import AUTO_PRIORITY, realtime_permitted
 
@@ -26,6 +27,27 @@ def lower_priority() -> None:
         return
     with contextlib.suppress(OSError):
         os.nice(HELPER_NICE)
+
+
+def spawn_piped(module: str) -> tuple[subprocess.Popen, int, int]:
+    """``python -m module TO_CHILD_FD TO_PARENT_FD`` in its own session (the terminal's
+    Ctrl-C is the master's to handle), with a pipe each way; returns the process, the write
+    end toward it and the read end from it (the child's ends closed here)."""
+    to_child_r, to_child_w = os.pipe()
+    to_parent_r, to_parent_w = os.pipe()
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, str(to_child_r), str(to_parent_w)],
+            pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
+            start_new_session=True)
+    except BaseException:
+        for fd in (to_child_w, to_parent_r):
+            os.close(fd)
+        raise
+    finally:
+        os.close(to_child_r)
+        os.close(to_parent_w)
+    return proc, to_child_w, to_parent_r
 
 
 def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:

@@ -51,7 +51,7 @@ import numpy as np
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
 from haptic.errors import UserError
 from haptic.output import encode_json
-from haptic.processes import lower_priority
+from haptic.processes import lower_priority, spawn_piped
 from haptic.telemetry import SCAN_BINS
 
 CHUNK_BYTES = 64 * 1024
@@ -373,16 +373,7 @@ class RecordingProcess:
         if importlib.util.find_spec("mcap") is None:
             raise UserError("recording needs the mcap package: pip install 'ebsm-haptics[plot]'")
         _check_writable(self.path)
-        to_child_r, to_child_w = os.pipe()
-        to_parent_r, to_parent_w = os.pipe()
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "haptic.recorder", str(to_child_r), str(to_parent_w)],
-                pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
-                start_new_session=True)
-        finally:
-            os.close(to_child_r)
-            os.close(to_parent_w)
+        self._proc, to_child_w, to_parent_r = spawn_piped("haptic.recorder")
         self._writer = PacketWriter(to_child_w, MAX_PENDING_BYTES)
         self._reader = PacketReader(to_parent_r)
         self._closed = False
