@@ -593,21 +593,6 @@ def test_non_utf8_file_is_one_line(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("text, reason", [
-    ("[haptic]\nrate_hz = 1" + "0" * 400 + "\n", "invalid value"),
-    ("[operator]\nv_ref = " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply"),
-], ids=["huge-int", "deep-nesting"])
-def test_what_no_check_foresaw_is_still_the_files_one_line_error(
-    tmp_path: Path, text: str, reason: str
-) -> None:
-    path = tmp_path / "crafted.toml"
-    path.write_text(text)
-    with pytest.raises(ConfigError) as err:
-        load(path)
-    message = str(err.value)
-    assert message.startswith(f"{path}: ") and reason in message and "\n" not in message
-
-
-@pytest.mark.parametrize("text, reason", [
     ("[ebsm]\nd_sf = 1e308\n", "[ebsm] d_sf must be <= 100"),
     ("[ebsm]\nv_max = 1e308\n", "[ebsm] v_max must be <= 50"),
     ("duration = 1e9\n", "duration / dt must be at most 1e+08 steps"),
@@ -617,9 +602,11 @@ def test_what_no_check_foresaw_is_still_the_files_one_line_error(
     ("[haptic]\nk_s = 1e-300\n", "[haptic] k_s must be >= 0.0001"),
     ("[haptic]\nrate_hz = 0.5\n", "[haptic] rate_hz must be >= 1"),
     ("[haptic]\nrate_hz = 20000.0\n", "[haptic] rate_hz must be <= 10000"),
+    ("[haptic]\nrate_hz = 1" + "0" * 400 + "\n", "invalid value: int too large"),
+    ("[operator]\nv_ref = " + "[" * 5000 + "]" * 5000 + "\n", "invalid TOML: nested too deeply"),
 ], ids=["d_sf", "v_max", "duration", "dt", "beams", "beams-rows", "k_s", "slow-rate",
-        "fast-rate"])
-def test_physically_implausible_values_are_one_line_errors(
+        "fast-rate", "huge-int", "deep-nesting"])
+def test_implausible_or_unforeseen_values_are_the_files_one_line_error(
     tmp_path: Path, text: str, reason: str
 ) -> None:
     path = tmp_path / "scene.toml"
