@@ -39,23 +39,40 @@ def test_run_fixed_rate_keeps_the_rate_and_reports_it() -> None:
     assert all(dt == pytest.approx(1 / 500.0) for dt in seen)
 
 
+class _StepClock:
+    """A clock that moves 1 us per reading, plus what a tick says it took: the scheduler's
+    arithmetic on a busy machine, without the machine (no real stall can add overruns)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        self.t += 1e-6
+        return self.t
+
+
 def test_a_late_master_skips_missed_deadlines_and_a_device_catches_up() -> None:
+    clock = _StepClock()
+
     def slow_once(now: float, dt: float, done=[False]) -> None:  # noqa: B006
         if not done[0]:
             done[0] = True
-            time.sleep(0.01)
+            clock.t += 0.01
 
-    master = run_fixed_rate(slow_once, 1000.0, lambda: False, duration_s=0.05)
+    master = run_fixed_rate(slow_once, 1000.0, lambda: False, duration_s=0.05, clock=clock,
+                            spin_s=0.0)
     assert master.missed >= 5 and master.overruns <= 2
     dts: list[float] = []
+    clock = _StepClock()
 
     def slow_then_record(now: float, dt: float, done=[False]) -> None:  # noqa: B006
         dts.append(dt)
         if not done[0]:
             done[0] = True
-            time.sleep(0.01)
+            clock.t += 0.01
 
-    run_fixed_rate(slow_then_record, 1000.0, lambda: False, duration_s=0.05, max_catchup=3)
+    run_fixed_rate(slow_then_record, 1000.0, lambda: False, duration_s=0.05, max_catchup=3,
+                   clock=clock, spin_s=0.0)
     assert max(dts) > 1.5e-3  # the skipped deadlines are stepped over in one longer tick
 
 
