@@ -11,7 +11,7 @@ from pathlib import Path
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
-from haptic.output import write_csv
+from haptic.output import CsvWriter
 from haptic.vehicle import VEHICLES
 
 
@@ -19,10 +19,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from haptic.scenario import offline_scenario
     from sim_device.closed_loop import COLUMNS, run
 
-    cfg = load(args.scenario)
-    result = run(offline_scenario(cfg))
+    cfg = checked(load(args.scenario))
     if args.out:
-        write_csv(Path(args.out), COLUMNS, result.trace)
+        with CsvWriter(Path(args.out), COLUMNS) as out:
+            result = run(offline_scenario(cfg), on_rows=out.write, keep_trace=False)
+    else:
+        result = run(offline_scenario(cfg), keep_trace=False)
     if args.json:
         print(json.dumps(result.summary))
     else:
@@ -67,7 +69,8 @@ def _load_or_defaults(path: str | None) -> Config:
 
 
 def checked(cfg: Config) -> Config:
-    """The config if the device can render it (errors refuse it, warnings go to stderr)."""
+    """The config if the device can render it (errors refuse it, warnings go to stderr):
+    ``config check`` and every command that runs a config pass through here."""
     report = check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
     for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
         print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
@@ -132,7 +135,7 @@ def _files(args: argparse.Namespace, default_scenario: str | None = None) -> lis
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     from haptic.vehicle import run_vehicle
 
-    cfg = load_all(_files(args))
+    cfg = checked(load_all(_files(args)))
     summary = run_vehicle(cfg, args.duration, args.listen, quiet=False,
                           sim=args.command == "vehicle-sim")
     if args.json:
@@ -147,7 +150,7 @@ def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
     from sim_device.autopilot import DoubleOptions, run_autopilot_sim
 
     files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
-    cfg = load_all(files)
+    cfg = checked(load_all(files))
     try:
         # its range sensor scans at the scenario's [scanner] rate (at most 50 Hz)
         ranges_hz = min(50.0, cfg.scanner.rate_hz) if cfg.scanner.rate_hz > 0 else 10.0
@@ -173,7 +176,7 @@ def _cmd_ros2_sim(args: argparse.Namespace) -> int:
     from sim_device.ros2_robot import RobotOptions, run_ros2_sim
 
     files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
-    cfg = load_all(files)
+    cfg = checked(load_all(files))
     r = cfg.ros2
     # by default it listens where the onboard node's [ros2] connect looks for rmw_zenohd
     listen = r.connect if args.listen is None else args.listen

@@ -12,16 +12,51 @@ from typing import Any
 from haptic.errors import UserError
 
 
+class CsvWriter:
+    """A CSV with a header row written as rows arrive (numbers with 9 significant digits), so
+    a long run's trace never has to fit in memory; a one-line UserError when it cannot be
+    written."""
+
+    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+        self.path = path
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = path.open("w", newline="")
+        except OSError as exc:
+            raise self._error(exc) from None
+        self._csv = csv.writer(self._fh)
+        self.write([columns], header=True)
+
+    def _error(self, exc: OSError) -> UserError:
+        return UserError(f"{self.path}: cannot write: {exc.strerror or exc}")
+
+    def write(self, rows: Sequence[Sequence[Any]], header: bool = False) -> None:
+        """Append rows (the header row as it is, numbers formatted)."""
+        try:
+            if header:
+                self._csv.writerows(rows)
+            else:
+                self._csv.writerows([[f"{v:.9g}" for v in row] for row in rows])
+        except OSError as exc:
+            raise self._error(exc) from None
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        except OSError as exc:
+            raise self._error(exc) from None
+
+    def __enter__(self) -> CsvWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Sequence[float]]) -> None:
     """A CSV with a header row; numbers with 9 significant digits."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(columns)
-            w.writerows([[f"{v:.9g}" for v in row] for row in rows])
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    with CsvWriter(path, columns) as out:
+        out.write(rows)
 
 
 def _finite(x: Any) -> Any:

@@ -62,10 +62,18 @@ class Scenario:
 
 @dataclasses.dataclass(frozen=True)
 class RunResult:
-    """The trace of a run (one row per step, :data:`COLUMNS`) and its summary (SPEC §6)."""
+    """The trace of a run (one row per step, :data:`COLUMNS`; no rows when it was not kept)
+    and its summary (SPEC §6)."""
 
     trace: np.ndarray
     summary: dict
+
+
+TRACE_CHUNK_ROWS = 4096
+"""Rows of trace filled before they are handed on: a run's memory is one chunk plus what is
+kept, never ``duration / dt`` rows allocated up front."""
+
+RowSink = Callable[[np.ndarray], None]
 
 
 class Schedule:
@@ -107,11 +115,14 @@ def scenario_vehicle(scenario: Scenario) -> Vehicle:
 Modulator = Callable[[np.ndarray, Boundary], Modulation]
 
 
-def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
+def run(scenario: Scenario, modulator: Modulator = modulate, on_rows: RowSink | None = None,
+        keep_trace: bool = True) -> RunResult:
     """Simulate a scenario; returns its trace and summary.
 
     ``modulator`` maps (body-frame ``v_ref``, boundary) to a :class:`Modulation`; the default
-    is Algorithm 1 (benchmarks pass baselines such as a linear CBF).
+    is Algorithm 1 (benchmarks pass baselines such as a linear CBF). The trace is written as
+    it goes: every filled chunk of rows goes to ``on_rows`` (a CSV writer, say) and is kept in
+    the result only with ``keep_trace``.
     """
     sc = scenario
     steps = round(sc.duration_s / sc.dt_s)
@@ -124,7 +135,14 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
     )
     radius = sc.ebsm.vehicle_radius
 
-    trace = np.zeros((steps, len(COLUMNS)))
+    chunk = np.zeros((min(steps, TRACE_CHUNK_ROWS), len(COLUMNS)))
+    kept: list[np.ndarray] = []
+
+    def hand_on(rows: np.ndarray) -> None:
+        if on_rows is not None:
+            on_rows(rows)
+        if keep_trace:
+            kept.append(rows.copy())
     boundary: Boundary = Boundary.free(sc.ebsm)
     min_range = math.inf
     memo_key: tuple | None = None
@@ -133,6 +151,7 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
     yaw = math.radians(sc.vehicle.yaw_deg)
     for k in range(steps):
         t = k * sc.dt_s
+        row = chunk[k % TRACE_CHUNK_ROWS]
         if k % scan_every == 0:
             scan = scanner.scan(sc.world, t, vehicle.position_m, yaw)
             boundary = build_boundary(scan, sc.ebsm)
@@ -146,15 +165,17 @@ def run(scenario: Scenario, modulator: Modulator = modulate) -> RunResult:
             memo_key = key
         v_star_world = rot @ mod.v_star
         before = vehicle.position_m
-        trace[k, 0] = t
-        trace[k, 1:4] = before
+        row[0] = t
+        row[1:4] = before
         vehicle.step(v_star_world, sc.dt_s)
-        trace[k, 4:7] = vehicle.velocity_mps
-        trace[k, 7:10] = rot @ v_ref_body
-        trace[k, 10:13] = v_star_world
-        trace[k, 13] = min_range
-        trace[k, 14:17] = (mod.e_p, mod.e_k_hat, mod.e_d)
-        trace[k, 17] = tracker.step(before, vehicle.position_m, vehicle.velocity_mps,
-                                    t + sc.dt_s)
+        row[4:7] = vehicle.velocity_mps
+        row[7:10] = rot @ v_ref_body
+        row[10:13] = v_star_world
+        row[13] = min_range
+        row[14:17] = (mod.e_p, mod.e_k_hat, mod.e_d)
+        row[17] = tracker.step(before, vehicle.position_m, vehicle.velocity_mps, t + sc.dt_s)
+        if (k + 1) % TRACE_CHUNK_ROWS == 0 or k + 1 == steps:
+            hand_on(chunk[: k % TRACE_CHUNK_ROWS + 1])
     summary = tracker.summary(sc.name, sc.ebsm.shape, vehicle.position_m, vehicle.velocity_mps)
+    trace = np.concatenate(kept) if kept else np.zeros((0, len(COLUMNS)))
     return RunResult(trace, summary)

@@ -16,6 +16,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from crafted import CONFIG_ROWS, DEVICE_LIMIT_ROW
 
 from haptic.cli import main
 from haptic.config import load, parse
@@ -411,3 +412,66 @@ def test_bad_flags_exit_non_zero(argv: list[str], capsys: pytest.CaptureFixture[
 def test_scenario_written_here_parses() -> None:
     for text in (APPROACH_2D, CLIMB_3D, HAND_TARGET, HAND_FORCE):
         assert parse(tomllib.loads(text)).has_scenario
+
+
+# --- every command runs the checks of config check (issue 13) ---------------------------------
+
+COMMANDS_THAT_RUN_A_CONFIG = {
+    "config-check": ["config", "check", "{p}"],
+    "simulate": ["simulate", "{p}"],
+    "sim": ["sim", "--headless", "--scenario", "{p}"],
+    "console": ["console", "--headless", "--config", "{p}"],
+    "vehicle": ["vehicle", "--config", "{p}"],
+    "vehicle-sim": ["vehicle-sim", "--scenario", "{p}"],
+    "autopilot-sim": ["autopilot-sim", "--flavour", "px4", "--scenario", "{p}"],
+    "ros2-sim": ["ros2-sim", "--scenario", "{p}"],
+}
+
+
+@pytest.mark.parametrize("command", COMMANDS_THAT_RUN_A_CONFIG)
+@pytest.mark.parametrize(("text", "reason"), [r[:2] for r in (*CONFIG_ROWS, DEVICE_LIMIT_ROW)],
+                         ids=[r[2] for r in (*CONFIG_ROWS, DEVICE_LIMIT_ROW)])
+def test_every_command_refuses_what_config_check_refuses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, text: str, reason: str
+) -> None:
+    """The crafted rows of the fuzz campaign and a file past the device's limits: the same
+    one-line error from each command, before anything starts."""
+    path = _write(tmp_path, "crafted.toml", text)
+    argv = [a.format(p=path) for a in COMMANDS_THAT_RUN_A_CONFIG[command]]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert _one_line(captured.err).startswith(f"haptic: {path}: {reason}")
+
+
+def test_simulate_writes_the_trace_as_it_goes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The CSV grows chunk by chunk while the run goes (nothing of duration / dt rows is
+    allocated up front), and it holds the same rows as the kept trace."""
+    from haptic.scenario import offline_scenario
+    from sim_device import closed_loop
+
+    monkeypatch.setattr(closed_loop, "TRACE_CHUNK_ROWS", 64)
+    path = _write(tmp_path, "approach.toml", APPROACH_2D)
+    sizes: list[int] = []
+
+    class StopError(Exception):
+        pass
+
+    def first_chunk_only(rows: object) -> None:
+        sizes.append(len(rows))  # type: ignore[arg-type]
+        raise StopError
+
+    with pytest.raises(StopError):
+        closed_loop.run(offline_scenario(load(path)), on_rows=first_chunk_only)
+    assert sizes == [64]  # handed on after 64 of the 300 steps
+
+    out = tmp_path / "trace.csv"
+    assert main(["simulate", str(path), "--out", str(out)]) == 0
+    capsys.readouterr()
+    _, rows = _read_csv(out)
+    kept = closed_loop.run(offline_scenario(load(path))).trace
+    assert len(rows) == kept.shape[0] == 300
+    assert [r["x"] for r in rows] == pytest.approx(kept[:, 1].tolist(), rel=1e-8)
+    assert closed_loop.run(offline_scenario(load(path)), keep_trace=False).trace.shape == (0, 18)

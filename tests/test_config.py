@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from crafted import CONFIG_ROWS
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -592,20 +593,8 @@ def test_non_utf8_file_is_one_line(tmp_path: Path) -> None:
     _load_error(path)
 
 
-@pytest.mark.parametrize("text, reason", [
-    ("[ebsm]\nd_sf = 1e308\n", "[ebsm] d_sf must be <= 100"),
-    ("[ebsm]\nv_max = 1e308\n", "[ebsm] v_max must be <= 50"),
-    ("duration = 1e9\n", "duration / dt must be at most 1e+08 steps"),
-    ("dt = 1e-300\n", "duration / dt must be at most 1e+08 steps"),
-    ("[scanner]\nbeams = 100000000\n", "[scanner] beams x rows must be at most 65536"),
-    ("[scanner]\nbeams = 65536\nrows = 64\n", "[scanner] beams x rows must be at most 65536"),
-    ("[haptic]\nk_s = 1e-300\n", "[haptic] k_s must be >= 0.0001"),
-    ("[haptic]\nrate_hz = 0.5\n", "[haptic] rate_hz must be >= 1"),
-    ("[haptic]\nrate_hz = 20000.0\n", "[haptic] rate_hz must be <= 10000"),
-    ("[haptic]\nrate_hz = 1" + "0" * 400 + "\n", "invalid value: int too large"),
-    ("[operator]\nv_ref = " + "[" * 5000 + "]" * 5000 + "\n", "invalid TOML: nested too deeply"),
-], ids=["d_sf", "v_max", "duration", "dt", "beams", "beams-rows", "k_s", "slow-rate",
-        "fast-rate", "huge-int", "deep-nesting"])
+@pytest.mark.parametrize(("text", "reason"), [r[:2] for r in CONFIG_ROWS],
+                         ids=[r[2] for r in CONFIG_ROWS])
 def test_implausible_or_unforeseen_values_are_the_files_one_line_error(
     tmp_path: Path, text: str, reason: str
 ) -> None:

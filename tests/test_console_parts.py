@@ -18,7 +18,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from fuzz import fuzz
+from hypothesis import given
 from hypothesis import strategies as st
 from rich.text import Text
 
@@ -1024,8 +1025,8 @@ COMMANDS = st.fixed_dictionaries(
               "target": JSON_VALUES})
 
 
-@settings(max_examples=300, derandomize=True, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@pytest.mark.fuzz
+@fuzz(300)
 @given(cmd=COMMANDS)
 def test_no_command_raises_or_releases_the_estop(console: Console, cmd: dict) -> None:
     console.received()

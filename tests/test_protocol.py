@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import cantools
@@ -119,13 +118,6 @@ def test_other_nodes_are_ignored_and_bad_frames_raise_decode_error() -> None:
         cp.decode(0x700 + NODE, bytes([9]) + bytes(7), NODE)
 
 
-@settings(max_examples=300, derandomize=True, deadline=None)
-@given(can_id=st.integers(0, 0x7FF), data=st.binary(max_size=12))
-def test_decode_of_random_frames_only_ever_raises_decode_error(can_id: int, data: bytes) -> None:
-    with contextlib.suppress(cp.DecodeError):
-        cp.decode(can_id, data, NODE)
-
-
 @pytest.mark.parametrize(
     ("prev", "cur", "gap"),
     [(None, 9, 0), (5, 6, 0), (5, 8, 2), (255, 0, 0), (250, 3, 8), (5, 5, -1), (5, 3, -3)],
@@ -202,15 +194,6 @@ def test_deframer_discards_a_runaway_stream() -> None:
     assert d.bad == 1
     frame = encode_frame(*cp.encode(cp.StateForce((0.0, 0.0, 0.0), 0, 0), NODE))
     assert len(list(d.feed(b"\x00" + frame))) == 1
-
-
-@settings(max_examples=300, derandomize=True, deadline=None)
-@given(st.lists(st.binary(max_size=40), max_size=20))
-def test_deframer_never_raises_on_random_bytes(chunks: list[bytes]) -> None:
-    d = Deframer()
-    for c in chunks:
-        for can_id, payload in d.feed(c):
-            assert 0 <= can_id <= 0xFFFF and len(payload) == 8
 
 
 def test_frame_error_on_wrong_length_packet() -> None:

@@ -321,19 +321,6 @@ _BYTES = st.one_of(st.binary(max_size=200),
                    st.binary(max_size=200).map(lambda b: rz.CDR_LE_HEADER + b))
 
 
-@settings(derandomize=True, max_examples=200)
-@given(raw=_BYTES)
-def test_decoders_raise_only_value_error_on_arbitrary_bytes(raw: bytes) -> None:
-    for decode in (rz.decode_laser_scan, rz.decode_attachment, rz.decode_twist,
-                   lambda b: rz.decode_twist(b, True)):
-        try:
-            decode(raw)
-        except ValueError as exc:
-            assert "\n" not in str(exc) and str(exc)
-    with contextlib.suppress(ValueError):
-        rz.scan_from_message(rz.decode_laser_scan(raw))
-
-
 @settings(derandomize=True, max_examples=100)
 @given(a0=st.floats(allow_nan=True, allow_infinity=True),
        inc=st.floats(allow_nan=True, allow_infinity=True),

@@ -7,8 +7,6 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from ebsm.geometry import ScanGrid
 from ebsm.scan import Scan
@@ -133,13 +131,6 @@ def test_malformed_messages_are_rejected_with_a_reason(data: bytes, reason: str)
 def test_wrong_kind_for_the_key_is_rejected() -> None:
     wire = vm.encode_state(vm.StateMessage(0, 0, (0.0, 0.0, 0.0)))
     assert isinstance(vm.decode(wire, vm.Kind.SCAN), vm.Rejected)
-
-
-@settings(max_examples=400, derandomize=True, deadline=None)
-@given(st.binary(max_size=200))
-def test_decode_never_raises(data: bytes) -> None:
-    vm.decode(data)
-    vm.decode(b"EBSM\x02" + data)
 
 
 def test_uneven_grids_are_refused_on_encode() -> None:
