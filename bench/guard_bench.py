@@ -33,8 +33,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bench.timing import FULL, QUICK, TINY, size
-from haptic.app import free_tcp_port
 from haptic.config import load_all
+from haptic.processes import free_tcp_port
 from haptic.reproduce import scenario_path
 from haptic.scenario import offline_scenario
 from haptic.vehicle import summary_of, vehicle_process

@@ -11,6 +11,7 @@ by its calibration, so that figures of different machines compare) and ``"meta"`
 
 from __future__ import annotations
 
+import importlib
 import platform
 import sys
 import time
@@ -37,17 +38,26 @@ Summary = Callable[[dict], str]
 
 BENCHMARKS: dict[str, Benchmark] = {}
 SUMMARIES: dict[str, Summary] = {}
+NEEDS: dict[str, tuple[str, ...]] = {}
+EXTRA = "pip install -e '.[bench]'"
 
 
 class UnknownBenchmarkError(ValueError, UserError):
     """A name in ``only`` that no benchmark has (the ``haptic`` command prints it as one line)."""
 
 
-def register(name: str, fn: Benchmark, summary: Summary | None = None) -> None:
-    """Add benchmark ``name``; ``summary`` turns its result into the one line logged for it."""
+class MissingModuleError(ImportError, UserError):
+    """A selected benchmark needs a module of the ``bench`` extra that is not installed."""
+
+
+def register(name: str, fn: Benchmark, summary: Summary | None = None,
+             needs: tuple[str, ...] = ()) -> None:
+    """Add benchmark ``name``; ``summary`` turns its result into the one line logged for it and
+    ``needs`` names the optional modules (extra ``bench``) it imports."""
     if name == "meta":
         raise ValueError('"meta" is reserved for the report header')
     BENCHMARKS[name] = fn
+    NEEDS[name] = tuple(needs)
     if summary is not None:
         SUMMARIES[name] = summary
 
@@ -97,7 +107,7 @@ def _line(name: str, result: dict) -> str:
 
 
 register("boundary_us", micro.boundary_us, _boundary_line)
-register("projection_us", micro.projection_us, _projection_line)
+register("projection_us", micro.projection_us, _projection_line, needs=("quadprog",))
 register("safety", safety.safety, _safety_line)
 register("can", device_bench.can_benchmark, device_bench.can_line)
 register("tick_us", loop_bench.tick_us_benchmark, loop_bench.tick_line)
@@ -116,6 +126,18 @@ def _selection(only: Iterable[str] | None) -> list[str]:
         raise UnknownBenchmarkError(f"unknown benchmark {', '.join(map(repr, unknown))} "
                                     f"(known: {', '.join(BENCHMARKS)})")
     return [n for n in BENCHMARKS if n in wanted]
+
+
+def check_needs(names: Iterable[str]) -> None:
+    """Raise :class:`MissingModuleError` naming the extra when a module that one of the
+    benchmarks ``names`` needs cannot be imported (before any of them runs)."""
+    for name in names:
+        for module in NEEDS.get(name, ()):
+            try:
+                importlib.import_module(module)
+            except ImportError:
+                raise MissingModuleError(f"haptic bench needs {module} for {name}: "
+                                         f"{EXTRA}") from None
 
 
 def _version(package: str) -> str | None:
@@ -154,9 +176,11 @@ def run_benchmarks(
     ``quick`` shortens every run (CI); ``tiny`` (tests) shrinks them further, to check the
     structure only. ``log`` receives one line per benchmark. Unknown names in ``only`` raise
     :class:`UnknownBenchmarkError` (a ``ValueError``) listing the known ones. The report is
-    strict JSON (non-finite -> null).
+    strict JSON (non-finite -> null). A missing optional module raises
+    :class:`MissingModuleError` before anything runs.
     """
     names = _selection(only)
+    check_needs(names)
     report: dict = {}
     walls: dict[str, float] = {}
     t_start = time.perf_counter()

@@ -37,7 +37,6 @@ from ebsm.params import EbsmParams
 from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.device import Device
-from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import (
     GC_EVERY_TICKS,
@@ -47,24 +46,14 @@ from firmware_iface.realtime import (
     realtime_permitted,
 )
 from firmware_iface.transports import device_from_params
-from haptic.app import (
-    RecordingSlot,
-    VehicleView,
-    console_actions,
-    console_hello,
-    free_tcp_port,
-    joystick_process,
-    master,
-    slack_work,
-)
 from haptic.config import load_all
-from haptic.console_link import ConsoleServer
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
-from haptic.processes import interrupt_and_reap
+from haptic.processes import free_tcp_port, interrupt_and_reap, joystick_process
 from haptic.reproduce import scenario_path
+from haptic.session import MasterSession
 from haptic.vehicle import vehicle_process
-from sim_device.emulator import LockstepJoystick
+from sim_device.emulator import lockstep_rig
 from sim_device.hand import ForceScript, TargetHand
 
 DURATION_S = {TINY: 0.5, QUICK: 5.0, FULL: 60.0}
@@ -160,10 +149,10 @@ def _console_process(seconds: float) -> Iterator[tuple[int, int, subprocess.Pope
 
 
 def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0) -> dict:
-    """The real master (``haptic.app.master``: loop, zenoh link served in the loop's slack)
-    against the emulator and ``haptic vehicle-sim`` flying the paper's static scenario; with
-    ``console`` the operator console in its own process served from the slack too; the loop
-    thread at SCHED_FIFO ``rt_priority`` when given (``[haptic] rt_priority``)."""
+    """The real master (``haptic.session.MasterSession``: loop, zenoh link served in the
+    loop's slack) against the emulator and ``haptic vehicle-sim`` flying the paper's static
+    scenario; with ``console`` the operator console in its own process served from the slack
+    too; the loop thread at SCHED_FIFO ``rt_priority`` when given (``[haptic] rt_priority``)."""
     files = [str(scenario_path("paper_static.toml"))]
     cfg = load_all(files)
     cfg = dataclasses.replace(
@@ -174,15 +163,10 @@ def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0) 
         if console:  # started first and drawing, as when the console starts the master
             cmd_r, tel_w, _proc = stack.enter_context(_console_process(duration + 60.0))
         stack.enter_context(vehicle_process(files, endpoint, duration + 30.0))
-        loop, link = stack.enter_context(master(cfg, endpoint))
-        view = VehicleView()
-        recording = RecordingSlot(loop, cfg, None)
-        server = None
-        if console:
-            server = ConsoleServer(loop, cmd_r, tel_w,
-                                   console_actions(cfg, loop, recording, None),
-                                   console_hello(cfg, loop, False), link, view)
-        stats = loop.run(duration, idle=slack_work(loop, link, view, recording, server))
+        session = stack.enter_context(MasterSession.open(cfg, endpoint))
+        loop, link = session.loop, session.link
+        server = session.serve_console(cmd_r, tel_w) if console else None
+        stats = loop.run(duration, idle=session.serve_slack)
         out = _figures(stats, loop.device)
         out["link"] = {k: link.stats()[k] for k in ("scans", "setpoints", "latency_us",
                                                     "dropped")}
@@ -240,12 +224,8 @@ def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
     channel = f"bench-loop-{os.getpid()}-{next(_CHANNELS)}"
     hand = (ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 6.0, 1.0, 0.0]]) if kind == "admittance"
             else TargetHand([[0.0, 0.0, 0.0, 0.0], [0.3, 0.06, 0.01, 0.0]], 600.0, 8.0))
-    joystick = LockstepJoystick(channel, dev_params, hand=hand)
-    joystick.open()
     now = [0.0]
-    device = Device(lambda: MemoryLink(channel), dev_params.spec,
-                    dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
-    device.open()
+    joystick, device = lockstep_rig(channel, dev_params, lambda: now[0], hand=hand)
     mailbox = BoundaryMailbox()
     boundary = build_boundary(_scene_scan(), ebsm) if boundary is None else boundary
     loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1), ebsm, device, mailbox,

@@ -8,7 +8,6 @@ import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
-import quadprog
 
 from bench.adversarial import crafted_scans
 from bench.scenes import (
@@ -230,6 +229,8 @@ def projection_us(quick: bool) -> dict:
     solution lies inside the ball are compared; infeasible boundaries (quadprog refuses them)
     are skipped, and ours alone is timed on them (its yielding fallback).
     """
+    import quadprog  # extra "bench": checked by the harness before any benchmark runs
+
     params = EbsmParams()
     scenes, per_scene, repeats = PROJECTION_SIZES[size(quick)]
     G = np.eye(3)
@@ -268,6 +269,15 @@ def projection_us(quick: bool) -> dict:
         prep_ns.extend(time_calls_ns(pb.prepare, repeats, warmup=1))
         _interleaved_ns((lambda pb=pb, adm=adm, x3=x3: pb.project(adm, x3), reference),
                         repeats, samples)
+    return _projection_report(samples, prep_ns, rows, repeats, skipped, statuses, max_diff,
+                              fallback_ns, fallback_status)
+
+
+def _projection_report(samples: tuple[list[int], list[int]], prep_ns: list[int],
+                       rows: list[int], repeats: int, skipped: dict[str, int],
+                       statuses: dict[str, int], max_diff: float, fallback_ns: list[int],
+                       fallback_status: dict[str, int]) -> dict:
+    """The ``projection_us`` report of its samples (ns) and counts."""
     tick_stats = percentiles_us(samples[0]) if rows else {}
     prep_stats = percentiles_us(prep_ns) if rows else {}
     ref_stats = percentiles_us(samples[1]) if rows else {}

@@ -653,12 +653,13 @@ static PyObject *result(const Proj *p, const Work *w) {
     return Py_BuildValue("dddNin", p->v[0], p->v[1], p->v[2], act, p->ok, w->visits);
 }
 
-static PyObject *k_polytope(PyObject *self, PyObject *args) {
-    (void)self;
-    double x[3], tol;
+/* The polytope projections' shared wrapper: arguments (x, A, b, tol or R, hint, budget),
+ * the hint and rows read, the projection run (onto the ball too with `ball`), the result. */
+static PyObject *projected(PyObject *args, int ball) {
+    double x[3], scalar;
     PyObject *A, *b, *hint = NULL;
     Work work = {UNBOUNDED, 0};
-    if (!PyArg_ParseTuple(args, "(ddd)OOd|On", &x[0], &x[1], &x[2], &A, &b, &tol, &hint,
+    if (!PyArg_ParseTuple(args, "(ddd)OOd|On", &x[0], &x[1], &x[2], &A, &b, &scalar, &hint,
                           &work.budget))
         return NULL;
     Py_buffer ab, bb;
@@ -669,32 +670,23 @@ static PyObject *k_polytope(PyObject *self, PyObject *args) {
     if (!get_rows(A, b, &ab, &bb, &r)) return NULL;
     Proj p;
     if (nh > 3) nh = 0, h[0] = -1; /* an impossible hint is no hint, as in the twin */
-    polytope(x, &r, tol, h, nh, &work, &p);
+    if (ball)
+        polytope_ball(x, &r, scalar, h, nh, &work, &p);
+    else
+        polytope(x, &r, scalar, h, nh, &work, &p);
     PyBuffer_Release(&ab);
     PyBuffer_Release(&bb);
     return result(&p, &work);
 }
 
+static PyObject *k_polytope(PyObject *self, PyObject *args) {
+    (void)self;
+    return projected(args, 0);
+}
+
 static PyObject *k_polytope_ball(PyObject *self, PyObject *args) {
     (void)self;
-    double x[3], R;
-    PyObject *A, *b, *hint = NULL;
-    Work work = {UNBOUNDED, 0};
-    if (!PyArg_ParseTuple(args, "(ddd)OOd|On", &x[0], &x[1], &x[2], &A, &b, &R, &hint,
-                          &work.budget))
-        return NULL;
-    Py_buffer ab, bb;
-    Rows r;
-    Py_ssize_t h[3];
-    int nh;
-    if (!get_hint(hint, h, &nh)) return NULL;
-    if (!get_rows(A, b, &ab, &bb, &r)) return NULL;
-    Proj p;
-    if (nh > 3) nh = 0, h[0] = -1;
-    polytope_ball(x, &r, R, h, nh, &work, &p);
-    PyBuffer_Release(&ab);
-    PyBuffer_Release(&bb);
-    return result(&p, &work);
+    return projected(args, 1);
 }
 
 static PyObject *k_segment_reach(PyObject *self, PyObject *args) {

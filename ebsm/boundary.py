@@ -13,10 +13,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from ebsm.beams import MeasuredRows, beam_bounds, measured_rows, runs
+from ebsm.beams import Beams, MeasuredRows, beam_bounds, measured_rows, runs
 from ebsm.budget import BEAM_UNITS, CALL_UNITS, Budget
 from ebsm.coarsen import MAX_SET_ROWS, merged_rows, merged_sectors
 from ebsm.compact import Compact
@@ -195,70 +196,6 @@ class _Densify:
     row, adjacent in azimuth, across the seam of a full circle) on the great circle through
     them: ``normals[k] = w1[k] eta_first + w2[k] eta_second`` (unit), and the ray along it
     meets the straight segment between the two returns at range ``1 / (w1/rho_1 + w2/rho_2)``.
-    """
-
-    first: np.ndarray
-    second: np.ndarray
-    w1: np.ndarray
-    w2: np.ndarray
-    normals: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Layout:
-    """What a boundary needs of a grid and the parameters alone, computed once per pair."""
-
-    fill_beams: float
-    unknown_b: float
-    blind_normals: np.ndarray
-    blind_rows: tuple[np.ndarray, np.ndarray, np.ndarray]
-    table_edges: np.ndarray
-    blind_bounds: np.ndarray
-    el_edges: np.ndarray
-    densify: _Densify | None = None
-
-
-@functools.lru_cache(maxsize=64)
-def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
-    """The blind arc behind the field of view, split per policy, and the radial table's edges."""
-    step = grid.azimuth_step_rad
-    edges = grid.azimuth_edges()
-    blind_start = float(edges[-1])
-    blind_width = 0.0 if grid.full_circle else TWO_PI - float(edges[-1] - edges[0])
-    unknown_b = float(signed_bound(np.array(params.unknown_range_m), params))
-    centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
-    blind_edges = blind_start + np.arange(centres.size + 1) * (blind_width / max(centres.size, 1))
-    if params.unknown == "strict" and centres.size:
-        # the blind arc at the beam spacing, no finer than DENSIFY_STEP_RAD (a 1-degree facet
-        # sticks out 0.004 % past its bound; a crafted grid of tiny steps asks for millions)
-        n = max(2, math.ceil(blind_width / max(step, DENSIFY_STEP_RAD)) + 1)
-        arc = blind_start + np.linspace(0.0, blind_width, n)
-    elif params.unknown == "sector":
-        arc = centres
-    else:
-        arc = np.zeros(0)
-    phi, theta = np.meshgrid(grid.elevation_rad, arc, indexing="ij")
-    blind_b = params.v_max if params.unknown == "free" else unknown_b
-    rows = grid.shape[0]
-    blind_normals = eta(theta, phi).reshape(-1, 3)
-    n_blind = blind_normals.shape[0]
-    return _Layout(
-        fill_beams=math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0,
-        unknown_b=unknown_b,
-        blind_normals=blind_normals,
-        blind_rows=merged_rows(blind_normals, np.full(n_blind, unknown_b),
-                               np.full(n_blind, params.unknown_range_m), params.v_max),
-        table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
-        blind_bounds=np.full((rows, centres.size), blind_b),
-        el_edges=grid.elevation_edges(),
-        densify=_densify_layout(grid),
-    )
-
-
-@functools.lru_cache(maxsize=64)
-def _densify_layout(grid: ScanGrid) -> _Densify | None:
-    """The bearings inserted between adjacent beams of a coarse grid; None when there are none
-    (every gap at most ``DENSIFY_STEP_RAD``, e.g. any scan of 1 degree or finer).
 
     Why. With the halfspace shape the admissible set ``{v : <v, eta_i> <= b_i, |v| <= v_max}``
     has one facet per beam, and between two facets a vertex that sticks out past the bound of
@@ -326,6 +263,71 @@ def _densify_layout(grid: ScanGrid) -> _Densify | None:
     20 us for a 72-beam scan (4x more measured rows at 5 degrees) and nothing for a grid of
     1 degree or finer, for which this returns None, as for one that would need more than
     ``DENSIFY_MAX_ROWS`` interpolated rows.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    normals: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Layout:
+    """What a boundary needs of a grid and the parameters alone, computed once per pair."""
+
+    fill_beams: float
+    unknown_b: float
+    blind_normals: np.ndarray
+    blind_rows: tuple[np.ndarray, np.ndarray, np.ndarray]
+    table_edges: np.ndarray
+    blind_bounds: np.ndarray
+    el_edges: np.ndarray
+    densify: _Densify | None = None
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(grid: ScanGrid, params: EbsmParams) -> _Layout:
+    """The blind arc behind the field of view, split per policy, and the radial table's edges."""
+    step = grid.azimuth_step_rad
+    edges = grid.azimuth_edges()
+    blind_start = float(edges[-1])
+    blind_width = 0.0 if grid.full_circle else TWO_PI - float(edges[-1] - edges[0])
+    unknown_b = float(signed_bound(np.array(params.unknown_range_m), params))
+    centres = _pieces(blind_start, blind_width) if blind_width > 1e-12 else np.zeros(0)
+    blind_edges = blind_start + np.arange(centres.size + 1) * (blind_width / max(centres.size, 1))
+    if params.unknown == "strict" and centres.size:
+        # the blind arc at the beam spacing, no finer than DENSIFY_STEP_RAD (a 1-degree facet
+        # sticks out 0.004 % past its bound; a crafted grid of tiny steps asks for millions)
+        n = max(2, math.ceil(blind_width / max(step, DENSIFY_STEP_RAD)) + 1)
+        arc = blind_start + np.linspace(0.0, blind_width, n)
+    elif params.unknown == "sector":
+        arc = centres
+    else:
+        arc = np.zeros(0)
+    phi, theta = np.meshgrid(grid.elevation_rad, arc, indexing="ij")
+    blind_b = params.v_max if params.unknown == "free" else unknown_b
+    rows = grid.shape[0]
+    blind_normals = eta(theta, phi).reshape(-1, 3)
+    n_blind = blind_normals.shape[0]
+    return _Layout(
+        fill_beams=math.radians(params.unknown_fill_deg) / step if step > 0 else 0.0,
+        unknown_b=unknown_b,
+        blind_normals=blind_normals,
+        blind_rows=merged_rows(blind_normals, np.full(n_blind, unknown_b),
+                               np.full(n_blind, params.unknown_range_m), params.v_max),
+        table_edges=np.tile(np.concatenate((edges, blind_edges[1:])), (rows, 1)),
+        blind_bounds=np.full((rows, centres.size), blind_b),
+        el_edges=grid.elevation_edges(),
+        densify=_densify_layout(grid),
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _densify_layout(grid: ScanGrid) -> _Densify | None:
+    """The bearings inserted between adjacent beams of a coarse grid; None when there are none
+    (every gap at most ``DENSIFY_STEP_RAD``, e.g. any scan of 1 degree or finer). The why,
+    the range and the safety argument are :class:`_Densify`'s.
     """
     beams = grid.azimuth_rad.size
     if beams < 2:
@@ -429,6 +431,66 @@ def _sector_normals(unknown: np.ndarray, grid: ScanGrid, budget: Budget) -> np.n
     return np.concatenate(out).reshape(-1, 3) if out else np.zeros((0, 3))
 
 
+class _Rows(NamedTuple):
+    """A boundary's rows in parts (measured beams, interpolated, assumed), in that order."""
+
+    normals: list[np.ndarray]
+    bounds: list[np.ndarray]
+    lams: list[np.ndarray]
+
+
+def _measured_part(layout: _Layout, scan: Scan, beams: Beams, measured: MeasuredRows,
+                   params: EbsmParams, budget: Budget
+                   ) -> tuple[_Rows, int, np.ndarray | None]:
+    """The measured rows: the beams' (merged, :func:`ebsm.coarsen.merged_rows`) and, on a
+    coarse grid, the interpolated ones between adjacent returns (measured, never yielding to
+    the assumed rows, but raised where they alone would empty the set: their ``yielded``);
+    and the number of the beams' rows."""
+    beam_normals, beam_bnd, beam_lam = merged_rows(
+        measured.normals, measured.bounds_mps, measured.lambda_m, params.v_max)
+    rows = _Rows([beam_normals], [beam_bnd], [beam_lam])
+    if layout.densify is None or beam_lam.size <= 1:
+        return rows, beam_lam.size, None
+    extra_normals, extra_lam = _densified_rows(layout.densify, scan, beams.raw_unknown,
+                                               params.vehicle_radius)
+    if not extra_lam.size:
+        return rows, beam_lam.size, None
+    extra_b = signed_bound(extra_lam, params)
+    extra_yielded = None
+    if min(beam_bnd.min(), extra_b.min()) < 0.0:  # else v = 0 satisfies every row
+        extra_b, extra_yielded = _yield_to_beams(beam_normals, beam_bnd, extra_normals,
+                                                 extra_b, params.v_max, budget)
+    rows.normals.append(extra_normals)
+    rows.bounds.append(extra_b)
+    rows.lams.append(extra_lam)
+    return rows, beam_lam.size, extra_yielded
+
+
+def _assumed_part(rows: _Rows, layout: _Layout, beams: Beams, bearings: np.ndarray,
+                  grid: ScanGrid, params: EbsmParams, budget: Budget) -> np.ndarray:
+    """Append the assumed rows of the unknown-bearing policy (the blind arc's and those of
+    unknown beams: each bearing under ``strict``, each sector under ``sector``, none under
+    ``free``) to ``rows``; returns the beams' bounds for the radial table (m/s)."""
+    unknown = beams.unknown
+    has_unknown = beams.unknown_count > 0
+    beam_b = beams.bounds_mps
+    if params.unknown == "free":
+        return np.where(unknown, params.v_max, beam_b) if has_unknown else beam_b
+    a_normals, a_bounds, a_lam = layout.blind_rows  # the assumed rows without unknown beams
+    if has_unknown:
+        beam_b = np.where(unknown, layout.unknown_b, beam_b)
+        a_normals = np.concatenate((bearings[unknown] if params.unknown == "strict"
+                                    else _sector_normals(unknown, grid, budget),
+                                    layout.blind_normals))
+        a_normals, a_bounds, a_lam = merged_rows(
+            a_normals, np.full(a_normals.shape[0], layout.unknown_b),
+            np.full(a_normals.shape[0], params.unknown_range_m), params.v_max)
+    rows.normals.append(a_normals)
+    rows.bounds.append(a_bounds)
+    rows.lams.append(a_lam)
+    return beam_b
+
+
 def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None) -> Boundary:
     """The boundary of a scan under the unknown-bearing policy of ``params`` (SPEC §2).
 
@@ -443,53 +505,14 @@ def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None)
     budget.spend(BEAM_UNITS * grid.size + 8 * CALL_UNITS)  # the per-beam part below
     beams = beam_bounds(scan.ranges_m, scan.range_min_m, params.vehicle_radius, params.d_sf,
                         params.v_max, params.retreat_cap, layout.fill_beams, grid.full_circle)
-    unknown = beams.unknown
-    has_unknown = beams.unknown_count > 0
     bearings = grid.bearings()
     measured = measured_rows(bearings, beams)
-    beam_normals, beam_bnd, beam_lam = merged_rows(
-        measured.normals, measured.bounds_mps, measured.lambda_m, params.v_max)
-    normals = [beam_normals]
-    lams = [beam_lam]
-    n_beams = n_measured = beam_lam.size
-    extra_lam = None
-    if layout.densify is not None and n_beams > 1:
-        # a coarse grid: interpolated rows between adjacent returns (measured, never yielding)
-        extra_normals, extra_lam = _densified_rows(
-            layout.densify, scan, beams.raw_unknown, params.vehicle_radius
-        )
-    extra_yielded = None
-    beam_b = beams.bounds_mps
-    if extra_lam is not None and extra_lam.size:
-        bounds = [beam_bnd, signed_bound(extra_lam, params)]
-        if min(bounds[0].min(), bounds[1].min()) < 0.0:  # else v = 0 satisfies every row
-            bounds[1], extra_yielded = _yield_to_beams(
-                normals[0], bounds[0], extra_normals, bounds[1], params.v_max, budget
-            )
-        normals.append(extra_normals)
-        lams.append(extra_lam)
-        n_measured += extra_lam.size
-    else:
-        bounds = [beam_bnd]
-    if params.unknown == "free":
-        if has_unknown:
-            beam_b = np.where(unknown, params.v_max, beam_b)
-    else:
-        a_normals, a_bounds, a_lam = layout.blind_rows  # the assumed rows without unknown beams
-        if has_unknown:
-            beam_b = np.where(unknown, layout.unknown_b, beam_b)
-            a_normals = np.concatenate((bearings[unknown] if params.unknown == "strict"
-                                        else _sector_normals(unknown, grid, budget),
-                                        layout.blind_normals))
-            a_normals, a_bounds, a_lam = merged_rows(
-                a_normals, np.full(a_normals.shape[0], layout.unknown_b),
-                np.full(a_normals.shape[0], params.unknown_range_m), params.v_max)
-        normals.append(a_normals)
-        lams.append(a_lam)
-        bounds.append(a_bounds)
+    rows, n_beams, extra_yielded = _measured_part(layout, scan, beams, measured, params, budget)
+    n_measured = sum(lam.size for lam in rows.lams)
+    beam_b = _assumed_part(rows, layout, beams, bearings, grid, params, budget)
     nearest_lambda, nearest_bearing = _nearest(measured)
-    normals_all = np.concatenate(normals) if len(normals) > 1 else normals[0]
-    bounds_all = np.concatenate(bounds) if len(bounds) > 1 else bounds[0]
+    normals_all, bounds_all, lam_all = (np.concatenate(x) if len(x) > 1 else x[0]
+                                        for x in (rows.normals, rows.bounds, rows.lams))
     assumed = np.zeros(bounds_all.size, dtype=bool)
     assumed[n_measured:] = True
     yielded = np.zeros(bounds_all.size, dtype=bool)
@@ -512,7 +535,7 @@ def build_boundary(scan: Scan, params: EbsmParams, budget: Budget | None = None)
         normals=normals_all,
         bounds_mps=bounds_all,
         assumed=assumed,
-        lambda_m=np.concatenate(lams) if len(lams) > 1 else lams[0],
+        lambda_m=lam_all,
         radial=table,
         radius_mps=params.v_max,
         yielded=yielded,

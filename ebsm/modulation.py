@@ -16,7 +16,7 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.projection import FREE, PROJECTED, YIELDED, project_admissible, project_polytope_ball
-from ebsm.vec3 import ZERO, Vec3, finite, scale, vec3
+from ebsm.vec3 import ZERO, Vec3, clamp_norm, finite, scale, vec3
 
 DISCHARGE = "discharge"
 INVALID = "invalid_input"
@@ -48,9 +48,8 @@ class Modulation:
 
 
 def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
-    """``v`` scaled down to length ``radius`` if longer."""
-    n = math.sqrt(float(v @ v))
-    return v * (radius / n) if n > radius else v
+    """``v`` scaled down to length ``radius`` if longer (:func:`ebsm.vec3.clamp_norm`)."""
+    return np.array(clamp_norm((float(v[0]), float(v[1]), float(v[2])), radius))
 
 
 def modulate_halfspace(

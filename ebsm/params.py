@@ -27,7 +27,9 @@ def param(
 
     ``kind`` is the value's type for the config: inferred from the default (``"float"``,
     ``"int"``, ``"str"``, ``"bool"``) or given: ``"vector"`` (``dims`` numbers), ``"rows"``
-    (rows of a time and ``dims`` numbers), ``"strings"``, ``"table"`` (passed through).
+    (rows of a time and ``dims`` numbers), ``"strings"``, ``"endpoints"`` (a comma-separated
+    string or a list of strings, read as the comma-separated string), ``"table"`` (passed
+    through).
     """
     if kind is None:
         kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(default), "table")
@@ -71,67 +73,99 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _float(value: Any, dims: int, choices: tuple | None) -> float:
+    if not _is_number(value):
+        raise ValueError(f"must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"must be finite, got {value!r}")
+    return float(value)
+
+
+def _int(value: Any, dims: int, choices: tuple | None) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ValueError(f"must be an integer, got {value!r}")
+    return value
+
+
+def _bool(value: Any, dims: int, choices: tuple | None) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"must be true or false, got {value!r}")
+    return value
+
+
+def _str(value: Any, dims: int, choices: tuple | None) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"must be a string, got {value!r}")
+    if choices and value not in choices:
+        names = " | ".join(f'"{c}"' for c in choices)
+        raise ValueError(f"must be one of {names}, got {value!r}")
+    return value
+
+
+def _endpoints(value: Any, dims: int, choices: tuple | None) -> str:
+    """Endpoints as zenoh takes them: a comma-separated string, or a TOML array of them."""
+    if isinstance(value, str):
+        return value
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ValueError(f"must be a string or a list of strings, got {value!r}")
+    return ",".join(value)
+
+
+def _vector(value: Any, dims: int, choices: tuple | None) -> list[float]:
+    if not isinstance(value, list) or not all(_is_number(v) for v in value):
+        raise ValueError(f"must be a list of {dims} numbers, got {value!r}")
+    if len(value) != dims:
+        raise ValueError(f"must have {dims} components (dims = {dims}), got {len(value)}")
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"must be finite, got {value!r}")
+    return [float(v) for v in value]
+
+
+def _row(i: int, row: Any, dims: int, previous_t: float | None) -> list[float]:
+    """Row ``i`` of a ``rows`` value: ``[t, dims components]``, finite, times not
+    decreasing from ``previous_t`` and never negative."""
+    if not isinstance(row, list) or not all(_is_number(v) for v in row):
+        raise ValueError(f"row {i} must be a list of numbers, got {row!r}")
+    if len(row) != dims + 1:
+        raise ValueError(
+            f"row {i} must have {dims + 1} numbers (t and {dims} components), got {len(row)}")
+    if not all(math.isfinite(v) for v in row):
+        raise ValueError(f"row {i} must be finite, got {row!r}")
+    if previous_t is not None and row[0] < previous_t:
+        raise ValueError(f"row {i}: times must not decrease, got {row[0]} after {previous_t}")
+    if row[0] < 0:
+        raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
+    return [float(v) for v in row]
+
+
+def _rows(value: Any, dims: int, choices: tuple | None) -> list[list[float]]:
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"must be a non-empty list of rows [t, {dims} values], got {value!r}")
+    rows: list[list[float]] = []
+    for i, row in enumerate(value):
+        rows.append(_row(i, row, dims, rows[-1][0] if rows else None))
+    return rows
+
+
+def _table(value: Any, dims: int, choices: tuple | None) -> dict:
+    if not isinstance(value, dict):
+        raise ValueError(f"must be a table, got {value!r}")
+    return value
+
+
+_COERCE: dict[str, Callable[[Any, int, tuple | None], Any]] = {
+    "float": _float, "int": _int, "bool": _bool, "str": _str, "endpoints": _endpoints,
+    "vector": _vector, "rows": _rows, "table": _table,
+}
+
+
 def coerce(kind: str, value: Any, dims: int = 2, choices: tuple | None = None) -> Any:
     """A config value converted for its ``kind`` (see :func:`param`); ValueError says why not.
 
     ``dims`` is the length of vectors (and rows less their time column).
     """
-    if kind == "float":
-        if not _is_number(value):
-            raise ValueError(f"must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"must be finite, got {value!r}")
-        return float(value)
-    if kind == "int":
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise ValueError(f"must be an integer, got {value!r}")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise ValueError(f"must be true or false, got {value!r}")
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise ValueError(f"must be a string, got {value!r}")
-        if choices and value not in choices:
-            names = " | ".join(f'"{c}"' for c in choices)
-            raise ValueError(f"must be one of {names}, got {value!r}")
-        return value
-    if kind == "vector":
-        if not isinstance(value, list) or not all(_is_number(v) for v in value):
-            raise ValueError(f"must be a list of {dims} numbers, got {value!r}")
-        if len(value) != dims:
-            raise ValueError(f"must have {dims} components (dims = {dims}), got {len(value)}")
-        if not all(math.isfinite(v) for v in value):
-            raise ValueError(f"must be finite, got {value!r}")
-        return [float(v) for v in value]
-    if kind == "rows":
-        if not isinstance(value, list) or not value:
-            raise ValueError(f"must be a non-empty list of rows [t, {dims} values], got {value!r}")
-        rows = []
-        for i, row in enumerate(value):
-            if not isinstance(row, list) or not all(_is_number(v) for v in row):
-                raise ValueError(f"row {i} must be a list of numbers, got {row!r}")
-            if len(row) != dims + 1:
-                raise ValueError(
-                    f"row {i} must have {dims + 1} numbers (t and {dims} "
-                    f"components), got {len(row)}"
-                )
-            if not all(math.isfinite(v) for v in row):
-                raise ValueError(f"row {i} must be finite, got {row!r}")
-            if rows and row[0] < rows[-1][0]:
-                raise ValueError(
-                    f"row {i}: times must not decrease, got {row[0]} after {rows[-1][0]}"
-                )
-            if row[0] < 0:
-                raise ValueError(f"row {i}: time must be >= 0, got {row[0]}")
-            rows.append([float(v) for v in row])
-        return rows
-    if kind == "table":
-        if not isinstance(value, dict):
-            raise ValueError(f"must be a table, got {value!r}")
-        return value
-    return value
+    convert = _COERCE.get(kind)
+    return value if convert is None else convert(value, dims, choices)
 
 
 class ParamError(ValueError):

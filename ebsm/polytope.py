@@ -149,37 +149,45 @@ def _polytope(x: Vec, A: np.ndarray, b: np.ndarray, tol: float, hint: Sequence[i
         if worst <= tol:
             return w[0], w[1], w[2], tuple(act), SOLVED
         a = [float(A[p, 0]), float(A[p, 1]), float(A[p, 2])]
-        bp = float(b[p])
-        u_p = 0.0
-        while True:
-            if normals:
-                r = _gram_apply(normals, [_dot(n, a) for n in normals])
-                if r is None:
-                    return w[0], w[1], w[2], tuple(act), EMPTY
-                z = [0.0, 0.0, 0.0] if len(normals) == 3 else _combine(a, r, normals)
-            else:
-                r = []
-                z = a
-            zz = _dot(z, z)
-            t_full = (_dot(a, w) - bp) / zz if zz > 1e-18 else math.inf
-            t_drop, j_drop = math.inf, -1
-            for j in range(len(r)):
-                if r[j] > 1e-15 and u[j] / r[j] < t_drop:
-                    t_drop, j_drop = u[j] / r[j], j
-            if math.isinf(t_full) and math.isinf(t_drop):
-                return w[0], w[1], w[2], tuple(act), EMPTY
-            if t_full <= t_drop:
-                w = [w[k] - t_full * z[k] for k in range(3)]
-                u = [u[j] - t_full * r[j] for j in range(len(r))] + [u_p + t_full]
-                act.append(p)
-                normals.append(a)
-                break
-            if zz > 1e-18:
-                w = [w[k] - t_drop * z[k] for k in range(3)]
-            u = [u[j] - t_drop * r[j] for j in range(len(r))]
-            u_p = u_p + t_drop
-            del u[j_drop], act[j_drop], normals[j_drop]
+        if not _take_row(w, u, act, normals, a, float(b[p]), p):
+            return w[0], w[1], w[2], tuple(act), EMPTY
     return w[0], w[1], w[2], tuple(act), EMPTY
+
+
+def _take_row(w: list[float], u: list[float], act: list[int], normals: list[list[float]],
+              a: list[float], bp: float, p: int) -> bool:
+    """Move ``w`` onto row ``p`` (normal ``a``, bound ``bp``) within the active rows' face,
+    dropping an active row whenever its multiplier in ``u`` would turn negative first (the
+    dual step); the lists are updated in place. False when no step exists (empty set)."""
+    u_p = 0.0
+    while True:
+        if normals:
+            r = _gram_apply(normals, [_dot(n, a) for n in normals])
+            if r is None:
+                return False
+            z = [0.0, 0.0, 0.0] if len(normals) == 3 else _combine(a, r, normals)
+        else:
+            r = []
+            z = a
+        zz = _dot(z, z)
+        t_full = (_dot(a, w) - bp) / zz if zz > 1e-18 else math.inf
+        t_drop, j_drop = math.inf, -1
+        for j in range(len(r)):
+            if r[j] > 1e-15 and u[j] / r[j] < t_drop:
+                t_drop, j_drop = u[j] / r[j], j
+        if math.isinf(t_full) and math.isinf(t_drop):
+            return False
+        if t_full <= t_drop:
+            w[:] = [w[k] - t_full * z[k] for k in range(3)]
+            u[:] = [u[j] - t_full * r[j] for j in range(len(r))] + [u_p + t_full]
+            act.append(p)
+            normals.append(a)
+            return True
+        if zz > 1e-18:
+            w[:] = [w[k] - t_drop * z[k] for k in range(3)]
+        u[:] = [u[j] - t_drop * r[j] for j in range(len(r))]
+        u_p = u_p + t_drop
+        del u[j_drop], act[j_drop], normals[j_drop]
 
 
 def _affine_root(x: Vec, A: np.ndarray, b: np.ndarray, act: Sequence[int], R: float,
@@ -263,14 +271,22 @@ def _polytope_ball(x: Vec, A: np.ndarray, b: np.ndarray, R: float, hint: Sequenc
         root = _affine_root(xs, A, b, act_s, R, lo, hi)
         s = root if root is not None and lo < root < hi else 0.5 * (lo + hi)
     if best is None:
-        z0, z1, z2, act0, outcome = _polytope((0.0, 0.0, 0.0), A, b, tol, (), work)
-        if outcome == OVER_BUDGET:
-            return z0, z1, z2, act0, OVER_BUDGET
-        if z0 * z0 + z1 * z1 + z2 * z2 > R * R * (1.0 + 1e-9):
-            return z0, z1, z2, (), EMPTY
-        best, best_act = [z0, z1, z2], act0
+        return _origin_in_ball(A, b, R, tol, work)
     v = _into_ball(best, R)
     return v[0], v[1], v[2], best_act, SOLVED
+
+
+def _origin_in_ball(A: np.ndarray, b: np.ndarray, R: float, tol: float,
+                    work: _Work) -> tuple[float, float, float, tuple[int, ...], int]:
+    """The fallback when no scaled command landed inside the ball: the projection of the
+    origin, if it lies within the ball (else the set is empty)."""
+    z0, z1, z2, act0, outcome = _polytope((0.0, 0.0, 0.0), A, b, tol, (), work)
+    if outcome == OVER_BUDGET:
+        return z0, z1, z2, act0, OVER_BUDGET
+    if z0 * z0 + z1 * z1 + z2 * z2 > R * R * (1.0 + 1e-9):
+        return z0, z1, z2, (), EMPTY
+    v = _into_ball([z0, z1, z2], R)
+    return v[0], v[1], v[2], act0, SOLVED
 
 
 def segment_reach(p: Vec, x: Vec, A: np.ndarray, b: np.ndarray) -> float:

@@ -12,7 +12,7 @@ import math
 import struct
 from typing import NamedTuple
 
-from firmware_iface.dbc import load_layouts
+from firmware_iface.dbc import MessageLayout, load_layouts
 
 LAYOUTS = load_layouts()
 _POS = LAYOUTS["DEVICE_STATE_POS"]
@@ -153,27 +153,24 @@ def encode_command(mode: Mode, values: tuple[float, float, float], counter: int,
                                                  _raw(y, lsb), _raw(z, lsb))
 
 
+def _pack_state(layout: MessageLayout, vector: tuple[float, float, float], lsb: float,
+                bits: int, counter: int) -> bytes:
+    """The payload of a device state frame: a saturated vector in ``lsb`` units, then its
+    status or button byte and the sample counter (both halves of a sample share the shape)."""
+    x, y, z = vector
+    return layout.codec.pack(_raw(x, lsb), _raw(y, lsb), _raw(z, lsb), bits & 0xFF,
+                             counter & 0xFF)
+
+
 def encode(message: Message, node_id: int) -> tuple[int, bytes]:
     """(CAN id, 8-byte payload) of a message for ``node_id``; values saturate at the range."""
     if isinstance(message, StatePosition):
-        x, y, z = message.position_m
-        data = _POS.codec.pack(
-            _raw(x, POSITION_LSB_M),
-            _raw(y, POSITION_LSB_M),
-            _raw(z, POSITION_LSB_M),
-            message.status & 0xFF,
-            message.counter & 0xFF,
-        )
+        data = _pack_state(_POS, message.position_m, POSITION_LSB_M, message.status,
+                           message.counter)
         return STATE_POS_ID + node_id, data
     if isinstance(message, StateForce):
-        x, y, z = message.force_n
-        data = _FORCE.codec.pack(
-            _raw(x, FORCE_LSB_N),
-            _raw(y, FORCE_LSB_N),
-            _raw(z, FORCE_LSB_N),
-            message.buttons & 0xFF,
-            message.counter & 0xFF,
-        )
+        data = _pack_state(_FORCE, message.force_n, FORCE_LSB_N, message.buttons,
+                           message.counter)
         return STATE_FORCE_ID + node_id, data
     if isinstance(message, Command):
         return encode_command(message.mode, message.values, message.counter, node_id)

@@ -1,7 +1,8 @@
 """The ``[link]`` config section and zenoh sessions made from it (SPEC §5, §7).
 
 Endpoints are zenoh locators such as ``tcp/127.0.0.1:7447`` or ``tls/vehicle.local:7447``;
-``listen`` and ``connect`` hold a comma-separated list of them. With TLS configured
+``listen`` and ``connect`` hold a comma-separated list of them (the config also takes a
+TOML array of strings). With TLS configured
 (``tls_root_ca``, ``tls_cert``, ``tls_key``) every endpoint must be a ``tls/`` one and both
 ends authenticate each other (mutual TLS): a peer without a certificate signed by the CA
 cannot connect, so it can neither read scans nor publish set points.
@@ -67,12 +68,13 @@ class LinkParams:
     )
     listen: str = param(
         "",
-        'comma-separated endpoints to listen on, e.g. "tcp/0.0.0.0:7447"; empty = listen on none',
-        endpoints_problem,
+        'endpoints to listen on, comma-separated or a list, e.g. "tcp/0.0.0.0:7447"; empty = '
+        "listen on none",
+        endpoints_problem, kind="endpoints",
     )
     connect: str = param(
-        "", 'comma-separated endpoints to connect to, e.g. "tcp/192.168.1.10:7447"',
-        endpoints_problem,
+        "", 'endpoints to connect to, comma-separated or a list, e.g. "tcp/192.168.1.10:7447"',
+        endpoints_problem, kind="endpoints",
     )
     vehicle: str = param("uav1", "vehicle id: the keys are {prefix}/{vehicle}/...", _key_chunk)
     prefix: str = param("ebsm", "key expression prefix", _key_prefix)

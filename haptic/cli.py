@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+import tomllib
+from collections.abc import Callable, Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
@@ -13,6 +15,22 @@ from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
 from haptic.output import CsvWriter
 from haptic.vehicle import VEHICLES
+
+DISTRIBUTION = "ebsm-haptics"
+PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
+
+
+def package_version() -> str:
+    """The installed version of the ``ebsm-haptics`` distribution, else the version in the
+    source tree's pyproject.toml (``unknown`` when neither is found)."""
+    try:
+        return version(DISTRIBUTION)
+    except PackageNotFoundError:
+        pass
+    try:
+        return str(tomllib.loads(PYPROJECT.read_text())["project"]["version"])
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        return "unknown"
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -132,25 +150,35 @@ def _files(args: argparse.Namespace, default_scenario: str | None = None) -> lis
     return files
 
 
+def _demo_config(args: argparse.Namespace) -> Config:
+    """The checked config of a simulated vehicle's command: its files, or the demo scene when
+    it is given none."""
+    return checked(load_all(_files(args) or _files(args, DEFAULT_SIM_SCENARIO)))
+
+
+def _print_summary(args: argparse.Namespace, summary: dict, line: Callable[[dict], str]) -> int:
+    """Print a run's summary, as JSON with ``--json`` or as ``line`` gives it; the exit code."""
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(line(summary))
+    return 0
+
+
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     from haptic.vehicle import run_vehicle
 
     cfg = checked(load_all(_files(args)))
     summary = run_vehicle(cfg, args.duration, args.listen, quiet=False,
                           sim=args.command == "vehicle-sim")
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    else:
-        print(_vehicle_line(summary))
-    return 0
+    return _print_summary(args, summary, _vehicle_line)
 
 
 def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
     from haptic.scenario import vehicle_scenario
     from sim_device.autopilot import DoubleOptions, run_autopilot_sim
 
-    files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
-    cfg = checked(load_all(files))
+    cfg = _demo_config(args)
     try:
         # its range sensor scans at the scenario's [scanner] rate (at most 50 Hz)
         ranges_hz = min(50.0, cfg.scanner.rate_hz) if cfg.scanner.rate_hz > 0 else 10.0
@@ -161,11 +189,7 @@ def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
                                     quiet=False)
     except OSError as exc:
         raise UserError(f"haptic autopilot-sim: cannot open {args.url}: {exc}") from None
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    else:
-        print(_summary_line(summary))
-    return 0
+    return _print_summary(args, summary, _summary_line)
 
 
 def _cmd_ros2_sim(args: argparse.Namespace) -> int:
@@ -175,8 +199,7 @@ def _cmd_ros2_sim(args: argparse.Namespace) -> int:
     from haptic.scenario import vehicle_scenario
     from sim_device.ros2_robot import RobotOptions, run_ros2_sim
 
-    files = _files(args) or _files(args, DEFAULT_SIM_SCENARIO)  # the demo scene when alone
-    cfg = checked(load_all(files))
+    cfg = _demo_config(args)
     r = cfg.ros2
     # by default it listens where the onboard node's [ros2] connect looks for rmw_zenohd
     listen = r.connect if args.listen is None else args.listen
@@ -197,11 +220,7 @@ def _cmd_ros2_sim(args: argparse.Namespace) -> int:
         reason = (str(exc).splitlines() or [repr(exc)])[0][:200]
         raise UserError(f"haptic ros2-sim: cannot open a zenoh session on {where}: "
                         f"{reason}") from None
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    else:
-        print(_summary_line(summary))
-    return 0
+    return _print_summary(args, summary, _summary_line)
 
 
 def _console_ui(args: argparse.Namespace, command: str) -> int:
@@ -262,11 +281,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       vehicle=args.vehicle)
     if args.serve_console:
         return 0
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_line(summary))
-    return 0
+    return _print_summary(args, summary, _summary_line)
 
 
 def _master_line(s: dict) -> str:
@@ -306,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Energy-based haptic teleoperation "
         "master: EBSM set point modulation and the E-DKB.",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("simulate", help="offline closed-loop simulation of a scenario")

@@ -108,6 +108,45 @@ def _section(cls: type, table: dict, source: str, section: str | None, dims: int
         raise ConfigError(f"{_where(source, section, exc.key)} {exc.reason}") from None
 
 
+def _world(table: dict, source: str, dims: int) -> World:
+    """The scene of ``[world]``: its ``[[world.obstacles]]`` tables."""
+    for key in table:
+        if key != "obstacles":
+            raise ConfigError(f"{source}: [world] {key} is not a known key (known: obstacles)")
+    obstacles = table.get("obstacles", [])
+    if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
+        raise ConfigError(f"{source}: [world] obstacles must be [[world.obstacles]] tables")
+    try:
+        return world_from_dicts(obstacles, dims)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: [world] {exc}") from None
+
+
+def _cross_section_problem(sections: dict[str, Any]) -> str | None:
+    """What the sections break together (each is valid alone), as ``[section] key reason``."""
+    operator = sections["operator"]
+    given = [k for k in OPERATOR_SCRIPTS if getattr(operator, k) is not None]
+    if len(given) > 1:
+        return (f"[operator] give exactly one of v_ref, hand_force, hand_target, got "
+                f"{', '.join(given)}")
+    ebsm = sections["ebsm"]
+    if ebsm.max_retreat_speed > ebsm.v_max:
+        return (f"[ebsm] max_retreat_speed must be <= v_max ({ebsm.v_max:g}), got "
+                f"{ebsm.max_retreat_speed:g}")
+    scanner = sections["scanner"]
+    if scanner.range_min >= scanner.range_max:
+        return (f"[scanner] range_min must be < range_max, got {scanner.range_min:g} >= "
+                f"{scanner.range_max:g}")
+    if scanner.rows > 1 and scanner.fov_el_deg <= 0.0:
+        return f"[scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
+    onboard = sections["onboard"]
+    if onboard.sensor_kind != onboard.autopilot:
+        return (f"[onboard] sensor = {onboard.sensor!r} needs autopilot = {onboard.sensor!r} "
+                f"(the simulated sensor needs the simulated vehicle, MAVLink ranges come from "
+                f"the MAVLink autopilot), got autopilot = {onboard.autopilot!r}")
+    return None
+
+
 def parse(data: dict, source: str = "<config>") -> Config:
     """A validated :class:`Config` from a decoded TOML document."""
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
@@ -125,47 +164,11 @@ def parse(data: dict, source: str = "<config>") -> Config:
         name: _section(cls, tables.get(name, {}), source, name, dims)
         for name, cls in SECTIONS.items()
     }
-    world_table = tables.get("world", {})
-    for key in world_table:
-        if key != "obstacles":
-            raise ConfigError(f"{source}: [world] {key} is not a known key (known: obstacles)")
-    obstacles = world_table.get("obstacles", [])
-    if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
-        raise ConfigError(f"{source}: [world] obstacles must be [[world.obstacles]] tables")
-    try:
-        world = world_from_dicts(obstacles, dims)
-    except ValueError as exc:
-        raise ConfigError(f"{source}: [world] {exc}") from None
-    operator = sections["operator"]
-    given = [k for k in OPERATOR_SCRIPTS if getattr(operator, k) is not None]
-    if len(given) > 1:
-        raise ConfigError(
-            f"{source}: [operator] give exactly one of v_ref, hand_force, "
-            f"hand_target, got {', '.join(given)}"
-        )
-    ebsm = sections["ebsm"]
-    if ebsm.max_retreat_speed > ebsm.v_max:
-        raise ConfigError(
-            f"{source}: [ebsm] max_retreat_speed must be <= v_max "
-            f"({ebsm.v_max:g}), got {ebsm.max_retreat_speed:g}"
-        )
-    scanner = sections["scanner"]
-    if scanner.range_min >= scanner.range_max:
-        raise ConfigError(
-            f"{source}: [scanner] range_min must be < range_max, got "
-            f"{scanner.range_min:g} >= {scanner.range_max:g}"
-        )
-    if scanner.rows > 1 and scanner.fov_el_deg <= 0.0:
-        raise ConfigError(
-            f"{source}: [scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
-        )
-    onboard = sections["onboard"]
-    if onboard.sensor_kind != onboard.autopilot:
-        raise ConfigError(
-            f"{source}: [onboard] sensor = {onboard.sensor!r} needs autopilot = "
-            f"{onboard.sensor!r} (the simulated sensor needs the simulated vehicle, MAVLink "
-            f"ranges come from the MAVLink autopilot), got autopilot = {onboard.autopilot!r}"
-        )
+    world = _world(tables.get("world", {}), source, dims)
+    problem = _cross_section_problem(sections)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
+    ebsm, scanner, operator = sections["ebsm"], sections["scanner"], sections["operator"]
     has_scenario = bool(set(tables) & {"world", "vehicle", "operator"}) or "duration" in top
     return Config(
         source,

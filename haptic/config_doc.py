@@ -26,6 +26,7 @@ _KIND_NAMES = {
     "vector": "list of `dims` numbers",
     "rows": "list of rows [t, then `dims` numbers], t not decreasing",
     "strings": "list of strings",
+    "endpoints": "string of comma-separated endpoints, or a list of strings",
     "table": "table",
 }
 _BOUNDS = {"at_most": "<=", "at_least": ">="}

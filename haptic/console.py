@@ -21,12 +21,15 @@ import numpy as np
 from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding, BindingType
-from textual.containers import Horizontal
+from textual.containers import Horizontal, VerticalScroll
 from textual.screen import ModalScreen
 from textual.widgets import Footer, Header, Static
 
-from haptic.console_draw import scan_view, workspace_view
+from ebsm import guard
+from haptic.console_draw import scan_panel, workspace_panel
+from haptic.console_keys import bindings, help_lines
 from haptic.console_link import ConsoleClient
+from haptic.loop import LoopState
 from haptic.processes import lower_priority
 
 REFRESH_S = 0.1
@@ -37,27 +40,35 @@ TUNE_STEP = 1.1
 STEER_STEPS = 12
 """The hand keys move the hand's target by the workspace radius over this many presses."""
 OK, WARN, BAD = "green", "yellow", "bold red"
+BANNERS: dict[LoopState, tuple[str, str]] = {
+    LoopState.OK: ("OK", OK),
+    LoopState.STALE_SCAN: ("STALE SCAN: zero set point", BAD),
+    LoopState.DEVICE_FAULT: ("DEVICE FAULT: forces off, zero set point", BAD),
+    LoopState.EXCEPTION: ("EXCEPTION: forces off, zero set point", BAD),
+    LoopState.ESTOP: ("E-STOP: forces off, zero set point (u releases)", "bold white on red"),
+}
+"""The banner's words and colour for each state of the loop (every one has its own)."""
+GUARD_STYLES: dict[str | None, str] = {
+    guard.FREE: OK, guard.MODULATED: OK, guard.DISCHARGE: WARN, guard.NO_SETPOINT: WARN,
+    guard.SENSOR_STALE: BAD,
+}
+"""The colour of each status of the onboard guard (``ebsm.guard.STATUSES``)."""
 
-HELP = """\
-[b]Keys[/b]
+HELP_WIDTH = 82
+"""Cells of the help screen's text: its box is 90 wide, less the border, the padding and a
+scroll bar (on a terminal too short for all of it)."""
+HELP_NOTES = ("Tunables are checked against the device's limits on the master; a refused value "
+              "leaves the old one in place and says why below. Colours: green fine, yellow "
+              "degraded, red fault.")
 
-  m            switch the rendering mode (admittance / impedance), if the device can
-  k / K        k_s down / up by 10 %   (m of deflection per m/s; ramped)
-  s / S        wall stiffness down / up by 10 %   (impedance; ramped)
-  d / D        wall damping down / up by 10 %   (impedance; ramped)
-  space        E-STOP: zero set point, forces off
-  u            release the e-stop: takes effect once the stick is back at centre,
-               then forces re-engage over the engage ramp
-  r            start / stop recording (MCAP; haptic plot draws it)
-  t            tare the force sensor (admittance; hands off the handle)
-  arrows       haptic sim: push the simulated hand forward / back / left / right
-  PgUp / PgDn  haptic sim: push it up / down (3-D)
-  0            haptic sim: bring the hand (and the stick) back to centre
-  ?            this help          q   quit (forces off, the master ends)
 
-Tunables are checked against the device's limits on the master; a refused value leaves
-the old one in place and says why below. Colours: green fine, yellow degraded, red fault.
-[dim]escape or ? closes this help[/dim]"""
+def help_text(width: int = HELP_WIDTH) -> Text:
+    """The help screen: the key table made from :data:`haptic.console_keys.KEYS` (as the
+    footer and the README's table are), then how tuning and the colours work."""
+    text = Text("Keys\n\n", "bold")
+    text.append_text(help_lines(width))
+    text.append("\n\n" + HELP_NOTES)
+    return text
 
 
 def _f(x: float | None, fmt: str = "+.3f", none: str = "—") -> str:
@@ -71,7 +82,7 @@ def _v(v: list[float | None] | None, dims: int = 3) -> str:
 
 
 class HelpScreen(ModalScreen[None]):
-    """The key reference."""
+    """The key reference, scrolling on a terminal too short for it."""
 
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding("escape", "dismiss", "close"),
@@ -79,7 +90,8 @@ class HelpScreen(ModalScreen[None]):
     ]
 
     def compose(self) -> ComposeResult:
-        yield Static(HELP, id="help-text")
+        with VerticalScroll(id="help-box"):
+            yield Static(help_text(), id="help-text")
 
 
 class ConsoleApp(App[dict | None]):
@@ -95,33 +107,11 @@ class ConsoleApp(App[dict | None]):
     #state { height: 1; content-align: center middle; text-style: bold; }
     #log { height: 4; border: round $primary-darken-3; padding: 0 1; }
     HelpScreen { align: center middle; }
-    #help-text { width: 90; height: auto; border: thick $accent; background: $surface;
-                 padding: 1 2; }
+    #help-box { width: 90; height: auto; max-height: 100%; border: thick $accent;
+                background: $surface; padding: 1 2; }
+    #help-text { height: auto; }
     """
-    BINDINGS: ClassVar[list[BindingType]] = [
-        Binding("m", "mode", "mode"),
-        Binding("k", "tune('k_s', -1)", "k_s-"),
-        Binding("K", "tune('k_s', 1)", "k_s+"),
-        Binding("s", "tune('stiffness', -1)", "stiff-", show=False),
-        Binding("S", "tune('stiffness', 1)", "stiff+"),
-        Binding("d", "tune('damping', -1)", "damp-", show=False),
-        Binding("D", "tune('damping', 1)", "damp+"),
-        Binding("space", "estop(True)", "E-STOP"),
-        Binding("u", "estop(False)", "release"),
-        Binding("r", "record", "rec"),
-        Binding("t", "tare", "tare", show=False),
-        Binding("up", "steer(0, 1)", "hand", show=False),
-        Binding("down", "steer(0, -1)", show=False),
-        Binding("left", "steer(1, 1)", show=False),
-        Binding("right", "steer(1, -1)", show=False),
-        Binding("pageup", "steer(2, 1)", show=False),
-        Binding("pagedown", "steer(2, -1)", show=False),
-        Binding("0", "centre_hand", show=False),
-        Binding("question_mark", "help", "help"),
-        Binding("q", "quit_console", "quit"),
-        Binding("ctrl+c", "quit_console", show=False, priority=True),
-        Binding("ctrl+q", "quit_console", show=False, priority=True),
-    ]
+    BINDINGS: ClassVar[list[BindingType]] = bindings()
 
     def __init__(self, client: ConsoleClient, quit_after_s: float | None = None,
                  exit_with_master: bool = False) -> None:
@@ -201,14 +191,16 @@ class ConsoleApp(App[dict | None]):
         hello = self.hello
         snap = tele["snapshot"]
         ws = float(hello["workspace_radius_m"])
+        v_max = hello.get("v_max_mps")
         for wid, horizontal in (("top", True), ("side", False)):
             widget = self.panels[wid]
             if widget.display:
                 size = widget.content_size
-                widget.update(workspace_view(tele, ws, size.width, size.height, horizontal))
+                widget.update(workspace_panel(tele, ws, size.width, size.height, horizontal,
+                                              v_max))
         scan = self.panels["scan"]
         size = scan.content_size
-        scan.update(scan_view(tele, float(hello["d_sf_m"]), size.width, size.height))
+        scan.update(scan_panel(tele, float(hello["d_sf_m"]), size.width, size.height))
         self.panels["state"].update(self.state_text(tele))
         self.panels["setpoint"].update(self.setpoint_text(snap))
         self.panels["render"].update(self.render_text(snap, tele))
@@ -217,16 +209,12 @@ class ConsoleApp(App[dict | None]):
     def state_text(self, tele: dict[str, Any]) -> Text:
         """The banner: the loop's state in its colour."""
         snap = tele["snapshot"]
-        state = snap["state"]
-        words = {"ok": "OK", "stale_scan": "STALE SCAN: zero set point",
-                 "device_fault": "DEVICE FAULT: forces off, zero set point",
-                 "exception": "EXCEPTION: forces off, zero set point",
-                 "estop": "E-STOP: forces off, zero set point (u releases)"}
-        if state == "estop" and snap.get("estop_release_pending"):
-            words["estop"] = "E-STOP released: centre the stick to resume"
+        state = LoopState(snap["state"])
+        words, style = BANNERS[state]
+        if state is LoopState.ESTOP and snap.get("estop_release_pending"):
+            words = "E-STOP released: centre the stick to resume"
         text = Text()
-        text.append(words.get(state, state.upper()),
-                    OK if state == "ok" else ("bold white on red" if state == "estop" else BAD))
+        text.append(words, style)
         if snap.get("degraded"):
             text.append("   DEGRADED LOOP", "bold black on yellow")
         vehicle = snap.get("vehicle") or {}
@@ -255,11 +243,8 @@ class ConsoleApp(App[dict | None]):
         v = snap.get("vehicle") or {}
         t.append(f"clearance {_f(v.get('clearance_m'), '.3f')} m  "
                  f"least {_f(v.get('min_clearance_m'), '.3f')} m\n")
-        guard = v.get("guard")
-        t.append(f"onboard guard {guard or '—'}  v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
-                 f"nearest {_f(v.get('nearest_m'), '.2f')} m",
-                 BAD if guard == "sensor_stale" else (WARN if guard in ("discharge",
-                                                                         "no_setpoint") else OK))
+        t.append(f"onboard v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
+                 f"nearest {_f(v.get('nearest_m'), '.2f')} m")
         return t
 
     def render_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
@@ -311,7 +296,7 @@ class ConsoleApp(App[dict | None]):
                          f"{'flies our set points' if flying else 'NOT flying our set points'}"
                          "\n", OK if flying else WARN)
         age = snap.get("scan_age_s")
-        stale = snap["state"] == "stale_scan"
+        stale = snap["state"] == LoopState.STALE_SCAN.value
         t.append(f"scan age {_f(None if age is None else age * 1e3, '.0f')} ms  "
                  f"scans {link['scans'] if link else '—'}",
                  BAD if stale or age is None else OK)

@@ -132,8 +132,9 @@ def _target_m(target: Any, workspace_radius_m: float) -> list[float]:
 
 @dataclasses.dataclass
 class ConsoleActions:
-    """What the console's commands do on the master (the app provides them): each returns
-    the text of its reply, and raises ``ValueError`` with a one-line reason when refused."""
+    """What the console's commands do on the master (:class:`haptic.session.MasterSession`
+    provides them): each returns the text of its reply, and raises ``ValueError`` (its
+    ``Refused``) with a one-line reason when refused."""
 
     set_mode: Callable[[str], str]
     tune: Callable[[str, float | None, float | None], str]
@@ -141,6 +142,7 @@ class ConsoleActions:
     record: Callable[[], str]
     recording: Callable[[], str | None]
     quit: Callable[[], None]
+    tare: Callable[[], str]
     steer: Callable[[list[float] | None], str] | None = None
     recording_error: Callable[[], str | None] = lambda: None
 
@@ -237,7 +239,7 @@ class ConsoleServer:
                 self.sent += 1
 
     def _k_s(self) -> float:
-        return self.loop.gains().k_s
+        return self.loop.tunables.gains().k_s
 
     def _message(self, parts: dict[str, Any]) -> dict[str, Any]:
         return {
@@ -289,8 +291,7 @@ class ConsoleServer:
         if name == "ready":
             return "console ready"
         if name == "tare":
-            self.loop.tare()
-            return "force sensor zeroed at the next tick (hands off the handle)"
+            return a.tare()
         if name == "quit":
             self._quit = True
             a.quit()

@@ -47,11 +47,13 @@ import zenoh
 from ebsm.boundary import Boundary, build_boundary
 from ebsm.budget import OverBudgetError
 from ebsm.params import EbsmParams
+from ebsm.vec3 import vec3
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
 from haptic.builder import BoundaryBuilder, Built
 from haptic.loop import BoundaryMailbox, LoopState, Setpoint
 from haptic.telemetry import attach_views
+from haptic.tunables import Refused
 
 CONTROL_RENEW_S = 1.0
 CONTROL_TIMEOUT_S = 0.5
@@ -82,7 +84,6 @@ class LinkCounters:
     scans: int = 0
     states: int = 0
     dropped: int = 0
-    stale_events: int = 0
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
@@ -92,23 +93,17 @@ def setpoint_flags(sp: Setpoint) -> int:
     return flags | (int(vm.SetpointFlag.MODULATED) if sp.modulated else 0)
 
 
-def _vec3(v: np.ndarray) -> tuple[float, float, float]:
-    a = np.zeros(3)
-    flat = np.asarray(v, dtype=float).reshape(-1)[:3]
-    a[: flat.size] = flat
-    return (float(a[0]), float(a[1]), float(a[2]))
-
-
 Tunables = Callable[[], dict[str, Any]]
-OnSet = Callable[[str, Any], str | None]
+OnSet = Callable[[str, Any], object]
+"""Apply one tunable; raises :class:`haptic.tunables.Refused` when it will not."""
 
 
 class MasterLink:
     """The master's end of the vehicle link; use as a context manager (or ``start``/``close``).
 
     ``ebsm`` builds the boundaries; ``tunables`` (current values) and ``on_set`` (apply one,
-    returning an error or None) serve the parameter queryable, declared when ``tunables`` is
-    given. ``clock`` (s) stamps received scans for the loop's staleness check. With
+    raising :class:`~haptic.tunables.Refused`) serve the parameter queryable, declared when
+    ``tunables`` is given. ``clock`` (s) stamps received scans for the loop's staleness check. With
     ``in_loop`` the link starts no threads of its own: its owner calls :meth:`service` in the
     slack of its real-time loop, so no other Python thread competes with the loop for the GIL
     (zenoh's callbacks only copy bytes), and its scans are built in a builder process.
@@ -156,7 +151,15 @@ class MasterLink:
         self._state: tuple[vm.StateMessage, float] | None = None
         self._last_rx = -math.inf
         self._last_scan_rx = -math.inf
-        self._scan_stale = True
+        self._init_control()
+        self._session: zenoh.Session | None = None
+        self._closing = contextlib.ExitStack()
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._publisher: Any = None
+
+    def _init_control(self) -> None:
+        """The state of the control arbitration and of what the vehicle told of itself."""
         self._vehicle_alive = False
         self._control = Control.PENDING
         self._grant: tuple[int, bytes] | None = None
@@ -171,11 +174,6 @@ class MasterLink:
         self._vehicle_asked = -math.inf
         self._ask_at = 0.0
         self._asked_at = -math.inf
-        self._session: zenoh.Session | None = None
-        self._closing = contextlib.ExitStack()
-        self._entities: list[Any] = []
-        self._threads: list[threading.Thread] = []
-        self._publisher: Any = None
 
     def __enter__(self) -> MasterLink:
         self.start()
@@ -311,7 +309,6 @@ class MasterLink:
                 "p50": lat[0],
                 "p99": lat[1],
             },
-            "stale_events": c.stale_events,
             "control": self._control.value,
             "control_refused_reason": self._refused,
             "ebsm_differences": self.ebsm_differences,
@@ -381,7 +378,6 @@ class MasterLink:
         self.counters.scans += 1
         self._last_scan_rx = received_s
         self._last_rx = max(self._last_rx, received_s)
-        self._scan_stale = False
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         now = self.clock()
@@ -465,7 +461,7 @@ class MasterLink:
         if grant is None:
             return
         msg = vm.SetpointMessage(
-            time.monotonic_ns(), self._seq, self.master_id, _vec3(v_star), _vec3(v_ref), flags,
+            time.monotonic_ns(), self._seq, self.master_id, vec3(v_star), vec3(v_ref), flags,
             grant[0],
         )
         self._seq += 1
@@ -477,10 +473,6 @@ class MasterLink:
         self.counters.setpoints_sent += 1
 
     def _housekeeping(self) -> None:
-        now = self.clock()
-        if not self._scan_stale and now - self._last_scan_rx >= self.ebsm.scan_timeout:
-            self._scan_stale = True
-            self.counters.stale_events += 1
         mono = time.monotonic()
         session = self._session
         if session is None or self._control is Control.REFUSED:
@@ -592,7 +584,8 @@ class MasterLink:
             return {"ok": False, "error": "parameters are read-only here"}
         errors = []
         for name, value in request.items():
-            err = self._on_set(str(name), value)
-            if err:
-                errors.append(f"{name} {err}")
+            try:
+                self._on_set(str(name), value)
+            except Refused as exc:
+                errors.append(f"{name} {exc}")
         return {"ok": True} if not errors else {"ok": False, "error": "; ".join(errors)}

@@ -22,7 +22,7 @@ from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
 from ebsm.vec3 import ZERO, Vec3, norm, planar
 from firmware_iface.can_protocol import Mode, Status
-from firmware_iface.device import Device, DeviceState
+from firmware_iface.device import Device, DeviceHealth, DeviceState
 from firmware_iface.realtime import (
     TickStats,
     gc_out_of_ticks,
@@ -30,10 +30,10 @@ from firmware_iface.realtime import (
     run_fixed_rate,
     spin_s,
 )
-from haptic.filters import Ramp
 from haptic.machine import CHECK_TICKS, WARMUP_TICKS, MachineCheck, machine_check
 from haptic.params import HapticParams
-from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer, Rendered, Renderer
+from haptic.render import RENDERERS, Gains, Rendered, Renderer
+from haptic.tunables import Tunables
 
 GIL_SWITCH_S = 0.0002
 """While the loop runs, another Python thread holding the GIL must yield it within this (the
@@ -107,6 +107,29 @@ class LoopCounters:
     max_penetration_m: float = 0.0
 
 
+class LoopView(NamedTuple):
+    """What the loop last published, as one frozen record (:meth:`HapticLoop.view`): read
+    from the loop's own thread (its slack), so it needs no lock; what the telemetry frame is
+    made of. ``scan_stamp_s`` is when the newest boundary arrived (None before any)."""
+
+    setpoint: Setpoint | None
+    state: LoopState
+    degraded: bool
+    release_pending: bool
+    mode: str
+    shape: str
+    gains: Gains
+    rendered: Rendered | None
+    counters: LoopCounters
+    rate_hz: float
+    lateness_us: tuple[float, float]
+    overruns: int
+    device_ok: bool
+    device_health: DeviceHealth
+    device_state: DeviceState | None
+    scan_stamp_s: float | None
+
+
 class HapticLoop:
     """One device, one renderer, one boundary mailbox; ``tick(now)`` runs a cycle."""
 
@@ -133,10 +156,8 @@ class HapticLoop:
         self.last: Rendered | None = None
         self.setpoint: Setpoint | None = None
         self.stats = TickStats(1.0 / haptic.rate_hz)
-        self._ramps = {
-            k: Ramp(getattr(haptic, k), haptic.param_ramp_s)
-            for k in ("k_s", "stiffness", "damping")
-        }
+        self.tunables = Tunables(haptic, ebsm, device.spec)
+        """The live tunables: their ramps and the one path that validates a change."""
         self._estop = False
         self.release_pending = False
         """True after an e-stop release until the stick is back at centre (see :meth:`estop`)."""
@@ -151,11 +172,9 @@ class HapticLoop:
         self.renderer = self._renderer(self.mode)
 
     def _renderer(self, mode: str) -> Renderer:
-        if mode == "admittance":
-            renderer = AdmittanceRenderer(self.haptic, self.device.spec, self.dims)
-            renderer.tare_n = self.tare_n
-            return renderer
-        return GodObjectRenderer(self.haptic, self.device.spec, self.dims)
+        renderer = RENDERERS[mode](self.haptic, self.device.spec, self.dims)
+        renderer.tare(self.tare_n)
+        return renderer
 
     def set_mode(self, mode: str) -> None:
         """Switch between admittance and impedance; forces re-engage safely. The force
@@ -167,20 +186,6 @@ class HapticLoop:
         self._tare_request = False
         self.renderer = self._renderer(mode)
         self._needs_reset = True
-
-    def set_gain(self, name: str, value: float) -> None:
-        """Ramp a tunable (``k_s``, ``stiffness``, ``damping``) to a new value (validated by
-        the caller against the device limits)."""
-        self._ramps[name].set(value)
-
-    def gain_target(self, name: str) -> float:
-        """The value a tunable ramps toward (its current value once reached)."""
-        return self._ramps[name].target
-
-    def gains(self) -> Gains:
-        """The tunables as they stand this tick."""
-        r = self._ramps
-        return Gains(r["k_s"].value, r["stiffness"].value, r["damping"].value)
 
     def estop(self, engaged: bool = True) -> None:
         """Emergency stop: zero set point, forces off. A release takes effect once the stick
@@ -221,55 +226,72 @@ class HapticLoop:
             return True
         return bool(state.status & _UNTRUSTED)
 
+    # -- real-time section: the tick and everything it calls run at rate_hz on the loop's
+    # thread; nothing here blocks, takes a lock or builds more than the tick's own tuples.
+
     def _tick(self, now: float) -> Setpoint:
-        dt = 1.0 / self.haptic.rate_hz
+        """One haptic cycle in four steps: read the device, see whether anything stops the
+        tick, take the boundary, render and write the command."""
         self.counters.ticks += 1
         state = self.device.poll(now)
-        for r in self._ramps.values():
-            r.step(dt)
-        if self._estop:
-            if self.release_pending and state is not None and self._centred(state):
-                self._estop = self.release_pending = False
-                self._needs_reset = True
-            else:
-                return self._safe(now, LoopState.ESTOP)
-        if self._device_fault(state):
-            self.counters.device_fault_ticks += 1
-            self._needs_reset = True
-            return self._safe(now, LoopState.DEVICE_FAULT)
-        latest = self.mailbox.latest()
-        fresh = latest is not None and now - latest[1] < self.ebsm.scan_timeout
-        boundary = latest[0] if fresh and latest is not None else self.collapsed
-        loop_state = LoopState.OK if fresh else LoopState.STALE_SCAN
-        if not fresh:
-            if latest is None:
-                self.counters.waiting_ticks += 1
-            else:
-                self.counters.stale_ticks += 1
-                if self.state is not LoopState.STALE_SCAN:
-                    self.counters.stale_events += 1
+        self.tunables.step(1.0 / self.haptic.rate_hz)
+        stopped = self._stopped(state)
+        if stopped is not None or state is None:
+            return self._safe(now, stopped or LoopState.DEVICE_FAULT)
+        boundary, fresh = self._boundary(now)
         try:
             rendered = self._render(state, boundary)
         except Exception:
             self.counters.exceptions += 1
             self._needs_reset = True
             return self._safe(now, LoopState.EXCEPTION)
+        self._write(rendered)
+        v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else ZERO
+        return self._emit(now, v_star, rendered.v_ref_mps,
+                          LoopState.OK if fresh else LoopState.STALE_SCAN,
+                          rendered.modulation.modulated)
+
+    def _stopped(self, state: DeviceState | None) -> LoopState | None:
+        """What stops this tick with forces off: the e-stop (until a release finds the stick
+        at centre) or a device fault; None when the tick may render."""
+        if self._estop:
+            if not (self.release_pending and state is not None and self._centred(state)):
+                return LoopState.ESTOP
+            self._estop = self.release_pending = False
+            self._needs_reset = True
+        if self._device_fault(state):
+            self.counters.device_fault_ticks += 1
+            self._needs_reset = True
+            return LoopState.DEVICE_FAULT
+        return None
+
+    def _boundary(self, now: float) -> tuple[Boundary, bool]:
+        """The boundary to render and whether it is fresh: the newest scan's, or the
+        collapsed one (zero set point) before the first scan and once it is stale."""
+        latest = self.mailbox.latest()
+        if latest is not None and now - latest[1] < self.ebsm.scan_timeout:
+            return latest[0], True
+        if latest is None:
+            self.counters.waiting_ticks += 1
+        else:
+            self.counters.stale_ticks += 1
+            if self.state is not LoopState.STALE_SCAN:
+                self.counters.stale_events += 1
+        return self.collapsed, False
+
+    def _write(self, rendered: Rendered) -> None:
+        """Send the tick's command to the device and keep what it rendered."""
         self.device.send(rendered.mode, rendered.command)
         self.last = rendered
-        self.counters.max_penetration_m = max(
-            self.counters.max_penetration_m, rendered.penetration_m
-        )
+        c = self.counters
+        c.max_penetration_m = max(c.max_penetration_m, rendered.penetration_m)
         if rendered.mode is Mode.FORCE:
-            self.counters.max_force_n = max(self.counters.max_force_n, norm(rendered.command))
-        v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else ZERO
-        return self._emit(
-            now, v_star, rendered.v_ref_mps, loop_state, rendered.modulation.modulated
-        )
+            c.max_force_n = max(c.max_force_n, norm(rendered.command))
 
     def _centred(self, state: DeviceState) -> bool:
         """True when the handle is within ``RELEASE_CENTRE_FRACTION`` of full deflection
         (``k_s v_max``) of the centre."""
-        reach = self.gains().k_s * self.ebsm.v_max
+        reach = self.tunables.gains().k_s * self.ebsm.v_max
         return norm(planar(state.position_m, self.dims)) <= RELEASE_CENTRE_FRACTION * reach
 
     def _render(self, state: DeviceState, boundary: Boundary) -> Rendered:
@@ -278,11 +300,10 @@ class HapticLoop:
         if self._needs_reset:
             renderer.reset(handle)
             self._needs_reset = False
-        if self._tare_request and isinstance(renderer, AdmittanceRenderer):
-            renderer.tare(force)
+        if self._tare_request and renderer.tare(force):
             self.tare_n = force
             self._tare_request = False
-        return renderer.step(handle, force, boundary, self.gains())
+        return renderer.step(handle, force, boundary, self.tunables.gains())
 
     def _safe(self, now: float, state: LoopState) -> Setpoint:
         """Forces off and a zero set point (even when the device itself is what failed)."""
@@ -299,6 +320,21 @@ class HapticLoop:
         if self.on_setpoint is not None:
             self.on_setpoint(sp)
         return sp
+
+    # -- end of the real-time section: what follows runs in the slack or on other threads.
+
+    def view(self) -> LoopView:
+        """The loop as it stands, frozen (counters and device health copied)."""
+        latest = self.mailbox.latest()
+        sp = self.setpoint
+        device = self.device
+        return LoopView(
+            sp, sp.state if sp is not None else self.state, self.degraded,
+            self.release_pending, self.mode, self.ebsm.shape, self.tunables.gains(), self.last,
+            dataclasses.replace(self.counters), self.stats.recent_rate_hz(),
+            self.stats.recent_lateness_us(), self.stats.overruns, device.ok,
+            dataclasses.replace(device.health), device.state,
+            None if latest is None else latest[1])
 
     @property
     def degraded(self) -> bool:

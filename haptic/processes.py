@@ -1,16 +1,24 @@
-"""The master's helper processes: ending them (the simulated joystick, the simulated vehicle,
-the master under a console) so that none outlives its parent, and keeping them behind the loop
-for the CPU."""
+"""The master's helper processes: starting them (the simulated joystick, the builder, the
+recording's writer), ending them so that none outlives its parent (the simulated vehicle, the
+master under a console), and keeping them behind the loop for the CPU."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
+import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 
+from firmware_iface.lines import LineWriter
 from firmware_iface.realtime import AUTO_PRIORITY, realtime_permitted
+from haptic.errors import UserError
+
+JOYSTICK_START_S = 30.0
+"""How long the simulated joystick may take to open its port and say where it is."""
 
 HELPER_NICE = 10
 """The console, the boundary builder and the recording's writer lower their own CPU priority by
@@ -59,3 +67,45 @@ def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def free_tcp_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def console_fds() -> tuple[int, int]:
+    """The console's pipe, taken off stdin and stdout (duplicated), with stdout then pointing
+    at stderr: a stray print can no longer corrupt the protocol."""
+    rx, tx = os.dup(sys.stdin.fileno()), os.dup(sys.stdout.fileno())
+    sys.stdout.flush()
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    return rx, tx
+
+
+@contextlib.contextmanager
+def joystick_process(files: list[str], link_path: str,
+                     steer: bool = False) -> Iterator[tuple[str, LineWriter | None]]:
+    """``haptic device emulate`` (serial protocol on a pseudo-terminal) as a child process with
+    the scenario's scripted hand, or with ``steer`` a hand steered through the yielded writer
+    (its stdin); yields the port's path and that writer, always ends and reaps the process."""
+    args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", "serial",
+            "--link", link_path, *(["--steer"] if steer else [])]
+    for f in files:
+        args += ["--config", f]
+    proc = subprocess.Popen(args, stdin=subprocess.PIPE if steer else subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], JOYSTICK_START_S)
+        path = proc.stdout.readline().strip() if ready else ""
+        if not path:
+            raise UserError(f"the simulated joystick did not start: {proc.stderr.read()[-200:]}")
+        yield path, None if proc.stdin is None else LineWriter(proc.stdin.fileno())
+    finally:
+        interrupt_and_reap(proc, 3.0)
+        for stream in (proc.stdin, proc.stdout, proc.stderr):
+            if stream is not None:
+                with contextlib.suppress(OSError):
+                    stream.close()

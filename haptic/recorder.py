@@ -49,7 +49,9 @@ from typing import Any
 import numpy as np
 
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
+from haptic import frame
 from haptic.errors import UserError
+from haptic.frame import RENDER_FIELDS, SETPOINT_FIELDS, json_schema
 from haptic.output import encode_json
 from haptic.processes import lower_priority, spawn_piped
 from haptic.telemetry import SCAN_BINS
@@ -63,12 +65,13 @@ SESSION_METADATA = "session"
 
 # The schemas keep to what Foxglove's JSON-schema reader takes: one type name per field
 # ("object" with "properties", "array" with typed "items", number, integer, boolean, string);
-# a field that is unknown at a moment is null in the message, which it shows as empty.
+# a field that is unknown at a moment is null in the message, which it shows as empty. Those of
+# the telemetry frame are derived from its declaration (haptic.frame); the boundary's outline
+# and the scan's points are declared here.
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
-_BOOL = {"type": "boolean"}
-_STR = {"type": "string"}
 _VEC = {"type": "array", "items": {"type": "number"}}
+_STR = {"type": "string"}
 
 
 def _obj(title: str | None = None, **props: dict) -> dict[str, Any]:
@@ -80,47 +83,27 @@ def _obj(title: str | None = None, **props: dict) -> dict[str, Any]:
 
 
 _T = {"type": "number", "description": "s, the master's clock"}
-_GAINS = _obj(k_s=_NUM, stiffness=_NUM, damping=_NUM)
-_ENERGIES = _obj(E_p=_NUM, E_k_hat=_NUM, E_d=_NUM)
-_LOOP = _obj(rate_hz=_NUM, period_error_us_p99=_NUM, period_error_us_max=_NUM, overruns=_INT,
-             ticks=_INT, stale_ticks=_INT, exceptions=_INT)
-_HEALTH = _obj(
-    connected=_BOOL, ok=_BOOL, frames_ok=_INT, frames_bad=_INT, lost=_INT, faults=_INT,
-    watchdog_trips=_INT, position_m=_VEC, sensed_force_n=_VEC, status=_INT, buttons=_INT,
-)
-_STRS = {"type": "array", "items": {"type": "string"}}
-_LINK = dict(
-    up=_BOOL, vehicle_alive=_BOOL, control=_STR, scans=_INT, states=_INT, setpoints=_INT,
-    dropped=_INT, latency_us_p50=_NUM, latency_us_p99=_NUM, ebsm_differences=_STRS,
-)
-_VEHICLE = dict(
-    min_clearance_m=_NUM, clearance_m=_NUM, state_age_s=_NUM, position=_VEC, guard=_STR,
-    v_cmd=_VEC, nearest_m=_NUM, autopilot=_STR, autopilot_mode=_STR, armed=_BOOL,
-    sensor_stale=_BOOL, offboard=_BOOL, autopilot_alive=_BOOL,
-)
-_RENDER = dict(
-    command_mode=_STR, handle_m=_VEC, proxy_m=_VEC, command=_VEC, force_n=_VEC, gain=_NUM,
-    penetration_m=_NUM, modulation_status=_STR,
-)
-_SETPOINT = dict(v_ref=_VEC, v_star=_VEC, state=_STR, modulated=_BOOL)
+_TELEMETRY = json_schema(frame.TelemetryFrame)["properties"]
+
+
+def _with_t(title: str, props: dict[str, Any]) -> dict[str, Any]:
+    return _obj(title, t=_T, **{k: v for k, v in props.items() if k != "t"})
+
 
 SCHEMAS: dict[str, dict[str, Any]] = {
-    "/telemetry": _obj(
-        "haptic.Telemetry", t=_T, degraded=_BOOL, estop_release_pending=_BOOL, mode=_STR,
-        shape=_STR, gains=_GAINS, energies=_ENERGIES, scan_age_s=_NUM, loop=_LOOP, device=_HEALTH,
-        link=_obj(**_LINK), vehicle=_obj(**_VEHICLE),
-        **_RENDER, **_SETPOINT,
-    ),
+    "/telemetry": json_schema(frame.TelemetryFrame, "haptic.Telemetry"),
     "/boundary": _obj(
         "haptic.BoundaryOutline", t=_T, shape=_STR, k_s=_NUM, n=_INT, bearing_deg=_VEC,
         extent_m=_VEC, radius_m=_NUM, d_sf_m=_NUM, v_max_mps=_NUM, rows=_INT, rejected=_INT,
         nearest=_obj(lambda_m=_NUM, bearing=_VEC, azimuth_rad=_NUM),
     ),
     "/scan": _obj("haptic.Scan", t=_T, azimuth_rad=_VEC, range_m=_VEC),
-    "/setpoint": _obj("haptic.Setpoint", t=_T, **_SETPOINT),
-    "/device": _obj("haptic.Device", t=_T, mode=_STR, **_RENDER, health=_HEALTH),
-    "/link": _obj("haptic.Link", t=_T, **_LINK),
-    "/vehicle": _obj("haptic.Vehicle", t=_T, **_VEHICLE),
+    "/setpoint": _with_t("haptic.Setpoint", {k: _TELEMETRY[k] for k in SETPOINT_FIELDS}),
+    "/device": _with_t("haptic.Device", {"mode": _TELEMETRY["mode"]}
+                       | {k: _TELEMETRY[k] for k in RENDER_FIELDS}
+                       | {"health": json_schema(frame.DeviceHealth)}),
+    "/link": _with_t("haptic.Link", json_schema(frame.LinkHealth)["properties"]),
+    "/vehicle": _with_t("haptic.Vehicle", json_schema(frame.Vehicle)["properties"]),
 }
 JSON_CHANNELS = tuple(SCHEMAS)
 """The JSON channels (what :mod:`haptic.plot` reads)."""
@@ -149,9 +132,9 @@ def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
     t = snapshot["t"]
     out: dict[str, dict] = {
         "/telemetry": snapshot,
-        "/setpoint": {"t": t} | {k: snapshot.get(k) for k in _SETPOINT},
+        "/setpoint": {"t": t} | {k: snapshot.get(k) for k in SETPOINT_FIELDS},
         "/device": {"t": t, "mode": snapshot.get("mode")}
-        | {k: snapshot.get(k) for k in _RENDER}
+        | {k: snapshot.get(k) for k in RENDER_FIELDS}
         | {"health": snapshot.get("device")},
     }
     if outline is not None:

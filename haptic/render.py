@@ -6,6 +6,10 @@ boundary, once per tick, and gives the device command and the set point. The set
 comes from ``ebsm.modulation`` (one source of truth for the math): admittance sends
 ``xi_ref / k_s = v*(xi / k_s)``, impedance ``p / k_s = v*(xi / k_s)``. Vectors are 3-tuples of
 plain floats (``ebsm.vec3``): this is the 1 kHz path.
+
+Real-time section: every ``reset``, ``tare`` and ``step`` here runs inside the loop's tick
+(``HapticLoop._tick``); none may block, log or allocate beyond its tuples. Each renderer owns
+its projection's warm start (``hint``, the active rows of its last tick).
 """
 
 from __future__ import annotations
@@ -71,6 +75,11 @@ class Renderer(ABC):
     def reset(self, handle_m: Vec3) -> None:
         """Restart from the device's handle position with forces off (engage again)."""
 
+    def tare(self, raw_force_n: Vec3) -> bool:
+        """Take ``raw_force_n`` as the force sensor's zero; False when this rendering reads
+        no force (impedance), so there is nothing to zero."""
+        return False
+
     @abstractmethod
     def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
         """One tick: the device's handle position and sensed force in, a command out."""
@@ -101,10 +110,11 @@ class AdmittanceRenderer(Renderer):
         self.xi_dot: Vec3 = ZERO
         self.command: Vec3 = ZERO
 
-    def tare(self, raw_force_n: Vec3) -> None:
+    def tare(self, raw_force_n: Vec3) -> bool:
         """Take the current reading as zero force (at start and on request)."""
         self.tare_n = raw_force_n
         self.filter.reset()
+        return True
 
     def reset(self, handle_m: Vec3) -> None:
         self.xi = planar(handle_m, self.dims)
@@ -204,3 +214,7 @@ class GodObjectRenderer(Renderer):
         return Rendered(mode, self.force, setpoint, v_ref, xi, proxy, self.force, depth, gain,
                         mod)
 
+
+RENDERERS: dict[str, type[Renderer]] = {"admittance": AdmittanceRenderer,
+                                        "impedance": GodObjectRenderer}
+"""The renderer of each ``[haptic] mode``."""

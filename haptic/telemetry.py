@@ -25,22 +25,22 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ebsm.boundary import Boundary, radial_bounds_mps
+from ebsm.boundary import Boundary
+from ebsm.extent import extent_mps
 from ebsm.geometry import TWO_PI, azimuth_elevation
+from ebsm.vec3 import vec3
 from firmware_iface import vehicle_messages as vm
-from haptic.loop import HapticLoop
+from haptic import frame
+from haptic.frame import Vec, num
+from haptic.loop import HapticLoop, LoopView
+from haptic.render import Rendered
 
 LATENCY_REFRESH_S = 1.0
 """The link's latency percentiles (a partition of its last 1024 samples) are taken at most this
 often, s; the counters are read at every snapshot."""
 _HAS_CLEARANCE = int(vm.StateFlag.HAS_CLEARANCE)
 _HAS_POSITION = int(vm.StateFlag.HAS_POSITION)
-_SENSOR_STALE = int(vm.StateFlag.SENSOR_STALE)
-_OFFBOARD = int(vm.StateFlag.OFFBOARD)
-_AUTOPILOT_ALIVE = int(vm.StateFlag.AUTOPILOT_ALIVE)
 
-_FACING = 1e-12
-"""Rows whose normal makes ``a.u`` below this with a display bearing do not bound it."""
 
 
 class LinkLike(Protocol):
@@ -65,7 +65,7 @@ class LinkLike(Protocol):
 
 
 class ViewLike(Protocol):
-    """What a snapshot reads of the vehicle view (:class:`haptic.app.VehicleView`)."""
+    """What a snapshot reads of the vehicle view (:class:`haptic.session.VehicleView`)."""
 
     def as_dict(self) -> dict: ...
 
@@ -75,27 +75,12 @@ _latency: weakref.WeakKeyDictionary[Any, tuple[float, float | None, float | None
 )
 
 
-def _num(x: Any) -> float | None:
-    """A finite float, or None (JSON has no NaN or infinity)."""
-    v = float(x)
-    return v if math.isfinite(v) else None
-
-
-def _vec(v: Any) -> list[float | None] | None:
-    """A vector as a JSON list of 3 numbers (a 2-vector gets z = 0), or None."""
+def _vec(v: Any) -> Vec | None:
+    """A vector as a frame's list of 3 numbers (a 2-vector gets z = 0), or None."""
     if v is None:
         return None
-    if isinstance(v, tuple) and len(v) == 3:  # the loop's plain-float vectors
-        out = [float(v[0]), float(v[1]), float(v[2])]
-        if math.isfinite(out[0] + out[1] + out[2]):
-            return out
-        return [_num(x) for x in out]
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.size == 2:
-        a = np.array([a[0], a[1], 0.0])
-    if np.isfinite(a).all():
-        return a.tolist()
-    return [_num(x) for x in a]
+    x, y, z = vec3(v)
+    return [x, y, z] if math.isfinite(x + y + z) else [num(x), num(y), num(z)]
 
 
 def _link_latency(link: LinkLike) -> tuple[float | None, float | None]:
@@ -105,146 +90,116 @@ def _link_latency(link: LinkLike) -> tuple[float | None, float | None]:
     if cached is not None and wall - cached[0] < LATENCY_REFRESH_S:
         return cached[1], cached[2]
     p50, p99 = link.latency_us()
-    p50 = None if p50 is None else _num(p50)
-    p99 = None if p99 is None else _num(p99)
+    p50 = None if p50 is None else num(p50)
+    p99 = None if p99 is None else num(p99)
     _latency[link] = (wall, p50, p99)
     return p50, p99
 
 
-def _link(link: LinkLike) -> dict[str, Any]:
+def link_health(link: LinkLike) -> frame.LinkHealth:
     """The link's health: up, counters, latency (us), control."""
     c = link.counters
     p50, p99 = _link_latency(link)
     control = link.control
-    return {
-        "up": bool(link.link_up),
-        "vehicle_alive": bool(link.vehicle_alive),
-        "control": getattr(control, "value", str(control)),
-        "scans": int(c.scans),
-        "states": int(c.states),
-        "setpoints": int(c.setpoints_sent),
-        "dropped": int(c.dropped),
-        "latency_us_p50": p50,
-        "latency_us_p99": p99,
-        "ebsm_differences": list(getattr(link, "ebsm_differences", ())),
-    }
+    return frame.LinkHealth(
+        up=bool(link.link_up), vehicle_alive=bool(link.vehicle_alive),
+        control=getattr(control, "value", str(control)), scans=int(c.scans),
+        states=int(c.states), setpoints=int(c.setpoints_sent), dropped=int(c.dropped),
+        latency_us_p50=p50, latency_us_p99=p99,
+        ebsm_differences=list(getattr(link, "ebsm_differences", ())))
 
 
-def _vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> dict[str, Any]:
+def _from_state_message(state: vm.StateMessage) -> dict[str, Any]:
+    """The vehicle fields declared as read from the state message or its flags."""
+    out: dict[str, Any] = {}
+    flags = int(state.flags)
+    for f in dataclasses.fields(frame.Vehicle):
+        if "flag" in f.metadata:
+            out[f.name] = bool(flags & f.metadata["flag"])
+        elif "state" in f.metadata:
+            value = getattr(state, f.metadata["state"] or f.name)
+            out[f.name] = (value if isinstance(value, str) else
+                           _vec(value) if isinstance(value, tuple) else num(value))
+    return out
+
+
+def vehicle(view: ViewLike | None, link: LinkLike | None, now_s: float) -> frame.Vehicle:
     """The vehicle as the master saw it: least clearance so far and position (the view), the
-    newest state's own clearance (m) and its age (s) when a link is given."""
-    out: dict[str, Any] = {"min_clearance_m": None, "position": None}
+    newest state's own fields, clearance (m) and age (s) when a link is given."""
+    out: dict[str, Any] = {"sensor_stale": False, "offboard": False, "autopilot_alive": False}
     if view is not None:
-        out |= view.as_dict()
-        pos = out.get("position")
-        out["position"] = None if pos is None else _vec(pos)
-        mc = out.get("min_clearance_m")
-        out["min_clearance_m"] = None if mc is None else _num(mc)
-    out |= dict.fromkeys(("clearance_m", "state_age_s", "guard", "v_cmd", "nearest_m",
-                          "autopilot", "autopilot_mode", "armed"))
-    out |= {"sensor_stale": False, "offboard": False, "autopilot_alive": False}
+        seen = view.as_dict()
+        out["position"] = _vec(seen.get("position"))
+        mc = seen.get("min_clearance_m")
+        out["min_clearance_m"] = None if mc is None else num(mc)
     latest = link.latest_state() if link is not None else None
     if latest is not None:
         state, received_s = latest
-        out["state_age_s"] = _num(now_s - received_s)
+        out["state_age_s"] = num(now_s - received_s)
         flags = int(state.flags)
         if flags & _HAS_CLEARANCE:
-            out["clearance_m"] = _num(state.clearance_m)
-        if out["position"] is None and flags & _HAS_POSITION:
+            out["clearance_m"] = num(state.clearance_m)
+        if out.get("position") is None and flags & _HAS_POSITION:
             out["position"] = _vec(state.position)
-        out |= {
-            "guard": state.guard, "v_cmd": _vec(state.v_cmd), "nearest_m": _num(state.nearest_m),
-            "autopilot": state.autopilot, "autopilot_mode": state.mode,
-            "armed": None if state.armed == vm.ARMED_UNKNOWN else bool(state.armed),
-            "sensor_stale": bool(flags & _SENSOR_STALE),
-            "offboard": bool(flags & _OFFBOARD),
-            "autopilot_alive": bool(flags & _AUTOPILOT_ALIVE),
-        }
-    return out
+        out |= _from_state_message(state)
+        out["armed"] = None if state.armed == vm.ARMED_UNKNOWN else bool(state.armed)
+    return frame.Vehicle(**out)
 
 
-def snapshot(
-    loop: HapticLoop,
-    link: LinkLike | None = None,
-    view: ViewLike | None = None,
-    *,
-    now_s: float | None = None,
-) -> dict[str, Any]:
-    """One moment of the master as a JSON-ready dict (SI units, time ``t`` in s on the loop's
-    clock, ``now_s`` or the loop's clock when omitted); ``link`` and ``vehicle`` only when a
-    link or a view is given."""
-    t = loop.clock() if now_s is None else now_s
-    sp = loop.setpoint
-    rendered = loop.last
-    gains = loop.gains()
-    device = loop.device
-    health = device.health
-    raw = device.state
-    latest = loop.mailbox.latest()
-    stats = loop.stats
-    err_p99, err_max = stats.recent_lateness_us()
-    out: dict[str, Any] = {
-        "t": float(t),
-        "state": (sp.state if sp is not None else loop.state).value,
-        "degraded": bool(loop.degraded),
-        "estop_release_pending": bool(loop.release_pending),
-        "mode": loop.mode,
-        "shape": loop.ebsm.shape,
-        "gains": {"k_s": gains.k_s, "stiffness": gains.stiffness, "damping": gains.damping},
-        "command_mode": None,
-        "handle_m": None,
-        "proxy_m": None,
-        "command": None,
-        "force_n": None,
-        "gain": None,
-        "penetration_m": None,
-        "modulation_status": None,
-        "v_ref": _vec(sp.v_ref) if sp is not None else None,
-        "v_star": _vec(sp.v_star) if sp is not None else None,
-        "modulated": bool(sp.modulated) if sp is not None else False,
-        "energies": {"E_p": None, "E_k_hat": None, "E_d": None},
-        "scan_age_s": None if latest is None else _num(t - latest[1]),
-        "loop": {
-            "rate_hz": _num(stats.recent_rate_hz()),
-            "period_error_us_p99": _num(err_p99),
-            "period_error_us_max": _num(err_max),
-            "overruns": int(stats.overruns),
-            "ticks": int(loop.counters.ticks),
-            "stale_ticks": int(loop.counters.stale_ticks),
-            "exceptions": int(loop.counters.exceptions),
-        },
-        "device": {
-            "connected": bool(health.connected),
-            "ok": bool(device.ok),
-            "frames_ok": int(health.frames_ok),
-            "frames_bad": int(health.frames_bad),
-            "lost": int(health.lost),
-            "faults": int(health.faults),
-            "watchdog_trips": int(health.watchdog_trips),
-            "position_m": None if raw is None else _vec(raw.position_m),
-            "sensed_force_n": None if raw is None else _vec(raw.force_n),
-            "status": None if raw is None else int(raw.status),
-            "buttons": None if raw is None else int(raw.buttons),
-        },
-    }
-    if rendered is not None:
-        m = rendered.modulation
-        out |= {
-            "command_mode": rendered.mode.name.lower(),
-            "handle_m": _vec(rendered.handle_m),
-            "proxy_m": _vec(rendered.proxy_m),
-            "command": _vec(rendered.command),
-            "force_n": _vec(rendered.force_n),
-            "gain": _num(rendered.gain),
-            "penetration_m": _num(rendered.penetration_m),
+def _rendered(r: Rendered | None) -> dict[str, Any]:
+    """The frame's fields of one tick's rendering (none before the first)."""
+    if r is None:
+        return {"energies": frame.Energies()}
+    m = r.modulation
+    return {"command_mode": r.mode.name.lower(), "handle_m": _vec(r.handle_m),
+            "proxy_m": _vec(r.proxy_m), "command": _vec(r.command), "force_n": _vec(r.force_n),
+            "gain": num(r.gain), "penetration_m": num(r.penetration_m),
             "modulation_status": m.status,
-            "energies": {"E_p": _num(m.e_p), "E_k_hat": _num(m.e_k_hat), "E_d": _num(m.e_d)},
-        }
-    if link is not None:
-        out["link"] = _link(link)
-    if link is not None or view is not None:
-        out["vehicle"] = _vehicle(view, link, t)
-    return out
+            "energies": frame.Energies(num(m.e_p), num(m.e_k_hat), num(m.e_d))}
+
+
+def _device(v: LoopView) -> frame.DeviceHealth:
+    h, raw = v.device_health, v.device_state
+    return frame.DeviceHealth(
+        connected=bool(h.connected), ok=bool(v.device_ok), frames_ok=int(h.frames_ok),
+        frames_bad=int(h.frames_bad), lost=int(h.lost), faults=int(h.faults),
+        watchdog_trips=int(h.watchdog_trips),
+        position_m=None if raw is None else _vec(raw.position_m),
+        sensed_force_n=None if raw is None else _vec(raw.force_n),
+        status=None if raw is None else int(raw.status),
+        buttons=None if raw is None else int(raw.buttons))
+
+
+def telemetry_frame(loop: HapticLoop, link: LinkLike | None = None,
+                    view: ViewLike | None = None, *, now_s: float | None = None
+                    ) -> frame.TelemetryFrame:
+    """One moment of the master (time ``t`` in s on the loop's clock, ``now_s`` or the
+    loop's clock when omitted); ``link`` and ``vehicle`` only when a link or a view is
+    given."""
+    t = loop.clock() if now_s is None else now_s
+    v = loop.view()
+    sp, c = v.setpoint, v.counters
+    return frame.TelemetryFrame(
+        t=float(t), state=v.state.value, degraded=bool(v.degraded),
+        estop_release_pending=bool(v.release_pending), mode=v.mode, shape=v.shape,
+        gains=frame.Gains(v.gains.k_s, v.gains.stiffness, v.gains.damping),
+        v_ref=_vec(sp.v_ref) if sp is not None else None,
+        v_star=_vec(sp.v_star) if sp is not None else None,
+        modulated=bool(sp.modulated) if sp is not None else False,
+        scan_age_s=None if v.scan_stamp_s is None else num(t - v.scan_stamp_s),
+        loop=frame.LoopHealth(num(v.rate_hz), num(v.lateness_us[0]), num(v.lateness_us[1]),
+                              int(v.overruns), int(c.ticks), int(c.stale_ticks),
+                              int(c.exceptions)),
+        device=_device(v),
+        link=None if link is None else link_health(link),
+        vehicle=None if link is None and view is None else vehicle(view, link, t),
+        **_rendered(v.rendered))
+
+
+def snapshot(loop: HapticLoop, link: LinkLike | None = None, view: ViewLike | None = None,
+             *, now_s: float | None = None) -> dict[str, Any]:
+    """:func:`telemetry_frame` as its JSON-ready message (:func:`haptic.frame.as_message`)."""
+    return frame.as_message(telemetry_frame(loop, link, view, now_s=now_s))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -268,68 +223,12 @@ def display_bearings(n: int) -> DisplayBearings:
     return DisplayBearings([360.0 * k / n for k in range(n)], u, az)
 
 
-def _radial_horizontal(boundary: Boundary, az: np.ndarray) -> np.ndarray:
-    """``b(u)`` of the radial table for horizontal directions of azimuths ``az``, m/s: the
-    lookup of :func:`ebsm.boundary.radial_bounds_mps` on the one row that holds elevation 0,
-    by bisection instead of a comparison with every edge."""
-    table = boundary.radial
-    radius = boundary.radius_mps
-    j = 0
-    if not table.planar:
-        el = table.el_edges
-        if not el[0] <= 0.0 <= el[-1]:
-            return np.full(az.shape, radius)
-        j = min(max(int(np.searchsorted(el, 0.0, side="right")) - 1, 0), el.size - 2)
-    edges = table.az_edges[j]
-    a0 = edges[0]
-    col = np.searchsorted(edges[1:] - a0, (az - a0) % TWO_PI, side="right")
-    col = np.minimum(col, table.bounds_mps.shape[1] - 1)
-    return np.minimum(table.bounds_mps[j, col], radius)
-
-
-def _halfspace_extent(boundary: Boundary, u: np.ndarray) -> np.ndarray:
-    """``max t`` with ``t u`` in ``V`` along unit directions ``u`` (K, 3), m/s, not yet capped:
-    ``min b_i / (a_i.u)`` over the rows facing ``u``. Rows with ``b_i > 0`` bound it by
-    ``1 / max (a_i / b_i).u`` (one product, no division of a K x M array); the few with
-    ``b_i <= 0`` (inside ``d_sf``) are taken row by row."""
-    a, b = boundary.normals, boundary.bounds_mps
-    t = np.full(u.shape[0], np.inf)
-    pos = b > 0.0
-    if pos.any():
-        s = (u @ (a[pos] / b[pos, None]).T).max(axis=1)
-        with np.errstate(divide="ignore"):
-            t = np.where(s > 0.0, 1.0 / s, np.inf)
-    if not pos.all():
-        c = u @ a[~pos].T
-        ratio = np.full(c.shape, np.inf)
-        facing = c > _FACING
-        ratio[facing] = np.broadcast_to(b[~pos], c.shape)[facing] / c[facing]
-        t = np.minimum(t, ratio.min(axis=1))
-    return t
-
-
-def _extent_mps(boundary: Boundary, u: np.ndarray, azimuth_rad: np.ndarray | None = None
-                ) -> np.ndarray:
-    """``max t`` with ``t u`` in ``V`` along unit directions ``u`` (K, 3), m/s, within
-    ``[-r, r]`` (``r`` the boundary's radius): halfspace by the rows, radial by the table
-    (``azimuth_rad`` given: horizontal directions, looked up by bisection)."""
-    radius = boundary.radius_mps
-    if boundary.params.shape == "radial":
-        t = (_radial_horizontal(boundary, azimuth_rad) if azimuth_rad is not None
-             else radial_bounds_mps(boundary.radial, u, radius))
-    elif boundary.normals.shape[0]:
-        t = _halfspace_extent(boundary, u)
-    else:
-        t = np.full(u.shape[0], radius)
-    return np.clip(t, -radius, radius)
-
-
 def outline_extent_m(boundary: Boundary, k_s: float, bearings: DisplayBearings) -> np.ndarray:
     """E-DKB extent along horizontal display bearings, metres of joystick deflection, within
     ``[-k_s r, k_s r]`` (``r`` the boundary's radius): halfspace ``max t`` with ``t u`` in
     ``k_s V``; radial ``k_s b(u)``; negative where the origin itself is outside (inside
     ``d_sf``)."""
-    return k_s * _extent_mps(boundary, bearings.u, bearings.azimuth_rad)
+    return k_s * extent_mps(boundary, bearings.u)
 
 
 OUTLINE_BEARINGS = 72
@@ -362,8 +261,8 @@ def boundary_views(boundary: Boundary) -> BoundaryViews:
     bearings = display_bearings(OUTLINE_BEARINGS)
     side = None
     if not boundary.radial.planar:
-        side = _extent_mps(boundary, _side_bearings(OUTLINE_BEARINGS))
-    return BoundaryViews(_extent_mps(boundary, bearings.u, bearings.azimuth_rad), side,
+        side = extent_mps(boundary, _side_bearings(OUTLINE_BEARINGS))
+    return BoundaryViews(extent_mps(boundary, bearings.u), side,
                          _scan_points(boundary, SCAN_BINS))
 
 
@@ -387,9 +286,9 @@ def boundary_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS
     evenly spaced horizontal bearings (degrees from body x, counter-clockwise), with the
     scan's nearest return; JSON-ready."""
     bearings = display_bearings(n)
-    extent_mps = (views_of(boundary).outline_mps if n == OUTLINE_BEARINGS
-                  else _extent_mps(boundary, bearings.u, bearings.azimuth_rad))
-    extent = np.round(k_s * extent_mps, 7)
+    reach_mps = (views_of(boundary).outline_mps if n == OUTLINE_BEARINGS
+                 else extent_mps(boundary, bearings.u))
+    extent = np.round(k_s * reach_mps, 7)
     lam = boundary.nearest_lambda_m
     bearing = boundary.nearest_bearing
     finite = math.isfinite(lam)
@@ -419,7 +318,7 @@ def side_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS) -> d
     deflection) along ``n`` bearings from body x toward body z (degrees); JSON-ready."""
     side = views_of(boundary).side_mps if n == OUTLINE_BEARINGS else None
     if side is None:
-        side = _extent_mps(boundary, _side_bearings(n))
+        side = extent_mps(boundary, _side_bearings(n))
     extent = np.round(k_s * side, 7)
     return {"n": n, "bearing_deg": [360.0 * k / n for k in range(n)],
             "extent_m": extent.tolist(), "radius_m": float(k_s * boundary.radius_mps)}

@@ -26,6 +26,7 @@ from onboard.adapters import AutopilotAdapter, SensorAdapter
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
 from onboard.sim import SimVehicle
+from sim_device.pacing import STOP_SIGNALS, stopped_by_signals
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 READY_TIMEOUT_S = 30.0
@@ -53,19 +54,10 @@ def master_link(link: LinkParams, connect: str | None = None) -> LinkParams:
     return _side(link, "connect", connect)
 
 
-@contextlib.contextmanager
-def signals_stop(stop: threading.Event) -> Iterator[None]:
+def signals_stop(stop: threading.Event) -> contextlib.AbstractContextManager[None]:
     """SIGINT, SIGTERM and SIGHUP (the terminal closed) set ``stop`` (main thread only) for
     the duration of the block."""
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return stopped_by_signals(stop.set, (*STOP_SIGNALS, signal.SIGHUP))
 
 
 def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> OnboardNode:

@@ -18,6 +18,13 @@ import numpy as np
 from ebsm.scan import Scan
 
 ARMED_UNKNOWN = 2
+REOPEN_S = 1.0
+"""Seconds between two tries to open a connection that failed or was lost."""
+
+
+def count(table: dict[str, int], reason: str, n: int = 1) -> None:
+    """Add ``n`` to the count of ``reason`` in ``table`` (the adapters' counters by reason)."""
+    table[reason] = table.get(reason, 0) + n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +77,33 @@ class Adapter(ABC):
         """The run summary of SPEC §6 when the adapter knows the truth (a simulated world),
         else empty."""
         return {}
+
+
+class ReopeningAdapter(Adapter):
+    """An adapter on a connection that may fail or drop: :meth:`_reconnecting` opens it again
+    every ``REOPEN_S`` while it is down, and a failing close is counted in ``counts``."""
+
+    counts: dict[str, int]
+    _reopen_at: float = 0.0
+
+    def _reconnecting(self, handle: Any, now_s: float) -> bool:
+        """True while ``handle`` (its connection or session) is down, None; then :meth:`open`
+        is tried again when the last try is ``REOPEN_S`` old (called from poll)."""
+        if handle is not None:
+            return False
+        if now_s >= self._reopen_at:
+            self._reopen_at = now_s + REOPEN_S
+            self.open()
+        return True
+
+    def _close_counted(self, handle: Any) -> None:
+        """Close ``handle`` (a connection or a session; None: nothing), counting a failure
+        as ``close failures`` instead of raising it."""
+        if handle is not None:
+            try:
+                handle.close()
+            except Exception:
+                count(self.counts, "close failures")
 
 
 class SensorAdapter(Adapter):

@@ -42,22 +42,19 @@ from onboard.adapters import (
     AutopilotAdapter,
     AutopilotStatus,
     Reading,
+    ReopeningAdapter,
     SensorAdapter,
 )
+from onboard.adapters import count as _count
 from onboard.params import MavlinkParams
 
 STREAM_BEFORE_MODE_S = 1.0
 MODE_RETRY_S = 2.0
 HEARTBEAT_PERIOD_S = 1.0
-REOPEN_S = 1.0
 NOT_AUTOPILOTS = (6, 18)  # MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER
 
 
-def _count(table: dict[str, int], reason: str) -> None:
-    table[reason] = table.get(reason, 0) + 1
-
-
-class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
+class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
     """A flight controller on a pymavlink connection; ``ranges_in`` when the node's ranges
     come from it (``[onboard] sensor = "mavlink"``)."""
 
@@ -96,7 +93,6 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
         self._scan_s = 0.0
         self._seq = -1
         self._out_scan: Scan | None = None
-        self._reopen_at = 0.0
 
     def open(self) -> None:
         """Open the connection (a serial device or a socket; errors retry in :meth:`poll`)."""
@@ -116,20 +112,13 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
             with contextlib.suppress(Exception):
                 self._send_setpoint(self.clock())
         self.conn = None
-        if conn is not None:
-            try:
-                conn.close()
-            except Exception:
-                _count(self.counts, "close failures")
+        self._close_counted(conn)
 
     # --- receiving ------------------------------------------------------------------------
 
     def poll(self, now_s: float, dt_s: float) -> None:
         self._now = now_s
-        if self.conn is None:
-            if now_s >= self._reopen_at:
-                self._reopen_at = now_s + REOPEN_S
-                self.open()
+        if self._reconnecting(self.conn, now_s):
             return
         try:
             for msg in ml.drain(self.conn, self.params.max_messages_per_step):
@@ -141,9 +130,13 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
                     self._new_scan(ring, now_s)
             self._send_due(now_s)
         except (OSError, ConnectionError) as exc:
-            self._note = f"link lost: {exc}"
-            _count(self.counts, "link errors")
-            self.close()
+            self._link_lost(exc)
+
+    def _link_lost(self, exc: Exception) -> None:
+        """The connection broke: note and count it and close (:meth:`poll` reopens it)."""
+        self._note = f"link lost: {exc}"
+        _count(self.counts, "link errors")
+        self.close()
 
     def _handle(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
@@ -348,9 +341,7 @@ class MavlinkVehicle(SensorAdapter, AutopilotAdapter):
         try:
             self._send_setpoint(now_s)
         except (OSError, ConnectionError) as exc:
-            self._note = f"link lost: {exc}"
-            _count(self.counts, "link errors")
-            self.close()
+            self._link_lost(exc)
 
     def ranges_out(self, scan: Scan, now_s: float) -> None:
         if not self.ranges_in:

@@ -35,20 +35,17 @@ from onboard.adapters import (
     AutopilotAdapter,
     AutopilotStatus,
     Reading,
+    ReopeningAdapter,
     SensorAdapter,
+    count,
 )
 from onboard.ros2_params import Ros2Params
 
 SCAN_RING = 8
 """Samples the scan ring holds; more between two polls and the oldest are dropped."""
-REOPEN_S = 1.0
 MAX_TRACKED_PUBLISHERS = 64
 """Publisher gids whose sequence numbers are followed (a flood of forged gids stays bounded)."""
 NODE_ID, SUBSCRIPTION_ID, PUBLISHER_ID = 0, 1, 2
-
-
-def _count(table: dict[str, int], reason: str, n: int = 1) -> None:
-    table[reason] = table.get(reason, 0) + n
 
 
 def zenoh_config(params: Ros2Params) -> zenoh.Config:
@@ -62,7 +59,7 @@ def zenoh_config(params: Ros2Params) -> zenoh.Config:
     return cfg
 
 
-class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
+class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
     """A ROS 2 robot over rmw_zenoh: LaserScans in (``sensor``) and the guarded velocity out
     (``autopilot``); one object may play both roles or either one."""
 
@@ -98,7 +95,6 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
         self._now = clock()
         self._matched = False
         self._note = ""
-        self._reopen_at = 0.0
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -109,7 +105,7 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
             session = zenoh.open(zenoh_config(self.params))
         except zenoh.ZError as exc:
             self._note = f"cannot open the zenoh session: {exc}".splitlines()[0]
-            _count(self.counts, "open failures")
+            count(self.counts, "open failures")
             return
         self._session = session
         try:
@@ -153,20 +149,13 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
                 e.undeclare()
         self._entities, self._sub, self._pub = [], None, None
         session, self._session = self._session, None
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                _count(self.counts, "close failures")
+        self._close_counted(session)
 
     # --- receiving ------------------------------------------------------------------------
 
     def poll(self, now_s: float, dt_s: float) -> None:
         self._now = now_s
-        if self._session is None:
-            if now_s >= self._reopen_at:
-                self._reopen_at = now_s + REOPEN_S
-                self.open()
+        if self._reconnecting(self._session, now_s):
             return
         if self._pub is not None:
             self._matched = bool(self._pub.matching_status.matching)
@@ -180,28 +169,28 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
             if scan is not None:
                 newest = scan
         if taken == SCAN_RING:
-            _count(self.counts, "ring full at poll")
+            count(self.counts, "ring full at poll")
         if newest is not None:
             self._scan, self._scan_s = newest, now_s
             self._seq += 1
-            _count(self.counts, "scans")
+            count(self.counts, "scans")
 
     def _take(self, sample: zenoh.Sample) -> Scan | None:
         """The scan of one sample, None (and the reason counted) when it has none."""
         if str(sample.key_expr).rsplit("/", 1)[-1] not in self._scan_hashes:
-            _count(self.rejected, "type hash differs")
+            count(self.rejected, "type hash differs")
             return None
         att = sample.attachment
         try:
             a = rz.decode_attachment(None if att is None else att.to_bytes())
         except rz.WireError as exc:
-            _count(self.rejected, str(exc))
+            count(self.rejected, str(exc))
             return None
         self._follow(a)
         try:
             return rz.scan_from_message(rz.decode_laser_scan(sample.payload.to_bytes()))
         except rz.WireError as exc:
-            _count(self.rejected, str(exc))
+            count(self.rejected, str(exc))
             return None
 
     def _follow(self, a: rz.Attachment) -> None:
@@ -210,9 +199,9 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
         last = self._last_seq.pop(a.gid, None)
         if last is not None:
             if a.sequence_number > last + 1:
-                _count(self.counts, "dropped", a.sequence_number - last - 1)
+                count(self.counts, "dropped", a.sequence_number - last - 1)
             elif a.sequence_number <= last:
-                _count(self.counts, "sequence restarted")
+                count(self.counts, "sequence restarted")
         elif len(self._last_seq) >= MAX_TRACKED_PUBLISHERS:
             self._last_seq.pop(next(iter(self._last_seq)))
         self._last_seq[a.gid] = a.sequence_number
@@ -250,13 +239,13 @@ class Ros2Vehicle(SensorAdapter, AutopilotAdapter):
         v = np.asarray(v_body_mps, dtype=float).reshape(3)
         if not np.all(np.isfinite(v)):
             v = np.zeros(3)
-            _count(self.counts, "zero sent: command not finite")
+            count(self.counts, "zero sent: command not finite")
         try:
             self._publish(v)
         except zenoh.ZError:
-            _count(self.counts, "publish failures")
+            count(self.counts, "publish failures")
             return
-        _count(self.counts, "commands sent")
+        count(self.counts, "commands sent")
 
     def status(self) -> AutopilotStatus:
         """Kind ``ros2``; alive while scans are fresh (or, without the sensor role, while a

@@ -35,14 +35,15 @@ class Ros2Params:
 
     connect: str = param(
         "tcp/127.0.0.1:7447",
-        "comma-separated zenoh endpoints to connect to (the rmw_zenohd router by default); "
-        "with listen empty the adapter is a zenoh client of it, else a peer",
-        endpoints_problem,
+        "zenoh endpoints to connect to, comma-separated or a list (the rmw_zenohd router by "
+        "default); with listen empty the adapter is a zenoh client of it, else a peer",
+        endpoints_problem, kind="endpoints",
     )
     listen: str = param(
-        "", 'comma-separated endpoints to listen on as a zenoh peer (e.g. "tcp/0.0.0.0:0", so '
-        "ROS peers reach us directly as rmw_zenoh's peers do); empty = client mode",
-        endpoints_problem,
+        "", 'endpoints to listen on as a zenoh peer, comma-separated or a list (e.g. '
+        '"tcp/0.0.0.0:0", so ROS peers reach us directly as '
+        "rmw_zenoh's peers do); empty = client mode",
+        endpoints_problem, kind="endpoints",
     )
     domain_id: int = param(0, "ROS_DOMAIN_ID (the first chunk of every key)", at_least(0),
                            at_most(DOMAIN_ID_MAX))

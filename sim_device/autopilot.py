@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import sys
 import threading
 import time
@@ -59,7 +58,7 @@ from firmware_iface.mavlink_ranges import (
     scan_from_obstacle_distance,
 )
 from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
-from sim_device.pacing import PaceCounters, run_paced
+from sim_device.pacing import PaceCounters, run_paced, run_ready, stopped_by_signals
 from sim_device.summary import RunTracker
 
 FLAVOURS = ("px4", "ardupilot")
@@ -350,12 +349,8 @@ class AutopilotDouble:
         o = self.options
         self._conn = ml.connect(self.url, o.sysid, o.compid, o.baud, self.key)
         try:
-            self.ready.set()
-            if on_ready is not None:
-                on_ready()
-            self._loop(duration_s)
+            run_ready(self.ready, on_ready, lambda: self._loop(duration_s))
         finally:
-            self.ready.clear()
             conn, self._conn = self._conn, None
             conn.close()
         with self._lock:
@@ -851,17 +846,10 @@ def run_autopilot_sim(flavour: str, scenario: Scenario, url: str = DEFAULT_URL,
     ``autopilot-sim: ready, <flavour> on <url>`` to stderr once the connection is open
     (unless ``quiet``) and returns the summary of :meth:`AutopilotDouble.run`."""
     double = AutopilotDouble(flavour, scenario, url, options)
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda _signum, _frame: double.stop())
 
     def ready() -> None:
         if not quiet:
             print(f"autopilot-sim: ready, {flavour} on {url}", file=sys.stderr, flush=True)
 
-    try:
+    with stopped_by_signals(double.stop):
         return double.run(duration_s, on_ready=ready)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)

@@ -76,6 +76,36 @@ kept, never ``duration / dt`` rows allocated up front."""
 RowSink = Callable[[np.ndarray], None]
 
 
+class Trace:
+    """A run's trace of ``steps`` rows, filled a chunk of ``TRACE_CHUNK_ROWS`` at a time:
+    each full chunk goes to ``on_rows`` and, with ``keep``, into what :meth:`kept` returns."""
+
+    def __init__(self, steps: int, on_rows: RowSink | None, keep: bool) -> None:
+        self.steps = steps
+        self.on_rows = on_rows
+        self.keep = keep
+        self._chunk = np.zeros((min(steps, TRACE_CHUNK_ROWS), len(COLUMNS)))
+        self._kept: list[np.ndarray] = []
+
+    def row(self, k: int) -> np.ndarray:
+        """The row of step ``k``, to fill."""
+        return self._chunk[k % TRACE_CHUNK_ROWS]
+
+    def filled(self, k: int) -> None:
+        """Step ``k``'s row is complete: hand the chunk on when it is full or the run ends."""
+        if (k + 1) % TRACE_CHUNK_ROWS and k + 1 != self.steps:
+            return
+        rows = self._chunk[: k % TRACE_CHUNK_ROWS + 1]
+        if self.on_rows is not None:
+            self.on_rows(rows)
+        if self.keep:
+            self._kept.append(rows.copy())
+
+    def kept(self) -> np.ndarray:
+        """Every row kept (none without ``keep``)."""
+        return np.concatenate(self._kept) if self._kept else np.zeros((0, len(COLUMNS)))
+
+
 class Schedule:
     """Piecewise-constant rows ``[t, values...]`` as 3-vectors, zero before the first row."""
 
@@ -135,14 +165,7 @@ def run(scenario: Scenario, modulator: Modulator = modulate, on_rows: RowSink | 
     )
     radius = sc.ebsm.vehicle_radius
 
-    chunk = np.zeros((min(steps, TRACE_CHUNK_ROWS), len(COLUMNS)))
-    kept: list[np.ndarray] = []
-
-    def hand_on(rows: np.ndarray) -> None:
-        if on_rows is not None:
-            on_rows(rows)
-        if keep_trace:
-            kept.append(rows.copy())
+    trace = Trace(steps, on_rows, keep_trace)
     boundary: Boundary = Boundary.free(sc.ebsm)
     min_range = math.inf
     memo_key: tuple | None = None
@@ -151,7 +174,7 @@ def run(scenario: Scenario, modulator: Modulator = modulate, on_rows: RowSink | 
     yaw = math.radians(sc.vehicle.yaw_deg)
     for k in range(steps):
         t = k * sc.dt_s
-        row = chunk[k % TRACE_CHUNK_ROWS]
+        row = trace.row(k)
         if k % scan_every == 0:
             scan = scanner.scan(sc.world, t, vehicle.position_m, yaw)
             boundary = build_boundary(scan, sc.ebsm)
@@ -174,8 +197,6 @@ def run(scenario: Scenario, modulator: Modulator = modulate, on_rows: RowSink | 
         row[13] = min_range
         row[14:17] = (mod.e_p, mod.e_k_hat, mod.e_d)
         row[17] = tracker.step(before, vehicle.position_m, vehicle.velocity_mps, t + sc.dt_s)
-        if (k + 1) % TRACE_CHUNK_ROWS == 0 or k + 1 == steps:
-            hand_on(chunk[: k % TRACE_CHUNK_ROWS + 1])
+        trace.filled(k)
     summary = tracker.summary(sc.name, sc.ebsm.shape, vehicle.position_m, vehicle.velocity_mps)
-    trace = np.concatenate(kept) if kept else np.zeros((0, len(COLUMNS)))
-    return RunResult(trace, summary)
+    return RunResult(trace.kept(), summary)

@@ -10,12 +10,13 @@ serial protocol or an slcan adapter on a pty, printing the port's path on its fi
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 from collections.abc import Callable
 
+from firmware_iface.device import Device
 from firmware_iface.lines import LineReader
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import (
     AUTO_PRIORITY,
@@ -35,6 +36,7 @@ from sim_device.endpoints import (
 from sim_device.faults import FaultSchedule
 from sim_device.hand import SteeredHand, hand_from_operator
 from sim_device.joystick import HandModel, JoystickFirmware
+from sim_device.pacing import stopped_by_signals
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
 TRANSPORTS = ("serial", "slcan")
@@ -116,6 +118,20 @@ class LockstepJoystick(FirmwareHost):
         endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"
                               else VirtualCanEndpoint(channel, faults))
         super().__init__(firmware, endpoint, faults)
+
+
+def lockstep_rig(channel: str, device: DeviceParams, clock: Callable[[], float],
+                 faults: FaultParams | None = None,
+                 hand: HandModel | None = None) -> tuple[LockstepJoystick, Device]:
+    """A :class:`LockstepJoystick` on memory wire ``channel`` and the master's
+    :class:`~firmware_iface.device.Device` reading it on ``clock``, both open: the
+    deterministic rig of the loop's tests and benchmarks (4 ms master watchdog)."""
+    joystick = LockstepJoystick(channel, device, faults, hand)
+    joystick.open()
+    master = Device(lambda: MemoryLink(channel), device.spec, device.node_id,
+                    master_watchdog_s=0.004, clock=clock)
+    master.open()
+    return joystick, master
 
 
 EMULATOR_PRIORITY = AUTO_PRIORITY - 1
@@ -237,27 +253,19 @@ def run_emulator(
         else SlcanPtyEndpoint(port, faults, device.bitrate)
     )
     host = FirmwareHost(JoystickFirmware(device, joystick, hand, faults), endpoint, faults)
-    previous: dict[int, object] = {}
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
     try:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, on_signal)
-        host.open()
-        print_fn(port.path)
-        sys.stdout.flush()
-        prioritised = realtime_permitted(EMULATOR_PRIORITY)
-        with realtime(EMULATOR_PRIORITY if prioritised else 0, -1):
-            # at real-time priority its sleeps end on time: no spinning (a busy machine may run
-            # several simulations; their spinning would take the CPU from everything else)
-            return realtime_loop(host.tick, rate_hz, stop, 0.0 if prioritised else spin_s,
-                                 idle=idle)
+        with stopped_by_signals(stop.set):
+            host.open()
+            print_fn(port.path)
+            sys.stdout.flush()
+            prioritised = realtime_permitted(EMULATOR_PRIORITY)
+            with realtime(EMULATOR_PRIORITY if prioritised else 0, -1):
+                # at real-time priority its sleeps end on time: no spinning (a busy machine may
+                # run several simulations; their spinning would take the CPU from everything
+                # else)
+                return realtime_loop(host.tick, rate_hz, stop, 0.0 if prioritised else spin_s,
+                                     idle=idle)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)  # type: ignore[arg-type]
         port.cleanup()
         if steer_reader is not None:
             steer_reader.release()

@@ -86,9 +86,9 @@ def _frame_key(frame: Frame) -> int:
     return frame[0]
 
 
-class VirtualCanEndpoint(Endpoint):
-    """The firmware on a python-can ``virtual`` bus ``channel`` (in this process); a corrupted
-    frame arrives truncated."""
+class _ChannelEndpoint(Endpoint):
+    """Common part of the in-process endpoints on a named ``channel``, whose frames go over
+    whole: a corrupted frame arrives truncated."""
 
     def __init__(self, channel: str, faults: FaultParams | None = None) -> None:
         self.channel = channel
@@ -96,6 +96,19 @@ class VirtualCanEndpoint(Endpoint):
         params = faults or FaultParams()
         self.tx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _TX, _frame_key)
         self.rx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _RX, _frame_key)
+
+    def _clear_faults(self) -> None:
+        """Forget the frames in flight in both directions (the wire went down)."""
+        self.tx_faults.clear()
+        self.rx_faults.clear()
+
+
+class VirtualCanEndpoint(_ChannelEndpoint):
+    """The firmware on a python-can ``virtual`` bus ``channel`` (in this process); a corrupted
+    frame arrives truncated."""
+
+    def __init__(self, channel: str, faults: FaultParams | None = None) -> None:
+        super().__init__(channel, faults)
         self._bus: can.BusABC | None = None
 
     @property
@@ -111,8 +124,7 @@ class VirtualCanEndpoint(Endpoint):
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
-        self.tx_faults.clear()
-        self.rx_faults.clear()
+        self._clear_faults()
 
     def receive(self, now_s: float) -> list[Frame]:
         bus = self._bus
@@ -132,16 +144,12 @@ class VirtualCanEndpoint(Endpoint):
             bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
 
-class MemoryEndpoint(Endpoint):
+class MemoryEndpoint(_ChannelEndpoint):
     """The firmware on an in-process memory wire ``channel`` (``firmware_iface.memory_link``):
     frames handed over as they are, no copies; a corrupted frame arrives truncated."""
 
     def __init__(self, channel: str, faults: FaultParams | None = None) -> None:
-        self.channel = channel
-        self.path = channel
-        params = faults or FaultParams()
-        self.tx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _TX, _frame_key)
-        self.rx_faults: WireFaults[Frame] = WireFaults(params, truncate_frame, _RX, _frame_key)
+        super().__init__(channel, faults)
         self._wire: memory_link.MemoryWire | None = None
 
     @property
@@ -153,8 +161,7 @@ class MemoryEndpoint(Endpoint):
 
     def close(self) -> None:
         self._wire = None
-        self.tx_faults.clear()
-        self.rx_faults.clear()
+        self._clear_faults()
 
     def receive(self, now_s: float) -> list[Frame]:
         w = self._wire

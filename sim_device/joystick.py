@@ -26,6 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ebsm.vec3 import clamp_norm, vec3
 from firmware_iface.can_protocol import (
     COMMAND_ID,
     FORCE_LSB_N,
@@ -67,15 +68,6 @@ class HandModel(Protocol):
 def quantise(values: np.ndarray, lsb: float) -> np.ndarray:
     """Values rounded to whole protocol LSBs."""
     return np.round(values / lsb) * lsb
-
-
-def clamp_norm(vector: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
-    """``vector`` scaled down to norm ``limit`` when longer (same direction); and whether it
-    was."""
-    n2 = float(vector @ vector)
-    if n2 <= limit * limit:
-        return vector, False
-    return vector * (limit / math.sqrt(n2)), True
 
 
 class JoystickFirmware:
@@ -242,8 +234,9 @@ class JoystickFirmware:
             self.motor_force_n = np.zeros(3)
             self.force_limited = False
         elif not self.admittance:
-            self.motor_force_n, self.force_limited = clamp_norm(self.values,
-                                                                self.spec.max_force_n)
+            limit = self.spec.max_force_n
+            self.force_limited = float(self.values @ self.values) > limit * limit
+            self.motor_force_n = np.array(clamp_norm(vec3(self.values), limit))
             if self.force_limited:
                 self._latched |= Fault.FORCE_LIMIT
 
@@ -316,14 +309,15 @@ class JoystickFirmware:
         if hand is None:
             self.hand_force_n = np.zeros(3)
         limited = at_limit = False
+        limit = self.spec.max_force_n
         t = self.time_s
         for i in range(n):
             if hand is not None:
                 self.hand_force_n = np.asarray(hand.force(t + i * h, x, v), dtype=float)
             if pd:
-                self.motor_force_n, clamped = clamp_norm(kp * (self.values - x) - kd * v,
-                                                         self.spec.max_force_n)
-                limited |= clamped
+                pd_force = kp * (self.values - x) - kd * v
+                limited |= float(pd_force @ pd_force) > limit * limit
+                self.motor_force_n = np.array(clamp_norm(vec3(pd_force), limit))
             v = (v + (h * inv_m) * (self.motor_force_n + self.hand_force_n)) * damp
             x = x + h * v
             r2 = float(x @ x)

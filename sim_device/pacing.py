@@ -8,11 +8,16 @@ starved process slows its world instead of letting it jump.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
+import signal
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @dataclasses.dataclass
@@ -57,3 +62,32 @@ def run_paced(step: Callable[[float], None], dt_s: float, duration_s: float | No
             counters.reanchors += 1
         step(k * dt_s)
         counters.steps += 1
+
+
+def run_ready(ready: threading.Event, on_ready: Callable[[], None] | None,
+              loop: Callable[[], None]) -> None:
+    """Set ``ready``, call ``on_ready`` and run ``loop``; ``ready`` is cleared however it
+    ends (what a double's ``run`` does once its connection or session is open)."""
+    try:
+        ready.set()
+        if on_ready is not None:
+            on_ready()
+        loop()
+    finally:
+        ready.clear()
+
+
+@contextlib.contextmanager
+def stopped_by_signals(stop: Callable[[], object],
+                       signals: tuple[int, ...] = STOP_SIGNALS) -> Iterator[None]:
+    """Within the block each of ``signals`` calls ``stop`` (main thread only: Python takes
+    handlers nowhere else); the handlers they replaced come back after."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in signals:
+            previous[sig] = signal.signal(sig, lambda _signum, _frame: stop())
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import sys
 import threading
 import time
@@ -42,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
-from sim_device.pacing import PaceCounters, run_paced
+from sim_device.pacing import PaceCounters, run_paced, run_ready, stopped_by_signals
 from sim_device.ros2_double import Ros2Double, TwistReceived
 from sim_device.summary import RunTracker
 from sim_device.vehicle import yaw_matrix
@@ -214,12 +213,8 @@ class Ros2Robot:
         session is open. Session errors (``zenoh.ZError``: an endpoint in use) propagate."""
         self.double.start()
         try:
-            self.ready.set()
-            if on_ready is not None:
-                on_ready()
-            self._loop(duration_s)
+            run_ready(self.ready, on_ready, lambda: self._loop(duration_s))
         finally:
-            self.ready.clear()
             self.double.stop()
         sc = self.scenario
         with self._lock:
@@ -317,10 +312,6 @@ def run_ros2_sim(scenario: Scenario, connect: str = "", listen: str = DEFAULT_LI
     session is open (unless ``quiet``), then calls ``ready_cb``; returns the summary of
     :meth:`Ros2Robot.run`."""
     robot = Ros2Robot(scenario, connect, listen, options, stop_event=stop)
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda _signum, _frame: robot.stop())
 
     def ready() -> None:
         if not quiet:
@@ -331,8 +322,5 @@ def run_ros2_sim(scenario: Scenario, connect: str = "", listen: str = DEFAULT_LI
         if ready_cb is not None:
             ready_cb()
 
-    try:
+    with stopped_by_signals(robot.stop):
         return robot.run(duration_s, on_ready=ready)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)

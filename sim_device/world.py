@@ -16,6 +16,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ebsm import vec3 as v3
+
 Vec3 = tuple[float, float, float]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 KINDS = ("point", "sphere", "segment", "box")
@@ -29,17 +31,15 @@ def vec3(v: Sequence[float] | np.ndarray, name: str = "vector") -> Vec3:
         raise ValueError(f"{name} must have 2 or 3 components, got {a.size}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite, got {a.tolist()}")
-    return (float(a[0]), float(a[1]), float(a[2]) if a.size == 3 else 0.0)
+    return v3.vec3(a)
 
 
 def point3(p: Sequence[float] | np.ndarray) -> np.ndarray:
     """A query point (2 or 3 components, metres) as a float array of shape (3,)."""
     a = np.asarray(p, dtype=float).reshape(-1)
-    if a.size == 2:
-        return np.array([a[0], a[1], 0.0])
-    if a.size != 3:
+    if a.size not in (2, 3):
         raise ValueError(f"a point must have 2 or 3 components, got {a.size}")
-    return a
+    return np.array(v3.vec3(a))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -116,6 +118,43 @@ def test_cli_unknown_benchmark_is_a_one_line_error(capsys: pytest.CaptureFixture
     assert main(["bench", "--only", "nope"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "known: boundary_us" in err
+
+
+def test_cli_bench_without_quadprog_names_the_extra_before_running(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "quadprog", None)  # import quadprog raises ImportError
+
+    def never(*args: object, **kwargs: object) -> object:
+        raise AssertionError("a benchmark or calibration ran before the check")
+
+    monkeypatch.setattr(harness, "calibration_us", never)
+    monkeypatch.setitem(harness.BENCHMARKS, "projection_us", never)
+    assert main(["bench", "--quick", "--only", "projection_us"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("haptic: haptic bench needs quadprog for projection_us: "
+                   "pip install -e '.[bench]'\n")
+
+
+def test_benchmarks_without_quadprog_still_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "quadprog", None)
+    monkeypatch.setitem(harness.BENCHMARKS, "dummy", lambda quick: {"quick": quick})
+    assert run_benchmarks(quick=True, only=["dummy"], tiny=True)["dummy"]["quick"] is True
+    with pytest.raises(harness.MissingModuleError, match=r"\[bench\]"):
+        run_benchmarks(quick=True, only=["dummy", "projection_us"], tiny=True)
+
+
+def test_haptic_bench_imports_without_quadprog() -> None:
+    """A fresh process where quadprog is not importable gets the one line, not a traceback
+    from importing the benchmarks."""
+    code = ("import sys; sys.modules['quadprog'] = None; from haptic.cli import main; "
+            "sys.exit(main(['bench', '--quick', '--only', 'projection_us']))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == [
+        "haptic: haptic bench needs quadprog for projection_us: pip install -e '.[bench]'"]
+    assert proc.stdout == ""
 
 
 def ahead_boundary(distance_m: float) -> tuple:

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ebsm.boundary import Boundary, _layout, build_boundary
+from ebsm.boundary import Boundary, build_boundary
 from ebsm.energy import signed_bound
 from ebsm.geometry import ScanGrid, eta
 from ebsm.modulation import modulate
@@ -459,7 +459,6 @@ def test_fine_scans_get_no_interpolated_rows(grid: ScanGrid) -> None:
     r = wall_ranges(grid, 1.5, 20.0)
     B = build_boundary(Scan(grid, r), P)
     assert int((~B.assumed).sum()) == int(np.isfinite(r).sum())
-    assert _layout(grid, P).densify is None
 
 
 def test_flat_wall_at_five_degrees_is_densified_exactly() -> None:

@@ -409,6 +409,30 @@ def test_bad_flags_exit_non_zero(argv: list[str], capsys: pytest.CaptureFixture[
     assert "haptic" in err
 
 
+def test_version_prints_the_installed_version(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out == f"haptic {version('ebsm-haptics')}\n"
+
+
+def test_version_falls_back_to_pyproject(monkeypatch: pytest.MonkeyPatch) -> None:
+    from importlib.metadata import PackageNotFoundError
+
+    from haptic import cli
+
+    def not_installed(name: str) -> str:
+        raise PackageNotFoundError(name)
+
+    monkeypatch.setattr(cli, "version", not_installed)
+    expected = tomllib.loads(cli.PYPROJECT.read_text())["project"]["version"]
+    assert cli.package_version() == expected
+    monkeypatch.setattr(cli, "PYPROJECT", Path("/nonexistent/pyproject.toml"))
+    assert cli.package_version() == "unknown"
+
+
 def test_scenario_written_here_parses() -> None:
     for text in (APPROACH_2D, CLIMB_3D, HAND_TARGET, HAND_FORCE):
         assert parse(tomllib.loads(text)).has_scenario

@@ -41,6 +41,7 @@ WRONG_TYPE: dict[str, list[Any]] = {
     "vector": ["x", 1.0, [1.0, "a"]],
     "rows": ["x", [], [1.0, 2.0], [[0.0, "a", 1.0]]],
     "strings": [1, "a", [1]],
+    "endpoints": [1, True, [1], ["tcp/127.0.0.1:7447", 2], {"a": "b"}],
     "table": ["x", 1],
 }
 
@@ -249,6 +250,7 @@ _CANDIDATES = {
     "float": [-1e9, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 5.0, 181.0, 361.0, 1e9],
     "int": [-5, -1, 0, 1, 2, 3, 4, 10**6],
     "str": ["", "two words", "a/*", "a//b", "nonsense-endpoint"],
+    "endpoints": ["", "nonsense-endpoint", "tcp/127.0.0.1:7447, udp"],
 }
 
 
@@ -310,6 +312,55 @@ def test_out_of_range_choice_is_refused(section: str | None, f: dataclasses.Fiel
             doc["onboard"]["autopilot"] = choice  # a sensor adapter comes with its autopilot's
         cfg = parse(doc)
         assert getattr(_section_of(cfg, section), f.name) == choice
+
+
+_ENDPOINT_FIELDS = _fields("endpoints")
+TWO_ENDPOINTS = ["tcp/127.0.0.1:7447", "udp/127.0.0.1:7448"]
+
+
+def test_endpoint_keys_are_the_link_and_ros2_ones() -> None:
+    names = {(p.values[0], p.values[1].name) for p in _ENDPOINT_FIELDS}
+    assert names == {("link", "listen"), ("link", "connect"), ("ros2", "listen"),
+                     ("ros2", "connect")}
+
+
+@pytest.mark.parametrize(("section", "f"), _ENDPOINT_FIELDS)
+@pytest.mark.parametrize("value", [TWO_ENDPOINTS, TWO_ENDPOINTS[:1]])
+def test_endpoint_keys_take_an_array_as_the_comma_separated_string(
+    section: str, f: dataclasses.Field, value: list[str]
+) -> None:
+    from_array = getattr(_section_of(parse(_doc(section, f.name, value)), section), f.name)
+    text = ",".join(value)
+    assert from_array == text
+    assert getattr(_section_of(parse(_doc(section, f.name, text)), section), f.name) == text
+
+
+def test_endpoint_arrays_from_toml() -> None:
+    cfg = parse(tomllib.loads('[link]\nlisten = ["tcp/0.0.0.0:7447", "udp/0.0.0.0:7447"]\n'
+                              'connect = []\n[ros2]\nconnect = ["tcp/10.0.0.1:7447"]\n'))
+    assert cfg.link.listen == "tcp/0.0.0.0:7447,udp/0.0.0.0:7447"
+    assert cfg.link.connect == ""
+    assert cfg.ros2.connect == "tcp/10.0.0.1:7447"
+
+
+@pytest.mark.parametrize(("section", "key"), [("link", "listen"), ("link", "connect"),
+                                              ("ros2", "listen")])
+def test_an_empty_endpoint_array_is_the_empty_string(section: str, key: str) -> None:
+    cfg = parse({section: {key: []}})
+    assert getattr(getattr(cfg, section), key) == ""
+    assert cfg == parse({section: {key: ""}})
+
+
+def test_an_endpoint_array_with_a_non_string_is_one_line() -> None:
+    msg = _error({"link": {"listen": ["tcp/0.0.0.0:7447", 7447]}})
+    assert msg == ("x.toml: [link] listen must be a string or a list of strings, got "
+                   "['tcp/0.0.0.0:7447', 7447]")
+
+
+def test_a_bad_endpoint_in_an_array_is_refused_like_in_a_string() -> None:
+    msg = _error({"ros2": {"connect": ["tcp/127.0.0.1:7447", "nonsense"]}})
+    assert msg == _error({"ros2": {"connect": "tcp/127.0.0.1:7447,nonsense"}})
+    assert msg.startswith("x.toml: [ros2] connect must be comma-separated endpoints"), msg
 
 
 def test_a_sensor_without_its_autopilot_is_refused() -> None:

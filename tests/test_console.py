@@ -304,3 +304,22 @@ def test_help_and_tare_keys(sim: ConsoleClient) -> None:
         await _until(pilot, "the tare", _replied(sim, since, "zeroed"))
 
     _pilot(sim, test)
+
+
+def test_views_carry_legends_with_d_sf_k_s_and_v_max(sim: ConsoleClient) -> None:
+    async def test(app: ConsoleApp, pilot: Any) -> None:
+        await _until(pilot, "a newer message on screen", _fresh(app))
+        snap = _snap(app)
+        top, scan = _panel(app, "#top"), _panel(app, "#scan")
+        for entry in ("H handle", "P proxy", "S set point (k_s v*)", "• E-DKB", "+ centre",
+                      "· full speed (k_s v_max)", "· workspace edge"):
+            assert entry in top, top
+        assert f"k_s = {snap['gains']['k_s']:.3g} m/(m/s)" in top
+        v_max = app.hello.get("v_max_mps")  # "—" from a master whose hello lacks it
+        assert (f"v_max = {v_max:.2f} m/s" if v_max is not None else "v_max = —") in top
+        for entry in ("^ vehicle", "• scan", "X nearest", "∙ v* direction", "o d_sf = 0.80 m"):
+            assert entry in scan, scan
+        assert "red" in _styles(app, "#scan", "o d_sf")
+        assert "bold cyan" in _styles(app, "#top", "H handle")
+
+    _pilot(sim, test)

@@ -13,8 +13,11 @@ import itertools
 import json
 import math
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +25,7 @@ from fuzz import fuzz
 from hypothesis import given
 from hypothesis import strategies as st
 from rich.text import Text
+from textual.binding import Binding
 
 from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
@@ -32,11 +36,24 @@ from firmware_iface.lines import LineReader, LineWriter
 from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
 from haptic import console_link
-from haptic.app import RecordingSlot, console_actions, console_hello
 from haptic.config import Config, defaults
-from haptic.console_draw import Canvas, scan_view, workspace_view
+from haptic.console import HELP_WIDTH, ConsoleApp, help_text
+from haptic.console_draw import (
+    SCAN_MARKS,
+    WORKSPACE_MARKS,
+    Canvas,
+    legend,
+    scan_legend,
+    scan_panel,
+    scan_view,
+    workspace_legend,
+    workspace_panel,
+    workspace_view,
+)
+from haptic.console_keys import KEY_NAMES, KEYS, bindings, help_lines, markdown_table
 from haptic.console_link import PROTOCOL_VERSION, ConsoleServer, decode_line
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
+from haptic.session import MasterSession
 from sim_device.emulator import LockstepJoystick
 from sim_device.hand import ForceScript, SteeredHand, TargetHand
 
@@ -542,6 +559,152 @@ def test_scan_view_without_a_scan_still_draws_the_circle_and_the_vehicle() -> No
     assert "o" in plain and "^" in plain and "X" not in plain
 
 
+def glyphs(text: Text) -> set[tuple[str, str | None]]:
+    """Each (character, style) a text shows, blanks left out."""
+    out = set()
+    for i, ch in enumerate(text.plain):
+        if not ch.isspace():
+            styles = [str(s.style) for s in text.spans if s.start <= i < s.end]
+            out.add((ch, styles[-1] if styles else None))
+    return out
+
+
+def legend_of(entries: list[Text]) -> Text:
+    """A legend on one line."""
+    return legend(entries, 1000)
+
+
+def test_workspace_legend_names_every_glyph_drawn_in_its_colour() -> None:
+    side = {"n": N_BEARINGS, "bearing_deg": BEARINGS, "extent_m": [0.04] * N_BEARINGS,
+            "radius_m": 0.05}
+    tel = telemetry(handle=[0.03, 0.01, 0.02], proxy=[-0.02, -0.025, -0.01],
+                    v_star=[0.0, 0.3, 0.1], top=outline([0.04] * N_BEARINGS), side=side)
+    for horizontal in (True, False):
+        drawn = glyphs(workspace_view(tel, WORKSPACE_M, COLS, ROWS, horizontal))
+        assert {"H", "P", "S", "+", "•", "·"} <= {ch for ch, _ in drawn}
+        key = legend_of(workspace_legend(tel, horizontal, 0.5))
+        assert drawn <= glyphs(key), drawn - glyphs(key)
+        for mark in WORKSPACE_MARKS:
+            assert f"{mark.char} {mark.meaning}" in key.plain
+
+
+def test_workspace_legend_shows_the_e_dkb_red_when_it_is_drawn_red() -> None:
+    extents: list[float | None] = [0.04] * N_BEARINGS
+    extents[36] = -0.01
+    tel = telemetry(handle=[0.0, 0.0, 0.0], proxy=[0.0, 0.0, 0.0], v_star=[0.0, 0.0, 0.0],
+                    top=outline(extents))
+    drawn = glyphs(workspace_view(tel, WORKSPACE_M, COLS, ROWS))
+    key = legend_of(workspace_legend(tel))
+    assert ("•", "bold red") in drawn and ("•", "green") not in drawn
+    assert drawn <= glyphs(key)
+    assert ("•", "green") not in glyphs(key) and "inside d_sf" in key.plain
+
+
+def test_workspace_legend_gives_k_s_and_v_max_with_their_units() -> None:
+    tel = telemetry(handle=None, proxy=None, v_star=None)
+    assert "k_s = 0.1 m/(m/s)" in legend_of(workspace_legend(tel, v_max_mps=0.5)).plain
+    assert "v_max = 0.50 m/s" in legend_of(workspace_legend(tel, v_max_mps=0.5)).plain
+    assert "v_max = —" in legend_of(workspace_legend(tel)).plain  # an older master's hello
+    bare = {"snapshot": None, "outline": None}
+    assert "k_s = —" in legend_of(workspace_legend(bare)).plain
+
+
+def test_scan_legend_names_every_glyph_drawn_and_the_d_sf_radius() -> None:
+    scan = {"azimuth_rad": [0.0, math.pi / 2, math.pi], "range_m": [1.5, 1.0, 1.6]}
+    tel = telemetry(handle=None, proxy=None, v_star=[0.3, 0.1, 0.0], scan=scan)
+    drawn = glyphs(scan_view(tel, 0.8, COLS, ROWS))
+    assert {"^", "•", "X", "∙", "o"} <= {ch for ch, _ in drawn}
+    key = legend_of(scan_legend(0.8))
+    assert drawn <= glyphs(key), drawn - glyphs(key)
+    assert "o d_sf = 0.80 m" in key.plain
+    for mark in SCAN_MARKS:
+        assert f"{mark.char} {mark.meaning}" in key.plain
+
+
+def test_legend_wraps_between_entries_within_the_columns() -> None:
+    entries = [Text("a" * 10), Text("b" * 10), Text("c" * 30), Text("d" * 3)]
+    assert legend(entries, 22).plain.split("\n") == ["a" * 10 + "  " + "b" * 10, "c" * 30,
+                                                      "d" * 3]
+    assert legend(entries, 1000).plain.count("\n") == 0
+
+
+@pytest.mark.parametrize("cols", [COLS, 30])
+def test_panels_are_the_drawing_over_its_legend_in_the_cells_given(cols: int) -> None:
+    tel = telemetry(handle=[0.01, 0.0, 0.0], proxy=[0.0, 0.0, 0.0], v_star=[0.2, 0.0, 0.0],
+                    top=outline([0.04] * N_BEARINGS),
+                    scan={"azimuth_rad": [0.0], "range_m": [1.5]})
+    for panel, key in ((workspace_panel(tel, WORKSPACE_M, cols, ROWS, True, 0.5),
+                        legend(workspace_legend(tel, True, 0.5), cols)),
+                       (scan_panel(tel, 0.8, cols, ROWS), legend(scan_legend(0.8), cols))):
+        lines = panel.plain.split("\n")
+        drawing = lines[:ROWS - len(key.plain.split("\n"))]
+        assert len(lines) == ROWS and all(len(line) <= cols for line in lines)
+        assert all(len(line) == cols for line in drawing) and len(drawing) >= ROWS // 2
+        assert panel.plain.endswith("\n" + key.plain)
+
+
+# --- haptic.console_keys ----------------------------------------------------------------
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_key_table() -> str:
+    """The README's key table: from its header row to the first line that is not a row."""
+    lines = README.read_text(encoding="utf-8").splitlines(keepends=True)
+    start = lines.index("| key | does |\n")
+    end = next(i for i in range(start, len(lines)) if not lines[i].startswith("|"))
+    return "".join(lines[start:end])
+
+
+def test_readme_key_table_is_current() -> None:
+    assert readme_key_table() == markdown_table(), (
+        "README.md's key table is out of date with haptic/console_keys.py; regenerate it with "
+        "`python3 -m haptic.console_keys` and paste it over the table"
+    )
+
+
+def test_module_prints_the_key_table() -> None:
+    out = subprocess.run([sys.executable, "-m", "haptic.console_keys"], capture_output=True,
+                         text=True, check=True, timeout=60).stdout
+    assert out == markdown_table()
+
+
+def test_bindings_are_the_key_table_and_every_action_exists() -> None:
+    keys = [key for row in KEYS for key in row.keys]
+    assert bindings() == ConsoleApp.BINDINGS
+    assert [b.key for b in bindings()] == [k.name for k in keys]
+    assert len({k.name for k in keys}) == len(keys)
+    for key in keys:
+        assert callable(getattr(ConsoleApp, "action_" + key.action.split("(")[0]))
+    shown = [b.key for b in bindings() if b.show]
+    assert shown == ["m", "k", "K", "S", "D", "space", "u", "r", "question_mark", "q"]
+    assert [b.key for b in bindings() if b.priority] == ["ctrl+c", "ctrl+q"]
+
+
+def test_help_text_lists_every_binding_key_and_row() -> None:
+    text = help_text()
+    plain = text.plain
+    for binding in ConsoleApp.BINDINGS:
+        assert isinstance(binding, Binding)
+        assert KEY_NAMES.get(binding.key, binding.key) in plain, binding.key
+    for shown in ("?", "space", "↑", "PgUp", "ctrl+c", "k / K"):
+        assert shown in plain
+    lines = help_lines(HELP_WIDTH).plain.split("\n")
+    for row in KEYS:
+        assert any(line.startswith(row.shown_as + " ") for line in lines), row.shown_as
+    assert all(len(line) <= HELP_WIDTH and line == line.rstrip() for line in lines)
+    assert "`" not in plain  # code spans are shown bold, not in backticks
+    assert "param_ramp_s" in plain and "bold" in {str(s.style) for s in text.spans}
+
+
+def test_markdown_table_has_one_row_per_key_row_with_code_keys() -> None:
+    rows = markdown_table().splitlines()
+    assert rows[:2] == ["| key | does |", "|---|---|"]
+    assert len(rows) == 2 + len(KEYS)
+    assert "| `k` / `K` | `k_s` down / up by 10 %" in markdown_table()
+    assert "| `q` / `ctrl+c` / `ctrl+q` | quit" in markdown_table()
+
+
 # --- haptic.console_link.ConsoleServer ----------------------------------------------------
 
 
@@ -612,7 +775,9 @@ class Console:
 
 
 @pytest.fixture
-def console(pipes: Pipes, scene: Boundary) -> Iterator[Console]:
+def console(pipes: Pipes, scene: Boundary, tmp_path: Path,
+            monkeypatch: pytest.MonkeyPatch) -> Iterator[Console]:
+    monkeypatch.chdir(tmp_path)  # the record key writes recordings/ in the current directory
     cfg = defaults()
     assert cfg.device_params.spec.kind == "dual"  # the simulated joystick: either mode
     channel = _channel()
@@ -628,10 +793,11 @@ def console(pipes: Pipes, scene: Boundary) -> Iterator[Console]:
         loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=2, clock=lambda: now[0])
         cmd_r, cmd_w = pipes.new()
         tel_r, tel_w = pipes.new()
-        actions = console_actions(cfg, loop, RecordingSlot(loop, cfg, None), steer=None)
-        server = ConsoleServer(loop, cmd_r, tel_w, actions, console_hello(cfg, loop, False))
+        session = MasterSession(cfg, loop, None)
+        server = ConsoleServer(loop, cmd_r, tel_w, session.console_actions(), session.hello())
         yield Console(cfg, loop, joystick, device, mailbox, scene, now, server, cmd_w,
                       LineReader(tel_r), pipes)
+        session.recording.stop()  # a recording a command started ends with its writer
     finally:
         device.close()
         joystick.close()
@@ -683,27 +849,27 @@ def test_hello_comes_first_then_a_telemetry_message_built_in_stages(console: Con
 def test_tune_raises_the_target_by_the_factor(console: Console) -> None:
     console.ticks(10)
     console.received()
-    before = console.loop.gain_target("k_s")
+    before = console.loop.tunables.target("k_s")
     reply = console.command({"cmd": "tune", "name": "k_s", "factor": 1.1})
     assert reply["ok"] is True and "k_s" in reply["text"]
-    assert console.loop.gain_target("k_s") == pytest.approx(before * 1.1)
+    assert console.loop.tunables.target("k_s") == pytest.approx(before * 1.1)
     reply = console.command({"cmd": "tune", "name": "damping", "value": 3.0})
     assert reply["ok"] is True
-    assert console.loop.gain_target("damping") == pytest.approx(3.0)
+    assert console.loop.tunables.target("damping") == pytest.approx(3.0)
     assert console.server.rejected == 0
 
 
 def test_tune_beyond_the_device_limits_is_refused_and_changes_nothing(console: Console) -> None:
     console.received()
-    before = console.loop.gain_target("k_s")
+    before = console.loop.tunables.target("k_s")
     reply = console.command({"cmd": "tune", "name": "k_s", "value": 10})
     assert reply["ok"] is False
     limit = console.cfg.device_params.spec.workspace_radius_m / console.cfg.ebsm.v_max
     assert "k_s must be <=" in reply["text"] and f"{limit:g}" in reply["text"]
-    assert console.loop.gain_target("k_s") == before
+    assert console.loop.tunables.target("k_s") == before
     reply = console.command({"cmd": "tune", "name": "stiffness", "factor": 100.0})
     assert reply["ok"] is False and "stiffness must be <=" in reply["text"]
-    assert console.loop.gain_target("stiffness") == console.cfg.haptic.stiffness
+    assert console.loop.tunables.target("stiffness") == console.cfg.haptic.stiffness
     assert console.server.rejected == 2
 
 
@@ -773,11 +939,11 @@ def test_mode_switches_the_loop_between_admittance_and_impedance(console: Consol
 def test_bad_lines_get_an_ok_false_reply_and_the_server_goes_on(console: Console,
                                                                 line: bytes) -> None:
     console.received()
-    targets = {k: console.loop.gain_target(k) for k in ("k_s", "stiffness", "damping")}
+    targets = {k: console.loop.tunables.target(k) for k in ("k_s", "stiffness", "damping")}
     reply = console.command(line)
     assert reply["ok"] is False and reply["text"]
     assert console.server.rejected == 1
-    assert {k: console.loop.gain_target(k) for k in targets} == targets
+    assert {k: console.loop.tunables.target(k) for k in targets} == targets
     reply = console.command({"cmd": "ready"})
     assert reply == {"type": "reply", "ok": True, "text": "console ready"}
     assert console.server.rejected == 1
@@ -912,11 +1078,11 @@ def test_tunables_are_checked_as_they_will_settle_not_as_they_stand(console: Con
     k_max = 0.075 / loop.ebsm.v_max  # the workspace's limit on k_s
     first = console.command({"cmd": "tune", "name": "k_s", "value": 0.95 * k_max})
     assert first["ok"] is True
-    assert loop.gains().k_s < 0.95 * k_max  # still ramping
-    assert loop.gain_target("k_s") == pytest.approx(0.95 * k_max)
+    assert loop.tunables.gains().k_s < 0.95 * k_max  # still ramping
+    assert loop.tunables.target("k_s") == pytest.approx(0.95 * k_max)
     second = console.command({"cmd": "tune", "name": "k_s", "factor": 1.1})
     assert second["ok"] is False and "k_s must be <=" in second["text"]
-    assert loop.gain_target("k_s") == pytest.approx(0.95 * k_max)
+    assert loop.tunables.target("k_s") == pytest.approx(0.95 * k_max)
 
 
 @pytest.mark.parametrize("target", [[0.01], [0.01, 0.0, float("nan")], ["x", 0, 0]])
@@ -1005,12 +1171,22 @@ def test_a_steer_target_of_two_numbers_has_z_zero() -> None:
 ], ids=["str-value", "bool-value", "list-factor", "int-name", "inf-value", "int-mode"])
 def test_command_fields_are_typed_strictly(console: Console, cmd: dict) -> None:
     console.received()
-    targets = {k: console.loop.gain_target(k) for k in ("k_s", "stiffness", "damping")}
+    targets = {k: console.loop.tunables.target(k) for k in ("k_s", "stiffness", "damping")}
     mode = console.loop.mode
     reply = console.command(cmd)
     assert reply["ok"] is False and reply["text"]
-    assert {k: console.loop.gain_target(k) for k in targets} == targets
+    assert {k: console.loop.tunables.target(k) for k in targets} == targets
     assert console.loop.mode == mode
+
+
+def test_an_implausible_k_s_from_the_console_is_refused_with_its_reason(console: Console) -> None:
+    """The campaign's ``k_s = 1e-300`` (issue 13): the console's tune command goes through the
+    one validation path and is refused with the declared bound; the target stays."""
+    console.received()
+    before = console.loop.tunables.target("k_s")
+    reply = console.command({"cmd": "tune", "name": "k_s", "value": 1e-300})
+    assert reply["ok"] is False and "[haptic] k_s must be >= 0.0001" in reply["text"]
+    assert console.loop.tunables.target("k_s") == before
 
 
 JSON_VALUES = st.recursive(

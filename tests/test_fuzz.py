@@ -14,14 +14,16 @@ from __future__ import annotations
 import json
 import math
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pytest
 from fuzz import SPECIAL_FLOATS, fuzz, mutated, one_line
 from hypothesis import example, given
 from hypothesis import strategies as st
+from test_transports import ListLink
 
 from ebsm.geometry import ScanGrid
 from ebsm.scan import Scan
@@ -29,7 +31,7 @@ from firmware_iface import can_protocol as cp
 from firmware_iface import mavlink_ranges as mr
 from firmware_iface import rmw_zenoh as rz
 from firmware_iface import vehicle_messages as vm
-from firmware_iface.device import Device, FrameLink
+from firmware_iface.device import Device
 from firmware_iface.params import DeviceParams
 from firmware_iface.recording import ReplayLink
 from firmware_iface.serial_protocol import Deframer, FrameError, decode_frame, encode_frame
@@ -46,6 +48,7 @@ pytestmark = pytest.mark.fuzz
 NODE = 1
 WORK = Path(tempfile.mkdtemp(prefix="haptic-fuzz-"))
 """Files the readers are given (one per test, rewritten every example)."""
+T = TypeVar("T")
 
 # --- CAN and serial ------------------------------------------------------------------------
 
@@ -79,26 +82,6 @@ def test_can_decode_gives_a_message_none_or_decode_error(frame: tuple[int, bytes
         assert all(math.isfinite(v) for v in msg[0])
 
 
-class QueueLink(FrameLink):
-    """A frame link fed from a list (the device's side of an in-process wire)."""
-
-    def __init__(self, frames: Iterable[tuple[int, bytes]]) -> None:
-        self.pending = list(frames)
-
-    def open(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def read(self) -> list[tuple[int, bytes]]:
-        out, self.pending = self.pending, []
-        return out
-
-    def write(self, can_id: int, data: bytes) -> bool:
-        return True
-
-
 def _heartbeat(version: int) -> tuple[int, bytes]:
     return cp.encode(cp.Heartbeat(cp.NodeState.ACTIVE, version, 0, 1), NODE)
 
@@ -117,7 +100,7 @@ def test_the_device_counts_every_frame_and_trusts_only_version_one(
 ) -> None:
     """Every frame is counted ok or bad, none raises, and after a heartbeat of another
     protocol version the device is not ok until a version-1 heartbeat comes."""
-    dev = Device(lambda: QueueLink(frames), DeviceParams().spec, node_id=NODE,
+    dev = Device(lambda: ListLink(list(frames)), DeviceParams().spec, node_id=NODE,
                  clock=lambda: 0.0)
     dev.open()
     dev.poll()
@@ -338,6 +321,19 @@ def test_console_lines_decode_to_a_dict_or_none(line: bytes) -> None:
 
 # --- files -------------------------------------------------------------------------------------
 
+def read_or_one_line_error(name: str, data: bytes, read: Callable[[Path], T],
+                           error: type[Exception]) -> T | None:
+    """What ``read`` makes of a file ``name`` holding ``data``, or None when it refused the
+    file with ``error``, whose message must be one line starting with the file's path."""
+    path = WORK / name
+    path.write_bytes(data)
+    try:
+        return read(path)
+    except error as exc:
+        assert str(exc).startswith(f"{path}: ") and one_line(str(exc))
+        return None
+
+
 _EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "scenarios"
 CONFIG_TEXTS = st.sampled_from(
     [render_defaults(), *(p.read_text() for p in sorted(_EXAMPLES.glob("*.toml")))]
@@ -350,14 +346,9 @@ CONFIG_TEXTS = st.sampled_from(
 @example(text=b"[operator]\nv_ref = " + b"[" * 5000 + b"]" * 5000 + b"\n")
 @example(text=b"\xff\xfe[ebsm]\n")
 def test_a_config_file_loads_or_is_its_one_line_error(text: bytes) -> None:
-    path = WORK / "config.toml"
-    path.write_bytes(text)
-    try:
-        cfg = load(path)
-    except ConfigError as exc:
-        assert str(exc).startswith(f"{path}: ") and one_line(str(exc))
-        return
-    check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
+    cfg = read_or_one_line_error("config.toml", text, load, ConfigError)
+    if cfg is not None:
+        check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
 
 
 TOML_VALUES = st.recursive(
@@ -405,14 +396,8 @@ def _recording_bytes() -> bytes:
 @fuzz(300)
 @given(data=mutated(st.just(_recording_bytes())))
 def test_a_recording_reads_or_is_its_one_line_error(data: bytes) -> None:
-    path = WORK / "fuzz.mcap"
-    path.write_bytes(data)
-    try:
-        rec = read_recording(path)
-    except UserError as exc:
-        assert str(exc).startswith(f"{path}: ") and one_line(str(exc))
-        return
-    assert rec.messages["/telemetry"]
+    rec = read_or_one_line_error("fuzz.mcap", data, read_recording, UserError)
+    assert rec is None or rec.messages["/telemetry"]
 
 
 _ASC = ("date Thu Dec 17 10:00:00.000 am 2026\nbase hex  timestamps absolute\n"

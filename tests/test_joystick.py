@@ -45,7 +45,7 @@ from sim_device.faults import (
     parse_fault_args,
 )
 from sim_device.hand import ForceScript, Rows, TargetHand, hand_from_operator
-from sim_device.joystick import HandModel, JoystickFirmware, clamp_norm
+from sim_device.joystick import HandModel, JoystickFirmware
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
 DT = 1e-3
@@ -185,8 +185,6 @@ def test_force_clamped_by_scaling_to_max_force_in_the_same_direction(rig: MakeRi
     a = rig(ADMITTANCE)
     a.run(1, Mode.POSITION, (0.07, 0.07, 0.0))
     assert np.linalg.norm(a.fw.motor_force_n) == pytest.approx(ADMITTANCE.spec.max_force_n)
-    v, lim = clamp_norm(np.array([3.0, 4.0, 0.0]), 10.0)
-    assert not lim and np.allclose(v, (3.0, 4.0, 0.0))
 
 
 def test_workspace_is_a_hard_spherical_stop(rig: MakeRig) -> None:

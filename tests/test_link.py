@@ -18,7 +18,15 @@ from typing import Any
 
 import numpy as np
 import pytest
-from zenoh_util import endpoint, free_port, link, make_certs, raw_session, wait_for
+from zenoh_util import (
+    endpoint,
+    free_port,
+    link,
+    make_certs,
+    raw_session,
+    start_run,
+    wait_for,
+)
 
 from ebsm.geometry import ScanGrid
 from ebsm.modulation import modulate
@@ -28,6 +36,7 @@ from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams, zenoh_config
 from haptic.link import Control, MasterLink
 from haptic.loop import LoopState, Setpoint
+from haptic.tunables import Refused
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
 from onboard.sim import SimVehicle
@@ -74,16 +83,7 @@ def sim(node: OnboardNode) -> SimVehicle:
 @contextlib.contextmanager
 def running(node: OnboardNode) -> Iterator[dict[str, Any]]:
     """Run ``node`` in a thread until the block ends; yields the dict its summary lands in."""
-    out: dict[str, Any] = {}
-
-    def target() -> None:
-        try:
-            out.update(node.run())
-        except BaseException as exc:
-            out["error"] = exc
-
-    thread = threading.Thread(target=target, name="vehicle-node", daemon=True)
-    thread.start()
+    thread, out = start_run(node.run, "vehicle-node")
     try:
         assert wait_for(lambda: node.ready.is_set() or "error" in out, 5.0), "node not ready"
         assert "error" not in out, out.get("error")
@@ -354,7 +354,6 @@ def test_link_up_follows_the_vehicle() -> None:
             assert wait_for(lambda: first.control.holder == 5, 3.0)
         assert wait_for(lambda: not master.link_up, params.link_timeout_s + 0.3)
         assert wait_for(lambda: not master.vehicle_alive, 2.0)
-        assert master.counters.stale_events >= 1
         second = make_node(link(connect=endpoint(port)), scenario(x0=3.0))
         with running(second):
             assert wait_for(lambda: master.link_up and master.vehicle_alive, 3.0)
@@ -365,13 +364,13 @@ def test_param_queryable_reads_and_sets() -> None:
     port = free_port()
     tunables = {"k_s": 0.1, "stiffness": 1000.0}
 
-    def on_set(name: str, value: Any) -> str | None:
+    def on_set(name: str, value: Any) -> float:
         if name not in tunables:
-            return "is not a tunable"
+            raise Refused("is not a tunable")
         if not isinstance(value, int | float) or value <= 0:
-            return f"must be > 0, got {value!r}"
+            raise Refused(f"must be > 0, got {value!r}")
         tunables[name] = float(value)
-        return None
+        return tunables[name]
 
     def ask(raw: Any, key: str, payload: bytes | None = None) -> dict[str, Any]:
         kw = {} if payload is None else {"payload": payload}

@@ -18,14 +18,13 @@ from ebsm.params import EbsmParams
 from ebsm.scan import Scan
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
-from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from haptic.engage import ENGAGE_FORCE_N, ENGAGE_TICKS
 from haptic.limits import check_limits, passivity_margin
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.params import HapticParams
 from haptic.render import AdmittanceRenderer, Gains, GodObjectRenderer
-from sim_device.emulator import LockstepJoystick
+from sim_device.emulator import LockstepJoystick, lockstep_rig
 from sim_device.hand import ForceScript, TargetHand
 from sim_device.params import FaultParams
 
@@ -101,17 +100,8 @@ def rig_factory() -> Iterator:
         kind = "admittance" if mode == "admittance" else "impedance"
         dev_params = DeviceParams(kind=kind)
         channel = f"loop-{next(_CHANNELS)}"
-        joystick = LockstepJoystick(channel, dev_params, faults, hand)
-        joystick.open()
         now = [0.0]
-        device = Device(
-            lambda: MemoryLink(channel),
-            dev_params.spec,
-            dev_params.node_id,
-            master_watchdog_s=0.004,
-            clock=lambda: now[0],
-        )
-        device.open()
+        joystick, device = lockstep_rig(channel, dev_params, lambda: now[0], faults, hand)
         mailbox = BoundaryMailbox()
         params = HapticParams(mode=mode, engage_ramp_s=0.05, **haptic)
         loop = HapticLoop(params, ebsm, device, mailbox, dims=2, clock=lambda: now[0])
@@ -353,13 +343,13 @@ def test_live_changes_never_step_the_force_beyond_the_bound(
     assert rig.loop.last.penetration_m > 1e-3
     bound = rig.loop.haptic.force_slew * DT
     previous = np.array(rig.loop.last.command)
-    rig.loop.set_gain(name, value)
+    rig.loop.tunables.set(name, value, rig.loop.mode)
     for _ in range(1000):
         rig.run(1)
         step = float(np.linalg.norm(np.subtract(rig.loop.last.command, previous)))
         assert step <= bound + 1e-12
         previous = np.array(rig.loop.last.command)
-    assert getattr(rig.loop.gains(), name) == pytest.approx(value)
+    assert getattr(rig.loop.tunables.gains(), name) == pytest.approx(value)
 
 
 def test_live_k_s_change_never_steps_the_position_beyond_the_bound(rig_factory) -> None:
@@ -367,7 +357,7 @@ def test_live_k_s_change_never_steps_the_position_beyond_the_bound(rig_factory) 
     rig.run(1500)
     bound = rig.loop.haptic.position_slew * DT
     previous = np.array(rig.loop.last.command)
-    rig.loop.set_gain("k_s", 0.05)
+    rig.loop.tunables.set("k_s", 0.05, rig.loop.mode)
     for _ in range(800):
         rig.run(1)
         assert float(np.linalg.norm(np.subtract(rig.loop.last.command, previous))) <= bound + 1e-12

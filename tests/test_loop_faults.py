@@ -10,12 +10,10 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
-from firmware_iface.device import Device
-from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.params import HapticParams
-from sim_device.emulator import LockstepJoystick
+from sim_device.emulator import lockstep_rig
 from sim_device.hand import ForceScript
 from sim_device.params import FaultParams
 
@@ -27,12 +25,8 @@ def _rig(faults: FaultParams | None = None):
     channel = f"loopfault-{next(_CHANNELS)}"
     params = DeviceParams(kind="admittance")
     hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 3.0, 0.0, 0.0]])
-    joystick = LockstepJoystick(channel, params, faults, hand)
-    joystick.open()
     now = [0.0]
-    device = Device(lambda: MemoryLink(channel), params.spec, params.node_id,
-                    master_watchdog_s=0.004, clock=lambda: now[0])
-    device.open()
+    joystick, device = lockstep_rig(channel, params, lambda: now[0], faults, hand)
     mailbox = BoundaryMailbox()
     ebsm = EbsmParams()
     loop = HapticLoop(HapticParams(engage_ramp_s=0.05), ebsm, device, mailbox, dims=2,

@@ -23,6 +23,7 @@ from ebsm.boundary import build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import DISCHARGE, FREE, MODULATED, NO_SETPOINT, SENSOR_STALE, guard
 from ebsm.params import EbsmParams
+from ebsm.polytope import FAR
 from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams
@@ -87,7 +88,11 @@ def test_the_vehicles_guard_never_approaches_a_return_inside_d_sf_in_a_squeeze(
     inside = boundary.normals[~boundary.assumed & (boundary.bounds_mps < 0.0)]
     assert np.all(np.isfinite(step.v_cmd))
     assert float(np.linalg.norm(step.v_cmd)) <= EBSM.v_max * (1.0 + 1e-9)
-    assert float((inside @ step.v_cmd).max()) <= 1e-9
+    # a command far beyond the ball is projected at its own rounding scale (polytope.FAR; the
+    # wire caps set points at 100 m/s, where that scale is 1)
+    scale = 1.0 if command is None else max(1.0, float(np.linalg.norm(command)) / (
+        FAR * max(1.0, EBSM.v_max)))
+    assert float((inside @ step.v_cmd).max()) <= 1e-9 * scale
 
 
 # --- control arbitration (onboard.control) ---------------------------------------------------

@@ -24,10 +24,7 @@ from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
-from firmware_iface.device import Device
-from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
-from haptic.app import VehicleView
 from haptic.errors import UserError
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
@@ -41,6 +38,7 @@ from haptic.recorder import (
     RecordingProcess,
     scan_ranges,
 )
+from haptic.session import VehicleView
 from haptic.telemetry import (
     SCAN_BINS,
     boundary_outline,
@@ -49,7 +47,7 @@ from haptic.telemetry import (
     scan_points,
     snapshot,
 )
-from sim_device.emulator import LockstepJoystick
+from sim_device.emulator import LockstepJoystick, lockstep_rig
 from sim_device.hand import ForceScript
 
 DT = 1e-3
@@ -124,12 +122,8 @@ def rig() -> Iterator[tuple[HapticLoop, LockstepJoystick, BoundaryMailbox, list[
     dev_params = DeviceParams(kind="admittance")
     channel = f"recording-{next(_CHANNELS)}"
     hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 6.0, 1.5, 0.0]])
-    joystick = LockstepJoystick(channel, dev_params, None, hand)
-    joystick.open()
     now = [0.0]
-    device = Device(lambda: MemoryLink(channel), dev_params.spec,
-                    dev_params.node_id, master_watchdog_s=0.004, clock=lambda: now[0])
-    device.open()
+    joystick, device = lockstep_rig(channel, dev_params, lambda: now[0], hand=hand)
     mailbox = BoundaryMailbox()
     params = HapticParams(mode="admittance", engage_ramp_s=0.05, k_s=K_S)
     loop = HapticLoop(params, EBSM, device, mailbox, dims=2, clock=lambda: now[0])
@@ -166,7 +160,7 @@ def session(rig, tmp_path: Path) -> Session:
                             now_s=now[0])
             latest = loop.mailbox.latest()
             assert latest is not None
-            outline = boundary_outline(latest[0], loop.gains().k_s)
+            outline = boundary_outline(latest[0], loop.tunables.gains().k_s)
             rec.record(snap, outline, scan_points(latest[0]))
             snaps.append(snap)
             outlines.append(outline)
@@ -294,7 +288,8 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     assert e["E_k_hat"] == pytest.approx(abs(EBSM.e_max - e["E_p"]))
     v_ref = np.array(last["v_ref"])
     assert v_ref[0] > 0.05 and e["E_d"] == pytest.approx(0.5 * EBSM.mass * v_ref @ v_ref)
-    assert "link" not in messages["/telemetry"][0] and "vehicle" not in messages["/telemetry"][0]
+    first = messages["/telemetry"][0]
+    assert first["link"] is None and first["vehicle"] is None
 
     sp = messages["/setpoint"][-1]
     assert sp == {"t": last["t"], "v_ref": last["v_ref"], "v_star": last["v_star"],

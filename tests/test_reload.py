@@ -11,10 +11,10 @@ import pytest
 
 from firmware_iface.device import Device
 from firmware_iface.memory_link import MemoryLink
-from haptic.app import _set_tunable
 from haptic.config import load_all
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.reload import ConfigWatcher
+from haptic.session import MasterSession
 from sim_device.emulator import LockstepJoystick
 
 _CHANNELS = itertools.count()
@@ -37,8 +37,7 @@ def running(tmp_path: Path):
     device = Device(lambda: MemoryLink(channel), cfg.device_params.spec)
     device.open()
     loop = HapticLoop(cfg.haptic, cfg.ebsm, device, BoundaryMailbox(), dims=2)
-    watcher = ConfigWatcher([cfg_path], cfg,
-                            lambda new, name, value: _set_tunable(new, loop, name, value))
+    watcher = ConfigWatcher([cfg_path], cfg, MasterSession(cfg, loop, None).apply_reload)
     yield cfg_path, loop, watcher
     device.close()
     joystick.close()
@@ -50,10 +49,10 @@ def test_a_tunable_edit_is_applied_ramped(running) -> None:
     _write(path, "[haptic]\nk_s = 0.08\nstiffness = 1000.0\n")
     lines = watcher.poll()
     assert lines == [f"{path}: [haptic] k_s 0.1 -> 0.08 (ramped)"]
-    assert loop.gains().k_s == pytest.approx(0.1)  # ramped, not stepped
+    assert loop.tunables.gains().k_s == pytest.approx(0.1)  # ramped, not stepped
     for _ in range(int(loop.haptic.param_ramp_s * 1000) + 5):
         loop.tick()
-    assert loop.gains().k_s == pytest.approx(0.08)
+    assert loop.tunables.gains().k_s == pytest.approx(0.08)
 
 
 def test_an_invalid_edit_is_refused_and_the_old_values_stay(running) -> None:
@@ -64,7 +63,7 @@ def test_an_invalid_edit_is_refused_and_the_old_values_stay(running) -> None:
     _write(path, "[haptic]\nk_s = 0.1\nstiffness = 99999.0\n")
     (line,) = watcher.poll()
     assert "stiffness must be <= 5000" in line and "stays 1000" in line
-    assert loop._ramps["stiffness"].target == pytest.approx(1000.0)
+    assert loop.tunables.target("stiffness") == pytest.approx(1000.0)
 
 
 def test_other_changes_wait_for_the_next_start(running) -> None:

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 from test_link import running
-from zenoh_util import endpoint, free_port, link, wait_for
+from zenoh_util import endpoint, free_port, link, start_run, wait_for
 
 from ebsm.boundary import build_boundary
 from ebsm.guard import MODULATED, SENSOR_STALE, guard
@@ -392,16 +392,7 @@ def test_the_robot_double_scans_its_world_flies_twists_and_stops_when_they_stop(
     sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle, yaw_deg=90.0))
     port = free_port()
     robot = Ros2Robot(sc, listen=endpoint(port), options=RobotOptions(cmd_vel_timeout_s=0.5))
-    out: dict[str, Any] = {}
-
-    def target() -> None:
-        try:
-            out.update(robot.run())
-        except BaseException as exc:
-            out["error"] = exc
-
-    thread = threading.Thread(target=target, name="robot", daemon=True)
-    thread.start()
+    thread, out = start_run(robot.run, "robot")
     # the onboard adapter as the ROS side: a client reading the scans and sending Twists
     adapter = Ros2Vehicle(Ros2Params(connect=endpoint(port)), scan_timeout_s=0.5)
     try:

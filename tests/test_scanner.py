@@ -330,13 +330,9 @@ def nearest_beam(grid: ScanGrid, world: World, position: tuple, yaw: float) -> i
     return int(grid.beam_index(az, el if not grid.planar else np.zeros(1))[0])
 
 
-PROPERTY = settings(max_examples=120, derandomize=True, deadline=None)
-GRID_3D = ScanGrid.from_fov(360.0, 72, rows=9, fov_el_deg=100.0)
-
-
-@PROPERTY
-@given(scene=scenes(2), grid=st.sampled_from([LIDAR, RING, ScanGrid.from_fov(90.0, 30)]))
-def test_scan_minimum_equals_clearance_in_2d(scene: tuple, grid: ScanGrid) -> None:
+def assert_scan_minimum_is_clearance(scene: tuple, grid: ScanGrid) -> None:
+    """No beam of ``grid`` reads less than the true clearance, and the nearest range equals
+    it when a beam points at the nearest point."""
     world, position, yaw = scene
     clearance = world.clearance(position, 0.0)
     assume(clearance > 1e-6)
@@ -346,16 +342,20 @@ def test_scan_minimum_equals_clearance_in_2d(scene: tuple, grid: ScanGrid) -> No
         assert r.min() == pytest.approx(clearance, abs=1e-9)
 
 
+PROPERTY = settings(max_examples=120, derandomize=True, deadline=None)
+GRID_3D = ScanGrid.from_fov(360.0, 72, rows=9, fov_el_deg=100.0)
+
+
+@PROPERTY
+@given(scene=scenes(2), grid=st.sampled_from([LIDAR, RING, ScanGrid.from_fov(90.0, 30)]))
+def test_scan_minimum_equals_clearance_in_2d(scene: tuple, grid: ScanGrid) -> None:
+    assert_scan_minimum_is_clearance(scene, grid)
+
+
 @PROPERTY
 @given(scene=scenes(3))
 def test_scan_minimum_equals_clearance_in_3d(scene: tuple) -> None:
-    world, position, yaw = scene
-    clearance = world.clearance(position, 0.0)
-    assume(clearance > 1e-6)
-    r = Scanner(GRID_3D, range_max_m=100.0).scan(world, 0.0, position, yaw).ranges_m
-    assert r.min() >= clearance - 1e-9
-    if nearest_beam(GRID_3D, world, position, yaw) >= 0:
-        assert r.min() == pytest.approx(clearance, abs=1e-9)
+    assert_scan_minimum_is_clearance(scene, GRID_3D)
 
 
 def first_hits(world: World, origin: np.ndarray, dirs: np.ndarray, far: float) -> np.ndarray:

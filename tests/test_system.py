@@ -25,11 +25,11 @@ from zenoh_util import endpoint, free_port, link, raw_session, wait_for
 from bench.guard_bench import lemma2_bound_m, master_console
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams
-from haptic.app import master
 from haptic.config import load_all
 from haptic.loop import LoopState
 from haptic.recorder import CHANNELS
 from haptic.scenario import offline_scenario
+from haptic.session import MasterSession
 from haptic.vehicle import onboard_node, vehicle_process
 from sim_device.closed_loop import run
 
@@ -99,14 +99,19 @@ def _vehicle_summary(proc: subprocess.Popen) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def test_two_processes_stop_at_d_sf_and_their_summaries_agree(tmp_path: Path) -> None:
-    files = [scenario(tmp_path)]
+def _two_processes(files: list[Path], duration: float) -> tuple[dict, str]:
+    """``haptic vehicle-sim`` and ``haptic console`` (for ``duration`` s) as processes on a
+    free port: the vehicle's summary and the console's output, both having ended cleanly."""
     ep = endpoint(free_port())
     with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle:
-        with console(files, ep, 8.0) as master_proc:
+        with console(files, ep, duration) as master_proc:
             out, err = master_proc.communicate(timeout=60.0)
             assert master_proc.returncode == 0, err
-        summary = _vehicle_summary(vehicle)
+        return _vehicle_summary(vehicle), out
+
+
+def test_two_processes_stop_at_d_sf_and_their_summaries_agree(tmp_path: Path) -> None:
+    summary, out = _two_processes([scenario(tmp_path)], 8.0)
     m = json.loads(out.strip().splitlines()[-1])
     assert not summary["collision"]
     assert summary["min_distance"] >= 0.8 - 0.01
@@ -227,12 +232,7 @@ def test_a_master_stopped_for_6_s_leaves_the_vehicle_guarded(tmp_path: Path) -> 
 
 def test_a_moving_obstacle_is_kept_clear_of(tmp_path: Path) -> None:
     files = [scenario(tmp_path, "moving", duration=10.0, speed=0.3, move_after=4.0)]
-    ep = endpoint(free_port())
-    with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle:
-        with console(files, ep, 10.0) as master_proc:
-            _, err = master_proc.communicate(timeout=60.0)
-            assert master_proc.returncode == 0, err
-        summary = _vehicle_summary(vehicle)
+    summary, _ = _two_processes(files, 10.0)
     # lambda_eq = 2 d_sf / sqrt(1 + 0.36) - d_sf = 0.572 m; no collision, well above Lemma 2
     assert not summary["collision"]
     assert summary["min_distance"] > (2**0.5 - 1) * 0.8
@@ -242,7 +242,8 @@ def test_a_moving_obstacle_is_kept_clear_of(tmp_path: Path) -> None:
 def running_master(files: list[Path], connect: str) -> Iterator:
     """The master's loop running in a thread of this process, against ``connect``."""
     cfg = load_all([str(f) for f in files])
-    with master(cfg, connect) as (loop, link):
+    with MasterSession.open(cfg, connect) as session:
+        loop, link = session.loop, session.link
         worker = threading.Thread(target=loop.run, kwargs={"idle": link.service},
                                   daemon=True)
         worker.start()

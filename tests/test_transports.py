@@ -338,97 +338,87 @@ def collect(link: FrameLink, want: int, timeout_s: float = DEADLINE_S) -> list[t
     return frames
 
 
-def test_serial_link_frames_both_ways(ptys: Callable[[], Pty]) -> None:
+def pty_frames(
+    pty: Pty, want: int, between: Callable[[], object] | None = None
+) -> tuple[list[tuple[int, bytes]], Deframer]:
+    """The serial frames read from ``pty`` until ``want`` arrived, and the deframer that read
+    them (its ``bad`` count); ``between`` runs after each read (the link's side, say)."""
+    got: list[tuple[int, bytes]] = []
+    deframer = Deframer()
+
+    def enough() -> bool:
+        got.extend(deframer.feed(pty.read_available()))
+        if between is not None:
+            between()
+        return len(got) >= want
+
+    wait_for(enough)
+    return got, deframer
+
+
+SerialPty = tuple[Pty, SerialLink]
+
+
+@pytest.fixture
+def serial_pty(ptys: Callable[[], Pty]) -> Iterator[SerialPty]:
+    """A pseudo-terminal and an open :class:`SerialLink` on it (1 Mbaud), closed at the end."""
     pty = ptys()
     link = SerialLink(pty.path, 1_000_000)
     link.open()
     try:
-        frames = state_frames(3) + state_frames(4)
-        pty.write(b"".join(encode_frame(i, d) for i, d in frames))
-        assert collect(link, 4) == frames
-        cmd = cp.encode(cp.Command(cp.Mode.FORCE, (0.5, 0.0, 0.0), 9), NODE)
-        assert link.write(*cmd)
-        got: list[tuple[int, bytes]] = []
-        deframer = Deframer()
-
-        def arrived() -> bool:
-            got.extend(deframer.feed(pty.read_available()))
-            return bool(got)
-
-        wait_for(arrived)
-        assert got == [cmd]
-        pty.write(b"\x01\x02\x03\x00" + encode_frame(*frames[0]))
-        assert collect(link, 1) == [frames[0]]
-        assert link.bad_frames == 1
+        yield pty, link
     finally:
         link.close()
 
 
-def test_serial_write_never_blocks_and_never_truncates(ptys: Callable[[], Pty]) -> None:
-    pty = ptys()
-    link = SerialLink(pty.path, 1_000_000)
-    link.open()
-    try:
-        frame = cp.encode(cp.Command(cp.Mode.POSITION, (0.01, 0.02, 0.03), 0), NODE)
-        t0 = time.monotonic()
-        results = [link.write(*frame) for _ in range(5000)]
-        assert time.monotonic() - t0 < 2.0
-        assert not all(results), "a pty nobody reads must fill up and drop frames"
-        sent = sum(results)
-        deframer = Deframer()
-        got: list[tuple[int, bytes]] = []
+def test_serial_link_frames_both_ways(serial_pty: SerialPty) -> None:
+    pty, link = serial_pty
+    frames = state_frames(3) + state_frames(4)
+    pty.write(b"".join(encode_frame(i, d) for i, d in frames))
+    assert collect(link, 4) == frames
+    cmd = cp.encode(cp.Command(cp.Mode.FORCE, (0.5, 0.0, 0.0), 9), NODE)
+    assert link.write(*cmd)
+    assert pty_frames(pty, 1)[0] == [cmd]
+    pty.write(b"\x01\x02\x03\x00" + encode_frame(*frames[0]))
+    assert collect(link, 1) == [frames[0]]
+    assert link.bad_frames == 1
 
-        def drained() -> bool:
-            got.extend(deframer.feed(pty.read_available()))
+
+def test_serial_write_never_blocks_and_never_truncates(serial_pty: SerialPty) -> None:
+    pty, link = serial_pty
+    frame = cp.encode(cp.Command(cp.Mode.POSITION, (0.01, 0.02, 0.03), 0), NODE)
+    t0 = time.monotonic()
+    results = [link.write(*frame) for _ in range(5000)]
+    assert time.monotonic() - t0 < 2.0
+    assert not all(results), "a pty nobody reads must fill up and drop frames"
+    sent = sum(results)
+    got, deframer = pty_frames(pty, sent, link.read)
+    assert deframer.bad == 0
+    assert len(got) == sent and all(f == frame for f in got)
+
+
+def test_serial_partial_write_keeps_the_tail_for_the_next_call(serial_pty: SerialPty) -> None:
+    pty, link = serial_pty
+    assert link.port is not None
+    real_write = link.port.write
+    link.port.write = lambda data: real_write(data[:5])
+    first = cp.encode(cp.Command(cp.Mode.FORCE, (1.0, 0.0, 0.0), 1), NODE)
+    second = cp.encode(cp.Command(cp.Mode.FORCE, (2.0, 0.0, 0.0), 2), NODE)
+    assert link.write(*first)
+    link.port.write = real_write
+    assert link.write(*second)
+    got, deframer = pty_frames(pty, 2)
+    assert got == [first, second] and deframer.bad == 0
+
+
+def test_serial_link_lost_when_the_pty_closes(serial_pty: SerialPty) -> None:
+    pty, link = serial_pty
+    pty.close()
+    with pytest.raises(LinkLost):
+        for _ in range(100):
             link.read()
-            return len(got) >= sent
-
-        wait_for(drained)
-        assert deframer.bad == 0
-        assert len(got) == sent and all(f == frame for f in got)
-    finally:
-        link.close()
-
-
-def test_serial_partial_write_keeps_the_tail_for_the_next_call(ptys: Callable[[], Pty]) -> None:
-    pty = ptys()
-    link = SerialLink(pty.path, 1_000_000)
-    link.open()
-    try:
-        assert link.port is not None
-        real_write = link.port.write
-        link.port.write = lambda data: real_write(data[:5])
-        first = cp.encode(cp.Command(cp.Mode.FORCE, (1.0, 0.0, 0.0), 1), NODE)
-        second = cp.encode(cp.Command(cp.Mode.FORCE, (2.0, 0.0, 0.0), 2), NODE)
-        assert link.write(*first)
-        link.port.write = real_write
-        assert link.write(*second)
-        deframer = Deframer()
-        got: list[tuple[int, bytes]] = []
-
-        def both() -> bool:
-            got.extend(deframer.feed(pty.read_available()))
-            return len(got) >= 2
-
-        wait_for(both)
-        assert got == [first, second] and deframer.bad == 0
-    finally:
-        link.close()
-
-
-def test_serial_link_lost_when_the_pty_closes(ptys: Callable[[], Pty]) -> None:
-    pty = ptys()
-    link = SerialLink(pty.path, 1_000_000)
-    link.open()
-    try:
-        pty.close()
-        with pytest.raises(LinkLost):
-            for _ in range(100):
-                link.read()
-                time.sleep(0.001)
-    finally:
-        link.close()
-    link.close()
+            time.sleep(0.001)
+    link.close()  # the fixture closes it once more: closing is safe twice
 
 
 SENTINEL_UPTIME_MS = 0x5EED1234

@@ -1,5 +1,5 @@
 """Zenoh on loopback for tests: free ports, link configs with scouting off, raw sessions,
-openssl-made certificates, and waiting on conditions with a deadline."""
+openssl-made certificates, waiting on conditions with a deadline, and runs in a thread."""
 
 from __future__ import annotations
 
@@ -7,9 +7,11 @@ import contextlib
 import dataclasses
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -49,6 +51,22 @@ def wait_for(cond: Callable[[], object], timeout_s: float, poll_s: float = 0.005
         if time.monotonic() >= end:
             return False
         time.sleep(poll_s)
+
+
+def start_run(run: Callable[[], dict[str, Any]], name: str) -> tuple[threading.Thread, dict]:
+    """``run`` started in a daemon thread ``name``, and the dict its summary lands in (or the
+    exception that ended it, under ``"error"``)."""
+    out: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            out.update(run())
+        except BaseException as exc:
+            out["error"] = exc
+
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    thread.start()
+    return thread, out
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,208 @@
+"""The telemetry frame: one typed, frozen record of the running master per poll (SPEC §6).
+
+The frame's dataclasses are the schema. :func:`as_message` turns a frame into the JSON-ready
+dict that the console and the recorder consume, and :func:`json_schema` derives the
+recorder's JSON schemas from the same fields (as ``docs/config.md`` is derived from the
+parameter declarations). Adding a field is one declaration here plus its display.
+
+Every vector is a list of 3 numbers (m, m/s, N: the field's name says which), and every
+value that is unknown at a moment is None (JSON null). The vehicle's fields name where their
+value comes from on the vehicle's state message (:func:`from_state`, :func:`from_flag`), so a
+field the state already carries needs no code of its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import types
+import typing
+from typing import Any, Union
+
+from firmware_iface import vehicle_messages as vm
+
+Vec = list[float | None]
+"""A 3-vector in a frame: JSON numbers, None where not finite."""
+
+
+def num(x: Any) -> float | None:
+    """A finite float, or None (JSON has no NaN or infinity)."""
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def field(doc: str, **meta: Any) -> Any:
+    """A frame field with its one-line description (units first), None by default."""
+    return dataclasses.field(default=None, metadata={"doc": doc, **meta})
+
+
+def from_state(doc: str, attribute: str | None = None) -> Any:
+    """A vehicle field read from the state message's ``attribute`` (default: its own name)."""
+    return field(doc, state=attribute or "")
+
+
+def from_flag(doc: str, flag: vm.StateFlag) -> Any:
+    """A vehicle field that is whether the state message carries ``flag``."""
+    return field(doc, flag=int(flag))
+
+
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """The live tunables as they stand (ramped)."""
+
+    k_s: float | None = field("m/(m/s), joystick deflection per velocity (Eq. 29)")
+    stiffness: float | None = field("N/m, wall stiffness K")
+    damping: float | None = field("N s/m, wall damping B")
+
+
+@dataclasses.dataclass(frozen=True)
+class Energies:
+    """The energies of the last modulation (Eqs. 3-5), J per kg."""
+
+    E_p: float | None = field("J/kg, potential energy of the nearest obstacle")
+    E_k_hat: float | None = field("J/kg, kinetic energy of the set point")
+    E_d: float | None = field("J/kg, energy of the pilot's command")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopHealth:
+    """The 1 kHz loop's recent rate and lateness, and its counts."""
+
+    rate_hz: float | None = field("Hz, recent tick rate")
+    period_error_us_p99: float | None = field("us, recent lateness p99")
+    period_error_us_max: float | None = field("us, recent lateness max")
+    overruns: int | None = field("ticks started a period or more late")
+    ticks: int | None = field("ticks run")
+    stale_ticks: int | None = field("ticks with a stale scan (zero set point)")
+    exceptions: int | None = field("exceptions caught in ticks and slack work")
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceHealth:
+    """The joystick's link and its latest state."""
+
+    connected: bool | None = field("the transport is open")
+    ok: bool | None = field("fresh state and no fault")
+    frames_ok: int | None = field("frames accepted")
+    frames_bad: int | None = field("frames refused")
+    lost: int | None = field("state frames lost (counter gaps)")
+    faults: int | None = field("faults seen")
+    watchdog_trips: int | None = field("master watchdog trips")
+    position_m: Vec | None = field("m, handle position, device frame")
+    sensed_force_n: Vec | None = field("N, sensed force, device frame")
+    status: int | None = field("status bits of the latest state")
+    buttons: int | None = field("buttons of the latest state")
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkHealth:
+    """The vehicle link as the master sees it."""
+
+    up: bool | None = field("a scan or state arrived within link_timeout_s")
+    vehicle_alive: bool | None = field("the vehicle's liveliness token is seen")
+    control: str | None = field("pending | held | refused | released")
+    scans: int | None = field("scans received")
+    states: int | None = field("vehicle states received")
+    setpoints: int | None = field("set points sent")
+    dropped: int | None = field("messages refused or lost")
+    latency_us_p50: float | None = field("us, scan latency p50 (clocks of one host)")
+    latency_us_p99: float | None = field("us, scan latency p99")
+    ebsm_differences: list[str] | None = field("[ebsm] keys where the vehicle's differ")
+
+
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """The vehicle as the master saw it: its own state message and what the master kept."""
+
+    min_clearance_m: float | None = field("m, least true clearance so far (simulated)")
+    position: Vec | None = field("m, world position (when the vehicle knows it)")
+    clearance_m: float | None = field("m, true clearance of the newest state (simulated)")
+    state_age_s: float | None = field("s, age of the newest state")
+    v_cmd: Vec | None = from_state("m/s, the guard's command to the autopilot, body frame")
+    nearest_m: float | None = from_state("m, the onboard node's nearest range")
+    autopilot: str | None = from_state("none | sim | px4 | ardupilot | ros2")
+    autopilot_mode: str | None = from_state("the autopilot's flight mode", "mode")
+    armed: bool | None = field("the autopilot is armed (None: unknown)")
+    sensor_stale: bool | None = from_flag("the node's own ranges are stale",
+                                          vm.StateFlag.SENSOR_STALE)
+    offboard: bool | None = from_flag("the autopilot flies our set points",
+                                      vm.StateFlag.OFFBOARD)
+    autopilot_alive: bool | None = from_flag("the autopilot is heard",
+                                             vm.StateFlag.AUTOPILOT_ALIVE)
+
+
+SETPOINT_FIELDS = ("v_ref", "v_star", "state", "modulated")
+"""The frame's fields of the set point (the ``/setpoint`` channel)."""
+RENDER_FIELDS = ("command_mode", "handle_m", "proxy_m", "command", "force_n", "gain",
+                 "penetration_m", "modulation_status")
+"""The frame's fields of the rendering (the ``/device`` channel)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TelemetryFrame:
+    """One moment of the master (time on its monotonic clock)."""
+
+    t: float = field("s, the master's clock")
+    state: str | None = field("the loop's state (haptic.loop.LoopState)")
+    degraded: bool | None = field("the loop runs below degraded_hz")
+    estop_release_pending: bool | None = field("released, waiting for the stick at centre")
+    mode: str | None = field("rendering: admittance | impedance")
+    shape: str | None = field("boundary shape: halfspace | radial")
+    gains: Gains | None = field("the live tunables")
+    command_mode: str | None = field("the device command: idle | position | force")
+    handle_m: Vec | None = field("m, virtual handle (admittance) or device position")
+    proxy_m: Vec | None = field("m, the point on the E-DKB")
+    command: Vec | None = field("m or N, what the device is sent")
+    force_n: Vec | None = field("N, the hand's force (admittance) or the rendered force")
+    gain: float | None = field("engage gain, 0-1")
+    penetration_m: float | None = field("m, how far the handle is beyond the E-DKB")
+    modulation_status: str | None = field("the projection's status")
+    v_ref: Vec | None = field("m/s, the pilot's command, body frame")
+    v_star: Vec | None = field("m/s, the modulated set point, body frame")
+    modulated: bool | None = field("v* differs from v_ref")
+    energies: Energies | None = field("the modulation's energies")
+    scan_age_s: float | None = field("s, age of the newest boundary")
+    loop: LoopHealth | None = field("the loop's health")
+    device: DeviceHealth | None = field("the joystick's health")
+    link: LinkHealth | None = field("the vehicle link (a master with a link)")
+    vehicle: Vehicle | None = field("the vehicle (a master with a link or a view)")
+
+
+def as_message(frame: Any) -> Any:
+    """A frame (or any of its parts) as its JSON-ready dict, fields in declaration order."""
+    if dataclasses.is_dataclass(frame):
+        return {f.name: as_message(getattr(frame, f.name)) for f in _fields(type(frame))}
+    if isinstance(frame, list):
+        return [as_message(x) for x in frame]
+    return frame
+
+
+@functools.cache
+def _fields(cls: type) -> tuple[dataclasses.Field, ...]:
+    return dataclasses.fields(cls)
+
+
+def _json_type(hint: Any) -> dict[str, Any]:
+    """The JSON schema of one field's type (None dropped: any field may be null)."""
+    origin = typing.get_origin(hint)
+    if origin in (Union, types.UnionType):
+        (inner,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _json_type(inner)
+    if origin is list:
+        return {"type": "array", "items": _json_type(typing.get_args(hint)[0])}
+    if dataclasses.is_dataclass(hint):
+        return json_schema(hint)
+    names = {float: "number", int: "integer", bool: "boolean", str: "string"}
+    return {"type": names[hint]}
+
+
+def json_schema(cls: type, title: str | None = None,
+                only: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The JSON schema of a frame class (``only`` these fields), in the subset Foxglove's
+    reader takes: one type per field, objects with properties, typed arrays."""
+    hints = typing.get_type_hints(cls)
+    props = {f.name: _json_type(hints[f.name]) | {"description": f.metadata["doc"]}
+             for f in _fields(cls) if only is None or f.name in only}
+    out: dict[str, Any] = {"type": "object", "properties": props}
+    return out if title is None else {"title": title, **out}

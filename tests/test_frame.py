@@ -1,0 +1,77 @@
+"""The telemetry frame (haptic.frame): one declaration from which the messages and the
+recorder's schemas come."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from ebsm import guard
+from firmware_iface import vehicle_messages as vm
+from haptic import frame
+from haptic.console import BANNERS, GUARD_STYLES
+from haptic.loop import LoopState
+from haptic.recorder import SCHEMAS
+from haptic.telemetry import vehicle
+
+PARTS = (frame.TelemetryFrame, frame.Gains, frame.Energies, frame.LoopHealth,
+         frame.DeviceHealth, frame.LinkHealth, frame.Vehicle)
+
+
+@pytest.mark.parametrize("cls", PARTS, ids=lambda c: c.__name__)
+def test_every_field_has_a_description_and_its_schema(cls: type) -> None:
+    schema = frame.json_schema(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    assert list(schema["properties"]) == names
+    for f in dataclasses.fields(cls):
+        assert f.metadata["doc"], f.name
+        assert schema["properties"][f.name]["description"] == f.metadata["doc"]
+
+
+def test_the_recorders_telemetry_schema_is_the_frames() -> None:
+    assert SCHEMAS["/telemetry"] == frame.json_schema(frame.TelemetryFrame, "haptic.Telemetry")
+    props = SCHEMAS["/telemetry"]["properties"]
+    assert props["v_star"] == {"type": "array", "items": {"type": "number"},
+                               "description": "m/s, the modulated set point, body frame"}
+    assert props["loop"]["properties"]["overruns"]["type"] == "integer"
+    assert set(SCHEMAS["/vehicle"]["properties"]) == {"t"} | {
+        f.name for f in dataclasses.fields(frame.Vehicle)}
+
+
+def test_a_message_keeps_the_declared_order_and_nests() -> None:
+    msg = frame.as_message(frame.TelemetryFrame(t=1.0, gains=frame.Gains(0.1, 1000.0, 2.0)))
+    assert list(msg) == [f.name for f in dataclasses.fields(frame.TelemetryFrame)]
+    assert msg["gains"] == {"k_s": 0.1, "stiffness": 1000.0, "damping": 2.0}
+    assert msg["link"] is None
+
+
+def test_the_vehicles_state_fields_name_real_attributes_of_the_state_message() -> None:
+    state = vm.StateMessage(1, 2, (0.1, 0.0, 0.0), flags=int(vm.StateFlag.OFFBOARD),
+                            guard="discharge", autopilot="px4", mode="OFFBOARD",
+                            v_cmd=(0.2, 0.0, 0.0), nearest_m=1.5, armed=1)
+
+    class Link:
+        def latest_state(self) -> tuple[vm.StateMessage, float]:
+            return state, 0.5
+
+    seen = vehicle(None, Link(), 1.0)  # type: ignore[arg-type]
+    assert seen.autopilot == "px4"
+    assert seen.autopilot_mode == "OFFBOARD" and seen.armed is True
+    assert seen.v_cmd == [0.2, 0.0, 0.0] and seen.nearest_m == 1.5
+    assert seen.offboard and not seen.sensor_stale and not seen.autopilot_alive
+    assert seen.state_age_s == pytest.approx(0.5)
+    for f in dataclasses.fields(frame.Vehicle):
+        if "state" in f.metadata:
+            assert hasattr(state, f.metadata["state"] or f.name), f.name
+
+
+def test_an_unknown_nearest_range_is_null() -> None:
+    assert frame.num(math.inf) is None and frame.num(2.0) == 2.0
+
+
+def test_the_console_has_a_banner_for_every_loop_state_and_a_colour_for_every_guard_status(
+) -> None:
+    assert set(BANNERS) == set(LoopState)
+    assert set(GUARD_STYLES) == set(guard.STATUSES)
