@@ -243,8 +243,9 @@ class ConsoleApp(App[dict | None]):
         v = snap.get("vehicle") or {}
         t.append(f"clearance {_f(v.get('clearance_m'), '.3f')} m  "
                  f"least {_f(v.get('min_clearance_m'), '.3f')} m\n")
-        t.append(f"onboard v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
-                 f"nearest {_f(v.get('nearest_m'), '.2f')} m")
+        guard = v.get("guard")
+        t.append(f"onboard guard {guard or '—'}  v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
+                 f"nearest {_f(v.get('nearest_m'), '.2f')} m", GUARD_STYLES.get(guard, OK))
         return t
 
     def render_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:

@@ -119,6 +119,8 @@ class Vehicle:
     position: Vec | None = field("m, world position (when the vehicle knows it)")
     clearance_m: float | None = field("m, true clearance of the newest state (simulated)")
     state_age_s: float | None = field("s, age of the newest state")
+    guard: str | None = from_state("the onboard guard's status (vehicle_messages."
+                                   "GUARD_STATUSES)")
     v_cmd: Vec | None = from_state("m/s, the guard's command to the autopilot, body frame")
     nearest_m: float | None = from_state("m, the onboard node's nearest range")
     autopilot: str | None = from_state("none | sim | px4 | ardupilot | ros2")

@@ -33,6 +33,7 @@ def test_every_field_has_a_description_and_its_schema(cls: type) -> None:
 def test_the_recorders_telemetry_schema_is_the_frames() -> None:
     assert SCHEMAS["/telemetry"] == frame.json_schema(frame.TelemetryFrame, "haptic.Telemetry")
     props = SCHEMAS["/telemetry"]["properties"]
+    assert props["vehicle"]["properties"]["guard"]["type"] == "string"
     assert props["v_star"] == {"type": "array", "items": {"type": "number"},
                                "description": "m/s, the modulated set point, body frame"}
     assert props["loop"]["properties"]["overruns"]["type"] == "integer"
@@ -57,7 +58,7 @@ def test_the_vehicles_state_fields_name_real_attributes_of_the_state_message() -
             return state, 0.5
 
     seen = vehicle(None, Link(), 1.0)  # type: ignore[arg-type]
-    assert seen.autopilot == "px4"
+    assert seen.guard == "discharge" and seen.autopilot == "px4"
     assert seen.autopilot_mode == "OFFBOARD" and seen.armed is True
     assert seen.v_cmd == [0.2, 0.0, 0.0] and seen.nearest_m == 1.5
     assert seen.offboard and not seen.sensor_stale and not seen.autopilot_alive
