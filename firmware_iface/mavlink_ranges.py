@@ -87,6 +87,8 @@ def scan_from_obstacle_distance(
     elif frame in NORTH_ALIGNED:
         if yaw_ned_rad is None:
             raise RangeError("north-aligned ranges without the vehicle's attitude")
+        if not math.isfinite(yaw_ned_rad):
+            raise RangeError("north-aligned ranges with a vehicle yaw that is not finite")
         first = north_to_azimuth(math.radians(angle_offset_deg), yaw_ned_rad)
     else:
         raise RangeError(f"frame {frame} unsupported")

@@ -90,6 +90,11 @@ class Recorder:
                                             daemon=True)
             self._thread.start()
 
+    @property
+    def writing(self) -> bool:
+        """True while the background writer thread runs (until :meth:`close` has joined it)."""
+        return self._thread is not None
+
     def record(self, can_id: int, data: bytes, rx: bool) -> None:
         """Queue one frame: ``rx`` True for a frame from the device, False for one sent to it."""
         if self._closed:

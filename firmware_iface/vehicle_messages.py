@@ -301,6 +301,8 @@ def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
         return Rejected("scan grid degenerate (angle step below 1e-5 rad)")
     if beams * daz > 2 * math.pi + ANGLE_SLACK_RAD:
         return Rejected("scan grid beyond a full turn")
+    if az0 < -math.pi - ANGLE_SLACK_RAD or az0 + (beams - 1) * daz > math.pi + ANGLE_SLACK_RAD:
+        return Rejected("scan grid beyond [-pi, pi)")
     if (abs(el0) > HALF_PI + ANGLE_SLACK_RAD
             or abs(el0 + (rows - 1) * de) > HALF_PI + ANGLE_SLACK_RAD):
         return Rejected("scan grid beyond the sphere")

@@ -117,7 +117,7 @@ def _number(cmd: dict[str, Any], key: str) -> float | None:
     return float(value)
 
 
-def _target_m(target: Any, workspace_radius_m: float) -> list[float]:
+def target_m(target: Any, workspace_radius_m: float) -> list[float]:
     """A steer target: a list of 2 or 3 finite numbers (m; z = 0 when 2) within the
     workspace's bounding box (each axis within ``workspace_radius_m``, as the console steps)."""
     if not (isinstance(target, list) and len(target) in (2, 3)
@@ -287,7 +287,7 @@ class ConsoleServer:
             target = cmd.get("target")
             if target is None:
                 return a.steer(None)
-            return a.steer(_target_m(target, self.loop.device.spec.workspace_radius_m))
+            return a.steer(target_m(target, self.loop.device.spec.workspace_radius_m))
         if name == "ready":
             return "console ready"
         if name == "tare":

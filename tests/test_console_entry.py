@@ -22,13 +22,13 @@ from test_console import (
     FAULTY,
     SCENARIO,
     WAIT_S,
-    _master_argv,
-    _panel,
-    _pilot,
-    _session,
-    _snap,
-    _styles,
-    _until,
+    master_argv,
+    panel,
+    pilot,
+    session,
+    shown,
+    styles,
+    until,
 )
 from zenoh_util import endpoint, free_port
 
@@ -46,28 +46,28 @@ def test_faults_and_degraded_state_are_visible_and_quit_ends_the_master(
 ) -> None:
     (tmp_path / "faulty.toml").write_text(FAULTY)
     nobody = endpoint(free_port())  # no vehicle: link down, scans stale
-    argv = _master_argv("console", "--config", "faulty.toml", "--connect", nobody)
-    with _session(argv, tmp_path) as client:
+    argv = master_argv("console", "--config", "faulty.toml", "--connect", nobody)
+    with session(argv, tmp_path) as client:
 
         async def test(app: ConsoleApp, pilot: Any) -> None:
             assert app.hello["steer"] is False
-            await _until(pilot, "the stale scan", lambda: _snap(app)["state"] == "stale_scan")
-            assert "STALE SCAN" in _panel(app, "#state")
-            assert "bold red" in _styles(app, "#state", "STALE SCAN")
-            assert "DEGRADED LOOP" in _panel(app, "#state")
-            assert "yellow" in _styles(app, "#health", "loop")
-            assert "link DOWN" in _panel(app, "#health")
-            assert "bold red" in _styles(app, "#health", "link DOWN")
-            await _until(pilot, "the device fault", lambda: _snap(app)["state"] == "device_fault"
-                         and not _snap(app)["device"]["ok"], timeout_s=WAIT_S)
-            assert "DEVICE FAULT" in _panel(app, "#state")
-            assert "bold red" in _styles(app, "#health", "device FAULT")
+            await until(pilot, "the stale scan", lambda: shown(app)["state"] == "stale_scan")
+            assert "STALE SCAN" in panel(app, "#state")
+            assert "bold red" in styles(app, "#state", "STALE SCAN")
+            assert "DEGRADED LOOP" in panel(app, "#state")
+            assert "yellow" in styles(app, "#health", "loop")
+            assert "link DOWN" in panel(app, "#health")
+            assert "bold red" in styles(app, "#health", "link DOWN")
+            await until(pilot, "the device fault", lambda: shown(app)["state"] == "device_fault"
+                         and not shown(app)["device"]["ok"], timeout_s=WAIT_S)
+            assert "DEVICE FAULT" in panel(app, "#state")
+            assert "bold red" in styles(app, "#health", "device FAULT")
             await pilot.press("up")  # no simulated hand to push here: said so
-            await _until(pilot, "the note", lambda: "no simulated hand" in _panel(app, "#log"))
+            await until(pilot, "the note", lambda: "no simulated hand" in panel(app, "#log"))
             await pilot.press("q")
-            await _until(pilot, "the master's summary", lambda: client.summary is not None)
+            await until(pilot, "the master's summary", lambda: client.summary is not None)
 
-        _pilot(client, test)
+        pilot(client, test)
         assert client.proc is not None and client.proc.wait(timeout=WAIT_S) == 0
     assert client.summary is not None
     assert client.summary["haptic"]["device_fault_ticks"] > 0
@@ -125,7 +125,7 @@ def test_serve_console_keeps_stdout_for_the_protocol(tmp_path: Path) -> None:
     first, the summary (with the vehicle's, in ``haptic sim``) last; the console's end
     closing at once ends the run."""
     (tmp_path / "scene.toml").write_text(SCENARIO)
-    argv = _master_argv("sim", "--scenario", "scene.toml", "--duration", "3")
+    argv = master_argv("sim", "--scenario", "scene.toml", "--duration", "3")
     proc = subprocess.run(argv, cwd=tmp_path, input=b"", capture_output=True, timeout=60)
     assert proc.returncode == 0, proc.stderr.decode()[-500:]
     messages = [json.loads(line) for line in proc.stdout.splitlines()]

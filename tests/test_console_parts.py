@@ -1156,12 +1156,12 @@ def test_an_estop_is_released_only_by_the_release_command(console: Console) -> N
         "outside"])
 def test_a_steer_target_is_2_or_3_finite_numbers_within_the_workspace(target: object) -> None:
     with pytest.raises(ValueError, match="steer: target"):
-        console_link._target_m(target, 0.075)
+        console_link.target_m(target, 0.075)
 
 
 def test_a_steer_target_of_two_numbers_has_z_zero() -> None:
-    assert console_link._target_m([0.01, -0.075], 0.075) == [0.01, -0.075, 0.0]
-    assert console_link._target_m([0, 0, 0.05], 0.075) == [0.0, 0.0, 0.05]
+    assert console_link.target_m([0.01, -0.075], 0.075) == [0.01, -0.075, 0.0]
+    assert console_link.target_m([0, 0, 0.05], 0.075) == [0.0, 0.0, 0.05]
 
 
 @pytest.mark.parametrize("cmd", [

@@ -182,9 +182,10 @@ SETPOINT_BYTES = st.builds(
     _VEC, _VEC, st.integers(0, 31))
 
 
-def _patched_scan(beams: int, rows: int, daz: float, el0: float, de: float) -> bytes:
+def _patched_scan(beams: int, rows: int, daz: float, el0: float, de: float,
+                  az0: float = -1.0) -> bytes:
     """A scan whose grid fields are set by hand (what no encoder would write)."""
-    meta = vm.SCAN_META.pack(beams, rows, -1.0, daz, el0, de, 0.1, 30.0)
+    meta = vm.SCAN_META.pack(beams, rows, az0, daz, el0, de, 0.1, 30.0)
     header = vm.encode_scan(vm.ScanMessage(0, 0, Scan(ScanGrid.from_fov(360.0, 1),
                                                       np.ones((1, 1)), 0.1, 30.0)))
     return header[: vm.HEADER.size] + meta + np.ones(beams * rows, "<f4").tobytes()
@@ -198,6 +199,8 @@ CRAFTED_WIRE = {
     "zero azimuth step": _patched_scan(8, 1, 0.0, 0.0, 0.0),
     "zero elevation step": _patched_scan(4, 3, 0.1, -0.1, 0.0),
     "beyond the sphere": _patched_scan(4, 40, 0.1, -0.2, 0.1),
+    "azimuth far beyond a turn": _patched_scan(14, 1, 0.112, 0.0, 0.0, az0=8.84e14),
+    "azimuths past pi": _patched_scan(8, 1, 0.5, 0.0, 0.0, az0=2.0),
     "NaN position": _patched_state(int(vm.StateFlag.HAS_POSITION), (math.nan, 0.0, 0.0), 1.0),
     "inf clearance": _patched_state(int(vm.StateFlag.HAS_CLEARANCE), (0.0, 0.0, 0.0), math.inf),
 }
@@ -284,6 +287,8 @@ _UINT16 = st.integers(0, 65535)
        yaw=st.none() | st.floats(allow_nan=True, allow_infinity=True))
 @example(distances=[100] * 72, increment=0, increment_f=0.0, offset=0.0, min_cm=10,
          max_cm=4000, frame=12, yaw=None)
+@example(distances=[0], increment=1, increment_f=0.0, offset=0.0, min_cm=0, max_cm=1, frame=0,
+         yaw=math.inf)
 def test_obstacle_distance_gives_a_scan_or_a_range_error(
     distances: list[int], increment: int, increment_f: float, offset: float, min_cm: int,
     max_cm: int, frame: int, yaw: float | None,

@@ -204,7 +204,7 @@ def _scan_bytes(version: int = vm.VERSION) -> bytes:
     return bytes(data)
 
 
-def _setpoint_bytes(master_id: int, v_star: tuple[float, float, float], seq: int = 0,
+def setpoint_bytes(master_id: int, v_star: tuple[float, float, float], seq: int = 0,
                     version: int = vm.VERSION, grant: int = 0, key: bytes | None = None,
                     flags: int = 0) -> bytes:
     msg = vm.SetpointMessage(time.monotonic_ns(), seq, master_id, v_star, v_star, flags, grant)
@@ -236,7 +236,7 @@ def test_malformed_scans_are_counted_and_change_nothing() -> None:
             "scan: bad magic": b"XXXX" + _scan_bytes()[4:],
             "scan: version 1 (expected 2)": _scan_bytes(version=1),
             "scan: scan length": _scan_bytes()[:-3],
-            "scan: kind SETPOINT where SCAN was expected": _setpoint_bytes(1, (0.1, 0.0, 0.0)),
+            "scan: kind SETPOINT where SCAN was expected": setpoint_bytes(1, (0.1, 0.0, 0.0)),
         }
         for reason, data in bad.items():
             raw.put(keys.scan, data)
@@ -259,19 +259,19 @@ def test_malformed_setpoints_are_counted_and_change_nothing() -> None:
         start = sim(node).vehicle.position_m.copy()
         signed = {"grant": gid, "key": key}
         bad = {
-            "version 1 (expected 2)": _setpoint_bytes(9, (0.5, 0.0, 0.0), version=1, **signed),
+            "version 1 (expected 2)": setpoint_bytes(9, (0.5, 0.0, 0.0), version=1, **signed),
             "truncated header": b"\x00" * 5,
-            "setpoint length": _setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[:-1],
-            "setpoint values not finite or absurd": _setpoint_bytes(9, (math.nan, 0.0, 0.0),
+            "setpoint length": setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[:-1],
+            "setpoint values not finite or absurd": setpoint_bytes(9, (math.nan, 0.0, 0.0),
                                                                     **signed),
-            "bad magic": b"ABCD" + _setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[4:],
+            "bad magic": b"ABCD" + setpoint_bytes(9, (0.5, 0.0, 0.0), **signed)[4:],
             "kind SCAN where SETPOINT was expected": _scan_bytes(),
         }
         for data in bad.values():
             raw.put(keys.setpoint, data)
-        raw.put(keys.setpoint, _setpoint_bytes(9, (1e6, 0.0, 0.0), seq=1, **signed))
-        raw.put(keys.setpoint, _setpoint_bytes(4, (0.5, 0.0, 0.0), seq=2))
-        raw.put(keys.setpoint, _setpoint_bytes(9, (0.5, 0.0, 0.0), seq=3, grant=gid))  # no tag
+        raw.put(keys.setpoint, setpoint_bytes(9, (1e6, 0.0, 0.0), seq=1, **signed))
+        raw.put(keys.setpoint, setpoint_bytes(4, (0.5, 0.0, 0.0), seq=2))
+        raw.put(keys.setpoint, setpoint_bytes(9, (0.5, 0.0, 0.0), seq=3, grant=gid))  # no tag
         expected = {**{r: 1 for r in bad}}
         expected["setpoint values not finite or absurd"] = 2
         c = node.control.counters
@@ -301,7 +301,7 @@ def test_second_master_is_refused_and_ignored() -> None:
             assert reason == "vehicle uav1 is controlled by another master"  # names no holder
             assert wait_for(lambda: second.counters.scans > 2, 2.0)
             for seq in range(5):
-                raw.put(node.keys.setpoint, _setpoint_bytes(2, (0.0, 0.3, 0.0), seq=seq))
+                raw.put(node.keys.setpoint, setpoint_bytes(2, (0.0, 0.3, 0.0), seq=seq))
             c = node.control.counters
             assert wait_for(lambda: c.ignored == 5, 2.0)
             time.sleep(0.2)
@@ -420,7 +420,7 @@ def test_tls_mutual_authentication(tmp_path: Path) -> None:
             end = time.monotonic() + 1.0
             seq = 0
             while time.monotonic() < end:
-                raw.put(node.keys.setpoint, _setpoint_bytes(8, (0.0, 0.3, 0.0), seq=seq))
+                raw.put(node.keys.setpoint, setpoint_bytes(8, (0.0, 0.3, 0.0), seq=seq))
                 seq += 1
                 time.sleep(0.02)
             for m in outsiders:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from test_link import Pilot, _setpoint_bytes, make_node, running, sim
+from test_link import Pilot, make_node, running, setpoint_bytes, sim
 from zenoh_util import endpoint, free_port, link, make_certs, raw_session, wait_for
 
 from ebsm.boundary import build_boundary
@@ -122,7 +122,7 @@ def test_a_grant_binds_control_to_its_key() -> None:
     key, gid = bytes.fromhex(grant["key"]), grant["grant"]
     assert len(key) == vm.GRANT_KEY_BYTES
     # the holder's set points are flown while fresh
-    arb.on_setpoint(_setpoint_bytes(7, (0.2, 0.0, 0.0), 0, grant=gid, key=key), clock.t)
+    arb.on_setpoint(setpoint_bytes(7, (0.2, 0.0, 0.0), 0, grant=gid, key=key), clock.t)
     np.testing.assert_allclose(arb.setpoint(clock.t), [0.2, 0.0, 0.0], atol=1e-7)
     clock.t += 0.31
     assert arb.setpoint(clock.t) is None  # stale: the guard flies v_in = 0
@@ -134,8 +134,8 @@ def test_a_grant_binds_control_to_its_key() -> None:
     # an impostor's set points: the holder's id and grant, but not its key
     wrong = bytes(32)
     for seq in range(1, 6):
-        arb.on_setpoint(_setpoint_bytes(7, (0.0, 0.3, 0.0), seq, grant=gid, key=wrong), clock.t)
-    arb.on_setpoint(_setpoint_bytes(7, (0.0, 0.3, 0.0), 6), clock.t)  # no grant, no tag
+        arb.on_setpoint(setpoint_bytes(7, (0.0, 0.3, 0.0), seq, grant=gid, key=wrong), clock.t)
+    arb.on_setpoint(setpoint_bytes(7, (0.0, 0.3, 0.0), 6), clock.t)  # no grant, no tag
     assert arb.counters.unauthenticated == 6 and arb.counters.setpoints == 1
     # its release and renewal: refused; then a third master still cannot get in
     for action in ("release", "renew"):
@@ -155,7 +155,7 @@ def test_a_grant_binds_control_to_its_key() -> None:
     assert arb.holder is None and arb.counters.releases == {"asked": 1}
     assert arb.counters.rejected == {"release not proven": 1, "renew not proven": 2}
     # its last e-stop, overtaken by the release, is counted as such, not flown
-    arb.on_setpoint(_setpoint_bytes(7, (0.0, 0.0, 0.0), 7, grant=gid, key=key,
+    arb.on_setpoint(setpoint_bytes(7, (0.0, 0.0, 0.0), 7, grant=gid, key=key,
                                     flags=int(vm.SetpointFlag.ESTOP)), clock.t)
     assert arb.counters.late_estops == 1
     assert _ask(arb, master_id=9, action="acquire")["granted"] is True
@@ -190,10 +190,10 @@ def test_an_estop_set_point_is_not_flown() -> None:
     arb, clock = _arbiter()
     grant = _ask(arb, master_id=1)
     key, gid = bytes.fromhex(grant["key"]), grant["grant"]
-    arb.on_setpoint(_setpoint_bytes(1, (0.3, 0.0, 0.0), 0, grant=gid, key=key,
+    arb.on_setpoint(setpoint_bytes(1, (0.3, 0.0, 0.0), 0, grant=gid, key=key,
                                     flags=int(vm.SetpointFlag.ESTOP)), clock.t)
     assert arb.counters.setpoints == 1 and arb.setpoint(clock.t) is None
-    arb.on_setpoint(_setpoint_bytes(1, (0.3, 0.0, 0.0), 0, grant=gid, key=key), clock.t)
+    arb.on_setpoint(setpoint_bytes(1, (0.3, 0.0, 0.0), 0, grant=gid, key=key), clock.t)
     assert arb.counters.reordered == 1
 
 
@@ -269,9 +269,9 @@ def _steal(node: Any, master: MasterLink, raw: Any) -> None:
     grant id it cannot know either, so it guesses), a release and a renewal of its own."""
     start = sim(node).vehicle.position_m.copy()
     for seq in range(10_000, 10_050):
-        raw.put(node.keys.setpoint, _setpoint_bytes(1234, (0.0, 0.4, 0.0), seq, grant=seq,
+        raw.put(node.keys.setpoint, setpoint_bytes(1234, (0.0, 0.4, 0.0), seq, grant=seq,
                                                     key=b"k" * 32))
-        raw.put(node.keys.setpoint, _setpoint_bytes(1234, (0.0, 0.4, 0.0), seq))
+        raw.put(node.keys.setpoint, setpoint_bytes(1234, (0.0, 0.4, 0.0), seq))
     for action in ("release", "renew"):
         request = {"master_id": 1234, "action": action, "grant": 1, "seq": 99, "tag": "00"}
         replies = list(raw.get(node.keys.control, payload=json.dumps(request).encode(),

@@ -787,7 +787,7 @@ def test_device_from_params_records_and_closes(tmp_path: pathlib.Path) -> None:
     finally:
         dev.close()
         peer.shutdown()
-    assert dev.recorder is None and recorder._thread is None
+    assert dev.recorder is None and not recorder.writing
     with can.LogReader(str(path)) as reader:
         assert [m.arbitration_id for m in reader] == [cp.COMMAND_ID + 5] * 2
     plain = device_from_params(DeviceParams(transport="can", interface="virtual"),
