@@ -159,7 +159,8 @@ def uniform_axis(angles: np.ndarray) -> tuple[float, float]:
 
 
 def encode_scan(msg: ScanMessage) -> bytes:
-    """Wire bytes of a scan summary."""
+    """Wire bytes of a scan summary (ranges as float32: one beyond float32's range is sent as
+    +inf, no return, as REP 117 reads it)."""
     grid = msg.scan.grid
     az0, daz = uniform_axis(grid.azimuth_rad)
     el0, de = uniform_axis(grid.elevation_rad)
@@ -167,7 +168,8 @@ def encode_scan(msg: ScanMessage) -> bytes:
     meta = SCAN_META.pack(
         beams, rows, az0, daz, el0, de, msg.scan.range_min_m, min(msg.scan.range_max_m, 3.0e38)
     )
-    ranges = np.ascontiguousarray(msg.scan.ranges_m, dtype="<f4").tobytes()
+    with np.errstate(over="ignore"):
+        ranges = np.ascontiguousarray(msg.scan.ranges_m, dtype="<f4").tobytes()
     return _header(Kind.SCAN, 0, msg.stamp_ns, msg.seq) + meta + ranges
 
 
@@ -306,7 +308,8 @@ def _decode_scan(body: bytes, stamp: int, seq: int) -> ScanMessage | Rejected:
     if (abs(el0) > HALF_PI + ANGLE_SLACK_RAD
             or abs(el0 + (rows - 1) * de) > HALF_PI + ANGLE_SLACK_RAD):
         return Rejected("scan grid beyond the sphere")
-    ranges = np.frombuffer(body, dtype="<f4", offset=SCAN_META.size).astype(float)
+    with np.errstate(invalid="ignore"):  # a signalling NaN on the wire is a NaN: unknown
+        ranges = np.frombuffer(body, dtype="<f4", offset=SCAN_META.size).astype(float)
     grid = wire_grid(beams, rows, az0, daz, el0, de)
     return ScanMessage(stamp, seq, Scan(grid, ranges.reshape(rows, beams), rmin, rmax))
 
