@@ -120,6 +120,20 @@ class Peer:
         self.mav.command_long_send(target[0], target[1], cmd, 0, p1, p2, p3, 0, 0, 0, 0)
         return self.wait_type("COMMAND_ACK", lambda m: m.command == cmd)
 
+    def command_acked(self, cmd: int, p1: float = 0.0, p2: float = 0.0,
+                      attempts: int = 5) -> Any:
+        """A COMMAND_LONG resent (its confirmation counting up) until acknowledged, as the
+        MAVLink command protocol has a sender do: a flood can fill the autopilot's socket
+        buffer, and UDP then drops what comes next."""
+        for confirmation in range(attempts):
+            self.mav.command_long_send(1, 1, cmd, confirmation, p1, p2, 0, 0, 0, 0, 0)
+            try:
+                return self.wait_type("COMMAND_ACK", lambda m: m.command == cmd)
+            except AssertionError:
+                if confirmation == attempts - 1:
+                    raise
+        raise AssertionError("no attempts")
+
     def setpoint(self, frame: int, v: tuple[float, float, float],
                  mask: int = ml.VELOCITY_ONLY_MASK, target: tuple[int, int] = (1, 1)) -> None:
         self.mav.set_position_target_local_ned_send(0, target[0], target[1], frame, mask,
@@ -547,7 +561,14 @@ def test_garbage_and_floods_are_counted_and_survived(tmp_path: Path) -> None:
             peer.setpoint(ml.MAV_FRAME_LOCAL_NED, (0.0, 0.0, 0.0))
         peer.wait(lambda m: double.stats()["bad_data"] >= 200, timeout=10.0,
                   what="the garbage counted")
-        assert peer.command(SET_MODE, 1, ml.PX4_OFFBOARD).result == ml.MAV_RESULT_ACCEPTED
+        # as an offboard client does: a fresh set point before asking, and asking again when
+        # PX4 finds none young enough (a loaded machine: the flood's last one may have aged)
+        for _ in range(5):
+            peer.setpoint(ml.MAV_FRAME_LOCAL_NED, (0.0, 0.0, 0.0))
+            ack = peer.command_acked(SET_MODE, 1, ml.PX4_OFFBOARD)
+            if ack.result != ml.MAV_RESULT_TEMPORARILY_REJECTED:
+                break
+        assert ack.result == ml.MAV_RESULT_ACCEPTED
         peer.heartbeat(PX4_OFFBOARD)
     stats = double.stats()
     assert stats["bad_data"] >= 201
