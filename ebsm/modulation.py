@@ -49,7 +49,7 @@ class Modulation:
 
 def _clip_norm(v: np.ndarray, radius: float) -> np.ndarray:
     """``v`` scaled down to length ``radius`` if longer (:func:`ebsm.vec3.clamp_norm`)."""
-    return np.array(clamp_norm((float(v[0]), float(v[1]), float(v[2])), radius))
+    return np.array(clamp_norm(vec3(v), radius))
 
 
 def modulate_halfspace(

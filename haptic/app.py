@@ -46,7 +46,7 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         if record is not None:
             session.recording.start()
         console = session.serve_console(*console_fds()) if serve_console else None
-        reload = ConfigWatcher(files or [], cfg, session.apply_reload)
+        reload = ConfigWatcher(files or [], cfg, session.set_tunable)
         watcher = threading.Thread(target=session.watch, args=(live, stop, reload), daemon=True)
         watcher.start()
         threading.Thread(target=lambda: (stop.wait(), session.loop.stop()), daemon=True).start()

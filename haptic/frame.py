@@ -174,14 +174,15 @@ class TelemetryFrame:
 def as_message(frame: Any) -> Any:
     """A frame (or any of its parts) as its JSON-ready dict, fields in declaration order."""
     if dataclasses.is_dataclass(frame):
-        return {f.name: as_message(getattr(frame, f.name)) for f in _fields(type(frame))}
+        return {f.name: as_message(getattr(frame, f.name)) for f in fields_of(type(frame))}
     if isinstance(frame, list):
         return [as_message(x) for x in frame]
     return frame
 
 
 @functools.cache
-def _fields(cls: type) -> tuple[dataclasses.Field, ...]:
+def fields_of(cls: type) -> tuple[dataclasses.Field, ...]:
+    """The fields of a frame class (cached: every poll walks them)."""
     return dataclasses.fields(cls)
 
 
@@ -205,6 +206,6 @@ def json_schema(cls: type, title: str | None = None,
     reader takes: one type per field, objects with properties, typed arrays."""
     hints = typing.get_type_hints(cls)
     props = {f.name: _json_type(hints[f.name]) | {"description": f.metadata["doc"]}
-             for f in _fields(cls) if only is None or f.name in only}
+             for f in fields_of(cls) if only is None or f.name in only}
     out: dict[str, Any] = {"type": "object", "properties": props}
     return out if title is None else {"title": title, **out}

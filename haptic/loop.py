@@ -33,7 +33,7 @@ from firmware_iface.realtime import (
 from haptic.machine import CHECK_TICKS, WARMUP_TICKS, MachineCheck, machine_check
 from haptic.params import HapticParams
 from haptic.render import RENDERERS, Gains, Rendered, Renderer
-from haptic.tunables import Tunables
+from haptic.tunables import Refused, Tunables
 
 GIL_SWITCH_S = 0.0002
 """While the loop runs, another Python thread holding the GIL must yield it within this (the
@@ -206,7 +206,7 @@ class HapticLoop:
     def tare(self) -> None:
         """Zero the force sensor at the next tick, hands off (admittance only)."""
         if self.mode != "admittance":
-            raise ValueError("tare needs admittance rendering (the force sensor's zero)")
+            raise Refused("tare needs admittance rendering (the force sensor's zero)")
         self._tare_request = True
 
     def tick(self, now_s: float | None = None) -> Setpoint:

@@ -25,18 +25,18 @@ class CsvWriter:
         except OSError as exc:
             raise self._error(exc) from None
         self._csv = csv.writer(self._fh)
-        self.write([columns], header=True)
+        try:
+            self._csv.writerow(columns)
+        except OSError as exc:
+            raise self._error(exc) from None
 
     def _error(self, exc: OSError) -> UserError:
         return UserError(f"{self.path}: cannot write: {exc.strerror or exc}")
 
-    def write(self, rows: Sequence[Sequence[Any]], header: bool = False) -> None:
-        """Append rows (the header row as it is, numbers formatted)."""
+    def write(self, rows: Sequence[Sequence[float]]) -> None:
+        """Append rows of numbers."""
         try:
-            if header:
-                self._csv.writerows(rows)
-            else:
-                self._csv.writerows([[f"{v:.9g}" for v in row] for row in rows])
+            self._csv.writerows([[f"{v:.9g}" for v in row] for row in rows])
         except OSError as exc:
             raise self._error(exc) from None
 

@@ -10,15 +10,17 @@ from pathlib import Path
 
 from haptic.config import Config, ConfigError, load_all
 from haptic.params import TUNABLES
+from haptic.tunables import Refused
 
-Apply = Callable[[Config, str, float], "str | None"]
+Apply = Callable[[str, float], object]
+"""Validate and ramp one tunable (``MasterSession.set_tunable``); raises ``Refused``."""
 
 
 class ConfigWatcher:
     """Polls the modification times of ``files``; on a change reloads them and hands each
-    changed tunable to ``apply(new_config, name, value)`` (which validates against the device
-    and ramps it, returning an error or None). Other changed keys take effect at the next
-    start, and the watcher says so."""
+    changed tunable to ``apply(name, value)`` (which validates it against the running limits
+    and ramps it, raising :class:`~haptic.tunables.Refused`). Other changed keys take effect
+    at the next start, and the watcher says so."""
 
     def __init__(self, files: Sequence[str | Path], current: Config, apply: Apply) -> None:
         self.files = [Path(f) for f in files]
@@ -50,9 +52,10 @@ class ConfigWatcher:
             old_v, new_v = getattr(self.current.haptic, name), getattr(new.haptic, name)
             if new_v == old_v:
                 continue
-            error = self.apply(new, name, new_v)
-            if error:
-                lines.append(f"{new.source}: {error} (reload refused, {name} stays {old_v:g})")
+            try:
+                self.apply(name, new_v)
+            except Refused as exc:
+                lines.append(f"{new.source}: {exc} (reload refused, {name} stays {old_v:g})")
                 continue
             lines.append(f"{new.source}: [haptic] {name} {old_v:g} -> {new_v:g} (ramped)")
             self.current = _with_tunable(self.current, name, new_v)

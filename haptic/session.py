@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import math
 import random
 import sys
@@ -32,7 +33,7 @@ from haptic.console_link import ConsoleActions, ConsoleServer
 from haptic.devices import open_device
 from haptic.errors import UserError
 from haptic.link import MasterLink
-from haptic.loop import HapticLoop
+from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import TUNABLES
 from haptic.recorder import RecordingProcess
 from haptic.reload import ConfigWatcher
@@ -179,21 +180,22 @@ class MasterSession:
     @contextlib.contextmanager
     def open(cls, cfg: Config, connect: str | None = None, record: str | None = None,
              steer: LineWriter | None = None) -> Iterator[MasterSession]:
-        """The master's parts, opened: device (simulated or real), zenoh link, and the loop
-        that joins them (not yet running: :meth:`run` runs it); everything is closed on exit,
-        forces off, the recording finished."""
+        """The master's parts, opened: device (simulated or real), the loop on its boundary
+        mailbox, and the zenoh link that fills the mailbox, takes the loop's set points and
+        serves the session's tunables (the loop is not yet running: ``loop.run(idle=
+        session.serve_slack)`` runs it); everything is closed on exit, forces off, the
+        recording finished."""
         master_id = random.SystemRandom().getrandbits(62)
         with open_device(cfg) as (device, _joystick), contextlib.ExitStack() as stack:
-            session: list[MasterSession] = []
-            link = stack.enter_context(MasterLink(
-                master_link(cfg.link, connect), master_id, ebsm=cfg.ebsm,
-                tunables=lambda: session[0].loop.tunables.values(),
-                on_set=lambda name, value: session[0].set_tunable(name, value), in_loop=True))
-            loop = HapticLoop(cfg.haptic, cfg.ebsm, device, link.mailbox,
-                              dims=cfg.scenario.dims, on_setpoint=link.offer)
-            session.append(cls(cfg, loop, link, record, steer))
-            stack.callback(session[0].recording.stop)
-            yield session[0]
+            mailbox = BoundaryMailbox()
+            loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=cfg.scenario.dims)
+            session = cls(cfg, loop, None, record, steer)
+            session.link = stack.enter_context(MasterLink(
+                master_link(cfg.link, connect), master_id, ebsm=cfg.ebsm, mailbox=mailbox,
+                tunables=loop.tunables.values, on_set=session.set_tunable, in_loop=True))
+            loop.on_setpoint = session.link.offer
+            stack.callback(session.recording.stop)
+            yield session
 
     # -- operations --------------------------------------------------------------------------
 
@@ -232,8 +234,6 @@ class MasterSession:
 
     def tare(self) -> str:
         """Zero the force sensor at the next tick (admittance; hands off the handle)."""
-        if self.loop.mode != "admittance":
-            raise Refused("tare needs admittance rendering (the force sensor's zero)")
         self.loop.tare()
         return "force sensor zeroed at the next tick (hands off the handle)"
 
@@ -249,15 +249,6 @@ class MasterSession:
     def record(self) -> str:
         """Start a recording, or stop the one running."""
         return self.recording.toggle()
-
-    def apply_reload(self, new: Config, name: str, value: float) -> str | None:
-        """The config reload's edge: apply one changed tunable, the refusal as text."""
-        del new  # the running session's limits judge it; other keys apply at the next start
-        try:
-            self.set_tunable(name, value)
-        except Refused as exc:
-            return str(exc)
-        return None
 
     # -- the console -------------------------------------------------------------------------
 
@@ -311,7 +302,7 @@ class MasterSession:
         """The slow side of the master (its own thread): the vehicle view at 20 Hz, and at
         2 Hz the status line, the config reload and the machine check's verdict (once)."""
         told = False
-        for k in range(1, sys.maxsize):
+        for k in itertools.count(1):
             if stop.wait(VIEW_PERIOD_S):
                 return
             if self.link is not None:

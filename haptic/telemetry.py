@@ -27,7 +27,7 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.extent import extent_mps
-from ebsm.geometry import TWO_PI, azimuth_elevation
+from ebsm.geometry import TWO_PI
 from ebsm.vec3 import vec3
 from firmware_iface import vehicle_messages as vm
 from haptic import frame
@@ -113,7 +113,7 @@ def _from_state_message(state: vm.StateMessage) -> dict[str, Any]:
     """The vehicle fields declared as read from the state message or its flags."""
     out: dict[str, Any] = {}
     flags = int(state.flags)
-    for f in dataclasses.fields(frame.Vehicle):
+    for f in frame.fields_of(frame.Vehicle):
         if "flag" in f.metadata:
             out[f.name] = bool(flags & f.metadata["flag"])
         elif "state" in f.metadata:
@@ -204,12 +204,11 @@ def snapshot(loop: HapticLoop, link: LinkLike | None = None, view: ViewLike | No
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class DisplayBearings:
-    """``n`` horizontal bearings from straight ahead (body x) counter-clockwise: degrees,
-    unit vectors (n, 3) and azimuths in [-pi, pi) as ``ebsm.geometry`` computes them, rad."""
+    """``n`` horizontal bearings from straight ahead (body x) counter-clockwise: degrees and
+    unit vectors (n, 3)."""
 
     degrees: list[float]
     u: np.ndarray
-    azimuth_rad: np.ndarray
 
 
 @functools.lru_cache(maxsize=8)
@@ -217,10 +216,8 @@ def display_bearings(n: int) -> DisplayBearings:
     """The ``n`` display bearings (cached: the console and the recorder ask every poll)."""
     theta = np.arange(n) * (TWO_PI / n)
     u = np.stack((np.cos(theta), np.sin(theta), np.zeros(n)), axis=1)
-    az, _ = azimuth_elevation(u)
     u.setflags(write=False)
-    az.setflags(write=False)
-    return DisplayBearings([360.0 * k / n for k in range(n)], u, az)
+    return DisplayBearings([360.0 * k / n for k in range(n)], u)
 
 
 def outline_extent_m(boundary: Boundary, k_s: float, bearings: DisplayBearings) -> np.ndarray:

@@ -37,7 +37,7 @@ def running(tmp_path: Path):
     device = Device(lambda: MemoryLink(channel), cfg.device_params.spec)
     device.open()
     loop = HapticLoop(cfg.haptic, cfg.ebsm, device, BoundaryMailbox(), dims=2)
-    watcher = ConfigWatcher([cfg_path], cfg, MasterSession(cfg, loop, None).apply_reload)
+    watcher = ConfigWatcher([cfg_path], cfg, MasterSession(cfg, loop, None).set_tunable)
     yield cfg_path, loop, watcher
     device.close()
     joystick.close()
