@@ -93,6 +93,7 @@ def _figures(stats: TickStats, device: Device) -> dict:
         "period_error_us": err,
         "overruns": report.overruns,
         "missed_ticks": report.missed_ticks,
+        "idle_forced": report.idle_forced,
         "tick_us": report.tick_us,
         "device": {"frames_ok": device.health.frames_ok, "frames_bad": device.health.frames_bad,
                    "watchdog_trips": device.health.watchdog_trips},

@@ -23,6 +23,8 @@ import numpy as np
 
 GC_SLACK_S = 0.0005
 GC_EVERY_TICKS = 500
+IDLE_EVERY_S = 0.005
+"""The longest the slack work (the link's slice) waits for slack before it runs regardless."""
 AUTO_PRIORITY = 50
 """The SCHED_FIFO priority a loop configured for ``-1`` (auto) takes when the OS permits."""
 FIFO_SPIN_US = 100.0
@@ -32,7 +34,8 @@ NORMAL_SPIN_US = 300.0
 @dataclasses.dataclass(frozen=True)
 class TimingReport:
     """Timing of a run: achieved rate, period error (start lateness) percentiles in us,
-    overruns (ticks started more than one period late), tick cost percentiles in us."""
+    overruns (ticks started more than one period late), tick cost percentiles in us, deadlines
+    skipped, and runs of the slack work forced into a slack too short for it."""
 
     ticks: int
     rate_hz: float
@@ -40,6 +43,7 @@ class TimingReport:
     overruns: int
     tick_us: dict
     missed_ticks: int
+    idle_forced: int
 
     def as_dict(self) -> dict:
         """JSON-ready form."""
@@ -62,6 +66,8 @@ class TickStats:
         self.idle_cost = np.zeros(min(capacity, 65536))
         """Durations of the slack work after ticks, s (a ring; ``idle_count`` of them)."""
         self.idle_count = 0
+        self.idle_forced = 0
+        """Runs of the slack work in a slack too short for it (see :func:`run_fixed_rate`)."""
 
     def record(self, start_s: float, lateness_s: float, cost_s: float) -> None:
         """Log one tick."""
@@ -76,10 +82,11 @@ class TickStats:
             self.first_s = start_s
         self.last_s = start_s
 
-    def record_idle(self, cost_s: float) -> None:
-        """Log one run of the slack work."""
+    def record_idle(self, cost_s: float, forced: bool = False) -> None:
+        """Log one run of the slack work (``forced``: in a slack too short for it)."""
         self.idle_cost[self.idle_count % self.idle_cost.size] = cost_s
         self.idle_count += 1
+        self.idle_forced += forced
 
     def recent_rate_hz(self) -> float:
         """Rate over the last 64 ticks (the full rate until that many have run)."""
@@ -127,6 +134,7 @@ class TickStats:
             self.overruns,
             pct(cost, (50, 99)),
             self.missed,
+            self.idle_forced,
         )
 
 
@@ -220,24 +228,30 @@ def run_fixed_rate(
     clock: Callable[[], float] = time.perf_counter,
     idle: Callable[[], None] | None = None,
     idle_slack_s: float = 0.0005,
+    idle_every_s: float = IDLE_EVERY_S,
+    sleep: Callable[[float], None] = time.sleep,
 ) -> TickStats:
     """Call ``tick(now_s, dt_s)`` at ``rate_hz`` until ``should_stop()`` or ``duration_s``.
 
     ``dt_s`` is one period, except after more than ``max_catchup`` missed deadlines, when the
     skipped ones are stepped over in one longer tick (a master passes 0: it never catches up,
     and its tick ignores ``dt_s``). ``idle`` (bounded background work) runs after a tick when
-    at least ``idle_slack_s`` remain before the next deadline.
+    at least ``idle_slack_s`` remain before the next deadline, and in any case once
+    ``idle_every_s`` have passed without it (counted in ``stats.idle_forced``): a tick too slow
+    to leave that slack must not starve the link, whose scans would go stale and zero the set
+    point for good; it costs at most one late tick in each ``idle_every_s``.
     """
     period = 1.0 / rate_hz
     stats = stats or TickStats(period)
     start = clock()
     k = 1
     end = None if duration_s is None else start + duration_s
+    idle_due = start + idle_every_s
     while not should_stop():
         deadline = start + k * period
         remaining = deadline - clock() - spin_s
         if remaining > 0:
-            time.sleep(remaining)
+            sleep(remaining)
         while clock() < deadline:
             pass
         t0 = clock()
@@ -257,7 +271,13 @@ def run_fixed_rate(
         k += 1
         if stats.count % GC_EVERY_TICKS == 0 and start + k * period - clock() > GC_SLACK_S:
             gc.collect(0)
-        if idle is not None and start + k * period - (t_idle := clock()) > idle_slack_s:
-            idle()
-            stats.record_idle(clock() - t_idle)
+        if idle is None:
+            continue
+        t_idle = clock()
+        short = start + k * period - t_idle <= idle_slack_s
+        if short and t_idle < idle_due:
+            continue
+        idle()
+        idle_due = t_idle + idle_every_s
+        stats.record_idle(clock() - t_idle, forced=short)
     return stats

@@ -345,7 +345,7 @@ class MasterSession:
         out: dict[str, Any] = {
             "loop": {"rate_hz": r.rate_hz, "period_error_us": r.period_error_us,
                      "overruns": r.overruns, "tick_us": r.tick_us,
-                     "missed_ticks": r.missed_ticks},
+                     "missed_ticks": r.missed_ticks, "idle_forced": r.idle_forced},
             "device": {"frames_ok": h.frames_ok, "frames_bad": h.frames_bad,
                        "faults": h.faults, "lost": h.lost, "watchdog_trips": h.watchdog_trips,
                        "reconnects": h.reconnects},

@@ -15,7 +15,7 @@ from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
-from firmware_iface.realtime import TickStats, run_fixed_rate
+from firmware_iface.realtime import IDLE_EVERY_S, TickStats, run_fixed_rate
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from sim_device.emulator import VirtualJoystick
@@ -74,6 +74,37 @@ def test_a_late_master_skips_missed_deadlines_and_a_device_catches_up() -> None:
     run_fixed_rate(slow_then_record, 1000.0, lambda: False, duration_s=0.05, max_catchup=3,
                    clock=clock, spin_s=0.0)
     assert max(dts) > 1.5e-3  # the skipped deadlines are stepped over in one longer tick
+
+
+def _idle_runs(tick_cost_s: float) -> tuple[TickStats, list[float]]:
+    """0.2 s at 1 kHz on a step clock whose ticks each take ``tick_cost_s``: the stats and
+    the clock readings at which the slack work ran."""
+    clock = _StepClock()
+    ran: list[float] = []
+
+    def tick(now: float, dt: float) -> None:
+        clock.t += tick_cost_s
+
+    def sleep(s: float) -> None:
+        clock.t += s
+
+    stats = run_fixed_rate(tick, 1000.0, lambda: False, duration_s=0.2, clock=clock,
+                           spin_s=0.0, idle=lambda: ran.append(clock.t), sleep=sleep)
+    return stats, ran
+
+
+def test_slack_work_runs_after_every_tick_that_leaves_slack_for_it() -> None:
+    stats, ran = _idle_runs(0.0003)
+    assert len(ran) == stats.count and stats.idle_forced == 0
+
+
+def test_a_tick_too_slow_for_the_slack_does_not_starve_the_slack_work() -> None:
+    # A tick of 600 us (a slow machine's) leaves 400 us, under the 500 us the slack work
+    # waits for: it still runs every IDLE_EVERY_S, as the link must (its scans go stale).
+    stats, ran = _idle_runs(0.0006)
+    assert stats.count > 150 and stats.idle_forced == len(ran) > 0
+    assert max(np.diff([0.0, *ran])) <= IDLE_EVERY_S + 2e-3
+    assert stats.report().idle_forced == stats.idle_forced
 
 
 def test_tick_stats_percentiles_and_recent_rate() -> None:

@@ -26,7 +26,7 @@ from bench.guard_bench import lemma2_bound_m, master_console
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams
 from haptic.config import load_all
-from haptic.loop import LoopState
+from haptic.loop import HapticLoop, LoopState
 from haptic.recorder import CHANNELS
 from haptic.scenario import offline_scenario
 from haptic.session import MasterSession
@@ -259,29 +259,56 @@ def _moving(loop) -> bool:
     return sp is not None and sp.state is LoopState.OK and float(np.linalg.norm(sp.v_star)) > 0.05
 
 
+def _seen(loop: HapticLoop, link: Any) -> str:
+    """What the master saw, for a failed wait's message."""
+    return (f"state {loop.state}, set point {loop.setpoint}, link up {link.link_up}, "
+            f"{link.stats()}, ticks {loop.stats.count}, slack runs {loop.stats.idle_count} "
+            f"({loop.stats.idle_forced} forced)")
+
+
 def _zeroed(loop) -> bool:
     sp = loop.setpoint
     return sp is not None and not np.any(sp.v_star)
 
 
-def test_a_frozen_vehicle_zeroes_the_set_point_and_recovers(tmp_path: Path) -> None:
+def _slowed_ticks(monkeypatch: pytest.MonkeyPatch, extra_s: float) -> None:
+    """Every tick of the master's loop made ``extra_s`` longer (busy), as on a slow machine."""
+    tick = HapticLoop.tick
+
+    def slow(self: HapticLoop, now_s: float) -> None:
+        end = time.perf_counter() + extra_s
+        while time.perf_counter() < end:
+            pass
+        tick(self, now_s)
+
+    monkeypatch.setattr(HapticLoop, "tick", slow)
+
+
+@pytest.mark.parametrize("slow_tick_us", [0, 550], ids=["this-machine", "tick-550us"])
+def test_a_frozen_vehicle_zeroes_the_set_point_and_recovers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, slow_tick_us: int
+) -> None:
+    # With ticks of 550 us (a slow machine's; under the 500 us of slack the link waits for)
+    # the link is still served: scans arrive, the vehicle is flown, and stops when frozen.
+    if slow_tick_us:
+        _slowed_ticks(monkeypatch, slow_tick_us * 1e-6)
     files = [scenario(tmp_path, duration=60.0)]
     ep = endpoint(free_port())
     with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle, running_master(
         files, ep
     ) as (loop, link):
-        assert wait_for(lambda: _moving(loop) and link.link_up, 10.0)
+        assert wait_for(lambda: _moving(loop) and link.link_up, 30.0), _seen(loop, link)
         os.kill(vehicle.pid, signal.SIGSTOP)
         try:
             t0 = time.monotonic()
-            assert wait_for(lambda: _zeroed(loop) and not link.link_up, 3.0)
+            assert wait_for(lambda: _zeroed(loop) and not link.link_up, 3.0), _seen(loop, link)
             took = time.monotonic() - t0
             # the scan timeout (0.2 s) zeroes the set point; the link timeout (0.5 s) marks it down
             assert took < loop.ebsm.scan_timeout + link.params.link_timeout_s + 0.5
             assert loop.setpoint.state is LoopState.STALE_SCAN
         finally:
             os.kill(vehicle.pid, signal.SIGCONT)
-        assert wait_for(lambda: link.link_up and _moving(loop), 5.0)
+        assert wait_for(lambda: link.link_up and _moving(loop), 5.0), _seen(loop, link)
 
 
 def test_a_killed_vehicle_is_seen_down_and_a_new_one_is_flown(tmp_path: Path) -> None:
@@ -289,12 +316,12 @@ def test_a_killed_vehicle_is_seen_down_and_a_new_one_is_flown(tmp_path: Path) ->
     ep = endpoint(free_port())
     with running_master(files, ep) as (loop, link):
         with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle:
-            assert wait_for(lambda: _moving(loop) and link.link_up, 30.0)
+            assert wait_for(lambda: _moving(loop) and link.link_up, 30.0), _seen(loop, link)
             vehicle.kill()
             vehicle.wait()
-            assert wait_for(lambda: _zeroed(loop) and not link.link_up, 3.0)
+            assert wait_for(lambda: _zeroed(loop) and not link.link_up, 3.0), _seen(loop, link)
         with vehicle_process([str(f) for f in files], ep, 60.0):
-            assert wait_for(lambda: link.link_up and _moving(loop), 30.0)
+            assert wait_for(lambda: link.link_up and _moving(loop), 30.0), _seen(loop, link)
 
 
 def test_a_killed_master_leaves_the_vehicle_hovering(tmp_path: Path) -> None:
