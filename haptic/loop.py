@@ -30,7 +30,7 @@ from firmware_iface.realtime import (
     run_fixed_rate,
     spin_s,
 )
-from haptic.machine import CHECK_TICKS, WARMUP_TICKS, MachineCheck, machine_check
+from haptic.machine import MachineCheck, due, machine_check
 from haptic.params import HapticParams
 from haptic.render import RENDERERS, Gains, Rendered, Renderer
 from haptic.tunables import Refused, Tunables
@@ -350,10 +350,10 @@ class HapticLoop:
             self.counters.exceptions += 1
 
     def check_machine(self) -> MachineCheck | None:
-        """Whether this machine holds ``rate_hz``, judged on ``CHECK_TICKS`` ticks after the
-        run's first ``WARMUP_TICKS`` (None before them); computed once, by whoever asks first
-        (the app's slow thread, the summary), never in a tick."""
-        if self.machine is None and self.stats.count >= WARMUP_TICKS + CHECK_TICKS:
+        """Whether this machine holds ``rate_hz``, judged on ``CHECK_TICKS`` deadlines after
+        the run's first ``WARMUP_TICKS`` (None before them); computed once, by whoever asks
+        first (the app's slow thread, the summary), never in a tick."""
+        if self.machine is None and due(self.stats):
             self.machine = machine_check(self.stats, self.haptic.rate_hz)
         return self.machine
 

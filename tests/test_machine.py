@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from firmware_iface.realtime import TickStats
-from haptic.machine import CHECK_TICKS, WARMUP_TICKS, machine_check
+from haptic.machine import CHECK_TICKS, WARMUP_TICKS, due, machine_check
 
 TICKS = WARMUP_TICKS + CHECK_TICKS
 
@@ -58,3 +58,19 @@ def test_a_short_run_is_judged_on_its_later_half() -> None:
         s.record(k * 1e-3, 0.0, (5e-3 if k < 300 else 2e-4))  # slow start-up ticks
         s.record_idle(1e-4)
     assert machine_check(s, 1000.0).tick_mean_us == pytest.approx(200.0)
+
+
+def test_skipped_deadlines_are_late_and_bring_the_verdict_on_time() -> None:
+    # A machine that ticks only every third deadline (each tick two periods late) is judged
+    # after the deadlines the check waits for, not after as many ticks, and fails on lateness.
+    s = TickStats(1e-3)
+    k = 0
+    while not due(s):
+        s.record(k * 1e-3, 2e-3, 1e-4)
+        s.missed += 2
+        s.record_idle(1e-4)
+        k += 3
+    assert s.count == pytest.approx(TICKS / 3, abs=1)
+    check = machine_check(s, 1000.0)
+    assert check.late_share == pytest.approx(1.0) and not check.holds
+    assert "often late" in check.note
