@@ -136,7 +136,7 @@ class ConsoleActions:
     provides them): each returns the text of its reply, and raises ``ValueError`` (its
     ``Refused``) with a one-line reason when refused."""
 
-    set_mode: Callable[[str], str]
+    set_mode: Callable[[str | None], str]
     tune: Callable[[str, float | None, float | None], str]
     estop: Callable[[bool], str]
     record: Callable[[], str]
@@ -149,7 +149,9 @@ class ConsoleActions:
 
 class ConsoleServer:
     """The master's end: :meth:`service` in the loop's slack reads commands and writes
-    telemetry without blocking; the console closing its pipe ends the run (forces off)."""
+    telemetry without blocking; the console closing its pipe ends the run (forces off).
+    ``hello`` is what the console is told once; its ``workspace_radius_m`` bounds steer
+    targets."""
 
     def __init__(self, loop: HapticLoop, rx_fd: int, tx_fd: int, actions: ConsoleActions,
                  hello: dict[str, Any], link: LinkLike | None = None,
@@ -160,6 +162,7 @@ class ConsoleServer:
         self.view = view
         self.actions = actions
         self.period_s = period_s
+        self.workspace_radius_m = float(hello["workspace_radius_m"])
         self.reader = LineReader(rx_fd, max_line_bytes=65536)
         self.writer = LineWriter(tx_fd, MAX_PENDING_BYTES)
         self.sent = 0
@@ -267,9 +270,7 @@ class ConsoleServer:
         name = cmd.get("cmd")
         a = self.actions
         if name == "mode":
-            other = "impedance" if self.loop.mode == "admittance" else "admittance"
-            value = _field(cmd, "value", str, other)
-            return a.set_mode(value or other)
+            return a.set_mode(_field(cmd, "value", str, None) or None)
         if name == "tune":
             value, factor = _number(cmd, "value"), _number(cmd, "factor")
             return a.tune(_field(cmd, "name", str), value, factor)
@@ -287,7 +288,7 @@ class ConsoleServer:
             target = cmd.get("target")
             if target is None:
                 return a.steer(None)
-            return a.steer(target_m(target, self.loop.device.spec.workspace_radius_m))
+            return a.steer(target_m(target, self.workspace_radius_m))
         if name == "ready":
             return "console ready"
         if name == "tare":

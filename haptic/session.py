@@ -211,8 +211,11 @@ class MasterSession:
         taken = self.set_tunable(name, value)
         return f"{name} -> {taken:.4g} (ramping over {self.cfg.haptic.param_ramp_s:g} s)"
 
-    def set_mode(self, mode: str) -> str:
-        """Switch the rendering, when the device renders it with the tunables as they are."""
+    def set_mode(self, mode: str | None = None) -> str:
+        """Switch the rendering to ``mode`` (None: the other one), when the device renders it
+        with the tunables as they are."""
+        if mode is None:
+            mode = "impedance" if self.loop.mode == "admittance" else "admittance"
         if mode == self.loop.mode:
             return f"already rendering {mode}"
         _, warnings = self.loop.tunables.candidate(mode)

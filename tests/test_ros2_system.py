@@ -22,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ from zenoh_util import endpoint, free_port, link, start_run, wait_for
 
 from ebsm.boundary import build_boundary
 from ebsm.guard import MODULATED, SENSOR_STALE, guard
+from ebsm.params import EbsmParams
 from firmware_iface import rmw_zenoh as rz
 from firmware_iface.vehicle_messages import MAX_BEAMS
 from haptic.config import Config, load_all
@@ -197,15 +198,7 @@ def test_a_set_point_through_the_node_is_guarded_by_its_laserscan_and_zeroed_whe
     # the command (a starved master thread cannot)
     with ros2_node(tmp_path, setpoint_timeout_s=1.5) as (node, double, link_ep):
         ebsm = node.ebsm
-        assert (ebsm.d_sf, ebsm.v_max) == (0.8, 0.5)
-        # what the guard must give: our own scan of the LaserScan the double sends (float32
-        # on the wire), modulated with the same ebsm code
-        f32 = np.float32
-        scan = rz.scan_from_laser_scan(float(f32(FAN_MIN)), float(f32(FAN_INC)),
-                                       fan(1.2).astype(f32), float(f32(0.1)), 30.0)
-        expected = guard(np.array([0.5, 0.0, 0.0]), build_boundary(scan, ebsm))
-        assert expected.status == MODULATED
-        want = tuple(float(v) for v in expected.v_cmd)
+        want = _guarded_command(ebsm)
         assert want == pytest.approx((0.30, 0.0, 0.0), abs=0.01)  # 0.5 sqrt(1 - (1.6/2)^2)
 
         def guarded(v: tuple[float, float, float]) -> bool:
@@ -238,20 +231,38 @@ def test_a_set_point_through_the_node_is_guarded_by_its_laserscan_and_zeroed_whe
             scans.stop()
             log.close()
         twists = list(log.twists)
-    # one publisher, every Twist received in order: sequence numbers n, n + 1, ...
+    assert double.lost == 0
+    _assert_guarded_then_zeroed(twists, guarded, last_ns, last_ns + timeout_ns, late_ns)
+    assert node.counters.guard[SENSOR_STALE] > 0 and node.counters.guard[MODULATED] > 0
+
+
+def _guarded_command(ebsm: EbsmParams) -> tuple[float, ...]:
+    """What the guard must command for 0.5 m/s forward: our own scan of the LaserScan the
+    double sends (float32 on the wire), modulated with the same ebsm code."""
+    assert (ebsm.d_sf, ebsm.v_max) == (0.8, 0.5)
+    f32 = np.float32
+    scan = rz.scan_from_laser_scan(float(f32(FAN_MIN)), float(f32(FAN_INC)),
+                                   fan(1.2).astype(f32), float(f32(0.1)), 30.0)
+    expected = guard(np.array([0.5, 0.0, 0.0]), build_boundary(scan, ebsm))
+    assert expected.status == MODULATED
+    return tuple(float(v) for v in expected.v_cmd)
+
+
+def _assert_guarded_then_zeroed(twists: list, guarded: Callable[[Any], bool], last_ns: int,
+                                timeout_at_ns: int, late_ns: int) -> None:
+    """The Twists of one publisher, all received in order (sequence numbers n, n + 1, ...),
+    never more than the guard allows (zero, or the guarded value), the guarded value flown on
+    the last scan (``last_ns``) and then zero for good: not before the scan timeout counted
+    from it, and by ``late_ns`` (one step and a delivery allowance later)."""
     seqs = [t[0] for t in twists]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and double.lost == 0
-    # never more than the guard allows: zero (no set point yet, stale scan) or the guarded value
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     for t in twists:
         assert t[2] == (0.0, 0.0, 0.0) or guarded(t[2]), t
     last = max(i for i, t in enumerate(twists) if guarded(t[2]))
-    # the guarded value was flown on the last scan, then zero for good: not before the scan
-    # timeout counted from the last scan, and within it plus one step and a delivery allowance
     assert twists[last][1] >= last_ns
     zero = twists[last + 1]
-    assert last_ns + timeout_ns - 5_000_000 <= zero[1] <= late_ns, (zero[1] - last_ns) / 1e9
+    assert timeout_at_ns - 5_000_000 <= zero[1] <= late_ns, (zero[1] - last_ns) / 1e9
     assert all(t[2] == (0.0, 0.0, 0.0) for t in twists[last + 1:])
-    assert node.counters.guard[SENSOR_STALE] > 0 and node.counters.guard[MODULATED] > 0
 
 
 # --- c: garbage and floods on the scan topic ---------------------------------------------------
@@ -404,13 +415,7 @@ def test_the_robot_double_scans_its_world_flies_twists_and_stops_when_they_stop(
             return wait_for(lambda: (adapter.poll(time.monotonic(), 0.02), cond())[1], WAIT_S)
 
         assert polled(lambda: adapter.reading() is not None), adapter.stats()
-        r = adapter.reading().scan
-        # 360 beams from -pi; the obstacle 2 m west of a robot at (2, 0) heading north: on
-        # its left, azimuth +90 degrees (REP 103)
-        assert r.grid.azimuth_rad.size == 360 and r.grid.full_circle
-        k = int(np.argmin(np.where(np.isfinite(r.ranges_m[0]), r.ranges_m[0], np.inf)))
-        assert math.degrees(r.grid.azimuth_rad[k]) == pytest.approx(90.0, abs=1.0)
-        assert r.ranges_m[0, k] == pytest.approx(2.0, abs=1e-5)
+        k = _beam_to_the_obstacle(adapter.reading().scan)
         assert robot.state()["command_body"] is None  # nothing flown before a command
         assert polled(lambda: adapter.status().offboard)  # the robot subscribes to /cmd_vel
 
@@ -446,6 +451,17 @@ def test_the_robot_double_scans_its_world_flies_twists_and_stops_when_they_stop(
     assert out["path_length"] > 0.0 and not out["collision"]
     assert out["min_distance"] == pytest.approx(2.0, abs=1e-6)
     assert out["loop"]["steps"] > 0
+
+
+def _beam_to_the_obstacle(r: Any) -> int:
+    """The beam of the robot double's first scan that sees the obstacle: 360 beams from -pi,
+    the obstacle 2 m west of a robot at (2, 0) heading north, so on its left, at azimuth
+    +90 degrees (REP 103)."""
+    assert r.grid.azimuth_rad.size == 360 and r.grid.full_circle
+    k = int(np.argmin(np.where(np.isfinite(r.ranges_m[0]), r.ranges_m[0], np.inf)))
+    assert math.degrees(r.grid.azimuth_rad[k]) == pytest.approx(90.0, abs=1.0)
+    assert r.ranges_m[0, k] == pytest.approx(2.0, abs=1e-5)
+    return k
 
 
 # --- b: haptic sim --vehicle ros2 ------------------------------------------------------------
