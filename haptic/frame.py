@@ -171,6 +171,52 @@ class TelemetryFrame:
     vehicle: Vehicle | None = field("the vehicle (a master with a link or a view)")
 
 
+@dataclasses.dataclass(frozen=True)
+class Nearest:
+    """The scan's nearest return (all None when the scan has none)."""
+
+    lambda_m: float | None = field("m, its range")
+    bearing: list[float] | None = field("its unit bearing, body frame")
+    azimuth_rad: float | None = field("rad, its azimuth from body x, counter-clockwise")
+
+
+@dataclasses.dataclass(frozen=True)
+class Outline:
+    """The E-DKB seen from above (the ``/boundary`` channel and the console's drawing)."""
+
+    shape: str | None = field("boundary shape: halfspace | radial")
+    k_s: float | None = field("m/(m/s), the deflection per velocity it is drawn with")
+    n: int | None = field("bearings drawn")
+    bearing_deg: list[float] | None = field("deg, the bearings, from body x counter-clockwise")
+    extent_m: list[float] | None = field("m of deflection, the E-DKB's reach on each bearing")
+    radius_m: float | None = field("m of deflection, the free boundary's radius (k_s v_max)")
+    d_sf_m: float | None = field("m, the safety distance d_sf")
+    v_max_mps: float | None = field("m/s, the speed limit v_max")
+    rows: int | None = field("constraints of the boundary (Eq. 19)")
+    rejected: int | None = field("beams the boundary builder refused")
+    nearest: Nearest | None = field("the scan's nearest return")
+
+
+@dataclasses.dataclass(frozen=True)
+class SideOutline:
+    """The E-DKB seen from the side, in the body x-z plane (3-D scenes)."""
+
+    n: int | None = field("bearings drawn")
+    bearing_deg: list[float] | None = field("deg, the bearings, from body x toward body z")
+    extent_m: list[float] | None = field("m of deflection, the E-DKB's reach on each bearing")
+    radius_m: float | None = field("m of deflection, the free boundary's radius (k_s v_max)")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanPoints:
+    """The measured returns seen from above, the nearest per azimuth bin (the ``/scan``
+    channel and the console's scan)."""
+
+    azimuth_rad: list[float] | None = field("rad, each bin's centre, from body x "
+                                            "counter-clockwise")
+    range_m: list[float] | None = field("m, the bin's nearest horizontal range")
+
+
 def as_message(frame: Any) -> Any:
     """A frame (or any of its parts) as its JSON-ready dict, fields in declaration order."""
     if dataclasses.is_dataclass(frame):

@@ -65,39 +65,22 @@ SESSION_METADATA = "session"
 
 # The schemas keep to what Foxglove's JSON-schema reader takes: one type name per field
 # ("object" with "properties", "array" with typed "items", number, integer, boolean, string);
-# a field that is unknown at a moment is null in the message, which it shows as empty. Those of
-# the telemetry frame are derived from its declaration (haptic.frame); the boundary's outline
-# and the scan's points are declared here.
-_NUM = {"type": "number"}
-_INT = {"type": "integer"}
-_VEC = {"type": "array", "items": {"type": "number"}}
-_STR = {"type": "string"}
-
-
-def _obj(title: str | None = None, **props: dict) -> dict[str, Any]:
-    """A JSON schema of an object with these properties."""
-    out: dict[str, Any] = {"type": "object", "properties": props}
-    if title is not None:
-        out = {"title": title, **out}
-    return out
-
-
+# a field that is unknown at a moment is null in the message, which it shows as empty. All are
+# derived from the frame's declarations (haptic.frame), the outline and scan points included.
 _T = {"type": "number", "description": "s, the master's clock"}
 _TELEMETRY = json_schema(frame.TelemetryFrame)["properties"]
 
 
 def _with_t(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return _obj(title, t=_T, **{k: v for k, v in props.items() if k != "t"})
+    """The JSON schema of a channel: ``props`` after the master's time ``t``."""
+    return {"title": title, "type": "object",
+            "properties": {"t": _T} | {k: v for k, v in props.items() if k != "t"}}
 
 
 SCHEMAS: dict[str, dict[str, Any]] = {
     "/telemetry": json_schema(frame.TelemetryFrame, "haptic.Telemetry"),
-    "/boundary": _obj(
-        "haptic.BoundaryOutline", t=_T, shape=_STR, k_s=_NUM, n=_INT, bearing_deg=_VEC,
-        extent_m=_VEC, radius_m=_NUM, d_sf_m=_NUM, v_max_mps=_NUM, rows=_INT, rejected=_INT,
-        nearest=_obj(lambda_m=_NUM, bearing=_VEC, azimuth_rad=_NUM),
-    ),
-    "/scan": _obj("haptic.Scan", t=_T, azimuth_rad=_VEC, range_m=_VEC),
+    "/boundary": _with_t("haptic.BoundaryOutline", json_schema(frame.Outline)["properties"]),
+    "/scan": _with_t("haptic.Scan", json_schema(frame.ScanPoints)["properties"]),
     "/setpoint": _with_t("haptic.Setpoint", {k: _TELEMETRY[k] for k in SETPOINT_FIELDS}),
     "/device": _with_t("haptic.Device", {"mode": _TELEMETRY["mode"]}
                        | {k: _TELEMETRY[k] for k in RENDER_FIELDS}

@@ -290,24 +290,14 @@ def boundary_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS
     bearing = boundary.nearest_bearing
     finite = math.isfinite(lam)
     params = boundary.params
-    return {
-        "shape": params.shape,
-        "k_s": float(k_s),
-        "n": n,
-        "bearing_deg": bearings.degrees,
-        "extent_m": extent.tolist(),
-        "radius_m": float(k_s * boundary.radius_mps),
-        "d_sf_m": float(params.d_sf),
-        "v_max_mps": float(params.v_max),
-        "rows": int(boundary.normals.shape[0]),
-        "rejected": int(boundary.rejected),
-        "nearest": {
-            "lambda_m": float(lam) if finite else None,
-            "bearing": [float(bearing[0]), float(bearing[1]), float(bearing[2])]
-            if finite else None,
-            "azimuth_rad": float(math.atan2(bearing[1], bearing[0])) if finite else None,
-        },
-    }
+    nearest = frame.Nearest(
+        float(lam), [float(bearing[0]), float(bearing[1]), float(bearing[2])],
+        float(math.atan2(bearing[1], bearing[0]))) if finite else frame.Nearest()
+    return frame.as_message(frame.Outline(
+        shape=params.shape, k_s=float(k_s), n=n, bearing_deg=bearings.degrees,
+        extent_m=extent.tolist(), radius_m=float(k_s * boundary.radius_mps),
+        d_sf_m=float(params.d_sf), v_max_mps=float(params.v_max),
+        rows=int(boundary.normals.shape[0]), rejected=int(boundary.rejected), nearest=nearest))
 
 
 def side_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS) -> dict[str, Any]:
@@ -317,8 +307,8 @@ def side_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS) -> d
     if side is None:
         side = extent_mps(boundary, _side_bearings(n))
     extent = np.round(k_s * side, 7)
-    return {"n": n, "bearing_deg": [360.0 * k / n for k in range(n)],
-            "extent_m": extent.tolist(), "radius_m": float(k_s * boundary.radius_mps)}
+    return frame.as_message(frame.SideOutline(
+        n, [360.0 * k / n for k in range(n)], extent.tolist(), float(k_s * boundary.radius_mps)))
 
 
 def scan_points(boundary: Boundary, bins: int = SCAN_BINS) -> dict[str, Any]:
@@ -333,7 +323,7 @@ def _scan_points(boundary: Boundary, bins: int) -> dict[str, Any]:
     a = boundary.normals[measured]
     lam = boundary.lambda_m[measured]
     if lam.size == 0:
-        return {"azimuth_rad": [], "range_m": []}
+        return frame.as_message(frame.ScanPoints([], []))
     az = np.arctan2(a[:, 1], a[:, 0])
     horizontal = lam * np.hypot(a[:, 0], a[:, 1])
     k = ((az + math.pi) * (bins / TWO_PI)).astype(int) % bins
@@ -341,5 +331,5 @@ def _scan_points(boundary: Boundary, bins: int) -> dict[str, Any]:
     np.minimum.at(nearest, k, horizontal)
     keep = np.isfinite(nearest)
     centres = (np.arange(bins) + 0.5) * (TWO_PI / bins) - math.pi
-    return {"azimuth_rad": np.round(centres[keep], 4).tolist(),
-            "range_m": np.round(nearest[keep], 4).tolist()}
+    return frame.as_message(frame.ScanPoints(np.round(centres[keep], 4).tolist(),
+                                             np.round(nearest[keep], 4).tolist()))

@@ -6,18 +6,24 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 
 from ebsm import guard
+from ebsm.boundary import Boundary, build_boundary
+from ebsm.geometry import ScanGrid
+from ebsm.params import EbsmParams
+from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from haptic import frame
 from haptic.console import BANNERS, GUARD_STYLES
 from haptic.loop import LoopState
 from haptic.recorder import SCHEMAS
-from haptic.telemetry import vehicle
+from haptic.telemetry import boundary_outline, scan_points, side_outline, vehicle
 
 PARTS = (frame.TelemetryFrame, frame.Gains, frame.Energies, frame.LoopHealth,
-         frame.DeviceHealth, frame.LinkHealth, frame.Vehicle)
+         frame.DeviceHealth, frame.LinkHealth, frame.Vehicle, frame.Outline, frame.Nearest,
+         frame.SideOutline, frame.ScanPoints)
 
 
 @pytest.mark.parametrize("cls", PARTS, ids=lambda c: c.__name__)
@@ -76,3 +82,27 @@ def test_the_console_has_a_banner_for_every_loop_state_and_a_colour_for_every_gu
 ) -> None:
     assert set(BANNERS) == set(LoopState)
     assert set(GUARD_STYLES) == set(guard.STATUSES)
+
+
+def _conforms(message: dict, schema: dict) -> None:
+    """``message`` has exactly the schema's properties, each of its type or null."""
+    assert list(message) == list(schema["properties"])
+    types = {"number": (int, float), "integer": int, "string": str, "array": list,
+             "object": dict, "boolean": bool}
+    for key, value in message.items():
+        prop = schema["properties"][key]
+        assert value is None or isinstance(value, types[prop["type"]]), (key, value)
+        if prop["type"] == "object" and value is not None:
+            _conforms(value, prop)
+
+
+def test_the_outline_and_scan_channels_carry_what_their_schemas_declare() -> None:
+    ebsm = EbsmParams()
+    near = build_boundary(Scan(ScanGrid.from_fov(360.0, 72), np.full((1, 72), 1.5)), ebsm)
+    for boundary in (near, Boundary.free(ebsm)):
+        t = {"t": 1.0}
+        _conforms(t | boundary_outline(boundary, 0.1), SCHEMAS["/boundary"])
+        _conforms(t | scan_points(boundary), SCHEMAS["/scan"])
+        _conforms(side_outline(boundary, 0.1), frame.json_schema(frame.SideOutline))
+    assert boundary_outline(near, 0.1)["nearest"]["lambda_m"] == pytest.approx(1.5)
+    assert len(scan_points(near)["range_m"]) > 0
