@@ -284,14 +284,29 @@ def _slowed_ticks(monkeypatch: pytest.MonkeyPatch, extra_s: float) -> None:
     monkeypatch.setattr(HapticLoop, "tick", slow)
 
 
-@pytest.mark.parametrize("slow_tick_us", [0, 550], ids=["this-machine", "tick-550us"])
-def test_a_frozen_vehicle_zeroes_the_set_point_and_recovers(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, slow_tick_us: int
+def test_a_master_whose_ticks_leave_the_link_no_slack_still_flies_the_vehicle(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # With ticks of 550 us (a slow machine's; under the 500 us of slack the link waits for)
-    # the link is still served: scans arrive, the vehicle is flown, and stops when frozen.
-    if slow_tick_us:
-        _slowed_ticks(monkeypatch, slow_tick_us * 1e-6)
+    # Ticks of 550 us (a slow machine's) leave less than the 500 us of slack the link's slice
+    # waits for: it runs anyway every few ticks, so scans arrive, the set point is not held at
+    # zero as stale, and the vehicle is flown toward the obstacle.
+    _slowed_ticks(monkeypatch, 550e-6)
+    files = [scenario(tmp_path, duration=60.0)]
+    ep = endpoint(free_port())
+    with vehicle_process([str(f) for f in files], ep, 60.0), running_master(
+        files, ep
+    ) as (loop, link):
+
+        def clearance_m() -> float:
+            state = link.latest_state()
+            return math.inf if state is None else state[0].clearance_m
+
+        assert wait_for(lambda: clearance_m() < 1.5, 30.0), _seen(loop, link)
+        assert link.counters.scans > 10 and loop.stats.idle_forced > 0, _seen(loop, link)
+        assert loop.state is LoopState.OK, _seen(loop, link)
+
+
+def test_a_frozen_vehicle_zeroes_the_set_point_and_recovers(tmp_path: Path) -> None:
     files = [scenario(tmp_path, duration=60.0)]
     ep = endpoint(free_port())
     with vehicle_process([str(f) for f in files], ep, 60.0) as vehicle, running_master(
