@@ -26,6 +26,7 @@ from textual.screen import ModalScreen
 from textual.widgets import Footer, Header, Static
 
 from ebsm import guard
+from haptic import frame
 from haptic.console_draw import scan_panel, workspace_panel
 from haptic.console_keys import bindings, help_lines
 from haptic.console_link import ConsoleClient
@@ -187,9 +188,10 @@ class ConsoleApp(App[dict | None]):
                 self.panels["state"].update(Text.assemble(
                     (f"NO TELEMETRY for {silent:.0f} s: the master is not answering", BAD)))
 
-    def _draw(self, tele: dict[str, Any]) -> None:
+    def _draw(self, message: dict[str, Any]) -> None:
+        tele = frame.from_message(frame.ConsoleTelemetry, message)
+        assert tele is not None and tele.snapshot is not None
         hello = self.hello
-        snap = tele["snapshot"]
         ws = float(hello["workspace_radius_m"])
         v_max = hello.get("v_max_mps")
         for wid, horizontal in (("top", True), ("side", False)):
@@ -201,109 +203,111 @@ class ConsoleApp(App[dict | None]):
         scan = self.panels["scan"]
         size = scan.content_size
         scan.update(scan_panel(tele, float(hello["d_sf_m"]), size.width, size.height))
+        snap = tele.snapshot
         self.panels["state"].update(self.state_text(tele))
         self.panels["setpoint"].update(self.setpoint_text(snap))
-        self.panels["render"].update(self.render_text(snap, tele))
+        self.panels["render"].update(self.render_text(snap))
         self.panels["health"].update(self.health_text(snap, tele))
 
-    def state_text(self, tele: dict[str, Any]) -> Text:
+    def state_text(self, tele: frame.ConsoleTelemetry) -> Text:
         """The banner: the loop's state in its colour."""
-        snap = tele["snapshot"]
-        state = LoopState(snap["state"])
+        snap = tele.snapshot
+        assert snap is not None
+        state = LoopState(snap.state)
         words, style = BANNERS[state]
-        if state is LoopState.ESTOP and snap.get("estop_release_pending"):
+        if state is LoopState.ESTOP and snap.estop_release_pending:
             words = "E-STOP released: centre the stick to resume"
         text = Text()
         text.append(words, style)
-        if snap.get("degraded"):
+        if snap.degraded:
             text.append("   DEGRADED LOOP", "bold black on yellow")
-        vehicle = snap.get("vehicle") or {}
-        if vehicle.get("sensor_stale"):
+        if snap.vehicle is not None and snap.vehicle.sensor_stale:
             text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
-        differs = (snap.get("link") or {}).get("ebsm_differences")
+        differs = None if snap.link is None else snap.link.ebsm_differences
         if differs:
             text.append(f"   VEHICLE [ebsm] DIFFERS (its own rules): {'; '.join(differs)}",
                         "bold black on yellow")
-        if tele.get("recording"):
-            text.append(f"   ● REC {tele['recording']}", "bold red")
-        if tele.get("recording_error"):
-            text.append(f"   RECORDING FAILED: {tele['recording_error']} (r closes it)", BAD)
+        if tele.recording:
+            text.append(f"   ● REC {tele.recording}", "bold red")
+        if tele.recording_error:
+            text.append(f"   RECORDING FAILED: {tele.recording_error} (r closes it)", BAD)
         return text
 
-    def setpoint_text(self, snap: dict[str, Any]) -> Text:
+    def setpoint_text(self, snap: frame.TelemetryFrame) -> Text:
         """v_ref, v*, whether modulated, and the energies."""
         dims = int(self.hello["dims"])
-        e = snap["energies"]
+        e = snap.energies or frame.Energies()
         t = Text()
-        t.append(f"v_ref {_v(snap['v_ref'], dims)} m/s\n")
-        t.append(f"v*    {_v(snap['v_star'], dims)} m/s", "bold yellow")
-        t.append("  modulated\n" if snap.get("modulated") else "\n")
-        t.append(f"E_p {_f(e['E_p'], '.3f')} J  E_k_hat {_f(e['E_k_hat'], '.3f')} J  "
-                 f"E_d {_f(e['E_d'], '.3f')} J\n")
-        v = snap.get("vehicle") or {}
-        t.append(f"clearance {_f(v.get('clearance_m'), '.3f')} m  "
-                 f"least {_f(v.get('min_clearance_m'), '.3f')} m\n")
-        guard = v.get("guard")
-        t.append(f"onboard guard {guard or '—'}  v_cmd {_v(v.get('v_cmd'), dims)} m/s  "
-                 f"nearest {_f(v.get('nearest_m'), '.2f')} m", GUARD_STYLES.get(guard, OK))
+        t.append(f"v_ref {_v(snap.v_ref, dims)} m/s\n")
+        t.append(f"v*    {_v(snap.v_star, dims)} m/s", "bold yellow")
+        t.append("  modulated\n" if snap.modulated else "\n")
+        t.append(f"E_p {_f(e.E_p, '.3f')} J  E_k_hat {_f(e.E_k_hat, '.3f')} J  "
+                 f"E_d {_f(e.E_d, '.3f')} J\n")
+        v = snap.vehicle or frame.Vehicle()
+        t.append(f"clearance {_f(v.clearance_m, '.3f')} m  "
+                 f"least {_f(v.min_clearance_m, '.3f')} m\n")
+        t.append(f"onboard guard {v.guard or '—'}  v_cmd {_v(v.v_cmd, dims)} m/s  "
+                 f"nearest {_f(v.nearest_m, '.2f')} m", GUARD_STYLES.get(v.guard, OK))
         return t
 
-    def render_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
+    def render_text(self, snap: frame.TelemetryFrame) -> Text:
         """Mode, shape, the tunables, force and penetration."""
-        g = snap["gains"]
+        g = snap.gains or frame.Gains()
         t = Text()
-        t.append(f"mode {snap['mode']}  shape {snap['shape']}\n", "bold")
-        t.append(f"k_s {g['k_s']:.4g} m/(m/s)  stiffness {g['stiffness']:.4g} N/m  "
-                 f"damping {g['damping']:.4g} N s/m\n")
-        force = snap.get("force_n")
+        t.append(f"mode {snap.mode}  shape {snap.shape}\n", "bold")
+        t.append(f"k_s {_f(g.k_s, '.4g')} m/(m/s)  stiffness {_f(g.stiffness, '.4g')} N/m  "
+                 f"damping {_f(g.damping, '.4g')} N s/m\n")
+        force = snap.force_n
         fnorm = None if force is None or None in force else math.hypot(*force)
-        pen = snap["penetration_m"]
+        pen = snap.penetration_m
         t.append(f"force {_f(fnorm, '.2f')} N  penetration "
                  f"{_f(None if pen is None else pen * 1e3, '.1f')} mm  "
-                 f"gain {_f(snap.get('gain'), '.2f')}\n")
-        t.append(f"handle {_v(snap.get('handle_m'))} m")
+                 f"gain {_f(snap.gain, '.2f')}\n")
+        t.append(f"handle {_v(snap.handle_m)} m")
         if self.hello.get("steer"):
             hand = "off" if self.hand_target is None else _v(self.hand_target.tolist())
             t.append(f"\nhand target {hand}")
         return t
 
-    def health_text(self, snap: dict[str, Any], tele: dict[str, Any]) -> Text:
+    def health_text(self, snap: frame.TelemetryFrame, tele: frame.ConsoleTelemetry) -> Text:
         """Loop, device, link and scan health, each in its colour."""
         t = Text()
-        loop = snap["loop"]
-        rate, p99 = loop["rate_hz"], loop.get("period_error_us_p99")
-        t.append(f"loop {_f(rate, '.0f')} Hz  period error p99 {_f(p99, '.0f')} us  "
-                 f"overruns {loop['overruns']}\n", WARN if snap.get("degraded") else OK)
-        d = snap["device"]
-        dev_style = OK if d["ok"] else BAD
-        t.append(f"device {'ok' if d['ok'] else 'FAULT'}  frames {d['frames_ok']} ok "
-                 f"{d['frames_bad']} bad {d['lost']} lost  faults {d['faults']}  "
-                 f"watchdog {d['watchdog_trips']}\n", dev_style)
-        link = snap.get("link")
+        loop = snap.loop or frame.LoopHealth()
+        t.append(f"loop {_f(loop.rate_hz, '.0f')} Hz  period error p99 "
+                 f"{_f(loop.period_error_us_p99, '.0f')} us  overruns {loop.overruns}\n",
+                 WARN if snap.degraded else OK)
+        d = snap.device or frame.DeviceHealth()
+        t.append(f"device {'ok' if d.ok else 'FAULT'}  frames {d.frames_ok} ok "
+                 f"{d.frames_bad} bad {d.lost} lost  faults {d.faults}  "
+                 f"watchdog {d.watchdog_trips}\n", OK if d.ok else BAD)
+        link = snap.link
         if link is not None:
-            up = link["up"]
-            alive = link["vehicle_alive"]
-            control = link["control"]
-            style = OK if up and alive and control == "granted" else BAD
-            t.append(f"link {'up' if up else 'DOWN'}  vehicle {'alive' if alive else 'GONE'}  "
-                     f"control {control}  latency p50 {_f(link['latency_us_p50'], '.0f')} / "
-                     f"p99 {_f(link['latency_us_p99'], '.0f')} us\n", style)
-            v = snap.get("vehicle") or {}
-            kind = v.get("autopilot")
-            if kind:
-                armed = {True: "armed", False: "disarmed"}.get(v.get("armed"), "armed ?")
-                flying = v.get("offboard") and v.get("autopilot_alive")
-                t.append(f"autopilot {kind} {v.get('autopilot_mode') or '—'}  {armed}  "
-                         f"{'flies our set points' if flying else 'NOT flying our set points'}"
-                         "\n", OK if flying else WARN)
-        age = snap.get("scan_age_s")
-        stale = snap["state"] == LoopState.STALE_SCAN.value
+            t.append_text(self._link_text(link, snap.vehicle or frame.Vehicle()))
+        age = snap.scan_age_s
+        stale = snap.state == LoopState.STALE_SCAN.value
         t.append(f"scan age {_f(None if age is None else age * 1e3, '.0f')} ms  "
-                 f"scans {link['scans'] if link else '—'}",
+                 f"scans {link.scans if link else '—'}",
                  BAD if stale or age is None else OK)
-        dropped = (tele.get("console") or {}).get("dropped", 0)
+        dropped = 0 if tele.console is None else tele.console.dropped
         if dropped:
             t.append(f"\nconsole dropped {dropped} updates", WARN)
+        return t
+
+    @staticmethod
+    def _link_text(link: frame.LinkHealth, v: frame.Vehicle) -> Text:
+        """The link's line and, when the vehicle names one, the autopilot's."""
+        t = Text()
+        style = OK if link.up and link.vehicle_alive and link.control == "granted" else BAD
+        t.append(f"link {'up' if link.up else 'DOWN'}  vehicle "
+                 f"{'alive' if link.vehicle_alive else 'GONE'}  control {link.control}  "
+                 f"latency p50 {_f(link.latency_us_p50, '.0f')} / "
+                 f"p99 {_f(link.latency_us_p99, '.0f')} us\n", style)
+        if v.autopilot:
+            armed = {True: "armed", False: "disarmed"}.get(v.armed, "armed ?")
+            flying = v.offboard and v.autopilot_alive
+            t.append(f"autopilot {v.autopilot} {v.autopilot_mode or '—'}  {armed}  "
+                     f"{'flies our set points' if flying else 'NOT flying our set points'}"
+                     "\n", OK if flying else WARN)
         return t
 
     def _drain_messages(self) -> None:

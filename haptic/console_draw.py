@@ -1,8 +1,9 @@
 """The console's pictures as text: the joystick workspace from above and from the side with
 the E-DKB, handle, proxy and set point, and the vehicle's scan with the d_sf circle.
 
-Pure functions of a telemetry message (``haptic.console_link``) to :class:`rich.text.Text`, so
-they are tested without a terminal. Terminal cells are about twice as tall as wide, so one
+Pure functions of a telemetry message (``haptic.frame.ConsoleTelemetry``, typed from what
+``haptic.console_link`` carries) to :class:`rich.text.Text`, so they are tested without a
+terminal. Terminal cells are about twice as tall as wide, so one
 metre spans twice as many columns as rows; body x (forward) points up the screen and body y
 (left) to the left in the views from above.
 
@@ -19,6 +20,8 @@ from collections.abc import Sequence
 
 import numpy as np
 from rich.text import Text
+
+from haptic.frame import ConsoleTelemetry, Outline, ScanPoints, SideOutline, TelemetryFrame
 
 CELL_ASPECT = 2.0
 """Columns per row for the same distance (a terminal cell is about twice as tall as wide)."""
@@ -138,12 +141,12 @@ class Canvas:
         return out
 
 
-def _extents(outline: dict) -> np.ndarray:
+def _extents(outline: Outline | SideOutline) -> np.ndarray:
     """The outline's extents (m of joystick deflection), NaN where it has none."""
-    return np.asarray([np.nan if e is None else e for e in outline["extent_m"]], dtype=float)
+    return np.asarray([np.nan if e is None else e for e in outline.extent_m or []], dtype=float)
 
 
-def _past_centre(outline: dict | None) -> bool:
+def _past_centre(outline: Outline | SideOutline | None) -> bool:
     """Whether an extent of the outline is negative: the centre is outside the E-DKB (the
     vehicle is inside d_sf)."""
     if outline is None:
@@ -152,28 +155,30 @@ def _past_centre(outline: dict | None) -> bool:
     return bool(np.nanmin(extent) < 0.0) if extent.size else False
 
 
-def _outline_points(outline: dict, horizontal: bool) -> tuple[np.ndarray, np.ndarray]:
+def _outline_points(outline: Outline | SideOutline, horizontal: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Screen points (right, up) of an outline's extents, clipped at the origin."""
-    theta = np.radians(np.asarray(outline["bearing_deg"], dtype=float))
+    theta = np.radians(np.asarray(outline.bearing_deg or [], dtype=float))
     r = np.clip(np.nan_to_num(_extents(outline), nan=0.0), 0.0, None)
     if horizontal:  # body x up, body y to the left
         return -r * np.sin(theta), r * np.cos(theta)
     return r * np.cos(theta), r * np.sin(theta)  # body x right, body z up
 
 
-def _outline(telemetry: dict, horizontal: bool) -> dict | None:
+def _outline(telemetry: ConsoleTelemetry, horizontal: bool) -> Outline | SideOutline | None:
     """The E-DKB outline a workspace view draws: from above or from the side."""
-    return telemetry.get("outline") if horizontal else telemetry.get("side")
+    return telemetry.outline if horizontal else telemetry.side
 
 
-def _dkb_mark(outline: dict | None) -> Mark:
+def _dkb_mark(outline: Outline | SideOutline | None) -> Mark:
     """How the E-DKB outline is drawn: green, or red all round once it is past the centre."""
     return DKB_PAST_CENTRE if _past_centre(outline) else DKB
 
 
-def _k_s(telemetry: dict) -> float | None:
+def _k_s(telemetry: ConsoleTelemetry) -> float | None:
     """The k_s the master renders with now (the telemetry's gains), if it says."""
-    return ((telemetry.get("snapshot") or {}).get("gains") or {}).get("k_s")
+    snap = telemetry.snapshot
+    return None if snap is None or snap.gains is None else snap.gains.k_s
 
 
 def _vec(v: Sequence[float | None] | None) -> np.ndarray | None:
@@ -182,7 +187,7 @@ def _vec(v: Sequence[float | None] | None) -> np.ndarray | None:
     return np.asarray(v, dtype=float)
 
 
-def workspace_view(telemetry: dict, workspace_m: float, cols: int, rows: int,
+def workspace_view(telemetry: ConsoleTelemetry, workspace_m: float, cols: int, rows: int,
                    horizontal: bool = True) -> Text:
     """The joystick workspace from above (``horizontal``) or from the side, in the marks of
     :data:`WORKSPACE_MARKS`: the workspace edge, the full-speed circle, the E-DKB, the centre,
@@ -191,15 +196,16 @@ def workspace_view(telemetry: dict, workspace_m: float, cols: int, rows: int,
     canvas.circle(workspace_m, EDGE, _RING)
     outline = _outline(telemetry, horizontal)
     if outline is not None:
-        canvas.circle(outline["radius_m"], FULL_SPEED, _RING)
+        if outline.radius_m is not None:
+            canvas.circle(outline.radius_m, FULL_SPEED, _RING)
         right, up = _outline_points(outline, horizontal)
         canvas.polyline(right, up, _dkb_mark(outline), _OUTLINE)
-    snap = telemetry.get("snapshot") or {}
+    snap = telemetry.snapshot or TelemetryFrame(t=0.0)
     k_s = _k_s(telemetry) or 0.0
     canvas.plot(0.0, 0.0, CENTRE, _MARK)
-    v_star = _vec(snap.get("v_star"))
+    v_star = _vec(snap.v_star)
     marks = ((SET_POINT, None if v_star is None else k_s * v_star),
-             (PROXY, _vec(snap.get("proxy_m"))), (HANDLE, _vec(snap.get("handle_m"))))
+             (PROXY, _vec(snap.proxy_m)), (HANDLE, _vec(snap.handle_m)))
     for mark, p in marks:
         if p is not None:
             right_m, up_m = (-p[1], p[0]) if horizontal else (p[0], p[2])
@@ -207,13 +213,13 @@ def workspace_view(telemetry: dict, workspace_m: float, cols: int, rows: int,
     return canvas.text()
 
 
-def scan_view(telemetry: dict, d_sf_m: float, cols: int, rows: int) -> Text:
+def scan_view(telemetry: ConsoleTelemetry, d_sf_m: float, cols: int, rows: int) -> Text:
     """The vehicle's scan from above (body x up), in the marks of :data:`SCAN_MARKS`: the
     nearest return per bearing bin, the nearest of all, the d_sf circle, the vehicle at the
     centre and the set point's direction; the scale fits the returns (at least 2.5 d_sf)."""
-    scan = telemetry.get("scan") or {"azimuth_rad": [], "range_m": []}
-    az = np.asarray(scan["azimuth_rad"], dtype=float)
-    rng = np.asarray(scan["range_m"], dtype=float)
+    scan = telemetry.scan or ScanPoints([], [])
+    az = np.asarray(scan.azimuth_rad or [], dtype=float)
+    rng = np.asarray(scan.range_m or [], dtype=float)
     half = 2.5 * d_sf_m
     if rng.size:
         half = max(half, min(float(np.percentile(rng, 90)) * 1.1, 12.0))
@@ -224,8 +230,7 @@ def scan_view(telemetry: dict, d_sf_m: float, cols: int, rows: int) -> Text:
     if rng.size:
         k = int(np.argmin(rng))
         canvas.plot(float(right[k]), float(up[k]), NEAREST, _MARK)
-    snap = telemetry.get("snapshot") or {}
-    v = _vec(snap.get("v_star"))
+    v = None if telemetry.snapshot is None else _vec(telemetry.snapshot.v_star)
     if v is not None and float(np.hypot(v[0], v[1])) > 1e-3:
         u = v[:2] / float(np.hypot(v[0], v[1]))
         s = np.linspace(0.15, 0.6, 6) * d_sf_m
@@ -239,7 +244,7 @@ def _value(x: float | None, fmt: str, unit: str) -> str:
     return "—" if x is None else f"{x:{fmt}} {unit}"
 
 
-def workspace_legend(telemetry: dict, horizontal: bool = True,
+def workspace_legend(telemetry: ConsoleTelemetry, horizontal: bool = True,
                      v_max_mps: float | None = None) -> list[Text]:
     """The workspace view's legend: each of its marks (the E-DKB in the colour it is drawn
     in), then the k_s and v_max the set point and the full-speed circle scale by."""
@@ -287,7 +292,7 @@ def _rows_left(key: Text, rows: int) -> int:
     return rows - key.plain.count("\n") - 1
 
 
-def workspace_panel(telemetry: dict, workspace_m: float, cols: int, rows: int,
+def workspace_panel(telemetry: ConsoleTelemetry, workspace_m: float, cols: int, rows: int,
                     horizontal: bool = True, v_max_mps: float | None = None) -> Text:
     """:func:`workspace_view` over its legend, ``cols`` x ``rows`` cells in all."""
     key = legend(workspace_legend(telemetry, horizontal, v_max_mps), cols)
@@ -295,7 +300,7 @@ def workspace_panel(telemetry: dict, workspace_m: float, cols: int, rows: int,
     return _stacked(drawing, key)
 
 
-def scan_panel(telemetry: dict, d_sf_m: float, cols: int, rows: int) -> Text:
+def scan_panel(telemetry: ConsoleTelemetry, d_sf_m: float, cols: int, rows: int) -> Text:
     """:func:`scan_view` over its legend, ``cols`` x ``rows`` cells in all."""
     key = legend(scan_legend(d_sf_m), cols)
     return _stacked(scan_view(telemetry, d_sf_m, cols, _rows_left(key, rows)), key)

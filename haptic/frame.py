@@ -1,8 +1,9 @@
 """The telemetry frame: one typed, frozen record of the running master per poll (SPEC §6).
 
 The frame's dataclasses are the schema. :func:`as_message` turns a frame into the JSON-ready
-dict that the console and the recorder consume, and :func:`json_schema` derives the
-recorder's JSON schemas from the same fields (as ``docs/config.md`` is derived from the
+dict that the console and the recorder consume (the console turns it back into the typed
+frame with :func:`from_message`), and :func:`json_schema` derives the recorder's JSON schemas
+from the same fields (as ``docs/config.md`` is derived from the
 parameter declarations). Adding a field is one declaration here plus its display.
 
 Every vector is a list of 3 numbers (m, m/s, N: the field's name says which), and every
@@ -18,9 +19,11 @@ import functools
 import math
 import types
 import typing
-from typing import Any, Union
+from typing import Any, TypeVar, Union
 
 from firmware_iface import vehicle_messages as vm
+
+T = TypeVar("T")
 
 Vec = list[float | None]
 """A 3-vector in a frame: JSON numbers, None where not finite."""
@@ -217,6 +220,29 @@ class ScanPoints:
     range_m: list[float] | None = field("m, the bin's nearest horizontal range")
 
 
+@dataclasses.dataclass(frozen=True)
+class ConsoleCounters:
+    """The master's console server's counts."""
+
+    sent: int | None = field("telemetry messages sent")
+    dropped: int | None = field("telemetry messages dropped (the console fell behind)")
+    rejected: int | None = field("commands refused")
+    failed: int | None = field("telemetry messages that failed to build")
+
+
+@dataclasses.dataclass(frozen=True)
+class ConsoleTelemetry:
+    """One telemetry message to the console (``haptic.console_link``, 10 Hz)."""
+
+    snapshot: TelemetryFrame | None = field("the telemetry frame")
+    outline: Outline | None = field("the E-DKB from above")
+    side: SideOutline | None = field("the E-DKB from the side (3-D)")
+    scan: ScanPoints | None = field("the scan's nearest returns")
+    recording: str | None = field("the recording being written")
+    recording_error: str | None = field("why the recording failed")
+    console: ConsoleCounters | None = field("the console server's counts")
+
+
 def as_message(frame: Any) -> Any:
     """A frame (or any of its parts) as its JSON-ready dict, fields in declaration order."""
     if dataclasses.is_dataclass(frame):
@@ -226,10 +252,40 @@ def as_message(frame: Any) -> Any:
     return frame
 
 
+def from_message(cls: type[T], message: dict[str, Any] | None) -> T | None:
+    """The frame (or part) of class ``cls`` that a message of :func:`as_message` carries, None
+    for None: its inverse, so that the console reads the frame's typed fields."""
+    if message is None:
+        return None
+    parts = _parts_of(cls)
+    return cls(**{f.name: _typed(parts.get(f.name), message.get(f.name))
+                  for f in fields_of(cls)})
+
+
+def _typed(part: type | None, value: Any) -> Any:
+    return value if part is None or value is None else from_message(part, value)
+
+
 @functools.cache
 def fields_of(cls: type) -> tuple[dataclasses.Field, ...]:
     """The fields of a frame class (cached: every poll walks them)."""
     return dataclasses.fields(cls)
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+@functools.cache
+def _parts_of(cls: type) -> dict[str, type]:
+    """The fields of ``cls`` that are frame classes themselves, with their classes."""
+    out = {}
+    for name, hint in _hints(cls).items():
+        inner = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+        if len(inner) == 1 and dataclasses.is_dataclass(inner[0]):
+            out[name] = inner[0]
+    return out
 
 
 def _json_type(hint: Any) -> dict[str, Any]:
@@ -250,7 +306,7 @@ def json_schema(cls: type, title: str | None = None,
                 only: tuple[str, ...] | None = None) -> dict[str, Any]:
     """The JSON schema of a frame class (``only`` these fields), in the subset Foxglove's
     reader takes: one type per field, objects with properties, typed arrays."""
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     props = {f.name: _json_type(hints[f.name]) | {"description": f.metadata["doc"]}
              for f in fields_of(cls) if only is None or f.name in only}
     out: dict[str, Any] = {"type": "object", "properties": props}

@@ -35,7 +35,7 @@ from firmware_iface.device import Device
 from firmware_iface.lines import LineReader, LineWriter
 from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
-from haptic import console_link
+from haptic import console_link, frame
 from haptic.config import Config, defaults
 from haptic.console import HELP_WIDTH, ConsoleApp, help_text
 from haptic.console_draw import (
@@ -52,6 +52,7 @@ from haptic.console_draw import (
 )
 from haptic.console_keys import KEY_NAMES, KEYS, bindings, help_lines, markdown_table
 from haptic.console_link import PROTOCOL_VERSION, ConsoleServer, decode_line
+from haptic.frame import ConsoleTelemetry, from_message
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.session import MasterSession
 from sim_device.emulator import LockstepJoystick
@@ -432,12 +433,20 @@ def outline(extent_m: list[float | None], radius_m: float = 0.05) -> dict:
                                                    "azimuth_rad": None}}
 
 
-def telemetry(handle, proxy, v_star, top=None, side=None, scan=None) -> dict:
-    return {"type": "telemetry",
-            "snapshot": {"gains": {"k_s": 0.1, "stiffness": 1000.0, "damping": 2.0},
-                         "handle_m": handle, "proxy_m": proxy, "v_star": v_star},
-            "outline": top, "side": side, "scan": scan, "recording": None,
-            "console": {"sent": 0, "dropped": 0, "rejected": 0}}
+def telemetry(handle, proxy, v_star, top=None, side=None, scan=None) -> ConsoleTelemetry:
+    """A console message as the console reads it (typed from the dict the pipe carries)."""
+    return typed({"type": "telemetry",
+                  "snapshot": {"t": 0.0,
+                               "gains": {"k_s": 0.1, "stiffness": 1000.0, "damping": 2.0},
+                               "handle_m": handle, "proxy_m": proxy, "v_star": v_star},
+                  "outline": top, "side": side, "scan": scan, "recording": None,
+                  "console": {"sent": 0, "dropped": 0, "rejected": 0}})
+
+
+def typed(message: dict) -> ConsoleTelemetry:
+    out = from_message(ConsoleTelemetry, message)
+    assert out is not None
+    return out
 
 
 def test_workspace_view_from_above_puts_h_p_s_where_body_x_is_up_and_y_left() -> None:
@@ -487,8 +496,8 @@ def test_workspace_view_draws_the_outline_red_when_an_extent_is_negative() -> No
 
 
 def test_workspace_view_without_outline_or_render_results_draws_the_rest() -> None:
-    tel = {"snapshot": {"gains": {"k_s": 0.1}, "handle_m": None, "proxy_m": None,
-                        "v_star": None}, "outline": None}
+    tel = typed({"snapshot": {"t": 0.0, "gains": {"k_s": 0.1}, "handle_m": None,
+                              "proxy_m": None, "v_star": None}, "outline": None})
     text = workspace_view(tel, WORKSPACE_M, COLS, ROWS)
     plain = text.plain
     assert "+" in plain and "·" in plain
@@ -554,7 +563,7 @@ def test_scan_view_scales_to_far_returns() -> None:
 
 
 def test_scan_view_without_a_scan_still_draws_the_circle_and_the_vehicle() -> None:
-    text = scan_view({"snapshot": None, "scan": None}, 0.8, COLS, ROWS)
+    text = scan_view(typed({"snapshot": None, "scan": None}), 0.8, COLS, ROWS)
     plain = text.plain
     assert "o" in plain and "^" in plain and "X" not in plain
 
@@ -605,7 +614,7 @@ def test_workspace_legend_gives_k_s_and_v_max_with_their_units() -> None:
     assert "k_s = 0.1 m/(m/s)" in legend_of(workspace_legend(tel, v_max_mps=0.5)).plain
     assert "v_max = 0.50 m/s" in legend_of(workspace_legend(tel, v_max_mps=0.5)).plain
     assert "v_max = —" in legend_of(workspace_legend(tel)).plain  # an older master's hello
-    bare = {"snapshot": None, "outline": None}
+    bare = typed({"snapshot": None, "outline": None})
     assert "k_s = —" in legend_of(workspace_legend(bare)).plain
 
 
@@ -820,6 +829,9 @@ def test_hello_comes_first_then_a_telemetry_message_built_in_stages(console: Con
     assert calls > 1  # not built in one slice
     assert [m["type"] for m in got] == ["telemetry"]
     tel = got[0]
+    # the message is the console's frame class, every field of it and nothing else
+    assert list(tel)[1:] == [f.name for f in dataclasses.fields(ConsoleTelemetry)]
+    assert frame.as_message(typed(tel)) == {k: v for k, v in tel.items() if k != "type"}
     snap = tel["snapshot"]
     assert snap["state"] == "ok" and snap["mode"] == "admittance"
     assert snap["gains"]["k_s"] == pytest.approx(0.1)
