@@ -246,14 +246,10 @@ def run_fixed_rate(
     start = clock()
     k = 1
     end = None if duration_s is None else start + duration_s
-    idle_due = start + idle_every_s
+    slack = None if idle is None else _SlackWork(idle, idle_slack_s, idle_every_s, start)
     while not should_stop():
         deadline = start + k * period
-        remaining = deadline - clock() - spin_s
-        if remaining > 0:
-            sleep(remaining)
-        while clock() < deadline:
-            pass
+        _wait_until(deadline, clock, sleep, spin_s)
         t0 = clock()
         if end is not None and t0 > end:
             break
@@ -266,18 +262,40 @@ def run_fixed_rate(
             if max_catchup > 0:
                 dt = (skipped + 1) * period
         tick(t0, dt)
-        t1 = clock()
-        stats.record(t0, t0 - deadline, t1 - t0)
+        stats.record(t0, t0 - deadline, clock() - t0)
         k += 1
         if stats.count % GC_EVERY_TICKS == 0 and start + k * period - clock() > GC_SLACK_S:
             gc.collect(0)
-        if idle is None:
-            continue
-        t_idle = clock()
-        short = start + k * period - t_idle <= idle_slack_s
-        if short and t_idle < idle_due:
-            continue
-        idle()
-        idle_due = t_idle + idle_every_s
-        stats.record_idle(clock() - t_idle, forced=short)
+        if slack is not None:
+            slack.run(start + k * period, clock, stats)
     return stats
+
+
+def _wait_until(deadline_s: float, clock: Callable[[], float], sleep: Callable[[float], None],
+                spin_s: float) -> None:
+    """Sleep until ``spin_s`` before the deadline, then spin to it."""
+    remaining = deadline_s - clock() - spin_s
+    if remaining > 0:
+        sleep(remaining)
+    while clock() < deadline_s:
+        pass
+
+
+@dataclasses.dataclass
+class _SlackWork:
+    """The bounded work after ticks: it runs when ``slack_s`` remain before the next deadline,
+    or regardless once ``every_s`` have passed without it (see :func:`run_fixed_rate`)."""
+
+    work: Callable[[], None]
+    slack_s: float
+    every_s: float
+    last_s: float
+
+    def run(self, next_deadline_s: float, clock: Callable[[], float], stats: TickStats) -> None:
+        now = clock()
+        short = next_deadline_s - now <= self.slack_s
+        if short and now < self.last_s + self.every_s:
+            return
+        self.work()
+        self.last_s = now
+        stats.record_idle(clock() - now, forced=short)
