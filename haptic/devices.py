@@ -21,13 +21,10 @@ from haptic.config import Config
 from haptic.errors import UserError
 from haptic.limits import device_warnings
 from sim_device.emulator import VirtualJoystick
-from sim_device.hand import Delayed, hand_from_operator
+from sim_device.hand import GrabsWhenEngaged, hand_from_operator
 from sim_device.joystick import HandModel
 
 _SIM_CHANNELS = itertools.count()
-HANDS_OFF_S = 0.5
-"""The scripted hand of a simulated joystick starts this long after the device, so the tare
-and the safe engage see the hands-off start a pilot gives."""
 SIM_MASTER_WATCHDOG_MS = 25.0
 """The in-process simulated joystick runs in a Python thread beside the loop, whose scheduling
 jitter reaches a few ms; its master watchdog is at least this (real devices keep theirs)."""
@@ -46,7 +43,7 @@ def open_device(
         channel = f"haptic-sim-{os.getpid()}-{next(_SIM_CHANNELS)}"
         if hand is None:
             script = hand_from_operator(cfg.operator, cfg.haptic.k_s)
-            hand = None if script is None else Delayed(script, HANDS_OFF_S)
+            hand = None if script is None else GrabsWhenEngaged(script)
         joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
                                    cfg.joystick)
         params = dataclasses.replace(

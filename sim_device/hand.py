@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim_device.joystick import HandModel
 from sim_device.params import OperatorParams
+
+if TYPE_CHECKING:  # the joystick's firmware takes hands, and knows this one
+    from sim_device.joystick import HandModel
 
 
 class Rows:
@@ -129,19 +132,23 @@ class SteeredHand:
         return pull_n(self.target, position_m, velocity_mps, self.stiffness, self.damping)
 
 
-class Delayed:
-    """A hand that keeps off the handle for ``delay_s`` seconds, then acts as ``hand`` with its
-    clock starting then (so the master's tare and safe engage see a hands-off start)."""
+class GrabsWhenEngaged:
+    """``hand``, kept off the handle until the motors first engage, its clock starting then:
+    a pilot takes the stick once the forces are on. The master's tare and safe engage (which
+    waits for a hand-free handle) so see a hands-off start however long the master takes to
+    begin; a fixed delay on the joystick's own clock raced a slow master, which then waited
+    under a pushing hand for ever."""
 
-    def __init__(self, hand: HandModel, delay_s: float) -> None:
+    def __init__(self, hand: HandModel) -> None:
         self.hand = hand
-        self.delay_s = delay_s
+        self.grabbed_s: float | None = None
+        """The firmware's time (s) the motors first engaged; None before."""
 
     def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
-        """The delayed hand's force (N)."""
-        if t_s < self.delay_s:
+        """No force before the grab; then the hand's, on a clock from the grab."""
+        if self.grabbed_s is None:
             return np.zeros(3)
-        return self.hand.force(t_s - self.delay_s, position_m, velocity_mps)
+        return self.hand.force(t_s - self.grabbed_s, position_m, velocity_mps)
 
 
 def hand_from_operator(operator: OperatorParams, k_s: float) -> ForceScript | TargetHand | None:

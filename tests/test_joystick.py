@@ -44,7 +44,13 @@ from sim_device.faults import (
     garble_slcan_line,
     parse_fault_args,
 )
-from sim_device.hand import ForceScript, Rows, TargetHand, hand_from_operator
+from sim_device.hand import (
+    ForceScript,
+    GrabsWhenEngaged,
+    Rows,
+    TargetHand,
+    hand_from_operator,
+)
 from sim_device.joystick import HandModel, JoystickFirmware
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
@@ -320,6 +326,23 @@ def test_target_hand_is_a_spring_damper_toward_the_target() -> None:
     for _ in range(2000):
         fw.step(DT)
     assert np.allclose(fw.position_m, (0.02, 0.0, -0.01), atol=1e-4)
+
+
+def test_a_hand_that_grabs_when_engaged_waits_for_the_motors_however_long(rig: MakeRig) -> None:
+    # the master may take any time to start: the hand keeps off through idle commands and
+    # silence alike, and its script's clock starts when the motors first engage
+    hand = GrabsWhenEngaged(ForceScript([[0.0, 0.0, 0.0, 0.0], [0.1, 2.0, 0.0, 0.0]]))
+    r = rig(ADMITTANCE, hand=hand)
+    r.run(500)
+    r.run(300, Mode.IDLE)
+    assert hand.grabbed_s is None and not np.any(r.fw.hand_force_n)
+    r.run(50, Mode.POSITION)
+    assert hand.grabbed_s == pytest.approx(0.8, abs=2 * DT)
+    assert not np.any(r.fw.hand_force_n)  # the script's first 0.1 s: nothing
+    r.run(100, Mode.POSITION)
+    assert r.fw.hand_force_n[0] == 2.0
+    r.run(20, Mode.IDLE)  # the motors off again: the pilot keeps hold
+    assert r.fw.hand_force_n[0] == 2.0 and hand.grabbed_s == pytest.approx(0.8, abs=2 * DT)
 
 
 def test_hand_from_operator_maps_v_ref_to_k_s_times_v_ref() -> None:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import itertools
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from zenoh_util import wait_for
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
@@ -16,6 +18,8 @@ from firmware_iface.device import Device
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import IDLE_EVERY_S, TickStats, run_fixed_rate
+from haptic.config import load_all
+from haptic.devices import open_device
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from sim_device.emulator import VirtualJoystick
@@ -164,3 +168,31 @@ def test_stop_ends_with_forces_off_and_a_zero_set_point() -> None:
     finally:
         loop.device.close()
         joystick.stop()
+
+
+def test_a_master_that_starts_late_still_engages_under_the_simulated_pilot(
+    tmp_path: Path,
+) -> None:
+    # The simulated pilot takes the stick when the forces come on. A master that opens the
+    # device and starts its loop only once the joystick's clock is past 1 s (a slow start)
+    # still finds the handle hand-free, engages, and then feels the hand push it to v_ref.
+    scene = tmp_path / "push.toml"
+    scene.write_text("[operator]\nv_ref = [[0.0, 0.3, 0.0]]\n")
+    cfg = load_all([scene])
+    with open_device(cfg) as (device, joystick):
+        assert joystick is not None
+        assert wait_for(lambda: joystick.firmware.time_s > 1.0, 10.0)
+        assert not np.any(joystick.firmware.hand_force_n)
+        mailbox = BoundaryMailbox()
+        mailbox.publish(Boundary.free(cfg.ebsm), time.monotonic() + 3600.0)
+        loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=2)
+        worker = threading.Thread(target=loop.run, daemon=True)
+        worker.start()
+        try:
+            assert wait_for(lambda: loop.setpoint is not None
+                              and loop.setpoint.v_ref[0] > 0.2, 20.0), loop.setpoint
+            assert loop.last is not None and loop.last.gain > 0.0
+        finally:
+            loop.stop()
+            worker.join(timeout=3.0)
+
