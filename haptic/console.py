@@ -54,6 +54,10 @@ GUARD_STYLES: dict[str | None, str] = {
     guard.SENSOR_STALE: BAD,
 }
 """The colour of each status of the onboard guard (``ebsm.guard.STATUSES``)."""
+WAITING_TO_ENGAGE = ("FORCES OFF, zero set point: let go of the handle (bring it to centre) "
+                     "to engage")
+"""Said while the safe engage waits for a free handle (at start, after a fault or a mode
+switch): nothing moves until the hand lets go, however hard it pushes."""
 
 HELP_WIDTH = 82
 """Cells of the help screen's text: its box is 90 wide, less the border, the padding and a
@@ -80,6 +84,35 @@ def _v(v: list[float | None] | None, dims: int = 3) -> str:
     if v is None:
         return "—"
     return "[" + " ".join(_f(x, "+.2f") for x in v[:dims]) + "]"
+
+
+def banner(tele: frame.ConsoleTelemetry) -> Text:
+    """The state banner of one telemetry message: the loop's state in its colour, then what
+    else the pilot must know now (forces waiting for a free handle, a degraded loop, the
+    vehicle's stale sensor or differing rules, the recording)."""
+    snap = tele.snapshot
+    assert snap is not None
+    state = LoopState(snap.state)
+    words, style = BANNERS[state]
+    if state is LoopState.ESTOP and snap.estop_release_pending:
+        words = "E-STOP released: centre the stick to resume"
+    text = Text()
+    text.append(words, style)
+    if state is LoopState.OK and snap.gain is not None and snap.gain <= 0.0:
+        text.append(f"   {WAITING_TO_ENGAGE}", "bold black on yellow")
+    if snap.degraded:
+        text.append("   DEGRADED LOOP", "bold black on yellow")
+    if snap.vehicle is not None and snap.vehicle.sensor_stale:
+        text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
+    differs = None if snap.link is None else snap.link.ebsm_differences
+    if differs:
+        text.append(f"   VEHICLE [ebsm] DIFFERS (its own rules): {'; '.join(differs)}",
+                    "bold black on yellow")
+    if tele.recording:
+        text.append(f"   ● REC {tele.recording}", "bold red")
+    if tele.recording_error:
+        text.append(f"   RECORDING FAILED: {tele.recording_error} (r closes it)", BAD)
+    return text
 
 
 class HelpScreen(ModalScreen[None]):
@@ -210,28 +243,8 @@ class ConsoleApp(App[dict | None]):
         self.panels["health"].update(self.health_text(snap, tele))
 
     def state_text(self, tele: frame.ConsoleTelemetry) -> Text:
-        """The banner: the loop's state in its colour."""
-        snap = tele.snapshot
-        assert snap is not None
-        state = LoopState(snap.state)
-        words, style = BANNERS[state]
-        if state is LoopState.ESTOP and snap.estop_release_pending:
-            words = "E-STOP released: centre the stick to resume"
-        text = Text()
-        text.append(words, style)
-        if snap.degraded:
-            text.append("   DEGRADED LOOP", "bold black on yellow")
-        if snap.vehicle is not None and snap.vehicle.sensor_stale:
-            text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
-        differs = None if snap.link is None else snap.link.ebsm_differences
-        if differs:
-            text.append(f"   VEHICLE [ebsm] DIFFERS (its own rules): {'; '.join(differs)}",
-                        "bold black on yellow")
-        if tele.recording:
-            text.append(f"   ● REC {tele.recording}", "bold red")
-        if tele.recording_error:
-            text.append(f"   RECORDING FAILED: {tele.recording_error} (r closes it)", BAD)
-        return text
+        """The banner: the loop's state in its colour (:func:`banner`)."""
+        return banner(tele)
 
     def setpoint_text(self, snap: frame.TelemetryFrame) -> Text:
         """v_ref, v*, whether modulated, and the energies."""

@@ -37,7 +37,7 @@ from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
 from haptic import console_link, frame
 from haptic.config import Config, defaults
-from haptic.console import HELP_WIDTH, ConsoleApp, help_text
+from haptic.console import BANNERS, HELP_WIDTH, WAITING_TO_ENGAGE, ConsoleApp, banner, help_text
 from haptic.console_draw import (
     SCAN_MARKS,
     WORKSPACE_MARKS,
@@ -1224,3 +1224,15 @@ def test_no_command_raises_or_releases_the_estop(console: Console, cmd: dict) ->
     replies = console.replies()
     assert len(replies) == 1 and isinstance(replies[0]["ok"], bool)
     assert console.loop.estopped
+
+
+@pytest.mark.parametrize(("state", "gain", "waiting"), [
+    ("ok", 0.0, True), ("ok", 0.4, False), ("ok", None, False), ("stale_scan", 0.0, False),
+])
+def test_the_banner_says_when_forces_wait_for_a_free_handle(state: str, gain: float | None,
+                                                            waiting: bool) -> None:
+    # while the safe engage waits (a hand pushing at start), the loop is OK but nothing moves:
+    # the banner says why and what to do
+    text = banner(typed({"snapshot": {"t": 0.0, "state": state, "gain": gain}}))
+    assert (WAITING_TO_ENGAGE in text.plain) is waiting
+    assert text.plain.startswith(BANNERS[LoopState(state)][0])
