@@ -134,10 +134,9 @@ class SteeredHand:
 
 class GrabsWhenEngaged:
     """``hand``, kept off the handle until the motors first engage, its clock starting then:
-    a pilot takes the stick once the forces are on. The master's tare and safe engage (which
-    waits for a hand-free handle) so see a hands-off start however long the master takes to
-    begin; a fixed delay on the joystick's own clock raced a slow master, which then waited
-    under a pushing hand for ever."""
+    a pilot takes the stick once the forces are on, so the master's tare and safe engage
+    (which waits for a hand-free handle) see a hands-off start however long the master takes
+    to begin."""
 
     def __init__(self, hand: HandModel) -> None:
         self.hand = hand
