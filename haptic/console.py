@@ -237,14 +237,10 @@ class ConsoleApp(App[dict | None]):
         size = scan.content_size
         scan.update(scan_panel(tele, float(hello["d_sf_m"]), size.width, size.height))
         snap = tele.snapshot
-        self.panels["state"].update(self.state_text(tele))
+        self.panels["state"].update(banner(tele))
         self.panels["setpoint"].update(self.setpoint_text(snap))
         self.panels["render"].update(self.render_text(snap))
         self.panels["health"].update(self.health_text(snap, tele))
-
-    def state_text(self, tele: frame.ConsoleTelemetry) -> Text:
-        """The banner: the loop's state in its colour (:func:`banner`)."""
-        return banner(tele)
 
     def setpoint_text(self, snap: frame.TelemetryFrame) -> Text:
         """v_ref, v*, whether modulated, and the energies."""

@@ -44,6 +44,7 @@ from collections.abc import Callable
 from typing import IO, Any
 
 from firmware_iface.lines import LineReader, LineWriter
+from haptic import frame
 from haptic.loop import HapticLoop
 from haptic.output import encode_json
 from haptic.processes import interrupt_and_reap
@@ -245,13 +246,11 @@ class ConsoleServer:
         return self.loop.tunables.gains().k_s
 
     def _message(self, parts: dict[str, Any]) -> dict[str, Any]:
-        return {
-            "type": "telemetry", "snapshot": parts["snapshot"], "outline": parts["outline"],
-            "side": parts["side"], "scan": parts["scan"], "recording": self.actions.recording(),
-            "recording_error": self.actions.recording_error(),
-            "console": {"sent": self.sent, "dropped": self.writer.dropped,
-                        "rejected": self.rejected, "failed": self.failed},
-        }
+        """The telemetry message: a :class:`haptic.frame.ConsoleTelemetry` of the parts."""
+        return {"type": "telemetry"} | frame.as_message(frame.ConsoleTelemetry(
+            parts["snapshot"], parts["outline"], parts["side"], parts["scan"],
+            self.actions.recording(), self.actions.recording_error(),
+            frame.ConsoleCounters(self.sent, self.writer.dropped, self.rejected, self.failed)))
 
     def _command(self, line: bytes) -> tuple[bool, str]:
         """Carry out one command line: (ok, the reply's text)."""

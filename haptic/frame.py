@@ -3,8 +3,8 @@
 The frame's dataclasses are the schema. :func:`as_message` turns a frame into the JSON-ready
 dict that the console and the recorder consume (the console turns it back into the typed
 frame with :func:`from_message`), and :func:`json_schema` derives the recorder's JSON schemas
-from the same fields (as ``docs/config.md`` is derived from the
-parameter declarations). Adding a field is one declaration here plus its display.
+from the same fields (as ``docs/config.md`` is derived from the parameter declarations).
+Adding a field is one declaration here plus its display.
 
 Every vector is a list of 3 numbers (m, m/s, N: the field's name says which), and every
 value that is unknown at a moment is None (JSON null). The vehicle's fields name where their
@@ -280,21 +280,22 @@ def _hints(cls: type) -> dict[str, Any]:
 @functools.cache
 def _parts_of(cls: type) -> dict[str, type]:
     """The fields of ``cls`` that are frame classes themselves, with their classes."""
-    out = {}
-    for name, hint in _hints(cls).items():
-        inner = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
-        if len(inner) == 1 and dataclasses.is_dataclass(inner[0]):
-            out[name] = inner[0]
-    return out
+    parts = {name: _not_none(hint) for name, hint in _hints(cls).items()}
+    return {name: part for name, part in parts.items() if dataclasses.is_dataclass(part)}
+
+
+def _not_none(hint: Any) -> Any:
+    """A field's type with None dropped (every field may be null)."""
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        (inner,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return inner
+    return hint
 
 
 def _json_type(hint: Any) -> dict[str, Any]:
     """The JSON schema of one field's type (None dropped: any field may be null)."""
-    origin = typing.get_origin(hint)
-    if origin in (Union, types.UnionType):
-        (inner,) = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _json_type(inner)
-    if origin is list:
+    hint = _not_none(hint)
+    if typing.get_origin(hint) is list:
         return {"type": "array", "items": _json_type(typing.get_args(hint)[0])}
     if dataclasses.is_dataclass(hint):
         return json_schema(hint)

@@ -290,9 +290,8 @@ def boundary_outline(boundary: Boundary, k_s: float, n: int = OUTLINE_BEARINGS
     bearing = boundary.nearest_bearing
     finite = math.isfinite(lam)
     params = boundary.params
-    nearest = frame.Nearest(
-        float(lam), [float(bearing[0]), float(bearing[1]), float(bearing[2])],
-        float(math.atan2(bearing[1], bearing[0]))) if finite else frame.Nearest()
+    nearest = (frame.Nearest(float(lam), _vec(bearing), math.atan2(bearing[1], bearing[0]))
+               if finite else frame.Nearest())
     return frame.as_message(frame.Outline(
         shape=params.shape, k_s=float(k_s), n=n, bearing_deg=bearings.degrees,
         extent_m=extent.tolist(), radius_m=float(k_s * boundary.radius_mps),

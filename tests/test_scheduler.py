@@ -127,10 +127,16 @@ def _loop_on_virtual_joystick(rate_hz: float = 1000.0) -> tuple[HapticLoop, Virt
     device = Device(lambda: MemoryLink(channel), dev_params.spec,
                     dev_params.node_id, master_watchdog_s=0.05)
     device.open()
-    mailbox = BoundaryMailbox()
     ebsm = EbsmParams()
+    return (HapticLoop(HapticParams(rate_hz=rate_hz), ebsm, device, free_for_an_hour(ebsm),
+                       dims=2), joystick)
+
+
+def free_for_an_hour(ebsm: EbsmParams) -> BoundaryMailbox:
+    """A mailbox holding the free boundary, fresh for an hour (no scans needed)."""
+    mailbox = BoundaryMailbox()
     mailbox.publish(Boundary.free(ebsm), time.monotonic() + 3600.0)
-    return HapticLoop(HapticParams(rate_hz=rate_hz), ebsm, device, mailbox, dims=2), joystick
+    return mailbox
 
 
 def test_the_loop_reports_degraded_below_400_hz() -> None:
@@ -183,9 +189,7 @@ def test_a_master_that_starts_late_still_engages_under_the_simulated_pilot(
         assert joystick is not None
         assert wait_for(lambda: joystick.firmware.time_s > 1.0, 10.0)
         assert not np.any(joystick.firmware.hand_force_n)
-        mailbox = BoundaryMailbox()
-        mailbox.publish(Boundary.free(cfg.ebsm), time.monotonic() + 3600.0)
-        loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=2)
+        loop = HapticLoop(cfg.haptic, cfg.ebsm, device, free_for_an_hour(cfg.ebsm), dims=2)
         worker = threading.Thread(target=loop.run, daemon=True)
         worker.start()
         try:
