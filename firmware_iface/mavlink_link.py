@@ -50,6 +50,7 @@ ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUI
 """ArduCopter's flight modes (``ArduCopter/mode.h``, ``enum class Number``)."""
 ARDUCOPTER_GUIDED = 4
 ARDUCOPTER_LOITER = 5
+ARDUCOPTER_LAND = 9
 FLAVOURS = {MAV_AUTOPILOT_PX4: "px4", MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
 
 

@@ -81,6 +81,14 @@ class StateFlag(enum.IntFlag):
     OFFBOARD = 32
     """The autopilot is in the mode that flies our set points (PX4 OFFBOARD, ArduPilot GUIDED;
     always for the simulated vehicle)."""
+    NO_ATTITUDE = 64
+    """The autopilot sends no ATTITUDE on the node's link, although asked: no yaw to rotate
+    set points by, so they go out as zero."""
+    NO_RANGES = 128
+    """The ranges the node reads from the autopilot do not arrive, although asked."""
+    SETPOINTS_HELD = 256
+    """The node withholds set points: the autopilot is on the ground, taking off or landing,
+    and flies itself."""
 
 
 @dataclasses.dataclass(frozen=True)

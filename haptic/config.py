@@ -139,12 +139,7 @@ def _cross_section_problem(sections: dict[str, Any]) -> str | None:
                 f"{scanner.range_max:g}")
     if scanner.rows > 1 and scanner.fov_el_deg <= 0.0:
         return f"[scanner] rows > 1 needs fov_el_deg > 0, got {scanner.fov_el_deg:g}"
-    onboard = sections["onboard"]
-    if onboard.sensor_kind != onboard.autopilot:
-        return (f"[onboard] sensor = {onboard.sensor!r} needs autopilot = {onboard.sensor!r} "
-                f"(the simulated sensor needs the simulated vehicle, MAVLink ranges come from "
-                f"the MAVLink autopilot), got autopilot = {onboard.autopilot!r}")
-    return None
+    return sections["onboard"].pairing_problem()
 
 
 def parse(data: dict, source: str = "<config>") -> Config:

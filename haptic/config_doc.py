@@ -15,7 +15,7 @@ from typing import Any
 from ebsm.params import Check, non_negative, positive
 from haptic.config import SECTION_DOCS, SECTIONS, _toml_value
 from sim_device.params import ScenarioParams
-from sim_device.world import _MOTION_KEYS, _SHAPE_KEYS, KINDS
+from sim_device.world import KINDS, MOTION_KEYS, SHAPE_KEYS
 
 NONE = "(none)"
 _KIND_NAMES = {
@@ -122,8 +122,8 @@ def obstacles_note() -> list[str]:
         "| --- | --- |",
     ]
     for kind in KINDS:
-        lines.append(f"| {_code(_toml_value(kind))} | {', '.join(map(_code, _SHAPE_KEYS[kind]))} |")
-    motion = ", ".join(map(_code, _MOTION_KEYS))
+        lines.append(f"| {_code(_toml_value(kind))} | {', '.join(map(_code, SHAPE_KEYS[kind]))} |")
+    motion = ", ".join(map(_code, MOTION_KEYS))
     lines += [
         "",
         f"Any kind may also move ({motion}): from `move_after` s on, it moves at "

@@ -32,6 +32,7 @@ from haptic.console_keys import bindings, help_lines
 from haptic.console_link import ConsoleClient
 from haptic.loop import LoopState
 from haptic.processes import lower_priority
+from onboard.streams import fix_for
 
 REFRESH_S = 0.1
 TELEMETRY_LATE_S = 1.0
@@ -86,6 +87,25 @@ def _v(v: list[float | None] | None, dims: int = 3) -> str:
     return "[" + " ".join(_f(x, "+.2f") for x in v[:dims]) + "]"
 
 
+def vehicle_warnings(vehicle: frame.Vehicle | None) -> list[tuple[str, str]]:
+    """What the vehicle's state flags tell the pilot beyond the guard's status: data its
+    autopilot does not send (with the fix), set points it is not flying (in its colour)."""
+    if vehicle is None:
+        return []
+    kind = vehicle.autopilot or ""
+    out = []
+    if vehicle.no_attitude:
+        out.append((f"AUTOPILOT SENDS NO ATTITUDE (set points go out as zero): "
+                    f"{fix_for('ATTITUDE', kind)}", BAD))
+    if vehicle.no_ranges:
+        out.append((f"AUTOPILOT SENDS NO RANGES (the vehicle hovers): {fix_for('ranges', kind)}",
+                    BAD))
+    if vehicle.setpoints_held:
+        out.append(("AUTOPILOT FLIES ITSELF (on the ground, taking off or landing): set points "
+                    "held", "bold black on yellow"))
+    return out
+
+
 def banner(tele: frame.ConsoleTelemetry) -> Text:
     """The state banner of one telemetry message: the loop's state in its colour, then what
     else the pilot must know now (forces waiting for a free handle, a degraded loop, the
@@ -104,6 +124,8 @@ def banner(tele: frame.ConsoleTelemetry) -> Text:
         text.append("   DEGRADED LOOP", "bold black on yellow")
     if snap.vehicle is not None and snap.vehicle.sensor_stale:
         text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
+    for words, style in vehicle_warnings(snap.vehicle):
+        text.append(f"   {words}", style)
     differs = None if snap.link is None else snap.link.ebsm_differences
     if differs:
         text.append(f"   VEHICLE [ebsm] DIFFERS (its own rules): {'; '.join(differs)}",

@@ -135,6 +135,13 @@ class Vehicle:
                                       vm.StateFlag.OFFBOARD)
     autopilot_alive: bool | None = from_flag("the autopilot is heard",
                                              vm.StateFlag.AUTOPILOT_ALIVE)
+    no_attitude: bool | None = from_flag("the autopilot sends no ATTITUDE on the node's link",
+                                         vm.StateFlag.NO_ATTITUDE)
+    no_ranges: bool | None = from_flag("the autopilot's ranges do not arrive",
+                                       vm.StateFlag.NO_RANGES)
+    setpoints_held: bool | None = from_flag("set points withheld: the autopilot is on the "
+                                            "ground, taking off or landing",
+                                            vm.StateFlag.SETPOINTS_HELD)
 
 
 SETPOINT_FIELDS = ("v_ref", "v_star", "state", "modulated")

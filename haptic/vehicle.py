@@ -25,7 +25,7 @@ from haptic.scenario import vehicle_scenario
 from onboard.adapters import AutopilotAdapter, SensorAdapter
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
-from onboard.sim import SimVehicle
+from onboard.sim import PlacedScanner, SimVehicle
 from sim_device.pacing import STOP_SIGNALS, stopped_by_signals
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -62,47 +62,46 @@ def signals_stop(stop: threading.Event) -> contextlib.AbstractContextManager[Non
 
 def onboard_node(cfg: Config, listen: str | None = None, sim: bool = False) -> OnboardNode:
     """The onboard node of ``cfg``: its adapters per ``[onboard]`` (both ``sim`` when
-    ``sim``), the vehicle's side of ``[link]`` (listening on ``listen`` when given)."""
+    ``sim``; the pair was checked with the config, ``OnboardParams.pairing_problem``), the
+    vehicle's side of ``[link]`` (listening on ``listen`` when given)."""
     onboard = cfg.onboard
     if sim:
         onboard = dataclasses.replace(onboard, autopilot="sim", sensor="")
     if onboard.autopilot != "sim":
-        if onboard.sensor == "sim":
-            raise UserError(f'{cfg.source}: [onboard] sensor = "sim" needs autopilot = "sim" '
-                            "(the simulated scanner flies with the simulated vehicle)")
         sensor, autopilot = _real_adapters(cfg, onboard)
+        grid = _summary_grid(cfg) if onboard.sensor_kind == "sim" else None
         return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, sensor,
-                           autopilot, None, catch_up=False)
-    if onboard.sensor_kind != "sim":
-        raise UserError(f'{cfg.source}: [onboard] autopilot = "sim" takes its ranges from the '
-                        f'simulated scanner (sensor = "" or "sim", not "{onboard.sensor}")')
+                           autopilot, grid, catch_up=False)
     vehicle = SimVehicle(vehicle_scenario(cfg), onboard.sim_physics_hz)
     s = cfg.scanner
     # the guard steps at least as often as the simulated scanner scans
     scan_hz = s.rate_hz if s.rate_hz > 0 else onboard.sim_physics_hz
     onboard = dataclasses.replace(onboard, rate_hz=max(onboard.rate_hz, scan_hz))
-    summary_grid = None
-    if s.bins > 0:
-        summary_grid = ScanGrid.from_fov(s.fov_deg, s.bins, s.rows, s.fov_el_deg)
     return OnboardNode(vehicle_link(cfg.link, listen), cfg.ebsm, onboard, vehicle, vehicle,
-                       summary_grid, catch_up=True)
+                       _summary_grid(cfg), catch_up=True)
+
+
+def _summary_grid(cfg: Config) -> ScanGrid | None:
+    """The grid a simulated scanner's scans are summarised on for the master (None: sent
+    whole)."""
+    s = cfg.scanner
+    return ScanGrid.from_fov(s.fov_deg, s.bins, s.rows, s.fov_el_deg) if s.bins > 0 else None
 
 
 def _real_adapters(cfg: Config, onboard: OnboardParams) -> tuple[SensorAdapter,
                                                                   AutopilotAdapter]:
-    """The sensor and autopilot adapters of ``[onboard]`` for a real vehicle (``mavlink``,
-    ``ros2``); one object when both roles are the same kind."""
+    """The sensor and autopilot adapters of ``[onboard]`` for a real autopilot (``mavlink``,
+    ``ros2``); one object when both roles are the same kind, and ``sim`` as the sensor is the
+    scenario's scanner placed by the autopilot's pose."""
     sensor_kind = onboard.sensor_kind
     made: dict[str, Any] = {}
     if "mavlink" in (onboard.autopilot, sensor_kind):
-        if onboard.autopilot != "mavlink":
-            raise UserError(f'{cfg.source}: [onboard] sensor = "mavlink" needs autopilot = '
-                            '"mavlink" (the ranges come from the autopilot it flies)')
         from onboard.mavlink import MavlinkVehicle
 
         try:
             made["mavlink"] = MavlinkVehicle(cfg.mavlink, cfg.ebsm.scan_timeout,
-                                             ranges_in=sensor_kind == "mavlink")
+                                             ranges_in=sensor_kind == "mavlink",
+                                             guard_rate_hz=onboard.rate_hz)
         except (OSError, ValueError) as exc:
             raise UserError(f"{cfg.source}: [mavlink] signing_key {exc}") from None
     if "ros2" in (onboard.autopilot, sensor_kind):
@@ -111,6 +110,8 @@ def _real_adapters(cfg: Config, onboard: OnboardParams) -> tuple[SensorAdapter,
         made["ros2"] = Ros2Vehicle(cfg.ros2, cfg.ebsm.scan_timeout,
                                    sensor=sensor_kind == "ros2",
                                    autopilot=onboard.autopilot == "ros2")
+    if sensor_kind == "sim":
+        made["sim"] = PlacedScanner(vehicle_scenario(cfg), made[onboard.autopilot])
     return made[sensor_kind], made[onboard.autopilot]
 
 
@@ -232,16 +233,48 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def summary_of(proc: subprocess.Popen, what: str) -> dict:
-    """Interrupt a child that prints its JSON summary last, and read that summary."""
+STOP_WAIT_S = 15.0
+"""s a child is given to print its summary and exit after SIGINT, then again after SIGTERM,
+before it is killed (a SITL or a starved double can take long)."""
+
+
+def summary_of(proc: subprocess.Popen, what: str, wait_s: float = STOP_WAIT_S) -> dict:
+    """Interrupt a child that prints its JSON summary last, and read that summary. A child
+    that does not stop in time is terminated, then killed; never raises for that: the
+    summary says ``{"stopped": "terminated" | "killed", "child": what}`` (with whatever it
+    printed), and a child that printed no summary gives ``{"error": ...}``."""
     import json
 
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=10.0)
+    stopped = ""
     try:
-        return json.loads(out.strip().splitlines()[-1])
+        out, err = proc.communicate(timeout=wait_s)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        stopped = "terminated"
+        try:
+            out, err = proc.communicate(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            stopped = "killed"
+            out, err = proc.communicate()
+    try:
+        summary = json.loads(out.strip().splitlines()[-1])
     except (json.JSONDecodeError, IndexError):
-        raise UserError(f"{what} gave no summary: {err.strip()[-200:]}") from None
+        summary = {"error": f"{what} gave no summary: {err.strip()[-200:]}"}
+    if not isinstance(summary, dict):
+        summary = {"error": f"{what} gave no summary object"}
+    if stopped:
+        summary["stopped"] = {"child": what, "how": stopped}
+    return summary
+
+
+def with_stragglers(summary: dict, *parts: dict) -> dict:
+    """``summary`` with ``stopped``: every child of ``parts`` that had to be terminated or
+    killed (absent when all stopped in time)."""
+    late = [p["stopped"] for p in parts if "stopped" in p]
+    out = {k: v for k, v in summary.items() if k != "stopped"}
+    return out | ({"stopped": late} if late else {})
 
 
 @contextlib.contextmanager
@@ -289,7 +322,8 @@ def simulated_vehicle(files: list[str], kind: str, endpoint: str,
                 world = summary_of(double, what)
                 onboard = summary_of(node, "the onboard node")
                 autopilot = onboard.get("autopilot", {}) | {"double": world.get(counters, {})}
-                return world | {k: onboard[k] for k in ("link", "guard") if k in onboard} | {
-                    "autopilot": autopilot}
+                return with_stragglers(
+                    world | {k: onboard[k] for k in ("link", "guard") if k in onboard}
+                    | {"autopilot": autopilot}, world, onboard)
 
             yield finish

@@ -42,7 +42,11 @@ class AutopilotStatus:
     """What the autopilot says of itself: its kind (``sim``, ``px4``, ``ardupilot``), whether
     it is heard, its flight mode, armed (0, 1, ``ARMED_UNKNOWN``), whether that mode flies our
     set points (``offboard``), and what it knows of the vehicle: body velocity (FLU, m/s),
-    world position (ENU, m) and, for a simulated vehicle, the true clearance (m)."""
+    world position (ENU, m), heading (ENU, rad, counterclockwise from east) and, for a
+    simulated vehicle, the true clearance (m). ``held``: why set points are withheld now (the
+    autopilot is on the ground, taking off or landing: that is its own), empty while they
+    flow; ``missing``: the wanted messages that do not arrive (``ATTITUDE``, ``ranges``...);
+    ``problems``: one line each for the pilot and the log, naming the fix."""
 
     kind: str = "none"
     alive: bool = False
@@ -51,8 +55,12 @@ class AutopilotStatus:
     offboard: bool = False
     velocity_body: tuple[float, float, float] | None = None
     position_world: tuple[float, float, float] | None = None
+    yaw_world_rad: float | None = None
     clearance_m: float = math.nan
     note: str = ""
+    held: str = ""
+    missing: tuple[str, ...] = ()
+    problems: tuple[str, ...] = ()
 
 
 class Adapter(ABC):

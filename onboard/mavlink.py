@@ -13,6 +13,15 @@ in ``docs/frames.md`` and the README's "Flying a real vehicle").
 - Ranges in: ``OBSTACLE_DISTANCE`` and ``DISTANCE_SENSOR`` from the autopilot's system
   (``firmware_iface.mavlink_ranges``); ranges out: the node's scan as ``OBSTACLE_DISTANCE``
   when the ranges come from elsewhere, so that the autopilot's own avoidance is a second layer.
+- Streams: the node asks for what it reads (``onboard.streams``): ATTITUDE, LOCAL_POSITION_NED,
+  EXTENDED_SYS_STATE and, when the ranges are the autopilot's, DISTANCE_SENSOR and
+  OBSTACLE_DISTANCE, with ``MAV_CMD_SET_MESSAGE_INTERVAL`` and ``REQUEST_DATA_STREAM`` as the
+  fallback; what still does not arrive is said in one line with the fix (``problems``).
+- When set points flow: only while the autopilot is in the air (EXTENDED_SYS_STATE
+  ``MAV_LANDED_STATE_IN_AIR``). On the ground, taking off and landing the autopilot flies
+  itself: ArduCopter in GUIDED takes any velocity set point, zeros included, as its new
+  target and would end a takeoff in progress. An autopilot that never sends its landed state
+  gets set points whenever it is armed, once ``LANDED_WAIT_S`` have passed.
 - Modes: never armed, taken off or switched unless ``take_control``; then, after streaming for
   1 s, OFFBOARD (PX4, ``MAV_CMD_DO_SET_MODE`` 1, 6) or GUIDED (ArduPilot, 1, 4), and the answer
   is reported. Optional MAVLink 2 signing both ways.
@@ -30,7 +39,7 @@ import numpy as np
 
 from ebsm.scan import Scan
 from firmware_iface import mavlink_link as ml
-from firmware_iface.frames import body_flu_to_ned, ned_to_body_flu, ned_to_enu
+from firmware_iface.frames import body_flu_to_ned, ned_to_body_flu, ned_to_enu, ned_yaw
 from firmware_iface.mavlink_ranges import (
     RangeError,
     SectorRing,
@@ -47,11 +56,31 @@ from onboard.adapters import (
 )
 from onboard.adapters import count as _count
 from onboard.params import MavlinkParams
+from onboard.streams import (
+    ACK_RESULTS,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    OBSERVE_S,
+    REPORT_AFTER_S,
+    Request,
+    StreamKeeper,
+    missing_line,
+    wanted_messages,
+)
 
 STREAM_BEFORE_MODE_S = 1.0
 MODE_RETRY_S = 2.0
 HEARTBEAT_PERIOD_S = 1.0
 NOT_AUTOPILOTS = (6, 18)  # MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER
+MAV_LANDED_STATE_UNDEFINED = 0
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+LANDED_STATES = {0: "undefined", 1: "on the ground", 2: "in the air", 3: "taking off",
+                 4: "landing"}
+LANDED_STALE_S = 3.0
+"""s, a landed state older than this is unknown."""
+LANDED_WAIT_S = OBSERVE_S + REPORT_AFTER_S
+"""s after first hearing the autopilot: without a landed state by then, set points flow
+whenever it is armed."""
 
 
 class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
@@ -59,7 +88,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
     come from it (``[onboard] sensor = "mavlink"``)."""
 
     def __init__(self, params: MavlinkParams, scan_timeout_s: float, ranges_in: bool = True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, guard_rate_hz: float = 50.0) -> None:
         self.params = params
         self.ranges_in = ranges_in
         self.clock = clock
@@ -80,6 +109,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._yaw_s = -math.inf
         self._velocity_ned: tuple[float, float, float] | None = None
         self._position_ned: tuple[float, float, float] | None = None
+        self._position_s = -math.inf
         self._v_cmd = np.zeros(3)
         self._next_heartbeat = -math.inf
         self._next_setpoint = -math.inf
@@ -93,6 +123,11 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._scan_s = 0.0
         self._seq = -1
         self._out_scan: Scan | None = None
+        self._streams = StreamKeeper(wanted_messages(params.setpoint_rate_hz, guard_rate_hz,
+                                                     ranges_in))
+        self._heard_s = -math.inf  # when this autopilot was (again) first heard
+        self._landed = MAV_LANDED_STATE_UNDEFINED
+        self._landed_s = -math.inf
 
     def open(self) -> None:
         """Open the connection (a serial device or a socket; errors retry in :meth:`poll`)."""
@@ -107,7 +142,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
     def close(self) -> None:
         """Send a last zero set point (when an autopilot is known) and close."""
         conn = self.conn
-        if conn is not None and self._target is not None:
+        if conn is not None and self._target is not None and not self._held(self.clock()):
             self._v_cmd = np.zeros(3)
             with contextlib.suppress(Exception):
                 self._send_setpoint(self.clock())
@@ -136,6 +171,9 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         """The connection broke: note and count it and close (:meth:`poll` reopens it)."""
         self._note = f"link lost: {exc}"
         _count(self.counts, "link errors")
+        if self._target is not None:
+            self._lost = True  # whoever answers when it reopens is asked for its streams anew
+            self._streams.stop()
         self.close()
 
     def _handle(self, msg: Any, now: float) -> None:
@@ -161,6 +199,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             # the vehicle's attitude and position are the autopilot's word, not a gimbal's
             _count(self.counts, f"{kind.lower()} from another component")
             return
+        self._streams.seen(msg.get_msgId(), now)
         handler = self._HANDLERS.get(kind)
         if handler is not None:
             try:
@@ -177,9 +216,12 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         if src != self._target:
             _count(self.rejected, "heartbeat of a second autopilot")
             return
-        if self._lost:
+        if self._lost or not math.isfinite(self._heartbeat_s):
+            if self._lost:
+                _count(self.counts, "autopilot returned")
             self._lost = False
-            _count(self.counts, "autopilot returned")
+            self._heard_s = now
+            self._streams.start(now)  # a (re)booted autopilot forgot what it was asked
         self._flavour = ml.FLAVOURS[msg.autopilot]
         self._custom_mode = int(msg.custom_mode)
         self._mode = ml.mode_name(self._flavour, self._custom_mode)
@@ -200,6 +242,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             _count(self.rejected, "local position not finite")
             return
         self._position_ned = (float(msg.x), float(msg.y), float(msg.z))
+        self._position_s = now
         self._velocity_ned = (float(msg.vx), float(msg.vy), float(msg.vz))
 
     def _obstacle_distance(self, msg: Any, now: float) -> None:
@@ -230,10 +273,15 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             _count(self.rejected, "distance_sensor: 0 cm reading")
         self._ring_dirty = True
 
+    def _extended_sys_state(self, msg: Any, now: float) -> None:
+        self._landed, self._landed_s = int(msg.landed_state), now
+
     def _command_ack(self, msg: Any, now: float) -> None:
+        if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._streams.answered(int(msg.result), now)
+            return
         if msg.command == ml.MAV_CMD_DO_SET_MODE:
-            result = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported",
-                      4: "failed"}.get(msg.result, f"result {msg.result}")
+            result = ACK_RESULTS.get(msg.result, f"result {msg.result}")
             self._note = f"mode change {result}"
             _count(self.counts, f"mode change {result}")
 
@@ -248,6 +296,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
     _HANDLERS: ClassVar[dict[str, Callable[[MavlinkVehicle, Any, float], None]]] = {
         "ATTITUDE": _attitude,
         "LOCAL_POSITION_NED": _local_position,
+        "EXTENDED_SYS_STATE": _extended_sys_state,
         "OBSTACLE_DISTANCE": _obstacle_distance,
         "DISTANCE_SENSOR": _distance_sensor,
         "COMMAND_ACK": _command_ack,
@@ -275,7 +324,10 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         if not alive and not self._lost and math.isfinite(self._heartbeat_s):
             self._lost = True
             self._stream_since = None  # a returning autopilot gets a fresh second of set points
+            self._streams.stop()
             _count(self.counts, "autopilot lost")
+        for request in self._streams.due(now):
+            self._send_request(request)
         if (self._out_scan is not None and self.params.obstacle_rate_hz > 0
                 and now >= self._next_obstacle):
             self._next_obstacle = now + 1.0 / self.params.obstacle_rate_hz
@@ -287,6 +339,29 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             _count(self.counts, "obstacle_distance sent")
         if self.params.take_control and alive:
             self._take_control(now)
+
+    def _send_request(self, request: Request) -> None:
+        """A stream request to the autopilot: SET_MESSAGE_INTERVAL (answered by COMMAND_ACK)
+        or REQUEST_DATA_STREAM (unanswered)."""
+        assert self._target is not None
+        sysid, compid = self._target
+        if request.kind == "interval":
+            self.conn.mav.command_long_send(sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                            request.ident, request.interval_us, 0, 0, 0, 0, 0)
+        else:
+            self.conn.mav.request_data_stream_send(sysid, compid, request.ident,
+                                                   round(request.rate_hz), 1)
+
+    def _held(self, now: float) -> str:
+        """Why set points must not flow now ("" when they may): the autopilot on the ground,
+        taking off or landing flies itself (SPEC §9)."""
+        if now - self._landed_s < LANDED_STALE_S:
+            if self._landed == MAV_LANDED_STATE_IN_AIR:
+                return ""
+            return LANDED_STATES.get(self._landed, f"landed state {self._landed}")
+        if now - self._heard_s < LANDED_WAIT_S:
+            return "waiting for its landed state"
+        return "" if self._armed == 1 else "disarmed"
 
     def _send_setpoint(self, now: float) -> None:
         yaw = self._fresh_yaw(now)
@@ -338,6 +413,11 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         period = 1.0 / self.params.setpoint_rate_hz
         # due on a fixed grid; a late step sends at once and the grid moves on
         self._next_setpoint = max(self._next_setpoint + period, now_s + 0.5 * period)
+        held = self._held(now_s)
+        if held:
+            self._stream_since = None
+            _count(self.counts, f"setpoints held: {held}")
+            return
         try:
             self._send_setpoint(now_s)
         except (OSError, ConnectionError) as exc:
@@ -355,15 +435,22 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         velocity = position = None
         if self._velocity_ned is not None and yaw is not None:
             velocity = ned_to_body_flu(self._velocity_ned, yaw)
-        if self._position_ned is not None:
+        if self._position_ned is not None and now - self._position_s < (
+                self.params.attitude_timeout_s):
             position = ned_to_enu(self._position_ned)
+        missing = self._streams.missing(now) if alive else []
+        problems = tuple(missing_line(w, self._flavour, self.params.url) for w in missing)
         return AutopilotStatus(
             kind=self._flavour or "none", alive=alive, mode=self._mode, armed=self._armed,
             offboard=alive and ml.offboard_mode(self._flavour, self._custom_mode),
-            velocity_body=velocity, position_world=position, note=self._note,
+            velocity_body=velocity, position_world=position,
+            yaw_world_rad=None if yaw is None else ned_yaw(yaw), note=self._note,
+            held=self._held(now) if alive else "autopilot not heard",
+            missing=tuple(w.group for w in missing), problems=problems,
         )
 
     def stats(self) -> dict[str, Any]:
         return {"mavlink": dict(self.counts), "mavlink_rejected": dict(self.rejected),
                 "note": self._note, "target": None if self._target is None else list(
-                    self._target)}
+                    self._target), "streams": self._streams.stats(self._now),
+                "landed_state": LANDED_STATES.get(self._landed, str(self._landed))}

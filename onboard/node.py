@@ -18,6 +18,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -93,6 +94,7 @@ class OnboardNode:
         self._state_every = max(1, round(onboard.rate_hz / onboard.state_rate_hz))
         self._steps = 0
         self._scan_pub: Any = None
+        self._problems: set[str] = set()
         self._state_pub: Any = None
 
     @property
@@ -216,6 +218,13 @@ class OnboardNode:
             flags |= vm.StateFlag.AUTOPILOT_ALIVE
         if status.offboard:
             flags |= vm.StateFlag.OFFBOARD
+        if "ATTITUDE" in status.missing:
+            flags |= vm.StateFlag.NO_ATTITUDE
+        if "ranges" in status.missing:
+            flags |= vm.StateFlag.NO_RANGES
+        if status.held and status.alive:
+            flags |= vm.StateFlag.SETPOINTS_HELD
+        self._log_problems(status.problems)
         boundary = self._boundary
         nearest = math.inf if boundary is None else boundary.nearest_lambda_m
         msg = vm.StateMessage(
@@ -228,6 +237,16 @@ class OnboardNode:
         if self._state_pub is not None:
             self._state_pub.put(vm.encode_state(msg))
         self.counters.states += 1
+
+    def _log_problems(self, problems: tuple[str, ...]) -> None:
+        """Say each new problem of the autopilot once on stderr (the log), and when it is
+        gone."""
+        now = set(problems)
+        for line in sorted(now - self._problems):
+            print(f"vehicle: {line}", file=sys.stderr, flush=True)
+        for line in sorted(self._problems - now):
+            print(f"vehicle: resolved: {line}", file=sys.stderr, flush=True)
+        self._problems = now
 
     def _safe_stop(self) -> None:
         """The last word to the autopilot: zero velocity, for one more step (if it is still

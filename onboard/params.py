@@ -60,6 +60,23 @@ class OnboardParams:
         """The sensor adapter in use: ``sensor``, or the autopilot's when it is empty."""
         return self.sensor or self.autopilot
 
+    def pairing_problem(self) -> str | None:
+        """Why this sensor cannot go with this autopilot (None: it can). Any sensor goes with
+        any autopilot that can place it (SPEC §9); only these pairs cannot work."""
+        autopilot, sensor = self.autopilot, self.sensor_kind
+        if autopilot == "sim" and sensor != "sim":
+            return (f'[onboard] sensor = "{sensor}" cannot feed autopilot = "sim": the '
+                    'simulated vehicle flies in the scenario\'s world, which only the simulated '
+                    'scanner sees (sensor = "" or "sim")')
+        if sensor == "mavlink" and autopilot != "mavlink":
+            return (f'[onboard] sensor = "mavlink" needs autopilot = "mavlink", got '
+                    f'"{autopilot}": MAVLink ranges come from the autopilot the node flies')
+        if sensor == "sim" and autopilot not in ("sim", "mavlink"):
+            return (f'[onboard] sensor = "sim" needs autopilot = "sim" or "mavlink", got '
+                    f'"{autopilot}": the simulated scanner is placed by the autopilot\'s own '
+                    "pose, which a ROS 2 velocity interface does not report")
+        return None
+
 
 @dataclasses.dataclass(frozen=True)
 class MavlinkParams:

@@ -94,3 +94,97 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         sc = self.scenario
         return self.tracker.summary(sc.name, sc.ebsm.shape, self.vehicle.position_m,
                                     self.vehicle.velocity_mps)
+
+
+class PlacedScanner(SensorAdapter):
+    """The scenario's scanner in its ``[world]``, carried by a real autopilot (``[onboard]
+    sensor = "sim"`` with ``autopilot = "mavlink"``): obstacles around a SITL vehicle without
+    Gazebo.
+
+    The vehicle is placed by the autopilot's own estimate (``LOCAL_POSITION_NED`` and
+    ``ATTITUDE``, through its adapter's status in our frames): the autopilot's local origin
+    is the scenario's ``[vehicle] position``, and its local frame is turned so that its
+    heading at the first pose is the scenario's ``yaw_deg`` (forward is the scenario's
+    forward whatever way the firmware faced at boot). A 2-D scenario keeps its plane. The
+    world's clock (moving obstacles) starts when the autopilot first flies our set points.
+    Without a fresh pose no scan is taken, so the reading ages and the guard goes
+    ``sensor_stale`` (zero velocity). The run summary's clearance is measured from the same
+    pose: the autopilot's estimate, not ground truth.
+    """
+
+    def __init__(self, scenario: Scenario, autopilot: AutopilotAdapter) -> None:
+        self.scenario = scenario
+        self.autopilot = autopilot
+        self.scanner = scenario_scanner(scenario)
+        s = scenario.scanner
+        self._scan_period_s = 1.0 / s.rate_hz if s.rate_hz > 0 else 0.0
+        self._origin_m = scenario_vehicle(scenario).position_m
+        self._turn_rad: float | None = None
+        self._world_t0_s: float | None = None
+        self._position_m: np.ndarray | None = None
+        self._velocity_mps = np.zeros(3)
+        self._yaw_rad = math.radians(scenario.vehicle.yaw_deg)
+        self.tracker = RunTracker(scenario.world, self._origin_m, scenario.ebsm.vehicle_radius)
+        self._next_scan_s = -math.inf
+        self._scan: Scan | None = None
+        self._scan_s = 0.0
+        self._now_s = 0.0
+        self._seq = -1
+        self.placed = 0
+        self.unplaced = 0
+
+    def pose(self, position_local_m: tuple[float, float, float],
+             yaw_local_rad: float) -> tuple[np.ndarray, float]:
+        """The scenario-world position (m) and heading (rad, ENU) of a local pose (ENU, m and
+        rad), once the turn between the two frames is known."""
+        assert self._turn_rad is not None
+        p = self._origin_m + yaw_matrix(self._turn_rad) @ np.asarray(position_local_m, float)
+        if self.scenario.dims == 2:
+            p[2] = self._origin_m[2]
+        return p, yaw_local_rad + self._turn_rad
+
+    def poll(self, now_s: float, dt_s: float) -> None:
+        """Place the vehicle by the autopilot's newest pose; scan when the period comes."""
+        self._now_s = now_s
+        status = self.autopilot.status()
+        if status.position_world is None or status.yaw_world_rad is None:
+            self.unplaced += 1
+            return
+        if self._turn_rad is None:
+            self._turn_rad = math.radians(self.scenario.vehicle.yaw_deg) - status.yaw_world_rad
+        if self._world_t0_s is None and status.offboard and not status.held:
+            self._world_t0_s = now_s
+        position, self._yaw_rad = self.pose(status.position_world, status.yaw_world_rad)
+        v_body = np.asarray(status.velocity_body or (0.0, 0.0, 0.0), float)
+        self._velocity_mps = yaw_matrix(self._yaw_rad) @ v_body
+        before = position if self._position_m is None else self._position_m
+        self._position_m = position
+        t_world = self.world_time(now_s)
+        self.tracker.step(before, position, self._velocity_mps, t_world)
+        self.placed += 1
+        if now_s >= self._next_scan_s:
+            self._scan = self.scanner.scan(self.scenario.world, t_world, position, self._yaw_rad)
+            self._scan_s = now_s
+            self._seq += 1
+            self._next_scan_s = max(self._next_scan_s + self._scan_period_s,
+                                    now_s + 0.5 * self._scan_period_s)
+
+    def world_time(self, now_s: float) -> float:
+        """The scenario's time (s): 0 until the autopilot first flies our set points."""
+        return 0.0 if self._world_t0_s is None else now_s - self._world_t0_s
+
+    def reading(self) -> Reading | None:
+        if self._scan is None:
+            return None
+        return Reading(self._scan, self._now_s - self._scan_s, self._seq)
+
+    def stats(self) -> dict:
+        return {"placed_scanner": {"scans": self._seq + 1, "placed": self.placed,
+                                   "without_pose": self.unplaced,
+                                   "turn_deg": None if self._turn_rad is None else math.degrees(
+                                       self._turn_rad)}}
+
+    def summary(self) -> dict:
+        sc = self.scenario
+        position = self._origin_m if self._position_m is None else self._position_m
+        return self.tracker.summary(sc.name, sc.ebsm.shape, position, self._velocity_mps)

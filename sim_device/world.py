@@ -314,13 +314,15 @@ class World:
         return float(np.sqrt(np.einsum("ij,ij->i", d, d)).min())
 
 
-_SHAPE_KEYS: dict[str, tuple[str, ...]] = {
+SHAPE_KEYS: dict[str, tuple[str, ...]] = {
     "point": ("position",),
     "sphere": ("position", "radius"),
     "segment": ("start", "end"),
     "box": ("min", "max"),
 }
-_MOTION_KEYS = ("velocity", "move_after")
+MOTION_KEYS = ("velocity", "move_after")
+"""The keys of an obstacle table: each kind's shape keys, and the motion any kind may have
+(what the config reference documents)."""
 
 
 def _is_number(value: Any) -> bool:
@@ -354,19 +356,19 @@ def _kind_of(row: Any, i: int) -> str:
     if "kind" not in row:
         raise ValueError(f"obstacle {i}: missing key 'kind' (one of {', '.join(KINDS)})")
     kind = row["kind"]
-    if kind not in _SHAPE_KEYS:
+    if kind not in SHAPE_KEYS:
         raise ValueError(f"obstacle {i}: unknown kind {kind!r} (one of {', '.join(KINDS)})")
     return kind
 
 
 def _check_keys(row: Mapping[str, Any], kind: str, where: str) -> None:
-    allowed = ("kind", *_SHAPE_KEYS[kind], *_MOTION_KEYS)
+    allowed = ("kind", *SHAPE_KEYS[kind], *MOTION_KEYS)
     unknown = sorted(str(k) for k in row if k not in allowed)
     if unknown:
         names = ", ".join(repr(k) for k in unknown)
         word = "key" if len(unknown) == 1 else "keys"
         raise ValueError(f"{where}: unknown {word} {names} (allowed: {', '.join(allowed)})")
-    for key in _SHAPE_KEYS[kind]:
+    for key in SHAPE_KEYS[kind]:
         if key not in row:
             raise ValueError(f"{where}: missing key {key!r}")
 

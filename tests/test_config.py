@@ -363,9 +363,39 @@ def test_a_bad_endpoint_in_an_array_is_refused_like_in_a_string() -> None:
     assert msg.startswith("x.toml: [ros2] connect must be comma-separated endpoints"), msg
 
 
-def test_a_sensor_without_its_autopilot_is_refused() -> None:
-    msg = _error({"onboard": {"sensor": "mavlink"}})
-    assert msg.startswith("x.toml: [onboard] sensor = 'mavlink' needs autopilot = 'mavlink'")
+PAIRS = {
+    ("sim", ""): None, ("sim", "sim"): None,
+    ("sim", "mavlink"): 'sensor = "mavlink" cannot feed autopilot = "sim"',
+    ("sim", "ros2"): 'sensor = "ros2" cannot feed autopilot = "sim"',
+    ("mavlink", ""): None, ("mavlink", "mavlink"): None, ("mavlink", "ros2"): None,
+    ("mavlink", "sim"): None,
+    ("ros2", ""): None, ("ros2", "ros2"): None,
+    ("ros2", "mavlink"): 'sensor = "mavlink" needs autopilot = "mavlink", got "ros2"',
+    ("ros2", "sim"): 'sensor = "sim" needs autopilot = "sim" or "mavlink", got "ros2"',
+}
+"""Every [onboard] pair: None where it works, else the start of its refusal's reason."""
+
+
+@pytest.mark.parametrize(("autopilot", "sensor"), sorted(PAIRS))
+def test_only_the_sensor_and_autopilot_pairs_that_cannot_work_are_refused(
+        autopilot: str, sensor: str) -> None:
+    """Any sensor goes with any autopilot that can place it (SPEC §9); each pair the check
+    lets through also builds its node's adapters (a rule must not hide a feature)."""
+    from haptic.vehicle import onboard_node
+
+    table = {"onboard": {"autopilot": autopilot, "sensor": sensor}}
+    reason = PAIRS[(autopilot, sensor)]
+    if reason is not None:
+        msg = _error(table)
+        assert msg.startswith(f"x.toml: [onboard] {reason}"), msg
+        assert ": " in msg.split(reason, 1)[1], "the refusal says why"
+        return
+    node = onboard_node(parse(table, "x.toml"))
+    kinds = {"sim": ("SimVehicle", "PlacedScanner"), "mavlink": ("MavlinkVehicle",),
+             "ros2": ("Ros2Vehicle",)}
+    assert type(node.autopilot).__name__ in kinds[autopilot]
+    assert type(node.sensor).__name__ in kinds[sensor or autopilot]
+    assert (node.sensor is node.autopilot) == (sensor in ("", autopilot))
 
 
 def test_shape_square_message() -> None:

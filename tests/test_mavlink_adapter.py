@@ -37,6 +37,8 @@ PX4, APM = ml.MAV_AUTOPILOT_PX4, ml.MAV_AUTOPILOT_ARDUPILOTMEGA
 SPT = "SET_POSITION_TARGET_LOCAL_NED"
 OD = "OBSTACLE_DISTANCE"
 FREE, UNKNOWN = 1001, 65535
+ON_GROUND, IN_AIR, TAKEOFF, LANDING = 1, 2, 3, 4
+"""MAV_LANDED_STATE values."""
 """max_distance + 1 (max_distance 1000 cm) and UINT16_MAX."""
 
 FLAVOURS = {
@@ -82,7 +84,7 @@ class Rig:
         self.inbox: list[tuple[float, Any]] = []
         self._own = (peer_system, peer_component)
         self.cmd = np.zeros(3)
-        self._last: tuple[str, int | None, bool] = ("px4", None, True)
+        self._last: tuple[str, int | None, bool, int | None] = ("px4", None, True, IN_AIR)
 
     def _open(self, params: MavlinkParams, ranges_in: bool, scan_timeout_s: float,
               peer_key: bytes | None, peer_system: int, peer_component: int,
@@ -155,6 +157,11 @@ class Rig:
     def setpoints(self) -> list[Any]:
         return self.received(SPT)
 
+    def mode_requests(self) -> list[tuple[float, Any]]:
+        """The DO_SET_MODE commands received, with when (the stream requests left out)."""
+        return [(t, m) for t, m in self.inbox if m.get_type() == "COMMAND_LONG"
+                and m.command == ml.MAV_CMD_DO_SET_MODE]
+
     # --- the autopilot's side -----------------------------------------------------------
 
     @contextmanager
@@ -170,20 +177,25 @@ class Rig:
 
     def heartbeat(self, flavour: str = "px4", custom_mode: int | None = None,
                   armed: bool = True, mav_type: int = ml.MAV_TYPE_QUADROTOR,
-                  autopilot: int | None = None) -> None:
+                  autopilot: int | None = None, landed: int | None = IN_AIR) -> None:
+        """A HEARTBEAT, followed (unless ``landed`` is None) by EXTENDED_SYS_STATE with that
+        landed state, as an autopilot streams it once asked."""
         f = FLAVOURS[flavour]
         mode = f["start"] if custom_mode is None else custom_mode
         if (self.peer.mav.srcSystem, self.peer.mav.srcComponent) == self._own:
-            self._last = (flavour, mode, armed)
+            self._last = (flavour, mode, armed, landed)
         base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 16 | (128 if armed else 0)
         self.peer.mav.heartbeat_send(mav_type, f["autopilot"] if autopilot is None else autopilot,
                                      base, mode, 4 if armed else 3)
+        if landed is not None:
+            self.peer.mav.extended_sys_state_send(0, landed)
 
     def sync(self, what: str = "the messages before it") -> None:
         """Repeat the last HEARTBEAT and poll until the adapter has handled it: everything
         sent before it (one socket, in order) has been handled too."""
         n = self.count("heartbeats")
-        self.heartbeat(*self._last)
+        flavour, mode, armed, landed = self._last
+        self.heartbeat(flavour, mode, armed, landed=landed)
         self.until(lambda: self.count("heartbeats") > n, what)
 
     def hello(self, flavour: str = "px4", custom_mode: int | None = None,
@@ -254,7 +266,7 @@ def assert_all_decoded(rig: Rig) -> None:
     """Everything the peer's parser got from the adapter is a known, well-formed message."""
     kinds = {m.get_type() for _, m in rig.inbox}
     assert "BAD_DATA" not in kinds
-    assert kinds <= {"HEARTBEAT", SPT, OD, "COMMAND_LONG"}, kinds
+    assert kinds <= {"HEARTBEAT", SPT, OD, "COMMAND_LONG", "REQUEST_DATA_STREAM"}, kinds
     for _, m in rig.inbox:
         assert m.get_msgbuf()[0] == 0xFD
         assert (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)
@@ -663,7 +675,7 @@ def test_take_control_asks_for_the_mode_after_one_second_of_setpoints(
             rig.heartbeat(flavour)
         rig.poll(0.06)
     start = rig.t0 + rig.setpoints()[0].time_boot_ms / 1000.0  # streaming starts
-    asks = [(t, m) for t, m in rig.inbox if m.get_type() == "COMMAND_LONG"]
+    asks = [(t, m) for t, m in rig.mode_requests()]
     assert len(asks) == 2  # at 1 s of streaming, and again 2 s later (no answer)
     for _, cmd in asks:
         assert (cmd.target_system, cmd.target_component) == (1, 1)
@@ -690,7 +702,7 @@ def test_take_control_asks_for_the_mode_after_one_second_of_setpoints(
         if i % 8 == 0:
             rig.heartbeat(flavour, FLAVOURS[flavour]["offboard"])
         rig.poll(0.06)
-    assert not rig.received("COMMAND_LONG")
+    assert not rig.mode_requests()
 
 
 def test_take_control_waits_for_the_full_second(rigs: Callable[..., Rig]) -> None:
@@ -698,9 +710,9 @@ def test_take_control_waits_for_the_full_second(rigs: Callable[..., Rig]) -> Non
     rig.hello("px4")
     for _ in range(19):  # 0.95 s of streaming
         rig.poll(0.05)
-    assert rig.setpoints() and not rig.received("COMMAND_LONG")
+    assert rig.setpoints() and not rig.mode_requests()
     rig.poll(0.06)
-    assert len(rig.received("COMMAND_LONG")) == 1
+    assert len(rig.mode_requests()) == 1
 
 
 def test_take_control_streams_a_second_again_to_a_returned_autopilot(
@@ -715,7 +727,7 @@ def test_take_control_streams_a_second_again_to_a_returned_autopilot(
         if i % 8 == 0:
             rig.heartbeat("px4")
         rig.poll(0.06)
-    assert len(rig.received("COMMAND_LONG")) == 1
+    assert len(rig.mode_requests()) == 1
     for _ in range(10):  # 5 s of silence: lost
         rig.poll(0.5)
     assert not rig.v.status().alive
@@ -727,7 +739,7 @@ def test_take_control_streams_a_second_again_to_a_returned_autopilot(
         if i % 8 == 0:
             rig.heartbeat("px4")
         rig.poll(0.06)
-    asks = [t - back for t, m in rig.inbox if m.get_type() == "COMMAND_LONG"]
+    asks = [t - back for t, _ in rig.mode_requests()]
     assert asks, "no request after the return"
     assert min(asks) >= 1.0 - 1e-9, f"asked {min(asks):.2f} s after the autopilot returned"
 
@@ -741,7 +753,9 @@ def test_no_mode_request_without_take_control(rigs: Callable[..., Rig], flavour:
             rig.heartbeat(flavour)
         rig.poll(0.06)
     kinds = {m.get_type() for _, m in rig.inbox}
-    assert kinds == {"HEARTBEAT", SPT}
+    assert kinds <= {"HEARTBEAT", SPT, "COMMAND_LONG", "REQUEST_DATA_STREAM"}
+    assert {"HEARTBEAT", SPT} <= kinds
+    assert not rig.mode_requests()
     assert rig.count("mode requests") == 0
     assert rig.v.status().mode == ("POSCTL" if flavour == "px4" else "LOITER")
 
@@ -872,7 +886,7 @@ def test_a_second_autopilot_is_ignored_and_counted(rigs: Callable[..., Rig]) -> 
     rig.hello("px4", ml.px4_custom_mode(3))
     rig.cmd = np.array([1.0, 0.0, 0.0])
     with rig.source(2, 1):
-        rig.heartbeat("ardupilot", ml.ARDUCOPTER_GUIDED)
+        rig.heartbeat("ardupilot", ml.ARDUCOPTER_GUIDED, landed=None)
         rig.attitude(1.0)
         rig.obstacle_distance(bins({0: 100}))
     rig.sync()
@@ -1018,3 +1032,120 @@ def test_a_replayed_signed_message_is_refused(rigs: Callable[..., Rig],
     rig.peer.write(frame)  # the same bytes again
     rig.until(lambda: rig.rejected("invalid signature") == 1, "the replay's refusal")
     assert rig.count("heartbeats") == 1
+
+
+# --- streams asked for, and when set points flow (SPEC §9 Streams; issue 19) ----------------
+
+def stream_requests(rig: Rig) -> list[Any]:
+    return [m for _, m in rig.inbox if m.get_type() == "COMMAND_LONG"
+            and m.command == 511]
+
+
+def test_an_autopilot_that_sends_nothing_is_asked_for_what_the_node_reads(
+        rigs: Callable[..., Rig]) -> None:
+    """ArduPilot on a companion port sends almost nothing until asked: after a second of
+    listening the node asks for each message with SET_MESSAGE_INTERVAL, one at a time."""
+    rig = rigs(MavlinkParams(setpoint_rate_hz=20.0))
+    rig.hello("ardupilot")
+    for _ in range(9):
+        rig.poll(0.1)
+    assert not stream_requests(rig)
+    asked: list[int] = []
+    for _ in range(20):
+        rig.poll(0.1)
+        for m in stream_requests(rig)[len(asked):]:
+            asked.append(int(m.param1))
+            assert (m.target_system, m.target_component) == (1, 1)
+            assert m.param2 == pytest.approx(1e6 / (40.0 if m.param1 in (30, 32) else 5.0)
+                                             if m.param1 in (30, 32, 245) else 1e6 / 50.0)
+            rig.peer.mav.command_ack_send(511, 0)
+        rig.sync()
+    assert asked == [30, 32, 245, 132, 330]
+    streams = rig.v.stats()["streams"]
+    assert streams["acknowledged"] == dict.fromkeys(
+        ["ATTITUDE", "LOCAL_POSITION_NED", "EXTENDED_SYS_STATE", "DISTANCE_SENSOR",
+         "OBSTACLE_DISTANCE"], 1)
+
+
+def test_a_refused_interval_falls_back_to_request_data_stream(rigs: Callable[..., Rig]) -> None:
+    rig = rigs(MavlinkParams(setpoint_rate_hz=20.0), ranges_in=False)
+    rig.hello("ardupilot")
+    rig.until(lambda: bool(stream_requests(rig)), "the first request", dt=0.1)
+    rig.peer.mav.command_ack_send(511, 3)  # MAV_RESULT_UNSUPPORTED
+    rig.until(lambda: bool(rig.received("REQUEST_DATA_STREAM")), "the fallback", dt=0.05)
+    rds = rig.received("REQUEST_DATA_STREAM")[0]
+    assert (rds.req_stream_id, rds.req_message_rate, rds.start_stop) == (10, 40, 1)
+    assert (rds.target_system, rds.target_component) == (1, 1)
+    assert rig.v.stats()["streams"]["refused"] == {"ATTITUDE: unsupported": 1}
+
+
+def test_missing_attitude_is_said_in_one_line_with_the_fix(rigs: Callable[..., Rig]) -> None:
+    rig = rigs(MavlinkParams(setpoint_rate_hz=20.0), ranges_in=False)
+    rig.hello("ardupilot")
+    for i in range(60):  # 6 s of heartbeats and positions, never an ATTITUDE
+        if i % 5 == 0:
+            rig.heartbeat("ardupilot")
+            rig.peer.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+        rig.poll(0.1)
+    st = rig.v.status()
+    assert st.missing == ("ATTITUDE",)
+    assert st.problems == (
+        f"autopilot sends no ATTITUDE on {rig.v.params.url}: allow message-interval requests "
+        "or set its stream rate (SRn_EXTRA1 / MAVn_EXTRA1, n its port)",)
+    rig.attitude(0.0)
+    rig.sync()
+    assert rig.v.status().missing == ()
+
+
+@pytest.mark.parametrize(("landed", "held"), [
+    (ON_GROUND, "on the ground"), (TAKEOFF, "taking off"), (LANDING, "landing")])
+def test_no_setpoints_while_the_autopilot_flies_itself(rigs: Callable[..., Rig], landed: int,
+                                                       held: str) -> None:
+    """ArduCopter in GUIDED takes any velocity set point, zeros included, as its new target
+    (a takeoff in progress ends): on the ground, taking off and landing the node sends none,
+    not even the last zero at close; in the air they flow."""
+    rig = rigs(MavlinkParams(setpoint_rate_hz=20.0))
+    rig.heartbeat("ardupilot", ml.ARDUCOPTER_GUIDED, landed=landed)
+    rig.until(lambda: rig.v.status().alive, "the autopilot's heartbeat")
+    rig.attitude(0.0)
+    for _ in range(40):
+        rig.poll(0.05)
+    assert not rig.setpoints()
+    assert rig.v.status().held == held
+    assert rig.count(f"setpoints held: {held}") >= 30
+    rig.heartbeat("ardupilot", ml.ARDUCOPTER_GUIDED, landed=IN_AIR)
+    rig.attitude(0.0)
+    rig.until(lambda: bool(rig.setpoints()), "set points in the air", dt=0.05)
+    assert rig.v.status().held == ""
+    rig.heartbeat("ardupilot", ml.ARDUCOPTER_LAND, landed=LANDING)
+    rig.sync()
+    rig.inbox.clear()
+    rig.v.close()
+    rig.collect()
+    assert not rig.setpoints()
+
+
+def test_without_a_landed_state_setpoints_flow_when_armed_after_a_wait(
+        rigs: Callable[..., Rig]) -> None:
+    rig = rigs(MavlinkParams(setpoint_rate_hz=20.0))
+    rig.heartbeat("px4", landed=None)
+    rig.until(lambda: rig.v.status().alive, "the autopilot's heartbeat")
+    for i in range(70):  # 3.5 s: still waiting for a landed state
+        if i % 10 == 0:
+            rig.heartbeat("px4", landed=None)
+            rig.attitude(0.0)
+        rig.poll(0.05)
+    assert not rig.setpoints()
+    assert rig.v.status().held == "waiting for its landed state"
+    for i in range(20):
+        if i % 10 == 0:
+            rig.heartbeat("px4", landed=None)
+            rig.attitude(0.0)
+        rig.poll(0.05)
+    assert rig.setpoints() and rig.v.status().held == ""
+    rig.heartbeat("px4", armed=False, landed=None)
+    rig.sync()
+    rig.inbox.clear()
+    for _ in range(5):
+        rig.poll(0.05)
+    assert not rig.setpoints() and rig.v.status().held == "disarmed"
