@@ -124,9 +124,10 @@ def _cmd_device(args: argparse.Namespace) -> int:
         faults = parse_fault_args(args.fault or [], cfg.faults)
     except FaultError as exc:
         raise UserError(str(exc)) from None
-    from sim_device.hand import GrabsWhenEngaged, hand_from_operator
+    from haptic.devices import scripted_hand
+    from sim_device.hand import GrabsWhenEngaged
 
-    script = None if args.steer else hand_from_operator(cfg.operator, cfg.haptic.k_s)
+    script = None if args.steer else scripted_hand(cfg)
     hand = None if script is None else GrabsWhenEngaged(script)
     run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator, hand=hand,
                  rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick,

@@ -30,6 +30,15 @@ SIM_MASTER_WATCHDOG_MS = 25.0
 jitter reaches a few ms; its master watchdog is at least this (real devices keep theirs)."""
 
 
+def scripted_hand(cfg: Config) -> HandModel | None:
+    """The scenario's scripted hand (:func:`sim_device.hand.hand_from_operator`), a ``v_ref``
+    script holding the handle against the centering spring of ``[haptic]`` and, when the
+    rendering reads forces (admittance), its deadband."""
+    h = cfg.haptic
+    return hand_from_operator(cfg.operator, h.k_s, h.centering,
+                              h.deadband if h.mode == "admittance" else 0.0)
+
+
 @contextlib.contextmanager
 def open_device(
     cfg: Config, clock: Callable[[], float] = time.monotonic, hand: HandModel | None = None
@@ -42,7 +51,7 @@ def open_device(
     if params.transport == "sim":
         channel = f"haptic-sim-{os.getpid()}-{next(_SIM_CHANNELS)}"
         if hand is None:
-            script = hand_from_operator(cfg.operator, cfg.haptic.k_s)
+            script = scripted_hand(cfg)
             hand = None if script is None else GrabsWhenEngaged(script)
         joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
                                    cfg.joystick)

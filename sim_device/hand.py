@@ -4,8 +4,8 @@ A hand maps (time s, handle position m, handle velocity m/s) to the force (N) it
 handle. :class:`ForceScript` plays rows ``[t, fx, fy(, fz)]``; :class:`TargetHand` pulls the
 handle toward rows ``[t, x, y(, z)]`` with a hand stiffness and damping; :func:`hand_from_operator`
 builds either from a scenario's ``[operator]`` section (SPEC §5: a ``v_ref`` script becomes
-``hand_target = k_s v_ref``). Rows are piecewise constant, zero before the first row; 2-D rows
-get z = 0.
+``hand_target = k_s v_ref``, held there against the master's centering spring). Rows are
+piecewise constant, zero before the first row; 2-D rows get z = 0.
 """
 
 from __future__ import annotations
@@ -45,8 +45,19 @@ class Rows:
 
     def scaled(self, factor: float) -> Rows:
         """The same rows with every value multiplied by ``factor``."""
+        return self._with(self.values * factor)
+
+    def holding(self, centering_npm: float, deadband_n: float) -> Rows:
+        """The force (N) that holds the handle at each row's target where nothing else pushes
+        back: ``K_c x + w x / |x|`` (the admittance at rest, ``M_v xi'' = f_h - B_v xi' -
+        K_c xi`` of SPEC §2 with ``xi' = xi'' = 0``, after a deadband of width ``w``)."""
+        n = np.linalg.norm(self.values, axis=1)[:, None]
+        unit = np.divide(self.values, n, out=np.zeros_like(self.values), where=n > 0.0)
+        return self._with(centering_npm * self.values + deadband_n * unit)
+
+    def _with(self, values: np.ndarray) -> Rows:
         out = Rows.__new__(Rows)
-        out.times, out.values, out._zero = self.times, self.values * factor, self._zero
+        out.times, out.values, out._zero = self.times, values, self._zero
         return out
 
 
@@ -70,7 +81,11 @@ class ForceScript:
 
 class TargetHand:
     """A hand pulling the handle toward scripted targets (rows ``[t, x, y(, z)]``, m) like a
-    spring-damper: ``f = K (target - x) - B v``, optionally capped at ``max_force_n``."""
+    spring-damper: ``f = K (target - x) - B v``, optionally capped at ``max_force_n``.
+
+    ``hold`` (rows of forces, N, as :meth:`Rows.holding` gives) is added to the pull: a pilot
+    who pushes with what keeps the handle at the target, so that the spring takes up only what
+    else pushes back (the E-DKB, Eq. 30), not the centering spring too."""
 
     def __init__(
         self,
@@ -78,15 +93,19 @@ class TargetHand:
         stiffness_npm: float = 200.0,
         damping_nspm: float = 5.0,
         max_force_n: float = math.inf,
+        hold: Rows | None = None,
     ) -> None:
         self.rows = rows if isinstance(rows, Rows) else Rows(rows)
         self.stiffness = stiffness_npm
         self.damping = damping_nspm
         self.max_force_n = max_force_n
+        self.hold = hold
 
     def force(self, t_s: float, position_m: np.ndarray, velocity_mps: np.ndarray) -> np.ndarray:
         """The hand's force (N) on the handle at ``position_m``, ``velocity_mps``."""
         f = pull_n(self.rows.at(t_s), position_m, velocity_mps, self.stiffness, self.damping)
+        if self.hold is not None:
+            f = f + self.hold.at(t_s)
         if math.isfinite(self.max_force_n):
             n2 = float(f @ f)
             if n2 > self.max_force_n**2:
@@ -150,17 +169,27 @@ class GrabsWhenEngaged:
         return self.hand.force(t_s - self.grabbed_s, position_m, velocity_mps)
 
 
-def hand_from_operator(operator: OperatorParams, k_s: float) -> ForceScript | TargetHand | None:
+def hand_from_operator(operator: OperatorParams, k_s: float, centering_npm: float = 0.0,
+                       deadband_n: float = 0.0) -> ForceScript | TargetHand | None:
     """The hand of a scenario's ``[operator]`` section (SPEC §5), or None when it gives no
     script: ``hand_force`` rows as a :class:`ForceScript`; ``hand_target`` rows, or ``v_ref``
-    rows mapped to ``hand_target = k_s v_ref`` (``k_s`` in m per m/s), as a :class:`TargetHand`
-    with the section's hand stiffness and damping."""
+    rows mapped to ``hand_target = k_s v_ref`` (``k_s`` in m per m/s, Eq. 29), as a
+    :class:`TargetHand` with the section's hand stiffness and damping.
+
+    A ``v_ref`` script is the pilot's command: its hand also pushes with the force that holds
+    the handle at ``k_s v_ref`` against the master's centering spring ``centering_npm`` and
+    force deadband ``deadband_n`` (:meth:`Rows.holding`), so that in free space the set point
+    is ``v_ref`` (without it the default 200 N/m hand settles where its pull balances the
+    80 N/m centering spring and the 0.3 N deadband: 0.34 m/s for a ``v_ref`` of 0.5), and only
+    the E-DKB holds the handle short of it.
+    A ``hand_target`` script stays a bare spring-damper hand."""
     if operator.hand_force is not None:
         return ForceScript(operator.hand_force)
     if operator.hand_target is not None:
-        rows = Rows(operator.hand_target)
-    elif operator.v_ref is not None:
-        rows = Rows(operator.v_ref).scaled(k_s)
-    else:
+        return TargetHand(Rows(operator.hand_target), operator.hand_stiffness,
+                          operator.hand_damping)
+    if operator.v_ref is None:
         return None
-    return TargetHand(rows, operator.hand_stiffness, operator.hand_damping)
+    rows = Rows(operator.v_ref).scaled(k_s)
+    return TargetHand(rows, operator.hand_stiffness, operator.hand_damping,
+                      hold=rows.holding(centering_npm, deadband_n))

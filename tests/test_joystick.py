@@ -362,6 +362,18 @@ def test_hand_from_operator_maps_v_ref_to_k_s_times_v_ref() -> None:
     assert hand_from_operator(OperatorParams(), 0.1) is None
 
 
+def test_v_ref_hand_holds_the_handle_against_centering_and_deadband() -> None:
+    # at the target, at rest, the hand pushes K_c x + w x/|x|: the admittance's rest force for
+    # xi = x, so in free space v_ref is the script's (SPEC §5), not 68 % of it
+    op = OperatorParams(v_ref=[[0.0, 0.3, 0.4], [1.0, 0.0, 0.0]])
+    hand = hand_from_operator(op, k_s=0.1, centering_npm=80.0, deadband_n=0.3)
+    target = np.array([0.03, 0.04, 0.0])
+    assert np.allclose(hand.force(0.5, target, np.zeros(3)), 80.0 * target + 0.3 * target / 0.05)
+    assert not np.any(hand.force(1.5, np.zeros(3), np.zeros(3)))  # centred: no push at all
+    bare = hand_from_operator(OperatorParams(hand_target=[[0.0, 0.03, 0.04]]), 0.1, 80.0, 0.3)
+    assert not np.any(bare.force(0.0, target, np.zeros(3)))  # a hand_target hand: a bare spring
+
+
 # -- fault keys ----------------------------------------------------------------------------
 
 
