@@ -28,6 +28,7 @@ from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams
 from haptic.link import Control, MasterLink
+from onboard.adapters import AutopilotAdapter, AutopilotStatus
 from onboard.control import ControlArbiter
 from onboard.sim import SimVehicle
 from sim_device.closed_loop import Scenario, run
@@ -326,3 +327,63 @@ def test_the_simulated_vehicle_steps_in_simulated_time() -> None:
     np.testing.assert_allclose(a.vehicle.position_m, b.vehicle.position_m, atol=1e-12)
     # the newest scan is the one due at 475 ms, taken at the substep (4 ms) that reached it
     assert a.reading().age_s == pytest.approx(0.024, abs=1e-9)
+
+
+# --- the simulated scanner carried by a real autopilot (sensor = "sim", issue 19) ------------
+
+
+class PoseAutopilot(AutopilotAdapter):
+    """An autopilot adapter that reports the pose the test gives it (ENU, m and rad)."""
+
+    def __init__(self) -> None:
+        self.pose: tuple[tuple[float, float, float], float] | None = None
+        self.flying = False
+
+    def poll(self, now_s: float, dt_s: float) -> None:
+        pass
+
+    def command(self, v_body_mps: np.ndarray, now_s: float) -> None:
+        pass
+
+    def status(self) -> AutopilotStatus:
+        if self.pose is None:
+            return AutopilotStatus(kind="px4", alive=True)
+        return AutopilotStatus(kind="px4", alive=True, offboard=self.flying,
+                               held="" if self.flying else "taking off",
+                               position_world=self.pose[0], yaw_world_rad=self.pose[1],
+                               velocity_body=(0.5, 0.0, 0.0))
+
+
+def test_the_placed_scanner_sees_the_scenario_from_the_autopilots_pose() -> None:
+    """paper_static: the vehicle at (3, 0) facing the obstacle at the origin (yaw 180 deg).
+    The firmware booted facing north: its local frame is turned so that north is the
+    scenario's forward, and its local origin is the scenario's start."""
+    from haptic.config import load
+    from haptic.scenario import vehicle_scenario
+    from onboard.sim import PlacedScanner
+
+    cfg = load(Path(__file__).parents[1] / "examples/scenarios/paper_static.toml")
+    autopilot = PoseAutopilot()
+    scanner = PlacedScanner(vehicle_scenario(cfg), autopilot)
+    scanner.poll(0.0, 0.02)
+    assert scanner.reading() is None  # no pose, no scan: the guard will call it stale
+    autopilot.pose = ((0.0, 0.0, 3.0), math.pi / 2)  # at home, 3 m up, facing north
+    scanner.poll(0.1, 0.02)
+    first = scanner.reading()
+    assert first is not None
+    ahead = first.scan.ranges_m[0, np.argmin(np.abs(first.scan.grid.azimuth_rad))]
+    assert ahead == pytest.approx(3.0, abs=0.02)
+    autopilot.pose = ((0.1, 1.0, 3.1), math.pi / 2)  # 1 m north, 0.1 m east: to its right
+    autopilot.flying = True
+    scanner.poll(0.2, 0.02)
+    second = scanner.reading()
+    assert second is not None and second.seq == first.seq + 1
+    bearing = np.degrees(second.scan.grid.azimuth_rad[np.argmin(second.scan.ranges_m[0])])
+    assert float(np.min(second.scan.ranges_m)) == pytest.approx(math.hypot(2.0, 0.1), abs=0.02)
+    assert bearing == pytest.approx(math.degrees(math.atan2(0.1, 2.0)), abs=1.0)
+    summary = scanner.summary()
+    assert summary["min_distance"] == pytest.approx(math.hypot(2.0, 0.1)
+                                                    - cfg.ebsm.vehicle_radius, abs=1e-6)
+    assert summary["final_position"] == pytest.approx([2.0, 0.1, 0.0])
+    assert scanner.world_time(0.7) == pytest.approx(0.5)  # from the first flown set point
+    assert scanner.stats()["placed_scanner"]["turn_deg"] == pytest.approx(90.0)
