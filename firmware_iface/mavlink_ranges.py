@@ -150,11 +150,24 @@ class _Sector:
     received_s: float
 
 
+RING_STEP_DEG = 5.0
+RING_AZIMUTHS_RAD = np.radians(-180.0 + RING_STEP_DEG * np.arange(round(360.0 / RING_STEP_DEG)))
+"""The bearings of the sector ring's scan (REP 103 azimuths, every 5 degrees)."""
+RING_SECTORS = (np.round(-np.degrees(RING_AZIMUTHS_RAD) / SECTOR_DEG) % 8).astype(int)
+"""The DISTANCE_SENSOR orientation (45 k degrees clockwise) that each ring bearing lies in."""
+
+
 class SectorRing:
     """``DISTANCE_SENSOR`` readings gathered into a scan: 8 horizontal sectors of 45 degrees
     (orientation ``k`` at ``45 k`` clockwise from forward) and, once such sensors have spoken,
     straight up (``PITCH_90``) and down (``PITCH_270``). A reading older than the ring's
-    timeout is unknown again."""
+    timeout is unknown again.
+
+    A sector's reading is the nearest return anywhere in its 45 degrees (ArduPilot's proximity
+    sectors, our own :func:`distance_sensor_fields`), so it is given to every bearing of the
+    sector (``RING_AZIMUTHS_RAD``, 9 per sector): on the centre bearing alone, an obstacle near
+    the sector's edge would have been met up to 1 / cos 22.5 = 8 % faster than Eq. (3)
+    allows."""
 
     def __init__(self, timeout_s: float) -> None:
         self.timeout_s = timeout_s
@@ -182,18 +195,16 @@ class SectorRing:
             return s.range_m if s is not None and now_s - s.received_s < self.timeout_s else (
                 math.nan)
 
-        # our 8-beam grid: beam i at azimuth -180 + 45 i is orientation k = (4 - i) mod 8
-        ring = [value((4 - i) % 8) for i in range(8)]
+        ring = np.array([value(k) for k in range(8)])[RING_SECTORS]
+        beams = RING_AZIMUTHS_RAD.size
         rows, elevations = [ring], [0.0]
         if SENSOR_PITCH_90 in self._sectors:
-            rows.append([value(SENSOR_PITCH_90)] * 8)
+            rows.append(np.full(beams, value(SENSOR_PITCH_90)))
             elevations.append(0.5 * math.pi)
         if SENSOR_PITCH_270 in self._sectors:
-            rows.insert(0, [value(SENSOR_PITCH_270)] * 8)
+            rows.insert(0, np.full(beams, value(SENSOR_PITCH_270)))
             elevations.insert(0, -0.5 * math.pi)
-        az = -math.pi + np.arange(8) * math.radians(SECTOR_DEG)
-        grid = ScanGrid(az, np.array(elevations))
-        return Scan(grid, np.array(rows))
+        return Scan(ScanGrid(RING_AZIMUTHS_RAD, np.array(elevations)), np.array(rows))
 
 
 def distance_sensor_fields(scan: Scan, orientation: int, max_cm: int | None = None) -> dict:

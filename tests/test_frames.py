@@ -497,7 +497,11 @@ def test_distance_sensor_sector_k_is_45_k_clockwise(orientation: int) -> None:
     scan = ring.scan(0.0)
     az = -45.0 * orientation  # clockwise 45 k from forward
     assert range_at(scan, az) == pytest.approx(1.5)
-    assert np.count_nonzero(~np.isnan(scan.ranges_m)) == 1
+    # the reading is the nearest in the whole sector: every bearing within 22.5 degrees has it
+    known = np.degrees(scan.grid.azimuth_rad[~np.isnan(scan.ranges_m[0])])
+    offsets = (known - az + 180.0) % 360.0 - 180.0
+    assert sorted(offsets) == pytest.approx(np.arange(-20.0, 20.1, 5.0))
+    assert np.all(scan.ranges_m[~np.isnan(scan.ranges_m)] == 1.5)
     # and our scan back to that sector
     f = mr.distance_sensor_fields(ring_scan({az: 2.0}), orientation)
     assert f["orientation"] == orientation and f["current_distance"] == 200
