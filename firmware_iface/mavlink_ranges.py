@@ -185,26 +185,46 @@ class SectorRing:
         self._sectors[orientation] = _Sector(float(value), now_s)
         return zeros
 
+    @property
+    def horizontal(self) -> bool:
+        """True once any of the 8 horizontal sectors has spoken (a lone downward range finder,
+        as every PX4 has, makes no ring)."""
+        return any(0 <= k <= SENSOR_YAW_315 for k in self._sectors)
+
+    def _value(self, key: int, now_s: float) -> float:
+        s = self._sectors.get(key)
+        return s.range_m if s is not None and now_s - s.received_s < self.timeout_s else math.nan
+
+    def vertical(self, now_s: float) -> tuple[float | None, float | None]:
+        """The up and down ranges (m, REP 117; NaN when old; None when never heard)."""
+        return tuple(self._value(k, now_s) if k in self._sectors else None  # type: ignore
+                     for k in (SENSOR_PITCH_90, SENSOR_PITCH_270))
+
     def scan(self, now_s: float) -> Scan | None:
-        """The ring as a scan (None before any reading)."""
-        if not self._sectors:
+        """The ring as a scan, with the up and down rows once heard (None before any
+        horizontal sector)."""
+        if not self.horizontal:
             return None
+        ring = np.array([self._value(k, now_s) for k in range(8)])[RING_SECTORS]
+        flat = Scan(ScanGrid(RING_AZIMUTHS_RAD, np.zeros(1)), ring[None, :])
+        return with_vertical(flat, *self.vertical(now_s))
 
-        def value(key: int) -> float:
-            s = self._sectors.get(key)
-            return s.range_m if s is not None and now_s - s.received_s < self.timeout_s else (
-                math.nan)
 
-        ring = np.array([value(k) for k in range(8)])[RING_SECTORS]
-        beams = RING_AZIMUTHS_RAD.size
-        rows, elevations = [ring], [0.0]
-        if SENSOR_PITCH_90 in self._sectors:
-            rows.append(np.full(beams, value(SENSOR_PITCH_90)))
-            elevations.append(0.5 * math.pi)
-        if SENSOR_PITCH_270 in self._sectors:
-            rows.insert(0, np.full(beams, value(SENSOR_PITCH_270)))
-            elevations.insert(0, -0.5 * math.pi)
-        return Scan(ScanGrid(RING_AZIMUTHS_RAD, np.array(elevations)), np.array(rows))
+def with_vertical(scan: Scan, up_m: float | None, down_m: float | None) -> Scan:
+    """A planar ``scan`` with a row straight up and one straight down added where given
+    (DISTANCE_SENSOR ``PITCH_90`` / ``PITCH_270``: one range for every bearing)."""
+    if up_m is None and down_m is None:
+        return scan
+    beams = scan.grid.azimuth_rad.size
+    rows, elevations = [scan.ranges_m[0]], [0.0]
+    if up_m is not None:
+        rows.append(np.full(beams, up_m))
+        elevations.append(0.5 * math.pi)
+    if down_m is not None:
+        rows.insert(0, np.full(beams, down_m))
+        elevations.insert(0, -0.5 * math.pi)
+    return Scan(ScanGrid(scan.grid.azimuth_rad, np.array(elevations)), np.array(rows),
+                scan.range_min_m, scan.range_max_m)
 
 
 def distance_sensor_fields(scan: Scan, orientation: int, max_cm: int | None = None) -> dict:

@@ -45,6 +45,7 @@ from firmware_iface.mavlink_ranges import (
     SectorRing,
     obstacle_distance_fields,
     scan_from_obstacle_distance,
+    with_vertical,
 )
 from onboard.adapters import (
     ARMED_UNKNOWN,
@@ -119,6 +120,8 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._note = ""
         self._ring = SectorRing(scan_timeout_s)
         self._ring_dirty = False
+        self._od_scan: Scan | None = None
+        self._od_s = -math.inf
         self._scan: Scan | None = None
         self._scan_s = 0.0
         self._seq = -1
@@ -160,9 +163,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
                 self._handle(msg, now_s)
             if self._ring_dirty:
                 self._ring_dirty = False
-                ring = self._ring.scan(now_s)
-                if ring is not None:
-                    self._new_scan(ring, now_s)
+                self._ring_changed(now_s)
             self._send_due(now_s)
         except (OSError, ConnectionError) as exc:
             self._link_lost(exc)
@@ -258,7 +259,19 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         if zeros:
             self.rejected["obstacle_distance: 0 cm readings"] = (
                 self.rejected.get("obstacle_distance: 0 cm readings", 0) + zeros)
-        self._new_scan(scan, now)
+        self._od_scan, self._od_s = scan, now
+        self._new_scan(with_vertical(scan, *self._ring.vertical(now)), now)
+
+    def _ring_changed(self, now: float) -> None:
+        """New DISTANCE_SENSOR readings: the horizontal ranges are a fresh OBSTACLE_DISTANCE's
+        when there is one, else the sector ring's; the up and down range finders (every PX4
+        has a downward one) only add their rows and never make a scan alone."""
+        if self._od_scan is not None and now - self._od_s < self._ring.timeout_s:
+            self._new_scan(with_vertical(self._od_scan, *self._ring.vertical(now)), self._od_s)
+            return
+        ring = self._ring.scan(now)
+        if ring is not None:
+            self._new_scan(ring, now)
 
     def _distance_sensor(self, msg: Any, now: float) -> None:
         if not self.ranges_in:
@@ -303,8 +316,9 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         "STATUSTEXT": _statustext,
     }
 
-    def _new_scan(self, scan: Scan, now: float) -> None:
-        self._scan, self._scan_s = scan, now
+    def _new_scan(self, scan: Scan, taken_s: float) -> None:
+        """A new reading, as old as its horizontal ranges (``taken_s``)."""
+        self._scan, self._scan_s = scan, taken_s
         self._seq += 1
 
     def _fresh_yaw(self, now: float) -> float | None:

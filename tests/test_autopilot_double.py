@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import itertools
 import math
 import os
 import signal
@@ -36,6 +37,11 @@ PX4_POSCTL = ml.px4_custom_mode(ml.PX4_POSCTL)
 PX4_OFFBOARD = ml.px4_custom_mode(ml.PX4_OFFBOARD)
 SET_MODE = ml.MAV_CMD_DO_SET_MODE
 ARM_DISARM = 400
+TAKEOFF = 22
+REBOOT = 246
+SET_INTERVAL = 511
+REQUEST_MESSAGE = 512
+ON_GROUND, IN_AIR, TAKEOFF_STATE, LANDING = 1, 2, 3, 4
 FAST = DoubleOptions(heartbeat_hz=10.0)
 """Heartbeats at 10 Hz so that mode changes show quickly."""
 OFFBOARD = {"px4": (PX4_POSCTL, ml.PX4_OFFBOARD, PX4_OFFBOARD),
@@ -159,10 +165,16 @@ class Peer:
         return next(iter(self.conn.clients))
 
 
+ASKED = ((30, 30.0), (32, 30.0), (132, 10.0))
+"""What a companion asks ArduPilot for (message id, Hz): ATTITUDE, LOCAL_POSITION_NED and
+DISTANCE_SENSOR; it streams nothing of the kind unasked."""
+
+
 @contextlib.contextmanager
 def running(flavour: str, scenario: Scenario, options: DoubleOptions = FAST,
-            key: bytes | None = None) -> Iterator[tuple[AutopilotDouble, Peer]]:
-    """A double flying in a thread and a companion that has heard its first heartbeat."""
+            key: bytes | None = None, ask: bool = True) -> Iterator[tuple[AutopilotDouble, Peer]]:
+    """A double flying in a thread and a companion that has heard its first heartbeat and,
+    with ``ask``, has asked ArduPilot for its streams (SET_MESSAGE_INTERVAL)."""
     port = free_udp_port()
     conn = ml.connect(f"udpin:127.0.0.1:{port}", 1, 191, key=key)
     double = AutopilotDouble(flavour, scenario, f"udpout:127.0.0.1:{port}", options)
@@ -173,6 +185,9 @@ def running(flavour: str, scenario: Scenario, options: DoubleOptions = FAST,
         assert double.ready.wait(5.0)
         peer = Peer(conn)
         peer.heartbeat()
+        if ask and flavour == "ardupilot":
+            for msg_id, hz in ASKED:
+                assert peer.command(SET_INTERVAL, msg_id, 1e6 / hz).result == 0
         yield double, peer
     finally:
         double.stop()
@@ -275,11 +290,14 @@ def test_options_and_flavour_are_checked(tmp_path: Path) -> None:
 # --- modes and commands -----------------------------------------------------------------------
 
 
-def test_px4_refuses_offboard_until_setpoints_stream(tmp_path: Path) -> None:
+def test_px4_takes_offboard_only_while_setpoints_stream(tmp_path: Path) -> None:
     with running("px4", scene(tmp_path)) as (double, peer):
+        # measured on PX4 1.16.2 (armed, in the air): ACCEPTED, but the mode does not change
         ack = peer.command(SET_MODE, 1, ml.PX4_OFFBOARD)
-        assert ack.result == ml.MAV_RESULT_TEMPORARILY_REJECTED
+        assert ack.result == ml.MAV_RESULT_ACCEPTED
         assert (ack.target_system, ack.target_component) == (1, 191)
+        assert peer.heartbeat().custom_mode == PX4_POSCTL
+        assert double.state()["mode"] == "POSCTL"
         peer.stream(1.0, ml.MAV_FRAME_LOCAL_NED, (0.0, 0.0, 0.0))
         assert peer.command(SET_MODE, 1, ml.PX4_OFFBOARD).result == ml.MAV_RESULT_ACCEPTED
         hb = peer.heartbeat(PX4_OFFBOARD)
@@ -297,7 +315,7 @@ def test_px4_refuses_offboard_until_setpoints_stream(tmp_path: Path) -> None:
         assert peer.command(SET_MODE, 1, 4, 3).result == ml.MAV_RESULT_ACCEPTED
         peer.heartbeat(ml.px4_custom_mode(4, 3))
     stats = double.stats()
-    assert stats["commands"]["DO_SET_MODE"] == {"TEMPORARILY_REJECTED": 3, "ACCEPTED": 2}
+    assert stats["commands"]["DO_SET_MODE"] == {"TEMPORARILY_REJECTED": 2, "ACCEPTED": 3}
     assert stats["commands"]["SET_MODE"] == {"ACCEPTED": 1}
     assert stats["mode_changes"] == 3
     assert stats["mode"] == "AUTO.LOITER"
@@ -328,7 +346,7 @@ def test_command_targets_arming_and_unknown_commands(tmp_path: Path, flavour: st
         assert ack.result == (ml.MAV_RESULT_FAILED if px4 else ml.MAV_RESULT_ACCEPTED)
         # another system: PX4 answers FAILED, ArduPilot does not answer at all
         peer.mav.command_long_send(2, 1, ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
-        ack = peer.command(511, 30, 10000)  # SET_MESSAGE_INTERVAL: not modelled
+        ack = peer.command(183, 1, 1500)  # DO_SET_SERVO: not modelled
         assert ack.result == 3  # UNSUPPORTED
         assert double.stats()["commands"].get("COMPONENT_ARM_DISARM", {}) == (
             {"FAILED": 1} if px4 else {})
@@ -447,12 +465,11 @@ def test_px4_offboard_loss_falls_back_to_position_mode(tmp_path: Path) -> None:
     with running("px4", scene(tmp_path)) as (double, peer):
         enter_offboard("px4", peer)
         last = peer.stream(0.3, ml.MAV_FRAME_LOCAL_NED, (0.5, 0.0, 0.0))
-        peer.wait(lambda m: "Failsafe: offboard signal lost, Position mode" in peer.texts,
-                  timeout=3.0, what="the failsafe text")
+        peer.heartbeat(PX4_POSCTL)  # 10 Hz heartbeats: within 0.1 s of the change
         silence = time.monotonic() - last  # 1 s of simulated time; a late loop catches up
         assert 0.7 <= silence < 2.5
-        peer.heartbeat(PX4_POSCTL)
-        assert near(velocity(peer, lambda v: True), (0.0, 0.0, 0.0))
+        assert peer.texts == []  # PX4 says nothing about it on the onboard link (measured)
+        assert near(velocity(peer, lambda v: v[:2] == (0.0, 0.0))[:2], (0.0, 0.0))
         assert double.state()["mode"] == "POSCTL"
     stats = double.stats()
     assert stats["offboard_losses"] == 1
@@ -472,6 +489,235 @@ def test_ardupilot_guided_timeout_stops_the_vehicle_in_guided(tmp_path: Path) ->
     stats = double.stats()
     assert stats["guided_timeouts"] == 1
     assert stats["mode"] == "GUIDED"
+
+
+# --- streams, as the firmware sends them ------------------------------------------------------
+
+
+def steady(double: AutopilotDouble, peer: Peer, counter: str, seconds: float = 0.3) -> bool:
+    """Whether ``counter`` stays unchanged while the peer listens for ``seconds``."""
+    before = double.stats()[counter]
+    peer.pump_until(time.monotonic() + seconds)
+    return double.stats()[counter] == before
+
+
+def spacing_ms(peer: Peer, kind: str, n: int = 4) -> set[int]:
+    """The ``time_boot_ms`` steps between ``n + 1`` consecutive messages of ``kind`` after the
+    next one (a stream whose rate has just changed starts at once)."""
+    peer.wait_type(kind)
+    stamps = [peer.wait_type(kind).time_boot_ms for _ in range(n + 1)]
+    return {b - a for a, b in itertools.pairwise(stamps)}
+
+
+def test_ardupilot_streams_nothing_but_heartbeat_until_asked(tmp_path: Path) -> None:
+    with running("ardupilot", scene(tmp_path), ask=False) as (double, peer):
+        peer.pump_until(time.monotonic() + 0.5)
+        assert set(peer.latest) == {"HEARTBEAT"}
+        # SET_MESSAGE_INTERVAL: ACCEPTED for what ArduPilot has, DENIED for OBSTACLE_DISTANCE
+        for msg_id in (30, 32, 132, 245):
+            assert peer.command(SET_INTERVAL, msg_id, 100000).result == ml.MAV_RESULT_ACCEPTED
+        assert peer.command(SET_INTERVAL, 330, 100000).result == 2  # DENIED
+        peer.wait(lambda m: "No ap_message for mavlink id (330)" in peer.texts, what="text")
+        assert spacing_ms(peer, "ATTITUDE") == {100}  # 10 Hz
+        ess = peer.wait_type("EXTENDED_SYS_STATE")
+        assert (ess.landed_state, ess.vtol_state) == (IN_AIR, 3)
+        lp = peer.wait_type("LOCAL_POSITION_NED")
+        assert near((lp.x, lp.y, lp.z), (0.0, 0.0, 0.0))
+        assert len({peer.wait_type("DISTANCE_SENSOR").orientation for _ in range(8)}) == 8
+        # 0: the stream's default rate (MAVn_EXTRA1 = 0: off); -1: off
+        assert peer.command(SET_INTERVAL, 30, 0).result == ml.MAV_RESULT_ACCEPTED
+        assert peer.command(SET_INTERVAL, 32, -1).result == ml.MAV_RESULT_ACCEPTED
+        assert steady(double, peer, "attitude_sent") and steady(double, peer,
+                                                                "local_position_sent")
+        # REQUEST_MESSAGE: once
+        sent = double.stats()["attitude_sent"]
+        assert peer.command(REQUEST_MESSAGE, 30).result == ml.MAV_RESULT_ACCEPTED
+        peer.wait_type("ATTITUDE")
+        assert double.stats()["attitude_sent"] == sent + 1
+        assert peer.command(REQUEST_MESSAGE, 330).result == ml.MAV_RESULT_FAILED
+        # REQUEST_DATA_STREAM: EXTRA1 carries ATTITUDE, POSITION LOCAL_POSITION_NED
+        peer.mav.request_data_stream_send(1, 1, 10, 5, 1)
+        assert spacing_ms(peer, "ATTITUDE", 3) == {200}
+        assert peer.command(SET_INTERVAL, 32, 0).result == ml.MAV_RESULT_ACCEPTED
+        peer.mav.request_data_stream_send(1, 1, 6, 5, 1)
+        assert spacing_ms(peer, "LOCAL_POSITION_NED", 2) == {200}
+        peer.mav.request_data_stream_send(1, 1, 10, 0, 0)
+        peer.wait(lambda m: double.stats()["stream_requests"] == 3, what="three requests")
+        assert steady(double, peer, "attitude_sent")
+        assert peer.command(ml.MAV_CMD_DO_SET_MODE, 0, 0).result == 3  # (unrelated: no flag)
+    stats = double.stats()
+    assert stats["commands"]["SET_MESSAGE_INTERVAL"] == {"ACCEPTED": 7, "DENIED": 1}
+    assert stats["commands"]["REQUEST_MESSAGE"] == {"ACCEPTED": 1, "FAILED": 1}
+
+
+def test_ardupilot_reboot_forgets_what_was_asked(tmp_path: Path) -> None:
+    with running("ardupilot", scene(tmp_path)) as (double, peer):
+        peer.wait_type("ATTITUDE")
+        assert peer.command(REBOOT, 1).result == ml.MAV_RESULT_FAILED  # armed
+        assert peer.command(ARM_DISARM, 0, 21196).result == ml.MAV_RESULT_ACCEPTED
+        assert peer.command(REBOOT, 1).result == ml.MAV_RESULT_ACCEPTED
+        hb = peer.wait_type("HEARTBEAT", lambda m: m.custom_mode == 0)  # STABILIZE
+        assert (hb.base_mode, hb.system_status) == (81, ml.MAV_STATE_STANDBY)
+        assert steady(double, peer, "attitude_sent") and steady(double, peer, "ranges_sent")
+        assert double.state()["landed_state"] == ON_GROUND
+    assert double.stats()["reboots"] == 1
+
+
+def test_ardupilot_stream_rates_model_a_port_set_by_hand(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, stream_rates={"EXTRA1": 25.0, "EXTRA3": 5.0})
+    assert opts.stream_rates == (("EXTRA1", 25.0), ("EXTRA3", 5.0))
+    with running("ardupilot", scene(tmp_path), opts, ask=False) as (double, peer):
+        assert spacing_ms(peer, "ATTITUDE") == {40}
+        peer.wait_type("DISTANCE_SENSOR")
+        assert double.stats()["local_position_sent"] == 0  # POSITION: 0
+        # an interval of 0 is the stream's rate again
+        assert peer.command(SET_INTERVAL, 30, 200000).result == ml.MAV_RESULT_ACCEPTED
+        assert spacing_ms(peer, "ATTITUDE", 2) == {200}
+        assert peer.command(SET_INTERVAL, 30, 0).result == ml.MAV_RESULT_ACCEPTED
+        assert spacing_ms(peer, "ATTITUDE", 2) == {40}
+    for bad in ({"stream_rates": {"EXTRA9": 1.0}}, {"stream_rates": {"EXTRA1": -1.0}},
+                {"offboard_loss_action": "land"}, {"climb_mps": 0.0}):
+        with pytest.raises(ValueError):
+            DoubleOptions(**bad)
+
+
+def test_px4_streams_unasked_and_takes_intervals(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, downward_range=True, start_height_m=3.0)
+    with running("px4", scene(tmp_path), opts, ask=False) as (double, peer):
+        assert spacing_ms(peer, "ATTITUDE", 8) <= {8, 12}  # 100 Hz in 4 ms physics steps
+        ess = peer.wait_type("EXTENDED_SYS_STATE")
+        assert (ess.landed_state, ess.vtol_state) == (IN_AIR, 0)
+        ds = peer.wait_type("DISTANCE_SENSOR")
+        assert (ds.orientation, ds.id, ds.min_distance, ds.max_distance) == (25, 0, 0, 10000)
+        assert ds.current_distance == 300  # the height, cm
+        peer.wait_type("OBSTACLE_DISTANCE")
+        assert peer.command(SET_INTERVAL, 30, 100000).result == ml.MAV_RESULT_ACCEPTED
+        assert spacing_ms(peer, "ATTITUDE", 2) == {100}
+        assert peer.command(SET_INTERVAL, 30, 0).result == ml.MAV_RESULT_ACCEPTED
+        assert spacing_ms(peer, "ATTITUDE", 2) <= {8, 12}
+        assert peer.command(SET_INTERVAL, 32, -1).result == ml.MAV_RESULT_ACCEPTED
+        assert steady(double, peer, "local_position_sent")
+        assert peer.command(SET_INTERVAL, 0, 100000).result == ml.MAV_RESULT_FAILED
+        # REQUEST_DATA_STREAM: no answer, no change
+        peer.mav.request_data_stream_send(1, 1, 0, 0, 0)
+        peer.wait(lambda m: double.stats()["other_messages"].get("REQUEST_DATA_STREAM") == 1,
+                  what="the request")
+        assert spacing_ms(peer, "ATTITUDE", 2) <= {8, 12}
+        assert peer.command(REQUEST_MESSAGE, 245).result == ml.MAV_RESULT_ACCEPTED
+        assert peer.command(REBOOT, 1).result == 2  # DENIED, as PX4 SITL
+    assert double.stats()["reboots"] == 0
+
+
+# --- on the ground, take-off and landing ------------------------------------------------------
+
+
+def landed(peer: Peer, state: int, timeout: float = 5.0) -> Any:
+    return peer.wait_type("EXTENDED_SYS_STATE", lambda m: m.landed_state == state, timeout)
+
+
+def test_ardupilot_takes_off_in_guided_and_lands(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, start_armed=False, start_landed=True,
+                         climb_mps=5.0, land_mps=5.0)
+    with running("ardupilot", scene(tmp_path), opts) as (double, peer):
+        assert peer.command(SET_INTERVAL, 245, 50000).result == ml.MAV_RESULT_ACCEPTED
+        landed(peer, ON_GROUND)
+        hb = peer.heartbeat()
+        assert (hb.custom_mode, hb.base_mode) == (0, 81)  # STABILIZE, disarmed
+        assert peer.command(TAKEOFF, 0, 0, 0).result == ml.MAV_RESULT_FAILED  # not GUIDED
+        assert peer.command(SET_MODE, 1, ml.ARDUCOPTER_GUIDED).result == ml.MAV_RESULT_ACCEPTED
+        assert peer.command(TAKEOFF).result == ml.MAV_RESULT_FAILED  # disarmed
+        assert peer.command(ARM_DISARM, 1).result == ml.MAV_RESULT_ACCEPTED
+        peer.stream(0.2, ml.MAV_FRAME_LOCAL_NED, (1.0, 0.0, 0.0))  # on the ground: not flown
+        assert double.state()["velocity"] == [0.0, 0.0, 0.0]
+        peer.mav.command_long_send(1, 1, TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 5.0)  # param7: 5 m
+        assert peer.wait_type("COMMAND_ACK").result == ml.MAV_RESULT_ACCEPTED
+        landed(peer, TAKEOFF_STATE)
+        landed(peer, IN_AIR)
+        lp = peer.wait_type("LOCAL_POSITION_NED")
+        assert lp.z == pytest.approx(-5.0)
+        assert peer.heartbeat().custom_mode == ml.ARDUCOPTER_GUIDED
+        peer.stream(0.3, ml.MAV_FRAME_LOCAL_NED, (1.0, 0.0, 0.0))
+        velocity(peer, lambda v: abs(v[0] - 1.0) < 1e-3)
+        assert peer.command(SET_MODE, 1, 9).result == ml.MAV_RESULT_ACCEPTED  # LAND
+        landed(peer, LANDING)
+        landed(peer, ON_GROUND)
+        hb = peer.wait_type("HEARTBEAT", lambda m: not m.base_mode & 128)  # disarmed at once
+        assert (hb.custom_mode, hb.base_mode) == (9, 89)  # stays in LAND
+        assert double.state()["height"] == 0.0
+    stats = double.stats()
+    assert stats["setpoints_ignored_landed"] > 0
+    assert (stats["takeoffs"], stats["landings"]) == (1, 1)
+    assert stats["commands"]["NAV_TAKEOFF"] == {"FAILED": 2, "ACCEPTED": 1}
+
+
+def test_ardupilot_setpoint_replaces_a_takeoff(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, start_landed=True, start_mode="GUIDED",
+                         climb_mps=1.0)
+    with running("ardupilot", scene(tmp_path), opts) as (double, peer):
+        assert peer.command(SET_INTERVAL, 245, 50000).result == ml.MAV_RESULT_ACCEPTED
+        peer.mav.command_long_send(1, 1, TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 20.0)
+        assert peer.wait_type("COMMAND_ACK").result == ml.MAV_RESULT_ACCEPTED
+        landed(peer, TAKEOFF_STATE)
+        peer.wait(lambda m: double.state()["height"] > 0.2, what="climbing")
+        peer.setpoint(ml.MAV_FRAME_LOCAL_NED, (0.0, 0.0, 0.0))  # zeros: the new target
+        landed(peer, IN_AIR)
+        height = double.state()["height"]
+        peer.pump_until(time.monotonic() + 0.3)
+        assert double.state()["height"] == height < 20.0  # no longer climbing
+        peer.stream(0.3, ml.MAV_FRAME_LOCAL_NED, (0.5, 0.0, 0.0))
+        velocity(peer, lambda v: abs(v[0] - 0.5) < 1e-3)
+    assert double.stats()["takeoffs_replaced"] == 1
+
+
+def test_px4_takes_off_loiters_lands_and_disarms(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, start_armed=False, start_landed=True,
+                         climb_mps=5.0, land_mps=5.0, downward_range=True)
+    loiter, takeoff = ml.px4_custom_mode(4, 3), ml.px4_custom_mode(4, 2)
+    with running("px4", scene(tmp_path), opts) as (double, peer):
+        hb = peer.heartbeat()
+        assert (hb.custom_mode, hb.base_mode) == (loiter, 29)  # as PX4 boots
+        landed(peer, ON_GROUND)
+        # disarmed, PX4 takes any mode: OFFBOARD without set points, then back
+        assert peer.command(SET_MODE, 1, ml.PX4_OFFBOARD).result == ml.MAV_RESULT_ACCEPTED
+        peer.heartbeat(PX4_OFFBOARD)
+        nan = math.nan
+        peer.mav.command_long_send(1, 1, TAKEOFF, 0, 0, 0, 0, nan, nan, nan, nan)
+        assert peer.wait_type("COMMAND_ACK").result == ml.MAV_RESULT_ACCEPTED  # disarmed too
+        peer.heartbeat(takeoff)
+        assert double.state()["landed_state"] == ON_GROUND
+        assert peer.command(ARM_DISARM, 1).result == ml.MAV_RESULT_ACCEPTED  # and it climbs
+        landed(peer, TAKEOFF_STATE)
+        landed(peer, IN_AIR)
+        peer.heartbeat(loiter)
+        ds = peer.wait_type("DISTANCE_SENSOR", lambda m: m.orientation == 25)
+        assert ds.current_distance == 250  # MIS_TAKEOFF_ALT 2.5 m
+        assert peer.command(SET_MODE, 1, 4, 6).result == ml.MAV_RESULT_ACCEPTED  # AUTO.LAND
+        landed(peer, LANDING)
+        landed(peer, ON_GROUND)
+        down = time.monotonic()
+        peer.wait_type("HEARTBEAT", lambda m: not m.base_mode & 128)
+        assert time.monotonic() - down > 1.0  # COM_DISARM_LAND, 2 s
+    assert double.stats()["takeoffs"] == 1
+
+
+def test_px4_offboard_loss_can_hold(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, offboard_loss_action="hold", start_height_m=3.0)
+    with running("px4", scene(tmp_path), opts) as (double, peer):
+        enter_offboard("px4", peer)
+        peer.stream(0.3, ml.MAV_FRAME_LOCAL_NED, (0.5, 0.0, 0.0))
+        peer.heartbeat(ml.px4_custom_mode(4, 3), timeout=3.0)  # AUTO.LOITER
+        peer.pump_until(time.monotonic() + 0.3)
+        assert double.state()["height"] == 3.0  # holding, not descending
+    assert double.stats()["offboard_losses"] == 1
+
+
+def test_px4_offboard_loss_to_position_mode_descends(tmp_path: Path) -> None:
+    opts = DoubleOptions(heartbeat_hz=10.0, start_height_m=3.0, land_mps=5.0)
+    with running("px4", scene(tmp_path), opts) as (double, peer):
+        enter_offboard("px4", peer)
+        peer.heartbeat(PX4_POSCTL, timeout=3.0)
+        landed(peer, ON_GROUND)  # no RC: Position mode goes down
+        assert double.state()["height"] == 0.0
 
 
 # --- ranges -----------------------------------------------------------------------------------
@@ -520,7 +766,12 @@ def test_ardupilot_distance_sensor_sectors_see_the_obstacles(tmp_path: Path) -> 
         assert scan is not None
         r = scan.ranges_m[0]
         az = np.round(np.degrees(scan.grid.azimuth_rad[np.isfinite(r)]), 6)
-        assert sorted(zip(az, r[np.isfinite(r)], strict=True)) == [(-90.0, 3.0), (0.0, 2.0)]
+        # each reading covers every bearing of its 45-degree sector (the ring's rule)
+        by_range = {float(v): {float(a) for a, w in zip(az, r[np.isfinite(r)], strict=True)
+                               if w == v} for v in (2.0, 3.0)}
+        assert set(np.round(r[np.isfinite(r)], 6)) == {2.0, 3.0}
+        assert 0.0 in by_range[2.0] and all(abs(a) <= 22.5 for a in by_range[2.0])
+        assert -90.0 in by_range[3.0] and all(abs(a + 90.0) <= 22.5 for a in by_range[3.0])
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
@@ -596,7 +847,8 @@ def test_signing_accepts_the_key_and_refuses_others(tmp_path: Path) -> None:
         assert peer.heartbeat().custom_mode == ml.ARDUCOPTER_LOITER  # the rogues changed nothing
     stats = double.stats()
     assert stats["bad_signature"] == 2
-    assert stats["commands"] == {"COMPONENT_ARM_DISARM": {"ACCEPTED": 1}}
+    assert stats["commands"] == {"COMPONENT_ARM_DISARM": {"ACCEPTED": 1},
+                                 "SET_MESSAGE_INTERVAL": {"ACCEPTED": len(ASKED)}}
     assert stats["signing"] is True
 
 
@@ -631,9 +883,13 @@ def test_the_schedule_is_in_simulated_time(
     assert loop["reanchors"] == reanchors
     assert loop["overruns"] >= overruns
     assert wall >= 1.0 - (jump_s if not reanchors else 0.0) - 0.05  # it sleeps, never races
-    ranges = 10 if flavour == "px4" else 80  # OBSTACLE_DISTANCE; 8 DISTANCE_SENSOR sectors
-    assert (stats["heartbeats_sent"], stats["attitude_sent"], stats["ranges_sent"]) == (
-        1, 30, ranges)
+    # PX4 streams unasked: ATTITUDE 100 Hz, LOCAL_POSITION_NED 30 Hz, EXTENDED_SYS_STATE 5 Hz
+    # and the scan as OBSTACLE_DISTANCE 10 Hz beside the downward DISTANCE_SENSOR 10 Hz;
+    # ArduPilot nothing but HEARTBEAT
+    expected = (1, 100, 30, 5, 10, 10) if flavour == "px4" else (1, 0, 0, 0, 0, 0)
+    assert tuple(stats[k] for k in ("heartbeats_sent", "attitude_sent", "local_position_sent",
+                                    "landed_sent", "distance_down_sent", "ranges_sent")) == (
+        expected)
     assert summary["collision"] is False and summary["final_speed"] == 0.0
     assert not double.ready.is_set()
 

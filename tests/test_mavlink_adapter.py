@@ -1149,3 +1149,22 @@ def test_without_a_landed_state_setpoints_flow_when_armed_after_a_wait(
     for _ in range(5):
         rig.poll(0.05)
     assert not rig.setpoints() and rig.v.status().held == "disarmed"
+
+
+def test_a_downward_range_finder_adds_its_row_and_never_replaces_the_ring(
+        rigs: Callable[..., Rig]) -> None:
+    """Every PX4 sends its downward range finder as DISTANCE_SENSOR (PITCH_270, the height)
+    beside the obstacle sensor's OBSTACLE_DISTANCE: the down row joins the horizontal ranges;
+    alone it makes no scan (the guard then calls the ranges stale, rightly)."""
+    rig = rigs(scan_timeout_s=1.0)
+    rig.hello()
+    rig.distance_sensor(25, 300, 0, 10000)
+    rig.sync()
+    assert rig.v.reading() is None
+    s = rig.reading_after(lambda: rig.obstacle_distance(bins({0: 150})))
+    assert range_at(s.scan, 0.0) == pytest.approx(1.5)
+    assert range_at(s.scan, 0.0, -90.0) == pytest.approx(3.0)
+    s = rig.reading_after(lambda: rig.distance_sensor(25, 280, 0, 10000))
+    assert range_at(s.scan, 0.0) == pytest.approx(1.5)  # still the OBSTACLE_DISTANCE ring
+    assert range_at(s.scan, 90.0) == math.inf
+    assert range_at(s.scan, 0.0, -90.0) == pytest.approx(2.8)
