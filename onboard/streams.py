@@ -37,10 +37,11 @@ STREAM_NAMES = {MAV_DATA_STREAM_EXTENDED_STATUS: "EXT_STAT", MAV_DATA_STREAM_POS
 """ArduPilot's names for the data streams, as in its per-port stream-rate parameters
 (``SRn_EXTRA1``; ``MAVn_EXTRA1`` in 4.7)."""
 
-GROUP_STREAMS = {"ATTITUDE": MAV_DATA_STREAM_EXTRA1, "LOCAL_POSITION_NED": MAV_DATA_STREAM_POSITION,
-                 "EXTENDED_SYS_STATE": MAV_DATA_STREAM_EXTENDED_STATUS,
-                 "ranges": MAV_DATA_STREAM_EXTRA3}
-"""The ArduPilot data stream that carries each group of wanted messages (the fallback)."""
+GROUP_STREAMS: dict[str, int | None] = {
+    "ATTITUDE": MAV_DATA_STREAM_EXTRA1, "LOCAL_POSITION_NED": MAV_DATA_STREAM_POSITION,
+    "EXTENDED_SYS_STATE": None, "ranges": MAV_DATA_STREAM_EXTRA3}
+"""The ArduPilot data stream that carries each group of wanted messages (the fallback);
+measured on ArduCopter 4.7: EXTENDED_SYS_STATE is in none (docs/sitl.md)."""
 
 ACK_RESULTS = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported",
                4: "failed", 5: "in progress", 6: "cancelled"}
@@ -73,7 +74,7 @@ class Wanted:
     name: str
     msg_id: int
     rate_hz: float
-    stream_id: int
+    stream_id: int | None
     group: str
 
     @property
@@ -257,7 +258,14 @@ class StreamKeeper:
             self._queue.insert(0, Request("interval", track.wanted.msg_id, track.wanted.rate_hz))
 
     def _fall_back(self, track: _Track) -> None:
+        """REQUEST_DATA_STREAM for the message's stream, unless it has none or another
+        message of its group was granted (ArduCopter denies OBSTACLE_DISTANCE, which it never
+        sends, and grants DISTANCE_SENSOR)."""
         stream = track.wanted.stream_id
+        group = track.wanted.group
+        if stream is None or any(t.wanted.group == group and t.wanted.name in
+                                 self.counts.acknowledged for t in self._tracks.values()):
+            return
         rate = float(math.ceil(track.wanted.rate_hz))
         if not any(r.kind == "data_stream" and r.ident == stream for r in self._queue):
             self._queue.append(Request("data_stream", stream, rate))
@@ -276,7 +284,10 @@ def fix_for(group: str, flavour: str, rate_hz: float | None = None) -> str:
         rate = "" if rate_hz is None else f" -r {rate_hz:g}"
         return (f"allow message-interval requests or stream it on that link (mavlink stream "
                 f"-s {name}{rate} in etc/extras.txt)")
-    stream = STREAM_NAMES[GROUP_STREAMS[group]]
+    stream_id = GROUP_STREAMS[group]
+    if stream_id is None:
+        return "allow message-interval requests (no stream rate parameter carries it)"
+    stream = STREAM_NAMES[stream_id]
     return (f"allow message-interval requests or set its stream rate (SRn_{stream} / "
             f"MAVn_{stream}, n its port)")
 

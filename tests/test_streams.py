@@ -151,3 +151,22 @@ def test_the_missing_line_names_the_message_the_link_and_the_fix() -> None:
     px4 = st.missing_line(wanted["ATTITUDE"], "px4", "udpin:0.0.0.0:14540")
     assert "mavlink stream -s ATTITUDE -r 40" in px4
     assert "\n" not in line + ranges + px4
+
+
+def test_a_denied_obstacle_distance_needs_no_fallback_when_distance_sensor_was_granted() -> None:
+    """Measured on ArduCopter 4.7: DISTANCE_SENSOR ACCEPTED, OBSTACLE_DISTANCE DENIED (it
+    never sends one); and EXTENDED_SYS_STATE is in no data stream, so it has no fallback."""
+    k = keeper()
+    results = {ATT: 0, POS: 0, EXT: 4, DS: 0, OD: 2}
+    sent: list[Request] = []
+    while batch := k.due(1.0):
+        sent += batch
+        for r in batch:
+            if r.kind == "interval":
+                k.answered(results[r.ident], 1.0)
+    assert [r.kind for r in sent] == ["interval"] * 5
+    assert k.counts.refused == {"EXTENDED_SYS_STATE: failed": 1,
+                                "OBSTACLE_DISTANCE: denied": 1}
+    wanted = {w.name: w for w in wanted_messages(20.0, 50.0, True)}
+    line = st.missing_line(wanted["EXTENDED_SYS_STATE"], "ardupilot", "tcp:127.0.0.1:5762")
+    assert line.endswith("allow message-interval requests (no stream rate parameter carries it)")
