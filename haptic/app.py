@@ -70,9 +70,11 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
 
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
-            record: str | None = None, serve_console: bool = False, vehicle: str = "sim") -> dict:
+            record: str | None = None, serve_console: bool = False, vehicle: str = "sim",
+            sitl: str | None = None) -> dict:
     """``haptic sim``: the vehicle side (``vehicle``: the simulated vehicle, or a PX4 or
-    ArduPilot double behind the onboard node, or a ROS 2 robot double) and the simulated
+    ArduPilot double behind the onboard node, a ROS 2 robot double, or real firmware in SITL
+    from the folder ``sitl``) and the simulated
     joystick each in their own processes (so no Python thread competes with the loop), the
     master here; zenoh on a free loopback port, the joystick on a pseudo-terminal with the
     scenario's scripted hand. With ``serve_console`` the console is served on stdin/stdout
@@ -82,7 +84,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
     vehicle_s = None if duration is None else duration + VEHICLE_GRACE_S
     with joystick_process(files, link_path, steer=serve_console) as (port, steer), \
-            simulated_vehicle(files, vehicle, endpoint, vehicle_s) as finish:
+            simulated_vehicle(files, vehicle, endpoint, vehicle_s, sitl) as finish:
         device = dataclasses.replace(
             cfg.device_params, transport="serial", url=port, baud=1_000_000,
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),

@@ -231,7 +231,7 @@ def _console_ui(args: argparse.Namespace, command: str) -> int:
     argv = [sys.executable, "-m", "haptic.cli", command, "--headless", "--serve-console"]
     for f in args.config or []:
         argv += ["--config", f]
-    for flag in ("scenario", "duration", "record", "connect", "vehicle"):
+    for flag in ("scenario", "duration", "record", "connect", "vehicle", "sitl"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag}", str(value)]
@@ -278,7 +278,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         return _console_ui(args, "sim")
     summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
                       record=args.record, serve_console=args.serve_console,
-                      vehicle=args.vehicle)
+                      vehicle=args.vehicle, sitl=args.sitl)
     if args.serve_console:
         return 0
     return _print_summary(args, summary, _summary_line)
@@ -350,8 +350,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="no console: the scenario's scripted pilot flies")
     sm.add_argument("--vehicle", choices=VEHICLES, default="sim",
                     help="the vehicle side: the simulated vehicle (default), or the onboard node "
-                    "flying a PX4 or ArduPilot autopilot double over MAVLink, or a ROS 2 robot "
-                    "double over rmw_zenoh's wire, on 127.0.0.1")
+                    "flying a PX4 or ArduPilot autopilot double over MAVLink, a ROS 2 robot "
+                    "double over rmw_zenoh's wire, or real PX4 or ArduCopter firmware in SITL "
+                    "(px4-sitl, ardupilot-sitl: the scenario's world around it), on 127.0.0.1")
+    sm.add_argument("--sitl", metavar="PATH", help="folder of the SITL firmware, tarballs or "
+                    "unpacked (default: $HAPTIC_AUTOPILOTS, ~/.local/share/haptic/autopilots, "
+                    "../shared/autopilots)")
     record_arg(sm)
     serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)

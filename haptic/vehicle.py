@@ -27,6 +27,7 @@ from onboard.node import OnboardNode
 from onboard.params import OnboardParams
 from onboard.sim import PlacedScanner, SimVehicle
 from sim_device.pacing import STOP_SIGNALS, stopped_by_signals
+from sim_device.sitl_serve import KINDS as SITL_KINDS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 READY_TIMEOUT_S = 30.0
@@ -141,10 +142,10 @@ def _announce_ready(node: OnboardNode, name: str, quiet: bool) -> None:
               file=sys.stderr, flush=True)
 
 
-def _await_ready(proc: subprocess.Popen, what: str) -> None:
-    """Wait for a child's ``...: ready`` line on stderr; UserError with its last words when
-    it ends or says nothing in time."""
-    deadline = time.monotonic() + READY_TIMEOUT_S
+def _await_ready(proc: subprocess.Popen, what: str, timeout_s: float = READY_TIMEOUT_S) -> str:
+    """Wait for a child's ``...: ready`` line on stderr, and return it; UserError with its last
+    words when it ends or says nothing in time."""
+    deadline = time.monotonic() + timeout_s
     line = ""
     while time.monotonic() < deadline and "ready" not in line:
         ready, _, _ = select.select([proc.stderr], [], [], 0.5)
@@ -156,7 +157,9 @@ def _await_ready(proc: subprocess.Popen, what: str) -> None:
             break
     if "ready" not in line:
         err = (line + (proc.stderr.read() if proc.poll() is not None else "")).strip()
-        raise UserError(f"{what} did not start: {err.splitlines()[-1:]}")
+        last = err.splitlines()[-1] if err else f"nothing said within {timeout_s:.0f} s"
+        raise UserError(f"{what} did not start: {last}")
+    return line.strip()
 
 
 def _child(args: list[str], files: list[str]) -> subprocess.Popen:
@@ -197,6 +200,28 @@ def autopilot_process(files: list[str], flavour: str, url: str) -> Iterator[subp
 
 
 @contextlib.contextmanager
+def sitl_process(kind: str, sitl_path: str | None) -> Iterator[tuple[subprocess.Popen, str]]:
+    """Real firmware (``px4-sitl`` or ``ardupilot-sitl``) booted, armed and hovering, its
+    ground station in a child process (``sim_device.sitl_serve``); yields the process and the
+    URL the onboard node reaches it on; always ended and reaped (the child stops the firmware).
+    A missing firmware is the one-line UserError that says where to get it."""
+    from sim_device.sitl import SitlNotFound, find_autopilots
+
+    firmware = SITL_KINDS[kind]
+    try:
+        find_autopilots(sitl_path, firmware)
+    except SitlNotFound as exc:
+        raise UserError(str(exc)) from None
+    args = [sys.executable, "-m", "sim_device.sitl_serve", firmware]
+    proc = _child(args + (["--sitl", sitl_path] if sitl_path else []), [])
+    try:
+        line = _await_ready(proc, f"{kind} (SITL)", SITL_READY_TIMEOUT_S)
+        yield proc, line.rsplit(" ", 1)[-1]
+    finally:
+        interrupt_and_reap(proc, STOP_WAIT_S)
+
+
+@contextlib.contextmanager
 def ros2_robot_process(files: list[str], listen: str) -> Iterator[subprocess.Popen]:
     """``haptic ros2-sim`` (the ROS 2 robot double) as a child process listening on
     ``listen``, ready, its scene's clock started by the first velocity command; always ended
@@ -210,9 +235,14 @@ def ros2_robot_process(files: list[str], listen: str) -> Iterator[subprocess.Pop
         interrupt_and_reap(proc, 5.0)
 
 
-VEHICLES = ("sim", "px4", "ardupilot", "ros2")
+SITL_READY_TIMEOUT_S = 240.0
+"""s a SITL firmware may take to boot, get its fix, arm and take off (about 40 s at
+ArduCopter's speedup 1; booted at 10 it is some 10 s, more on a slow, loaded machine)."""
+
+VEHICLES = ("sim", "px4", "ardupilot", "ros2", *SITL_KINDS)
 """What ``haptic sim --vehicle`` flies: the simulated vehicle, or a MAVLink autopilot double
-or a ROS 2 robot double behind the onboard node."""
+or a ROS 2 robot double behind the onboard node, or real PX4 or ArduCopter firmware in SITL
+(its world the scenario's, seen by the simulated scanner placed by the firmware's pose)."""
 
 
 def free_udp_port() -> int:
@@ -269,6 +299,31 @@ def summary_of(proc: subprocess.Popen, what: str, wait_s: float = STOP_WAIT_S) -
     return summary
 
 
+@contextlib.contextmanager
+def _sitl_vehicle(files: list[str], kind: str, endpoint: str, duration_s: float | None,
+                  sitl_path: str | None) -> Iterator[Any]:
+    """``haptic vehicle`` with the MAVLink autopilot (``take_control``) and the simulated
+    scanner placed by its pose (``sensor = "sim"``: the scenario's world around the SITL
+    vehicle), flying real firmware hovering in SITL (:func:`sitl_process`)."""
+    import tempfile
+
+    with sitl_process(kind, sitl_path) as (sitl, url), \
+            tempfile.TemporaryDirectory(prefix=f"haptic-sim-{kind}-") as tmp:
+        override = os.path.join(tmp, f"{kind}.toml")
+        with open(override, "w", encoding="utf-8") as fh:
+            fh.write(f'[onboard]\nautopilot = "mavlink"\nsensor = "sim"\n\n[mavlink]\n'
+                     f'url = "{url}"\ntake_control = true\nsetpoint_rate_hz = 50.0\n')
+        with vehicle_process([*files, override], endpoint, duration_s, "vehicle") as node:
+
+            def finish() -> dict:
+                onboard = summary_of(node, "the onboard node")
+                firmware = summary_of(sitl, f"{kind} (SITL)")
+                autopilot = onboard.get("autopilot", {}) | {"sitl": firmware}
+                return with_stragglers(onboard | {"autopilot": autopilot}, onboard, firmware)
+
+            yield finish
+
+
 def with_stragglers(summary: dict, *parts: dict) -> dict:
     """``summary`` with ``stopped``: every child of ``parts`` that had to be terminated or
     killed (absent when all stopped in time)."""
@@ -279,7 +334,7 @@ def with_stragglers(summary: dict, *parts: dict) -> dict:
 
 @contextlib.contextmanager
 def simulated_vehicle(files: list[str], kind: str, endpoint: str,
-                      duration_s: float | None) -> Iterator[Any]:
+                      duration_s: float | None, sitl_path: str | None = None) -> Iterator[Any]:
     """The vehicle side of ``haptic sim`` in child processes, ready: ``sim`` is ``haptic
     vehicle-sim``; ``px4`` and ``ardupilot`` are ``haptic vehicle`` with MAVLink adapters (and
     ``take_control``) flying ``haptic autopilot-sim`` over UDP on 127.0.0.1; ``ros2`` is
@@ -294,6 +349,10 @@ def simulated_vehicle(files: list[str], kind: str, endpoint: str,
         return
     if kind not in VEHICLES:
         raise UserError(f"unknown vehicle {kind!r} (one of {', '.join(VEHICLES)})")
+    if kind in SITL_KINDS:
+        with _sitl_vehicle(files, kind, endpoint, duration_s, sitl_path) as finish:
+            yield finish
+        return
     import tempfile
 
     if kind == "ros2":
