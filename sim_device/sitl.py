@@ -992,8 +992,12 @@ class GroundStation:
         limit_s = timeout_s * self.scale
         deadline = time.monotonic() + limit_s
         requested = False
+        count_due_s = -math.inf
         while time.monotonic() < deadline:
-            if not requested:
+            if not requested and time.monotonic() >= count_due_s:
+                # again only after RESEND_S: every MISSION_COUNT restarts the transfer, and the
+                # streams' messages return from recv long before the first request comes
+                count_due_s = time.monotonic() + self.RESEND_S
                 self.conn.mav.mission_count_send(self.target_system, self.target_component,
                                                  len(vertices), MAV_MISSION_TYPE_FENCE)
             msg = self.recv(min(self.RESEND_S, max(0.0, deadline - time.monotonic())))
