@@ -75,3 +75,20 @@ def summarize(scan: Scan, summary_grid: ScanGrid) -> Scan:
     seen[idx[ok & ~bad]] = True
     out = np.where(seen, out, np.nan)
     return Scan(summary_grid, out.reshape(summary_grid.shape), scan.range_min_m, scan.range_max_m)
+
+
+def predicted(scan: Scan, velocity_mps: np.ndarray, lead_s: float) -> Scan:
+    """The scan as the vehicle will see it ``lead_s`` seconds on at its current body velocity
+    (m/s): each finite range shortened by the distance it closes toward its beam,
+    ``r - lead_s max(0, v . eta)``, never below 0 (a beam it moves away from keeps its range).
+
+    A vehicle that answers a velocity set point with a lag (a real autopilot's velocity loop)
+    keeps closing for about that lag after the guard's Eq. (3) has asked it to slow; building
+    the boundary from the predicted ranges starts the slowing that much sooner, and at rest
+    (v = 0) the boundary is the scan's own."""
+    v = np.asarray(velocity_mps, dtype=float)
+    closing = np.maximum(scan.grid.bearings() @ v, 0.0)
+    r = scan.ranges_m
+    with np.errstate(invalid="ignore"):
+        shorter = np.where(np.isfinite(r), np.maximum(r - lead_s * closing, 0.0), r)
+    return Scan(scan.grid, shorter, scan.range_min_m, scan.range_max_m)

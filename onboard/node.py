@@ -31,7 +31,7 @@ from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, summarize
+from ebsm.scan import Scan, predicted, summarize
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
@@ -189,7 +189,7 @@ class OnboardNode:
 
     def _new_scan(self, scan: Scan, now_s: float) -> None:
         try:
-            self._boundary = build_boundary(scan, self.ebsm)
+            self._boundary = build_boundary(self._ahead(scan), self.ebsm)
         except Exception:
             self._boundary = None
             self.counters.boundary_failures += 1
@@ -200,6 +200,13 @@ class OnboardNode:
             self._scan_pub.put(vm.encode_scan(msg))
         self.counters.scans += 1
         self.autopilot.ranges_out(scan, now_s)
+
+    def _ahead(self, scan: Scan) -> Scan:
+        """The scan the guard builds its boundary from: the ranges predicted ``response_s``
+        ahead at the vehicle's velocity (``ebsm.scan.predicted``), when both are known."""
+        lead = self.params.response_s
+        velocity = self.autopilot.status().velocity_body if lead > 0.0 else None
+        return scan if velocity is None else predicted(scan, np.asarray(velocity), lead)
 
     def _publish_state(self, result: GuardStep, now_s: float) -> None:
         status = self.autopilot.status()

@@ -46,6 +46,12 @@ class OnboardParams:
         2.0, "s, control is released when its holder sends no set point for this long",
         positive,
     )
+    response_s: float = param(
+        0.0, "s, the autopilot's velocity response time: the guard builds its boundary from "
+        "the ranges predicted this far ahead at the vehicle's own velocity, so that a lagging "
+        "autopilot still stops at d_sf (measured on SITL: PX4 0.3, ArduCopter 0; 0 = off)",
+        at_least(0.0), at_most(5.0),
+    )
     sim_physics_hz: float = param(
         250.0, "Hz, physics substeps of the simulated vehicle (autopilot = sim)",
         at_least(1.0), at_most(10000.0),

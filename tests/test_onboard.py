@@ -387,3 +387,21 @@ def test_the_placed_scanner_sees_the_scenario_from_the_autopilots_pose() -> None
     assert summary["final_position"] == pytest.approx([2.0, 0.1, 0.0])
     assert scanner.world_time(0.7) == pytest.approx(0.5)  # from the first flown set point
     assert scanner.stats()["placed_scanner"]["turn_deg"] == pytest.approx(90.0)
+
+
+def test_predicted_ranges_shorten_by_what_the_vehicle_closes_in_the_lead_time() -> None:
+    """``ebsm.scan.predicted``: a beam the vehicle moves toward at 0.5 m/s is 0.3 m shorter
+    0.6 s on; one it moves away from, a free one and an unknown one keep theirs; never below
+    0; at rest the scan is its own."""
+    from ebsm.scan import predicted
+
+    grid = ScanGrid.from_fov(360.0, 4)  # azimuths -180, -90, 0, 90
+    scan = Scan(grid, np.array([[2.0, np.inf, 1.0, np.nan]]))
+    ahead = predicted(scan, np.array([0.5, 0.0, 0.0]), 0.6)
+    np.testing.assert_allclose(ahead.ranges_m, [[2.0, np.inf, 0.7, np.nan]])
+    crash = predicted(scan, np.array([5.0, 0.0, 0.0]), 1.0)
+    assert crash.ranges_m[0, 2] == 0.0
+    np.testing.assert_array_equal(predicted(scan, np.zeros(3), 0.6).ranges_m, scan.ranges_m)
+    guarded = guard(np.array([0.5, 0.0, 0.0]), build_boundary(ahead, EBSM))
+    plain = guard(np.array([0.5, 0.0, 0.0]), build_boundary(scan, EBSM))
+    assert guarded.v_cmd[0] < plain.v_cmd[0]  # it slows sooner
