@@ -1236,3 +1236,25 @@ def test_the_banner_says_when_forces_wait_for_a_free_handle(state: str, gain: fl
     text = banner(typed({"snapshot": {"t": 0.0, "state": state, "gain": gain}}))
     assert (WAITING_TO_ENGAGE in text.plain) is waiting
     assert text.plain.startswith(BANNERS[LoopState(state)][0])
+
+
+@pytest.mark.parametrize(("autopilot", "flags", "words"), [
+    ("ardupilot", {"no_attitude": True},
+     "AUTOPILOT SENDS NO ATTITUDE (set points go out as zero): allow message-interval requests "
+     "or set its stream rate (SRn_EXTRA1 / MAVn_EXTRA1, n its port)"),
+    ("px4", {"no_ranges": True}, "AUTOPILOT SENDS NO RANGES (the vehicle hovers): allow "
+     "message-interval requests or stream it on that link (mavlink stream -s DISTANCE_SENSOR "
+     "in etc/extras.txt)"),
+    ("ardupilot", {"setpoints_held": True},
+     "AUTOPILOT FLIES ITSELF (on the ground, taking off or landing): set points held"),
+])
+def test_the_banner_says_what_the_autopilot_does_not_send_and_the_fix(
+        autopilot: str, flags: dict, words: str) -> None:
+    # the node's state flags (SPEC §9 Streams): never a silent zero
+    vehicle = {"autopilot": autopilot, "guard": "free"} | flags
+    text = banner(typed({"snapshot": {"t": 0.0, "state": "ok", "gain": 1.0,
+                                      "vehicle": vehicle}}))
+    assert words in text.plain
+    quiet = banner(typed({"snapshot": {"t": 0.0, "state": "ok", "gain": 1.0,
+                                       "vehicle": {"autopilot": autopilot}}}))
+    assert "AUTOPILOT" not in quiet.plain

@@ -405,3 +405,46 @@ def test_predicted_ranges_shorten_by_what_the_vehicle_closes_in_the_lead_time() 
     guarded = guard(np.array([0.5, 0.0, 0.0]), build_boundary(ahead, EBSM))
     plain = guard(np.array([0.5, 0.0, 0.0]), build_boundary(scan, EBSM))
     assert guarded.v_cmd[0] < plain.v_cmd[0]  # it slows sooner
+
+
+def test_the_node_says_each_missing_message_once_in_its_log_and_flags_it_to_the_master(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Never a silent zero: what the autopilot does not send is one log line (once, and once
+    more when resolved) and a state flag the console turns into a banner."""
+    from onboard.adapters import SensorAdapter
+    from onboard.node import OnboardNode
+    from onboard.params import OnboardParams
+
+    line = "autopilot sends no ATTITUDE on tcp:127.0.0.1:5762: allow ..."
+
+    class Silent(PoseAutopilot, SensorAdapter):
+        problems: tuple[str, ...] = (line,)
+
+        def reading(self) -> None:
+            return None
+
+        def status(self) -> AutopilotStatus:
+            return AutopilotStatus(kind="ardupilot", alive=True, missing=("ATTITUDE",),
+                                   problems=self.problems, held="taking off")
+
+    class Sent:
+        def __init__(self) -> None:
+            self.flags: list[int] = []
+
+        def put(self, data: bytes) -> None:
+            msg = vm.decode(data)
+            assert isinstance(msg, vm.StateMessage)
+            self.flags.append(msg.flags)
+
+    autopilot = Silent()
+    node = OnboardNode(link(), EBSM, OnboardParams(state_rate_hz=50.0), autopilot, autopilot)
+    sent = Sent()
+    node._state_pub = sent
+    node.step(0.0, 0.02)
+    node.step(0.02, 0.02)
+    autopilot.problems = ()
+    node.step(0.04, 0.02)
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"vehicle: {line}", f"vehicle: resolved: {line}"]
+    assert all(f & vm.StateFlag.NO_ATTITUDE and f & vm.StateFlag.SETPOINTS_HELD
+               for f in sent.flags) and len(sent.flags) == 3
