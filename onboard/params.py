@@ -49,7 +49,8 @@ class OnboardParams:
     response_s: float = param(
         0.0, "s, the autopilot's velocity response time: the guard builds its boundary from "
         "the ranges predicted this far ahead at the vehicle's own velocity, so that a lagging "
-        "autopilot still stops at d_sf (measured on SITL: PX4 0.3, ArduCopter 0; 0 = off)",
+        "autopilot still stops at d_sf (SITL, d_sf 0.8, v_max 0.5: PX4 1.0 cut its overshoot "
+        "from up to 0.23 m to 0.02; ArduCopter needs none; 0 = off)",
         at_least(0.0), at_most(5.0),
     )
     sim_physics_hz: float = param(

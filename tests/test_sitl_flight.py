@@ -35,7 +35,7 @@ from typing import Any
 import pytest
 from zenoh_util import endpoint, free_port
 
-from haptic.vehicle import summary_of, vehicle_process
+from haptic.vehicle import SITL_RESPONSE_S, summary_of, vehicle_process
 from sim_device import sitl
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,6 +73,7 @@ d_sf = {d_sf}
 [onboard]
 autopilot = "mavlink"
 sensor = "{sensor}"
+response_s = {response_s}
 
 [mavlink]
 url = "{url}"
@@ -129,9 +130,10 @@ class Processes:
         self.master: subprocess.Popen | None = None
         self.link_ep = endpoint(free_port())
 
-    def start_node(self, url: str, sensor: str) -> subprocess.Popen:
+    def start_node(self, kind: str, url: str, sensor: str) -> subprocess.Popen:
         node_toml = self.tmp / "node.toml"
-        node_toml.write_text(NODE.format(v_max=V_MAX, d_sf=D_SF, sensor=sensor, url=url))
+        node_toml.write_text(NODE.format(v_max=V_MAX, d_sf=D_SF, sensor=sensor, url=url,
+                                         response_s=SITL_RESPONSE_S[f"{kind}-sitl"]))
         scenario = self.tmp / "scenario.toml"
         scenario.write_text(SCENARIO)
         files = [str(scenario), str(node_toml)] if sensor == "sim" else [str(node_toml)]
@@ -261,14 +263,14 @@ def test_the_node_flies_the_firmware_which_holds_without_the_master_and_takes_ov
         if kind == "ardupilot":  # MAVLink proximity: no data until the node streams it
             assert prearm_says(gcs, "PRX1: No Data", scaled(60.0)), list(gcs.statustexts)
         if kind == "ardupilot":  # ready to arm only once the node's OBSTACLE_DISTANCE flows
-            node = run.start_node(fw.node_url, "sim")
+            node = run.start_node(kind, fw.node_url, "sim")
             assert gcs.set_message_interval(132, 5.0) == 0  # they come back out as sectors
             gcs.wait_message("DISTANCE_SENSOR", scaled(60.0), "the node's ranges as proximity",
                              lambda m: m.orientation < 8)
             take_off(gcs)
         else:  # the node takes OFFBOARD as soon as PX4 is in the air: after the takeoff
             take_off(gcs)
-            node = run.start_node(fw.node_url, "sim")
+            node = run.start_node(kind, fw.node_url, "sim")
         master = run.start_master((V_MAX, 0.0, 0.0))
         wait_speed(gcs, lambda v: v > 0.3, scaled(30.0), "flying the master's set point")
 
@@ -312,7 +314,7 @@ def test_arducopter_proximity_stops_the_vehicle_before_the_fence(tmp_path: Path)
         # AVOID_ENABLE = 0: ArduCopter's own avoidance would stop it at FENCE_MARGIN (2 m)
         fw, gcs = boot("ardupilot", {"PRX1_TYPE": 10, "AVOID_ENABLE": 0}, fence, stack)
         run = Processes(stack, tmp_path)
-        run.start_node(fw.node_url, "mavlink")
+        run.start_node("ardupilot", fw.node_url, "mavlink")
         take_off(gcs)
         run.start_master((V_MAX, 0.0, 0.0))  # forward: north, toward the fence
         wait_speed(gcs, lambda v: v > 0.3, scaled(30.0), "flying the master's set point")
