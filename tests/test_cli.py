@@ -499,3 +499,59 @@ def test_simulate_writes_the_trace_as_it_goes(
     assert len(rows) == kept.shape[0] == 300
     assert [r["x"] for r in rows] == pytest.approx(kept[:, 1].tolist(), rel=1e-8)
     assert closed_loop.run(offline_scenario(load(path)), keep_trace=False).trace.shape == (0, 18)
+
+
+# --- haptic sim with real firmware, and children slow to stop (issue 19) -------------------
+
+
+@pytest.mark.parametrize("vehicle", ["px4-sitl", "ardupilot-sitl"])
+def test_sim_without_the_firmware_says_where_to_get_it_in_one_line(tmp_path: Path,
+                                                                    vehicle: str) -> None:
+    proc = subprocess.run(
+        [*_haptic(), "sim", "--vehicle", vehicle, "--sitl", str(tmp_path / "none"),
+         "--headless", "--duration", "1"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+    )
+    assert proc.returncode == 2, proc.stderr
+    line = _one_line(proc.stderr)
+    assert line.startswith("haptic: no ") and str(tmp_path / "none") in line, line
+    assert "Traceback" not in proc.stderr
+
+
+def _child(code: str) -> subprocess.Popen:
+    """A child that prints a summary, says ready on stderr, then does as ``code`` says."""
+    script = ("import json, signal, sys, time\n" + code +
+              "\nprint(json.dumps({'scenario': 'x'}), flush=True)\n"
+              "print('ready', file=sys.stderr, flush=True)\ntime.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None and proc.stderr.readline().strip() == "ready"
+    return proc
+
+
+@pytest.mark.parametrize(("code", "how"), [
+    ("signal.signal(signal.SIGINT, signal.SIG_IGN)", "terminated"),
+    ("signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+     "signal.signal(signal.SIGTERM, signal.SIG_IGN)", "killed"),
+])
+def test_a_child_slow_to_stop_is_terminated_then_killed_and_the_summary_kept(
+        code: str, how: str) -> None:
+    """``haptic sim``'s children: wait, then terminate, then kill; the summary says which
+    child did not stop in time, and nothing raises (a lost summary lost the whole run)."""
+    from haptic.vehicle import summary_of, with_stragglers
+
+    proc = _child(code)
+    summary = summary_of(proc, "the slow child", wait_s=0.5)
+    assert proc.returncode is not None
+    assert summary == {"scenario": "x", "stopped": {"child": "the slow child", "how": how}}
+    assert with_stragglers({"scenario": "x"}, summary, {}) == {
+        "scenario": "x", "stopped": [{"child": "the slow child", "how": how}]}
+
+
+def test_a_child_that_dies_without_a_summary_is_an_error_entry_not_an_exception() -> None:
+    from haptic.vehicle import summary_of
+
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.wait(30)
+    assert summary_of(proc, "the dead child")["error"].startswith("the dead child gave no")
