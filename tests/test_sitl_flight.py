@@ -82,6 +82,13 @@ setpoint_rate_hz = 50.0
 """
 
 
+HOLD_S = {"ardupilot": 1.5, "px4": 3.0}
+"""s from the master's SIGSTOP to the vehicle below 0.15 m/s: the node's part is
+``setpoint_timeout_s`` (0.3 s) and a zero set point; the rest is the firmware's braking.
+ArduCopter measured 1.0 s. PX4 SIH brakes from 0.5 m/s at 0.15 to 0.6 m/s^2 (measured 0.8 s
+to over 1.5 s), so it is given 3 s."""
+
+
 def firmware(kind: str) -> Path:
     try:
         return sitl.find_autopilots(None, kind)
@@ -275,7 +282,8 @@ def test_the_node_flies_the_firmware_which_holds_without_the_master_and_takes_ov
         wait_speed(gcs, lambda v: v > 0.3, scaled(30.0), "flying the master's set point")
 
         with stopped(master):  # the master stops: v_in = 0 after setpoint_timeout_s
-            held_s = wait_speed(gcs, lambda v: v < 0.15, 1.5, "holding without the master")
+            held_s = wait_speed(gcs, lambda v: v < 0.15, HOLD_S[kind], "holding without the "
+                                "master")
         wait_speed(gcs, lambda v: v > 0.3, scaled(15.0), "flying again")
 
         with stopped(node):  # the node stops: the firmware's own loss behaviour
