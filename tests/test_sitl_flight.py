@@ -14,9 +14,9 @@ from ``../shared/autopilots`` (or ``$HAPTIC_AUTOPILOTS``), skipped with the reas
 - ArduCopter's own proximity (``PRX1_TYPE = 10`` sees the inclusion fence) as the node's
   ranges (``sensor = "mavlink"``, stock stream rates: the node asks): it stops before the wall.
 
-Positions and speeds are the simulator's truth where it matters (ArduCopter SIM_STATE, PX4
-HIL_STATE_QUATERNION), read through the ground station's link. Every process is ended by the
-test. The overshoot past d_sf is printed for the README.
+Speeds are the autopilot's own estimate (what it holds on), the fence clearance the
+simulator's truth (ArduCopter SIM_STATE), read through the ground station's link. Every
+process is ended by the test. The overshoot past d_sf is printed for the README.
 """
 
 from __future__ import annotations
@@ -177,13 +177,12 @@ def _end(proc: subprocess.Popen) -> None:
 
 
 def speed_mps(gcs: sitl.GroundStation) -> float:
-    """The vehicle's true horizontal speed now (m/s), from the simulator's state."""
+    """The vehicle's horizontal speed now (m/s) as the autopilot estimates it (its
+    LOCAL_POSITION_NED: what its controller holds on). PX4 SIH's truth drifted from its
+    estimate by up to 0.25 m/s on a loaded machine; positions are checked against the truth."""
     gcs.catch_up()
-    name = sitl.TRUTH_MESSAGES[gcs.kind]
-    msg = gcs.wait_message(name, 3.0)
-    if gcs.kind == "ardupilot":  # SIM_STATE: vn, ve in m/s
-        return math.hypot(msg.vn, msg.ve)
-    return math.hypot(msg.vx, msg.vy) / 100.0  # HIL_STATE_QUATERNION: cm/s
+    msg = gcs.wait_message("LOCAL_POSITION_NED", 3.0)
+    return math.hypot(msg.vx, msg.vy)
 
 
 def wait_speed(gcs: sitl.GroundStation, ok: Callable[[float], bool], timeout_s: float,
