@@ -59,7 +59,6 @@ from onboard.adapters import count as _count
 from onboard.params import MavlinkParams
 from onboard.streams import (
     ACK_RESULTS,
-    MAV_CMD_SET_MESSAGE_INTERVAL,
     OBSERVE_S,
     REPORT_AFTER_S,
     Request,
@@ -72,11 +71,9 @@ STREAM_BEFORE_MODE_S = 1.0
 MODE_RETRY_S = 2.0
 HEARTBEAT_PERIOD_S = 1.0
 NOT_AUTOPILOTS = (6, 18)  # MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER
-MAV_LANDED_STATE_UNDEFINED = 0
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
-LANDED_STATES = {0: "undefined", 1: "on the ground", 2: "in the air", 3: "taking off",
-                 4: "landing"}
+LANDED_STATES = {ml.LANDED_UNDEFINED: "undefined", ml.ON_GROUND: "on the ground",
+                 ml.IN_AIR: "in the air", ml.TAKEOFF: "taking off", ml.LANDING: "landing"}
+"""The landed states as the node's summary and hold reasons say them."""
 LANDED_STALE_S = 3.0
 """s, a landed state older than this is unknown."""
 LANDED_WAIT_S = OBSERVE_S + REPORT_AFTER_S
@@ -129,7 +126,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._streams = StreamKeeper(wanted_messages(params.setpoint_rate_hz, guard_rate_hz,
                                                      ranges_in))
         self._heard_s = -math.inf  # when this autopilot was (again) first heard
-        self._landed = MAV_LANDED_STATE_UNDEFINED
+        self._landed = ml.LANDED_UNDEFINED
         self._landed_s = -math.inf
 
     def open(self) -> None:
@@ -290,7 +287,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._landed, self._landed_s = int(msg.landed_state), now
 
     def _command_ack(self, msg: Any, now: float) -> None:
-        if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+        if msg.command == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._streams.answered(int(msg.result), now)
             return
         if msg.command == ml.MAV_CMD_DO_SET_MODE:
@@ -360,7 +357,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         assert self._target is not None
         sysid, compid = self._target
         if request.kind == "interval":
-            self.conn.mav.command_long_send(sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+            self.conn.mav.command_long_send(sysid, compid, ml.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                             request.ident, request.interval_us, 0, 0, 0, 0, 0)
         else:
             self.conn.mav.request_data_stream_send(sysid, compid, request.ident,
@@ -370,7 +367,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         """Why set points must not flow now ("" when they may): the autopilot on the ground,
         taking off or landing flies itself (SPEC §9)."""
         if now - self._landed_s < LANDED_STALE_S:
-            if self._landed == MAV_LANDED_STATE_IN_AIR:
+            if self._landed == ml.IN_AIR:
                 return ""
             return LANDED_STATES.get(self._landed, f"landed state {self._landed}")
         if now - self._heard_s < LANDED_WAIT_S:

@@ -54,14 +54,9 @@ GPS_FIX_3D = 3
 MAV_MISSION_TYPE_FENCE = 1
 MAV_MISSION_ACCEPTED = 0
 MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_FRAME_GLOBAL = 0
 MAV_PARAM_TYPE_REAL32 = 9
 FORCE_DISARM = 21196.0
-LANDED_STATES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
-"""``EXTENDED_SYS_STATE.landed_state`` (``MAV_LANDED_STATE``)."""
 ARDUPILOT_STREAMS_HZ = {
     "SYS_STATUS": 2.0, "GPS_RAW_INT": 2.0, "EKF_STATUS_REPORT": 2.0,
     "GLOBAL_POSITION_INT": 10.0, "LOCAL_POSITION_NED": 10.0, "EXTENDED_SYS_STATE": 2.0,
@@ -774,7 +769,7 @@ class GroundStation:
                              timeout_s: float = 10.0) -> int:
         """Ask for message ``message_id`` at ``rate_hz`` (0: off); the COMMAND_ACK result."""
         interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
-        return self.command(MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us,
+        return self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us,
                             timeout_s=timeout_s)
 
     def request_streams(self, rates_hz: Mapping[str, float]) -> None:
@@ -868,7 +863,7 @@ class GroundStation:
     def landed_state(self) -> str:
         """``EXTENDED_SYS_STATE.landed_state``'s name ("UNKNOWN" before one arrived)."""
         msg = self.latest.get("EXTENDED_SYS_STATE")
-        return LANDED_STATES.get(msg.landed_state, "UNKNOWN") if msg else "UNKNOWN"
+        return ml.LANDED_STATE_NAMES.get(msg.landed_state, "UNKNOWN") if msg else "UNKNOWN"
 
     def position_ned_m(self, timeout_s: float = 5.0) -> tuple[float, float, float]:
         """The autopilot's estimate of its position from the next LOCAL_POSITION_NED after
@@ -939,13 +934,13 @@ class GroundStation:
 
     def arm(self, timeout_s: float = 10.0) -> None:
         """Arm and wait until the HEARTBEAT says armed."""
-        self.command_accepted(MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming",
+        self.command_accepted(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming",
                               timeout_s=timeout_s)
         self.wait_message("HEARTBEAT", timeout_s, "not armed", lambda msg: self.armed())
 
     def disarm(self, force: bool = False, timeout_s: float = 10.0) -> None:
         """Disarm (``force``: even in the air) and wait until the HEARTBEAT says disarmed."""
-        self.command_accepted(MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM if force else 0,
+        self.command_accepted(ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM if force else 0,
                               what="disarming", timeout_s=timeout_s)
         self.wait_message("HEARTBEAT", timeout_s, "still armed", lambda msg: not self.armed())
 
@@ -958,7 +953,7 @@ class GroundStation:
             altitude = math.nan  # PX4 reads param7 as AMSL; NaN: MIS_TAKEOFF_ALT
         else:
             altitude = altitude_m
-        self.command_accepted(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+        self.command_accepted(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
                               altitude, what="takeoff", timeout_s=timeout_s)
 
     def wait_hover(self, altitude_m: float, tolerance_m: float = 0.4,
