@@ -424,6 +424,12 @@ class SitlProcess:
         return f"{type(self).__name__}(instance={self.instance}, workdir={str(self.workdir)!r})"
 
 
+def arducopter_port(instance: int, serial: int) -> int:
+    """The TCP port of ArduCopter SITL instance ``instance``'s SERIAL ``serial`` (0, 1, 2):
+    5760, 5762 and 5763, plus 10 per instance."""
+    return 5760 + (0, 2, 3)[serial] + 10 * instance
+
+
 class ArduCopterSitl(SitlProcess):
     """ArduCopter SITL (``--model +``, home :data:`HOME`, parameters wiped): SERIAL0 (TCP
     5760+10N) is the ground station's, SERIAL1 (5762+10N) the node's. ``params`` are set at
@@ -443,7 +449,7 @@ class ArduCopterSitl(SitlProcess):
 
     def port(self, serial: int) -> int:
         """The TCP port of SERIAL ``serial`` (0, 1 or 2)."""
-        return 5760 + (0, 2, 3)[serial] + 10 * self.instance
+        return arducopter_port(self.instance, serial)
 
     @property
     def node_url(self) -> str:
@@ -465,8 +471,8 @@ class ArduCopterSitl(SitlProcess):
                 "--home", home, "--sim-address", "127.0.0.1", "-w"]
 
     def instance_free(self, instance: int) -> bool:
-        return all(_port_free(5760 + offset + 10 * instance, socket.SOCK_STREAM)
-                   for offset in (0, 2, 3))
+        return all(_port_free(arducopter_port(instance, serial), socket.SOCK_STREAM)
+                   for serial in (0, 1, 2))
 
 
 class Px4Sitl(SitlProcess):
