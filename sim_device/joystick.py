@@ -13,7 +13,7 @@ frames to send. Two kinds, from the :class:`~firmware_iface.params.DeviceSpec`:
   force), switching while running, and always senses the hand's force.
 
 The handle is a point mass with the spec's physical damping inside a hard spherical stop at the
-workspace radius, integrated with semi-implicit Euler (damping implicit) in substeps. Readings
+workspace radius, integrated exactly over substeps with the forces held (zero-order hold). Readings
 are quantised to the protocol's LSBs with seeded Gaussian noise. No command for ``watchdog_ms``
 idles the motors until commands resume; an IDLE command turns them off.
 """
@@ -127,6 +127,7 @@ class JoystickFirmware:
         self._next_heartbeat_s: float | None = None
         self._sensed_pos = np.zeros(3)
         self._sensed_force = np.zeros(3)
+        self._zoh_cache: tuple[float, tuple[float, float, float, float]] | None = None
 
     # -- protocol ------------------------------------------------------------------------
 
@@ -299,12 +300,17 @@ class JoystickFirmware:
     # -- mechanics -----------------------------------------------------------------------
 
     def _integrate(self, dt_s: float, hold: bool) -> None:
+        """Advance the handle by ``dt_s`` (s) in substeps of at most ``max_substep``: the
+        motor, hand and inner-controller forces are held over each substep (a zero-order
+        hold, as the motor driver holds a command) and the mass and damper are integrated
+        exactly over it (:func:`zoh_coefficients`), so the double adds no numerical phase
+        lead or lag of its own: a sampled wall is exactly as stable on it as on the real
+        mechanism (Colgate's bound, docs/method.md)."""
         if dt_s <= 0.0:
             return
         n = max(1, math.ceil(dt_s / self.params.max_substep - 1e-9))
         h = dt_s / n
-        inv_m = self._inv_mass
-        damp = 1.0 / (1.0 + h * self.spec.physical_damping_nspm * inv_m)
+        keep_v, v_per_n, x_per_v, x_per_n = self._zoh(h)
         radius = self.spec.workspace_radius_m
         pd = self.admittance and self.motors_on and not hold
         kp, kd = self.params.position_kp, self.params.position_kd
@@ -322,8 +328,9 @@ class JoystickFirmware:
                 pd_force = kp * (self.values - x) - kd * v
                 limited |= float(pd_force @ pd_force) > limit * limit
                 self.motor_force_n = np.array(clamp_norm(vec3(pd_force), limit))
-            v = (v + (h * inv_m) * (self.motor_force_n + self.hand_force_n)) * damp
-            x = x + h * v
+            force = self.motor_force_n + self.hand_force_n
+            x = x + x_per_v * v + x_per_n * force
+            v = keep_v * v + v_per_n * force
             r2 = float(x @ x)
             if r2 > radius * radius:
                 normal = x / math.sqrt(r2)
@@ -341,3 +348,26 @@ class JoystickFirmware:
         if limited:
             self._latched |= Fault.FORCE_LIMIT
 
+    def _zoh(self, h_s: float) -> tuple[float, float, float, float]:
+        """The exact-step coefficients for substep ``h_s``, cached (the step rarely changes)."""
+        cached = self._zoh_cache
+        if cached is None or cached[0] != h_s:
+            cached = (h_s, zoh_coefficients(self.params.mass, self.spec.physical_damping_nspm,
+                                            h_s))
+            self._zoh_cache = cached
+        return cached[1]
+
+
+def zoh_coefficients(mass_kg: float, damping_nspm: float,
+                     h_s: float) -> tuple[float, float, float, float]:
+    """The exact solution of ``m v' = F - b v`` over ``h_s`` seconds with ``F`` held: the
+    coefficients ``(keep_v, v_per_n, x_per_v, x_per_n)`` of ``v(h) = keep_v v0 + v_per_n F``
+    and ``x(h) = x0 + x_per_v v0 + x_per_n F`` (s, s/kg, s, s^2/kg), exact also as ``b -> 0``."""
+    a_h = damping_nspm / mass_kg * h_s
+    decay = -math.expm1(-a_h)
+    x_per_v = h_s * decay / a_h if a_h > 1e-9 else h_s * (1.0 - 0.5 * a_h)
+    if a_h > 1e-4:
+        x_per_n = (h_s - x_per_v) / damping_nspm
+    else:
+        x_per_n = h_s * h_s / (2.0 * mass_kg) * (1.0 - a_h / 3.0 + a_h * a_h / 12.0)
+    return 1.0 - decay, x_per_v / mass_kg, x_per_v, x_per_n

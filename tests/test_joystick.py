@@ -165,14 +165,15 @@ def test_impedance_device_accelerates_as_force_over_mass_minus_damping(rig: Make
     force = 1.5
     r.run(1, Mode.FORCE, (force, 0.0, 0.0))
     m, b = JoystickParams().mass, IMPEDANCE.spec.physical_damping_nspm
-    velocities = []
+    velocities, positions = [], []
     for _ in range(50):
         r.run(1, Mode.FORCE, (force, 0.0, 0.0))
         velocities.append(r.fw.velocity_mps[0])
-    v = np.array(velocities)
+        positions.append(r.fw.position_m[0])
+    v, x = np.array(velocities), np.array(positions)
+    # m v' = F - b v integrated exactly over each tick: m dv = F T - b dx
+    assert np.allclose(m * np.diff(v), force * DT - b * np.diff(x), rtol=1e-9, atol=1e-15)
     accel = np.diff(v) / DT
-    expected = (force - b * v[1:]) / m
-    assert np.allclose(accel, expected, rtol=0.01)
     assert accel[0] > accel[-1] > 0.0
     assert np.allclose(r.fw.motor_force_n, (force, 0.0, 0.0))
     assert r.dev.state.force_n == (0.0, 0.0, 0.0)
