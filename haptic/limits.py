@@ -8,6 +8,7 @@ from ebsm.params import EbsmParams
 from firmware_iface.params import DeviceParams, DeviceSpec
 from firmware_iface.transports import can_bus_load, serial_budget_warning
 from haptic.params import HapticParams
+from haptic.passivity import CONTROL_BOUND_FRACTION, DAMPER_MARGIN
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,6 +24,47 @@ def passivity_margin(
 ) -> float:
     """Colgate's condition ``b_device > K T / 2 + |B|`` as a margin in N s/m (> 0 passes)."""
     return spec.physical_damping_nspm - (stiffness_npm / (2.0 * rate_hz) + abs(damping_nspm))
+
+
+def colgate_bound_npm(spec: DeviceSpec, damping_nspm: float, rate_hz: float) -> float:
+    """N/m, the stiffest wall Colgate's condition allows: ``K < 2 (b_device - |B|) / T``
+    (0 when the wall damping alone breaks it)."""
+    return max(0.0, 2.0 * (spec.physical_damping_nspm - abs(damping_nspm)) * rate_hz)
+
+
+def controlled_bound_npm(spec: DeviceSpec, rate_hz: float) -> float:
+    """N/m, the stiffest wall the passivity controller renders stably on ``spec`` at
+    ``rate_hz``: the Z-width bench's measured fraction of ``2 (b' + max_damping) / T``, Colgate's
+    bound with the controller's most damping added to the share ``b'`` of the device's damper
+    it counts on (``haptic.passivity.DAMPER_MARGIN``); wall damping B only raises it, as the
+    bench measures."""
+    counted = (1.0 - DAMPER_MARGIN) * spec.physical_damping_nspm
+    return CONTROL_BOUND_FRACTION * 2.0 * (counted + spec.max_damping_nspm) * rate_hz
+
+
+def passivity_problem(haptic: HapticParams, spec: DeviceSpec) -> str | None:
+    """Why the impedance wall of ``haptic`` may be unstable on ``spec``, naming the bound it
+    was checked against, or None: Colgate's condition with ``passivity`` off or observing,
+    the bound the Z-width bench measured with the controller on."""
+    k, b, rate = haptic.stiffness, haptic.damping, haptic.rate_hz
+    if haptic.passivity == "control":
+        bound = controlled_bound_npm(spec, rate)
+        if k <= bound:
+            return None
+        return (f"[haptic] stiffness {k:g} N/m is beyond the {bound:.0f} N/m that the "
+                f"passivity controller renders stably on this device at {rate:g} Hz (the bound "
+                f"haptic bench --only zwidth measured: {CONTROL_BOUND_FRACTION:g} x 2 "
+                f"({1.0 - DAMPER_MARGIN:g} b_device + max_damping) / T, b_device "
+                f"{spec.physical_damping_nspm:g} and max_damping {spec.max_damping_nspm:g} "
+                f"N s/m)")
+    margin = passivity_margin(spec, k, b, rate)
+    if margin > 0:
+        return None
+    return (f"[haptic] stiffness {k:g} N/m and damping {b:g} N s/m break Colgate's passivity "
+            f"condition b_device > K T/2 + |B| ({spec.physical_damping_nspm:g} <= "
+            f"{spec.physical_damping_nspm - margin:g} N s/m at {rate:g} Hz; the bound used with "
+            f"passivity = {haptic.passivity!r}); passivity = \"control\" renders up to "
+            f"{controlled_bound_npm(spec, rate):.0f} N/m stably")
 
 
 def force_limit_n(haptic: HapticParams, spec: DeviceSpec) -> float:
@@ -74,15 +116,9 @@ def check_limits(haptic: HapticParams, ebsm: EbsmParams, spec: DeviceSpec) -> Li
             f"{haptic.k_s:g} ({reach:g} m)"
         )
     if haptic.mode == "impedance":
-        margin = passivity_margin(spec, haptic.stiffness, haptic.damping, haptic.rate_hz)
-        if margin <= 0:
-            msg = (
-                f"[haptic] stiffness {haptic.stiffness:g} N/m and damping "
-                f"{haptic.damping:g} N s/m break Colgate's passivity condition "
-                f"b_device > K T/2 + |B| ({spec.physical_damping_nspm:g} <= "
-                f"{spec.physical_damping_nspm - margin:g} N s/m at {haptic.rate_hz:g} Hz)"
-            )
-            (errors if haptic.strict_passivity else warnings).append(msg)
+        problem = passivity_problem(haptic, spec)
+        if problem:
+            (errors if haptic.strict_passivity else warnings).append(problem)
     if spec.kind != "dual" and haptic.mode != spec.kind:
         errors.append(
             f"[haptic] mode {haptic.mode!r} needs an {haptic.mode} device, the [device] is an "

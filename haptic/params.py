@@ -7,6 +7,7 @@ import dataclasses
 from ebsm.params import at_least, at_most, non_negative, param, positive
 
 TUNABLES = ("k_s", "stiffness", "damping")
+PASSIVITY_MODES = ("off", "observe", "control")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,13 @@ class HapticParams:
         0.5, "s, live changes of k_s, stiffness, damping ramp over this", non_negative
     )
     proxy_epsilon: float = param(1e-4, "m, contact tolerance of the proxy", positive)
+    passivity: str = param(
+        "control",
+        'time-domain passivity at the device port (impedance): "off" | "observe" (book the '
+        'energy only) | "control" (add the damping that dissipates energy the wall created, '
+        "within the device's max_damping)",
+        choices=PASSIVITY_MODES,
+    )
     strict_passivity: bool = param(
         False, "refuse (instead of warn) stiffness/damping that break Colgate's condition"
     )

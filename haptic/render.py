@@ -26,6 +26,7 @@ from haptic.engage import Engage
 from haptic.filters import LowPass, deadband, slew
 from haptic.limits import force_limit_n
 from haptic.params import HapticParams
+from haptic.passivity import PortObserver
 
 VELOCITY_CUTOFF_HZ = 100.0
 
@@ -167,7 +168,12 @@ class GodObjectRenderer(Renderer):
     active planes in 3-D for halfspace; the exact projection of a convex region cannot pop
     through). The force ``K (p - xi) - B v_n`` damps only along the surface normal and only in
     contact, plus the centering spring; it is clamped by scaling to the force limit and
-    slew-limited so that a scan update never jolts the hand.
+    slew-limited beyond what the handle's own motion explains (``(K + K_c) |dxi| + B |dv|``
+    per tick), so that a scan update never jolts the hand while the wall follows the hand
+    without lag: a lagging spring creates energy, and a stiff wall entered fast would throw
+    the hand out (docs/method.md). With ``[haptic] passivity`` on,
+    a :class:`~haptic.passivity.PortObserver` books the energy at the device port and (in
+    ``"control"``) adds its dissipating damping after the slew limit, within the force limit.
     """
 
     def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
@@ -175,19 +181,27 @@ class GodObjectRenderer(Renderer):
         self.velocity = LowPass(VELOCITY_CUTOFF_HZ, self.dt_s)
         self.previous: Vec3 | None = None
         self.force: Vec3 = ZERO
+        self.command: Vec3 = ZERO
         self.limit_n = force_limit_n(haptic, spec)
+        self.passivity = (None if haptic.passivity == "off"
+                          else PortObserver(haptic.passivity, spec, haptic.rate_hz))
+        """The port's observer and controller (None with ``passivity = "off"``)."""
 
     def reset(self, handle_m: Vec3) -> None:
         self.previous = handle_m
         self.velocity.reset(ZERO)
         self.force = ZERO
+        self.command = ZERO
         self.engage.reset()
+        if self.passivity is not None:
+            self.passivity.reset()
 
     def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
         p = self.params
         dt = self.dt_s
         xi = handle_m
         prev = xi if self.previous is None else self.previous
+        prev_vel = self.velocity.value
         vel = self.velocity(scale(sub(xi, prev), 1.0 / dt))
         self.previous = xi
         v_ref = scale(xi, 1.0 / gains.k_s)
@@ -196,7 +210,8 @@ class GodObjectRenderer(Renderer):
         d = sub(proxy, xi)
         depth = norm(d)
         force = scale(xi, -p.centering)
-        if depth > p.proxy_epsilon:
+        contact = depth > p.proxy_epsilon
+        if contact:
             n = scale(d, -1.0 / depth)
             force = add(force, sub(scale(d, gains.stiffness),
                                    scale(n, gains.damping * dot(vel, n))))
@@ -209,10 +224,22 @@ class GodObjectRenderer(Renderer):
         force = clamp_norm(force, limit)
         gain = self.engage.update(norm(force), dt)
         target = clamp_norm(scale(force, gain), limit)
-        self.force = clamp_norm(slew(self.force, target, p.force_slew * dt), limit)
+        follow = ((gains.stiffness + p.centering) * norm(sub(xi, prev))
+                  + gains.damping * norm(sub(vel, prev_vel)))
+        self.force = clamp_norm(slew(self.force, target, p.force_slew * dt + follow), limit)
+        command = self.force
+        if self.passivity is not None:
+            command = self.passive(command, xi, target, contact)
+        self.command = command
         mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
-        return Rendered(mode, self.force, setpoint, v_ref, xi, proxy, self.force, depth, gain,
-                        mod)
+        return Rendered(mode, command, setpoint, v_ref, xi, proxy, command, depth, gain, mod)
+
+    def passive(self, command: Vec3, xi: Vec3, ideal: Vec3, contact: bool) -> Vec3:
+        """The tick's force command after the port's observer has booked the last interval
+        against ``ideal``, the force the continuous rendering asks for now (before the slew
+        limit), and, in ``"control"``, added its damping."""
+        return self.passivity.step(xi, ideal, contact, command,  # type: ignore[union-attr]
+                                   self.engage.gain > 0.0, self.limit_n)
 
 
 RENDERERS: dict[str, type[Renderer]] = {"admittance": AdmittanceRenderer,

@@ -341,14 +341,24 @@ def test_live_changes_never_step_the_force_beyond_the_bound(
     )
     rig.run(2500)
     assert rig.loop.last.penetration_m > 1e-3
-    bound = rig.loop.haptic.force_slew * DT
+    renderer = rig.loop.renderer
     previous = np.array(rig.loop.last.command)
+    handle, velocity = np.array(rig.loop.last.handle_m), np.array(renderer.velocity.value)
     rig.loop.tunables.set(name, value, rig.loop.mode)
     for _ in range(1000):
         rig.run(1)
+        gains = rig.loop.tunables.gains()
+        moved = np.array(rig.loop.last.handle_m) - handle
+        turned = np.array(renderer.velocity.value) - velocity
+        # beyond the slew bound, only what the handle's own motion explains (the spring
+        # follows the hand without lag) and the passivity controller's damping
+        followed = (gains.stiffness * np.linalg.norm(moved) + gains.damping
+                    * np.linalg.norm(turned) + renderer.passivity.counts.damping_nspm
+                    * np.linalg.norm(moved) / DT)
         step = float(np.linalg.norm(np.subtract(rig.loop.last.command, previous)))
-        assert step <= bound + 1e-12
+        assert step <= rig.loop.haptic.force_slew * DT + followed + 1e-12
         previous = np.array(rig.loop.last.command)
+        handle, velocity = np.array(rig.loop.last.handle_m), np.array(renderer.velocity.value)
     assert getattr(rig.loop.tunables.gains(), name) == pytest.approx(value)
 
 
@@ -411,16 +421,20 @@ def test_k_s_v_max_must_fit_the_workspace() -> None:
 def test_colgate_passivity_warns_and_strict_mode_refuses() -> None:
     spec = DeviceParams(preset="omega").spec  # physical damping 3 N s/m
     assert passivity_margin(spec, 5000.0, 2.0, 1000.0) == pytest.approx(3.0 - 2.5 - 2.0)
-    loose = check_limits(HapticParams(mode="impedance", stiffness=5000.0, damping=2.0), EBSM, spec)
-    assert not loose.errors and any("Colgate" in w for w in loose.warnings)
-    strict = check_limits(
-        HapticParams(mode="impedance", stiffness=5000.0, damping=2.0, strict_passivity=True),
-        EBSM,
-        spec,
-    )
-    assert any("Colgate" in e for e in strict.errors)
-    fine = check_limits(HapticParams(mode="impedance", stiffness=1000.0, damping=1.0), EBSM, spec)
-    assert not any("Colgate" in w for w in (*fine.warnings, *fine.errors))
+    for passivity in ("off", "observe"):  # "control" has its own bound (test_passivity.py)
+        loose = check_limits(HapticParams(mode="impedance", stiffness=5000.0, damping=2.0,
+                                          passivity=passivity), EBSM, spec)
+        assert not loose.errors and any("Colgate" in w for w in loose.warnings)
+        strict = check_limits(
+            HapticParams(mode="impedance", stiffness=5000.0, damping=2.0, strict_passivity=True,
+                         passivity=passivity),
+            EBSM,
+            spec,
+        )
+        assert any("Colgate" in e for e in strict.errors)
+        fine = check_limits(HapticParams(mode="impedance", stiffness=1000.0, damping=1.0,
+                                         passivity=passivity), EBSM, spec)
+        assert not any("Colgate" in w for w in (*fine.warnings, *fine.errors))
 
 
 def test_admittance_renderer_never_exceeds_the_workspace() -> None:

@@ -1,0 +1,177 @@
+"""Time-domain passivity at the device port: an observer (PO) and a controller (PC) for the
+impedance rendering (Hannaford and Ryu 2002; docs/method.md "Passivity at the device port").
+
+Sign convention: energy the device *absorbs* from the hand counts as positive. Each tick the
+observer books the last hold interval exactly: the force ``f`` commanded at the previous tick
+was held (zero-order hold) while the handle moved by ``dx``, so the motors did ``f . dx`` of
+work on the hand; the mechanism's own damper ``b`` absorbed at least ``b |dx|^2 / T``
+(Cauchy-Schwarz: the mean velocity over the interval is ``dx / T``). The balance compares that
+with the *continuous* rendering along the same path, whose force ``g`` did ``(g0 + g1) / 2 .
+dx`` (the trapezoid, exact for a spring): ``E += b |dx|^2 / T - (f - (g0 + g1) / 2) . dx``.
+A passive rendering keeps it >= 0; a sampled spring creates ``K |dx|^2 / 2`` per tick and
+shows at once, not only after the energy its spring stores is spent (the reference-energy
+idea of Ryu, Preusche, Hannaford and Hirzinger 2005). For a fixed wall and no wall damping the
+per-tick balance is ``(b / T - K / 2) |dx|^2``: Colgate's condition, tick by tick. A wall that
+moves (a scan update, a live change of ``k_s`` or ``K``) pushes the hand as the continuous
+rendering would, which is the E-DKB's feedback, not energy the sampling created: it is not
+booked.
+
+The controller adds, in contact only, the damping ``alpha = -E / (|v|^2 T)`` along the
+velocity estimate ``v = dx / T`` that dissipates a negative balance within one tick, at most
+the device's ``max_damping``. It acts on a second balance that counts only half the damper
+(``DAMPER_MARGIN``), so that what it leaves is strictly dissipative. Both balances restart at
+0 at each new contact and keep at most ``CREDIT_CAP_J`` of credit, so a long, well-damped
+contact cannot mask a new burst.
+
+Real-time section: :meth:`PortObserver.step` runs inside the tick, once, on plain floats;
+nothing here allocates beyond its one tuple.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ebsm.vec3 import ZERO, Vec3
+from firmware_iface.params import DeviceSpec
+from haptic.params import PASSIVITY_MODES
+
+DAMPER_MARGIN = 0.5
+"""The share of the mechanism's damper the *controller* does not count on: it keeps the
+balance with only ``1 - DAMPER_MARGIN`` of the damper's credit above zero, so a controlled wall
+still dissipates at least half of what the damper alone would, and an oscillation decays
+instead of ringing on losslessly (as it does at exactly Colgate's bound)."""
+
+CREDIT_CAP_J = 1e-5
+"""J, the most credit (energy absorbed beyond the wall's store) the observer keeps: a burst may
+create at most this much before the controller acts; on a 3000 N/m wall that is an oscillation
+of 0.08 mm (``sqrt(2 E / K)``)."""
+
+CONTROL_BOUND_FRACTION = 0.9
+"""The stiffest wall the controller rendered stably in ``haptic bench --only zwidth`` (Touch
+preset, B = 0, 1 kHz and 500 Hz), as a fraction of ``2 (b_device + max_damping) / T``, the
+bound of a wall given the controller's most damping all the time; the config check warns
+beyond it (``haptic.limits.controlled_bound_npm``)."""
+
+SATURATED_J = 1e-4
+"""J: a tick counts as saturated when the controller needed more than ``max_damping`` while the
+balance was below ``-SATURATED_J`` (a tenth of the 1 mJ the Z-width bench allows). Near a
+velocity reversal ``alpha = -E / (|v|^2 T)`` asks for more than any device has for a
+microjoule; only a deficit the device cannot work off means the wall is too stiff for it."""
+
+SATURATION_SHOW_S = 1.0
+"""s, the console shows the saturation banner this long after the controller last hit
+``max_damping``."""
+
+
+@dataclasses.dataclass
+class PassivityCounts:
+    """What the observer and controller did since the loop started (copied into the view)."""
+
+    energy_j: float = 0.0
+    """J, the observer's balance now (negative: the sampled rendering created energy)."""
+    damping_nspm: float = 0.0
+    """N s/m, the controller's damping this tick."""
+    min_energy_j: float = 0.0
+    """J, the lowest balance seen."""
+    acted_ticks: int = 0
+    """Ticks on which the controller added damping."""
+    saturated_ticks: int = 0
+    """Ticks on which it needed more than ``max_damping`` to work off a real deficit
+    (``SATURATED_J``)."""
+    last_saturated_tick: int = -1
+    """The observer tick of the last saturation (-1: never)."""
+    ticks: int = 0
+    """Ticks observed."""
+
+
+class PortObserver:
+    """The passivity observer and, in ``"control"`` mode, the controller of one rendering."""
+
+    def __init__(self, mode: str, spec: DeviceSpec, rate_hz: float) -> None:
+        if mode not in PASSIVITY_MODES:
+            raise ValueError(f"passivity must be one of {', '.join(PASSIVITY_MODES)}, got {mode!r}")
+        self.mode = mode
+        self.controls = mode == "control"
+        self.dt_s = 1.0 / rate_hz
+        self.damper_credit = spec.physical_damping_nspm / self.dt_s
+        self.margin_credit = (1.0 - DAMPER_MARGIN) * self.damper_credit
+        self.max_damping_nspm = spec.max_damping_nspm
+        self.counts = PassivityCounts()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last tick (forces off, fault, engage): the next tick books nothing."""
+        self._x: Vec3 | None = None
+        self._f: Vec3 = ZERO
+        self._ideal: Vec3 = ZERO
+        self._contact = False
+        self._margin_j = 0.0
+        self.counts.energy_j = 0.0
+        self.counts.damping_nspm = 0.0
+
+    def step(self, position_m: Vec3, ideal_n: Vec3, contact: bool, command_n: Vec3,
+             engaged: bool, limit_n: float) -> Vec3:
+        """One tick: book the hold interval that ended with the handle at ``position_m`` (m),
+        where the continuous rendering asks for ``ideal_n`` (N), then give the force to send
+        (N): the rendering's ``command_n`` plus, in ``"control"`` and in contact, the damping
+        ``alpha`` (at most ``max_damping``) that works off a negative balance, the sum within
+        ``limit_n``. The force sent is held as the next interval's (zero while not
+        ``engaged``: the motors are off)."""
+        c = self.counts
+        c.ticks += 1
+        x0 = self._x
+        self._x = position_m
+        d0 = d1 = d2 = dd = 0.0
+        m = self._margin_j
+        if x0 is not None:
+            d0 = position_m[0] - x0[0]
+            d1 = position_m[1] - x0[1]
+            d2 = position_m[2] - x0[2]
+            dd = d0 * d0 + d1 * d1 + d2 * d2
+            f, g = self._f, self._ideal
+            created = ((f[0] - 0.5 * (g[0] + ideal_n[0])) * d0
+                       + (f[1] - 0.5 * (g[1] + ideal_n[1])) * d1
+                       + (f[2] - 0.5 * (g[2] + ideal_n[2])) * d2)
+            e = c.energy_j + self.damper_credit * dd - created
+            m += self.margin_credit * dd - created
+            if contact and not self._contact:
+                e = m = 0.0
+            if e > CREDIT_CAP_J:
+                e = CREDIT_CAP_J
+            if m > CREDIT_CAP_J:
+                m = CREDIT_CAP_J
+            c.energy_j = e
+            self._margin_j = m
+            if e < c.min_energy_j:
+                c.min_energy_j = e
+        self._ideal = ideal_n
+        self._contact = contact
+        if not engaged:
+            self._f = ZERO
+            c.damping_nspm = 0.0
+            return command_n
+        alpha = 0.0
+        if self.controls and contact and m < 0.0 and dd > 0.0:
+            alpha = -m * self.dt_s / dd
+            if alpha > self.max_damping_nspm:
+                alpha = self.max_damping_nspm
+                if m < -SATURATED_J:
+                    c.saturated_ticks += 1
+                    c.last_saturated_tick = c.ticks
+            c.acted_ticks += 1
+            k = alpha / self.dt_s
+            f0, f1, f2 = command_n[0] - k * d0, command_n[1] - k * d1, command_n[2] - k * d2
+            n2 = f0 * f0 + f1 * f1 + f2 * f2
+            if n2 > limit_n * limit_n:
+                r = limit_n / math.sqrt(n2)
+                f0, f1, f2 = f0 * r, f1 * r, f2 * r
+            command_n = (f0, f1, f2)
+        c.damping_nspm = alpha
+        self._f = command_n
+        return command_n
+
+    def saturated_recently(self) -> bool:
+        """True when the controller hit ``max_damping`` within ``SATURATION_SHOW_S``."""
+        last = self.counts.last_saturated_tick
+        return last >= 0 and (self.counts.ticks - last) * self.dt_s <= SATURATION_SHOW_S
