@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import gc
 import itertools
+import math
 import os
 import select
 import subprocess
@@ -29,6 +30,7 @@ from bench.timing import (
     machine_stalls_per_s,
     percentiles_us,
     size,
+    time_calls_calibrated,
 )
 from ebsm.boundary import Boundary, build_boundary
 from ebsm.budget import OverBudgetError
@@ -50,6 +52,7 @@ from haptic.config import load_all
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.processes import free_tcp_port, interrupt_and_reap, joystick_process
+from haptic.render import GodObjectRenderer
 from haptic.reproduce import scenario_path
 from haptic.session import MasterSession
 from haptic.vehicle import vehicle_process
@@ -62,7 +65,8 @@ SCAN_RATE_HZ = 40.0
 RT_PRIORITY = 50
 """SCHED_FIFO priority of the loop thread in the headline run, as a master PC would set
 ``[haptic] rt_priority`` (needs root or CAP_SYS_NICE; the run says when it was refused)."""
-TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0}
+TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0,
+           "passivity_us": 2.0}
 CALIBRATION_BLOCK = 250
 """Ticks between two calibrations in ``tick_us`` (each tick is set against the one after it)."""
 _CHANNELS = itertools.count()
@@ -212,7 +216,8 @@ def loop_benchmark(quick: bool) -> dict:
 
 
 def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
-                    calibrations: list[float] | None = None) -> np.ndarray:
+                    calibrations: list[float] | None = None,
+                    passivity: str = "control") -> np.ndarray:
     """Cost (ns) of ``HapticLoop.tick`` against ``boundary`` (the scene's by default) with the
     hand pushing into it, lockstep joystick, under the loop's own collector policy (frozen,
     automatic collection off, a young-generation pass every ``GC_EVERY_TICKS`` ticks outside
@@ -229,8 +234,8 @@ def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
     joystick, device = lockstep_rig(channel, dev_params, lambda: now[0], hand=hand)
     mailbox = BoundaryMailbox()
     boundary = build_boundary(_scene_scan(), ebsm) if boundary is None else boundary
-    loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1), ebsm, device, mailbox,
-                      dims=2, clock=lambda: now[0])
+    loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1, passivity=passivity), ebsm,
+                      device, mailbox, dims=2, clock=lambda: now[0])
     costs = np.zeros(ticks)
     try:
         with gc_out_of_ticks():
@@ -255,10 +260,39 @@ def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
     return costs
 
 
-def _lockstep_runs(mode: str, ticks: int) -> tuple[np.ndarray, list[float]]:
+def _lockstep_runs(mode: str, ticks: int, passivity: str = "control"
+                   ) -> tuple[np.ndarray, list[float]]:
     """Tick costs (ns) and each tick's calibration (us)."""
     cals: list[float] = []
-    return _lockstep_costs(mode, ticks, calibrations=cals), cals
+    return _lockstep_costs(mode, ticks, calibrations=cals, passivity=passivity), cals
+
+
+def _passivity_cost(repeats: int) -> dict:
+    """The port observer and controller's share of an impedance tick
+    (:meth:`~haptic.render.GodObjectRenderer.passive`, the only call the tick makes for them),
+    timed alone in contact on a wall it must damp (Touch preset, 4000 N/m, ``"control"``):
+    p50 and p99 (us), here and at the reference machine."""
+    spec = DeviceParams(preset="touch").spec
+    renderer = GodObjectRenderer(HapticParams(mode="impedance", stiffness=4000.0, damping=0.0,
+                                              engage_ramp_s=0.0, passivity="control"), spec)
+    renderer.engage.gain = 1.0
+    handles = [(0.003 + 2e-5 * math.sin(0.3 * k), 1e-5 * math.cos(0.2 * k), 0.0)
+               for k in range(64)]
+    state = itertools.count()
+
+    def one() -> None:
+        k = next(state)
+        xi = handles[k & 63]
+        renderer.passive((-2.0, 0.0, 0.0), xi, (-4000.0 * (xi[0] - 0.0024), 0.0, 0.0), True)
+
+    costs, cal = time_calls_calibrated(one, repeats, warmup=200)
+    out = percentiles_us(costs, (50, 99))
+    out["at_reference_us"] = percentiles_us(at_reference_us(costs, cal), (50, 99))
+    out["calibration_us"] = cal
+    out["target_us"] = TARGETS["passivity_us"]
+    out["meets_target"] = out["at_reference_us"]["p99"] <= TARGETS["passivity_us"]
+    out["acted"] = renderer.passivity.counts.acted_ticks
+    return out
 
 
 def _adversarial_ticks(ticks: int) -> dict:
@@ -300,6 +334,8 @@ def tick_us_benchmark(quick: bool) -> dict:
     with realtime(rt, -1):
         out["machine_stalls_per_s"] = machine_stalls_per_s(1.0 if size(quick) != TINY else 0.05)
         runs = {mode: _lockstep_runs(mode, ticks) for mode in ("admittance", "impedance")}
+        runs["impedance_passivity_off"] = _lockstep_runs("impedance", ticks, "off")
+        out["passivity"] = _passivity_cost(ticks)
         out["adversarial"] = _adversarial_ticks(max(100, ticks // 10))
     for mode, (costs, cals) in runs.items():
         out[mode] = percentiles_us(costs, (50, 99))
@@ -307,6 +343,7 @@ def tick_us_benchmark(quick: bool) -> dict:
         out["at_reference_us"][mode] = percentiles_us(scaled, (50, 99))
         ok = ok and out["at_reference_us"][mode]["p99"] <= TARGETS["tick_p99_us"]
         cals_all += cals
+    ok = ok and out["passivity"]["meets_target"]
     cal = float(np.median(cals_all))
     out["calibration_us"] = cal
     out["calibration_spread_us"] = {"min": min(cals_all), "max": max(cals_all)}
@@ -344,9 +381,14 @@ def tick_line(r: dict) -> str:
     a, i = r["admittance"], r["impedance"]
     ref = r["at_reference_us"]
     adv = r["adversarial"]
+    po = r["passivity"]
     return (f"admittance p50 {a['p50']:.0f} p99 {a['p99']:.0f} us, impedance p50 "
-            f"{i['p50']:.0f} p99 {i['p99']:.0f} us; at the reference machine p99 "
-            f"{ref['admittance']['p99']:.0f} / {ref['impedance']['p99']:.0f} us (target <= 100); "
+            f"{i['p50']:.0f} p99 {i['p99']:.0f} us (passivity off p50 "
+            f"{r['impedance_passivity_off']['p50']:.0f} us; the controller's own share p50 "
+            f"{po['p50']:.2f} p99 {po['p99']:.2f} us, at reference p99 "
+            f"{po['at_reference_us']['p99']:.2f} us, target <= {po['target_us']:g}); at the "
+            f"reference machine p99 {ref['admittance']['p99']:.0f} / "
+            f"{ref['impedance']['p99']:.0f} us (target <= 100); "
             f"crafted scans: worst p99 {adv['worst_p99_us']:.0f} us, max {adv['max_us']:.0f} us; "
             f"the machine stalls over 1 ms {r['machine_stalls_per_s']['over_1000us']:.1f} "
             "times a second")
