@@ -283,7 +283,8 @@ def _passivity_cost(repeats: int) -> dict:
     def one() -> None:
         k = next(state)
         xi = handles[k & 63]
-        renderer.passive((-2.0, 0.0, 0.0), xi, (-4000.0 * (xi[0] - 0.0024), 0.0, 0.0), True)
+        renderer.passive((-2.0, 0.0, 0.0), xi, (-4000.0 * (xi[0] - 0.0024), 0.0, 0.0), True,
+                         4000.0)
 
     costs, cal = time_calls_calibrated(one, repeats, warmup=200)
     out = percentiles_us(costs, (50, 99))

@@ -40,10 +40,10 @@ from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
 from firmware_iface.params import PRESETS, DeviceParams
-from haptic.limits import colgate_bound_npm
+from haptic.limits import colgate_bound_npm, controlled_bound_npm
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
-from haptic.passivity import PassivityCounts
+from haptic.passivity import MEASURED_CONTROL_NPM, PassivityCounts
 from sim_device.emulator import lockstep_rig
 
 PUSH_N = 2.0
@@ -191,7 +191,7 @@ class _Rig:
 
     def observer(self) -> PassivityCounts:
         """The master's observer counts (all zero with passivity off)."""
-        obs = getattr(self.loop.renderer, "passivity", None)
+        obs = self.loop.renderer.passivity
         return PassivityCounts() if obs is None else obs.counts
 
 
@@ -378,16 +378,43 @@ def max_stable(preset: str, rate_hz: float, passivity: str, damping_nspm: float,
     return row
 
 
-SIZES = {TINY: ((1000.0,), (0.0,), 0, SWEEP[4:6]),
-         QUICK: ((1000.0, 500.0), (0.0, 0.5), 3, SWEEP),
-         FULL: ((1000.0, 500.0), (0.0, 0.25, 0.5, 1.0), 4, SWEEP)}
-"""Per run size: rates (Hz), wall dampings B (N s/m), bisections, K sweep."""
+SIZES = {TINY: ((1000.0,), (0.0,), 0, (SWEEP[3], SWEEP[5]), False),
+         QUICK: ((1000.0, 500.0), (0.0, 0.5), 3, SWEEP, True),
+         FULL: ((1000.0, 500.0), (0.0, 0.25, 0.5, 1.0), 4, SWEEP, True)}
+"""Per run size: rates (Hz), wall dampings B (N s/m), bisections, K sweep, and whether every
+preset is measured too."""
+
+
+def preset_bounds(rates: Iterable[float], bisections: int) -> dict:
+    """Per preset and rate, the controller's largest stable K (B = 0) measured now, beside
+    the figure the config check uses (``haptic.passivity.MEASURED_CONTROL_NPM``), and whether
+    the check's bound (``haptic.limits.controlled_bound_npm``) is stable: the check's table
+    kept honest."""
+    out: dict = {}
+    for name, spec in PRESETS.items():
+        per: dict = {}
+        for rate in rates:
+            row = max_stable(name, rate, "control", 0.0, SWEEP, bisections)
+            table = MEASURED_CONTROL_NPM[name].get(rate)
+            check = controlled_bound_npm(spec, rate)
+            ok, _, _ = _stable(Trial(name, rate, "control", check, 0.0))
+            per[f"{rate:g}_hz"] = {
+                "colgate_npm": colgate_bound_npm(spec, 0.0, rate),
+                "measured_npm": row["max_stable_npm"], "table_npm": table,
+                "measured_over_table": row["max_stable_npm"] / table if table else None,
+                "check_npm": check, "check_stable": ok,
+                "transparency": row.get("transparency")}
+        out[name] = per
+    out["all_check_bounds_stable"] = all(
+        r["check_stable"] for per in out.values() if isinstance(per, dict)
+        for r in per.values())
+    return out
 
 
 def zwidth_benchmark(quick: bool, preset: str = "touch") -> dict:
     """``zwidth``: per rate and passivity mode, the largest stable K for each B beside
     Colgate's bound, with the transparency there."""
-    rates, dampings, bisections, sweep = SIZES[size(quick)]
+    rates, dampings, bisections, sweep, presets = SIZES[size(quick)]
     spec = PRESETS[preset]
     out: dict = {"preset": preset, "physical_damping_nspm": spec.physical_damping_nspm,
                  "max_damping_nspm": spec.max_damping_nspm, "push_n": PUSH_N,
@@ -407,6 +434,8 @@ def zwidth_benchmark(quick: bool, preset: str = "touch") -> dict:
         per_rate["control_over_colgate"] = zero["control"]["max_stable_x"]
         per_rate["admittance"] = admittance_energy(rate)
         out[f"{rate:g}_hz"] = per_rate
+    if presets:
+        out["presets"] = preset_bounds(rates, bisections)
     first = out[f"{rates[0]:g}_hz"]
     ctrl = first["control"][0]
     out["meets_target"] = bool(abs(first["off_over_colgate"] - 1.0) <= 0.1
@@ -426,4 +455,9 @@ def zwidth_line(r: dict) -> str:
                          f"({per['colgate_npm']:.0f} N/m), transparency "
                          f"{c.get('transparency', 0.0):.3f}")
     verdict = "met" if r["meets_target"] else "MISSED"
-    return f"{r['preset']}: " + "; ".join(parts) + f" -> {verdict}"
+    line = f"{r['preset']}: " + "; ".join(parts) + f" -> {verdict}"
+    presets = r.get("presets")
+    if presets:
+        line += ("; every preset's config-check bound stable: "
+                 f"{'yes' if presets['all_check_bounds_stable'] else 'NO'}")
+    return line

@@ -28,7 +28,7 @@ from textual.widgets import Footer, Header, Static
 from ebsm import guard
 from haptic import frame
 from haptic.console_draw import scan_panel, workspace_panel
-from haptic.console_keys import bindings, help_lines
+from haptic.console_keys import bindings, help_lines, key_for
 from haptic.console_link import ConsoleClient
 from haptic.loop import LoopState
 from haptic.processes import lower_priority
@@ -59,6 +59,14 @@ WAITING_TO_ENGAGE = ("FORCES OFF, zero set point: let go of the handle (bring it
                      "to engage")
 """Said while the safe engage waits for a free handle (at start, after a fault or a mode
 switch): nothing moves until the hand lets go, however hard it pushes."""
+_LOWER_STIFFNESS = key_for("tune('stiffness', -1)")
+WALL_TOO_STIFF = ("WALL TOO STIFF for this device even with the passivity controller: lower "
+                  f"the stiffness ({_LOWER_STIFFNESS}, or [haptic] stiffness)")
+"""Said while the passivity controller is saturated at the device's max_damping on a real
+energy deficit (``haptic.passivity``): the wall creates more energy than the device can
+dissipate, so it may buzz or throw the hand."""
+PASSIVITY_LEGEND = "E: port energy balance, absorbed +; α: passivity damping"
+"""The rendering panel's key to its passivity lines (``E``, ``α``)."""
 
 HELP_WIDTH = 82
 """Cells of the help screen's text: its box is 90 wide, less the border, the padding and a
@@ -106,10 +114,33 @@ def vehicle_warnings(vehicle: frame.Vehicle | None) -> list[tuple[str, str]]:
     return out
 
 
+def passivity_text(snap: frame.TelemetryFrame) -> Text:
+    """The rendering panel's passivity lines (impedance only): the mode, the port's energy
+    balance E and its lowest (mJ), the controller's damping α (N s/m), the share of ticks it
+    acted on (%) and how many it was saturated on (red while it is), then
+    :data:`PASSIVITY_LEGEND`; "passivity off" when impedance renders without it."""
+    p = snap.passivity
+    t = Text()
+    if p is None:
+        if snap.mode == "impedance":
+            t.append("passivity off\n")
+        return t
+    mj = None if p.energy_j is None else p.energy_j * 1e3
+    least = None if p.min_energy_j is None else p.min_energy_j * 1e3
+    acted = (100.0 * p.acted_ticks / p.ticks
+             if p.acted_ticks is not None and p.ticks else None)
+    t.append(f"passivity {p.mode}  E {_f(mj, '+.3f')} mJ (min {_f(least, '+.3f')})\n")
+    t.append(f"α {_f(p.damping_nspm, '.2f')} N s/m  acted {_f(acted, '.1f')} %  "
+             f"saturated {_f(p.saturated_ticks, 'd')}\n", BAD if p.saturated else None)
+    t.append(f"{PASSIVITY_LEGEND}\n", "dim")
+    return t
+
+
 def banner(tele: frame.ConsoleTelemetry) -> Text:
     """The state banner of one telemetry message: the loop's state in its colour, then what
-    else the pilot must know now (forces waiting for a free handle, a degraded loop, the
-    vehicle's stale sensor or differing rules, the recording)."""
+    else the pilot must know now (forces waiting for a free handle, a degraded loop, a wall
+    too stiff for the device even with the passivity controller, the vehicle's stale sensor
+    or differing rules, the recording)."""
     snap = tele.snapshot
     assert snap is not None
     state = LoopState(snap.state)
@@ -122,6 +153,8 @@ def banner(tele: frame.ConsoleTelemetry) -> Text:
         text.append(f"   {WAITING_TO_ENGAGE}", "bold black on yellow")
     if snap.degraded:
         text.append("   DEGRADED LOOP", "bold black on yellow")
+    if snap.passivity is not None and snap.passivity.saturated:
+        text.append(f"   {WALL_TOO_STIFF}", BAD)
     if snap.vehicle is not None and snap.vehicle.sensor_stale:
         text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
     for words, style in vehicle_warnings(snap.vehicle):
@@ -282,7 +315,8 @@ class ConsoleApp(App[dict | None]):
         return t
 
     def render_text(self, snap: frame.TelemetryFrame) -> Text:
-        """Mode, shape, the tunables, force and penetration."""
+        """Mode, shape, the tunables, force and penetration, the passivity observer and
+        controller (:func:`passivity_text`) and the handle."""
         g = snap.gains or frame.Gains()
         t = Text()
         t.append(f"mode {snap.mode}  shape {snap.shape}\n", "bold")
@@ -294,6 +328,7 @@ class ConsoleApp(App[dict | None]):
         t.append(f"force {_f(fnorm, '.2f')} N  penetration "
                  f"{_f(None if pen is None else pen * 1e3, '.1f')} mm  "
                  f"gain {_f(snap.gain, '.2f')}\n")
+        t.append_text(passivity_text(snap))
         t.append(f"handle {_v(snap.handle_m)} m")
         if self.hello.get("steer"):
             hand = "off" if self.hand_target is None else _v(self.hand_target.tolist())

@@ -104,6 +104,12 @@ def bindings() -> list[Binding]:
     return [key.binding() for row in KEYS for key in row.keys]
 
 
+def key_for(action: str) -> str:
+    """The key that runs ``action`` as the pilot reads it (the first, when several do), so a
+    message that names a key cannot name the wrong one."""
+    return next(k.shown_as for row in KEYS for k in row.keys if k.action == action)
+
+
 def _with_code(text: str, code_style: str = "bold") -> Text:
     """``text`` with its backticked spans in ``code_style`` (and the backticks dropped)."""
     out = Text()

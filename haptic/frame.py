@@ -22,6 +22,7 @@ import typing
 from typing import Any, TypeVar, Union
 
 from firmware_iface import vehicle_messages as vm
+from haptic.passivity import SATURATION_SHOW_S
 
 T = TypeVar("T")
 
@@ -144,10 +145,33 @@ class Vehicle:
                                             vm.StateFlag.SETPOINTS_HELD)
 
 
+@dataclasses.dataclass(frozen=True)
+class Passivity:
+    """The impedance rendering's passivity observer and controller at the device port
+    (``haptic.passivity``): energy the device absorbs from the hand counts as positive; the
+    counts and the lowest balance run from when this rendering began (a mode switch begins a
+    new one)."""
+
+    mode: str | None = field("observe | control ([haptic] passivity)")
+    energy_j: float | None = field("J, the port's energy balance: absorbed beyond what the "
+                                   "continuous wall would (negative: the sampled wall created "
+                                   "energy)")
+    min_energy_j: float | None = field("J, the lowest balance")
+    damping_nspm: float | None = field("N s/m, the controller's damping this tick (0: not "
+                                       "acting)")
+    acted_ticks: int | None = field("ticks on which the controller added damping")
+    saturated_ticks: int | None = field("ticks on which it needed more than the device's "
+                                        "max_damping to work off a real deficit")
+    ticks: int | None = field("ticks observed")
+    saturated: bool | None = field("the controller hit max_damping within the last "
+                                   f"{SATURATION_SHOW_S:g} s: the wall is too stiff for this "
+                                   "device even with it")
+
+
 SETPOINT_FIELDS = ("v_ref", "v_star", "state", "modulated")
 """The frame's fields of the set point (the ``/setpoint`` channel)."""
 RENDER_FIELDS = ("command_mode", "handle_m", "proxy_m", "command", "force_n", "gain",
-                 "penetration_m", "modulation_status")
+                 "penetration_m", "modulation_status", "passivity")
 """The frame's fields of the rendering (the ``/device`` channel)."""
 
 
@@ -170,6 +194,8 @@ class TelemetryFrame:
     gain: float | None = field("engage gain, 0-1")
     penetration_m: float | None = field("m, how far the handle is beyond the E-DKB")
     modulation_status: str | None = field("the projection's status")
+    passivity: Passivity | None = field("the port's passivity observer and controller (None: "
+                                        "passivity off, or admittance rendering)")
     v_ref: Vec | None = field("m/s, the pilot's command, body frame")
     v_star: Vec | None = field("m/s, the modulated set point, body frame")
     modulated: bool | None = field("v* differs from v_ref")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 
 from ebsm.params import EbsmParams
-from firmware_iface.params import DeviceParams, DeviceSpec
+from firmware_iface.params import PRESETS, DeviceParams, DeviceSpec
 from firmware_iface.transports import can_bus_load, serial_budget_warning
 from haptic.params import HapticParams
-from haptic.passivity import CONTROL_BOUND_FRACTION, DAMPER_MARGIN
+from haptic.passivity import CHECK_FRACTION, MEASURED_CONTROL_NPM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,39 +32,65 @@ def colgate_bound_npm(spec: DeviceSpec, damping_nspm: float, rate_hz: float) -> 
     return max(0.0, 2.0 * (spec.physical_damping_nspm - abs(damping_nspm)) * rate_hz)
 
 
-def controlled_bound_npm(spec: DeviceSpec, rate_hz: float) -> float:
-    """N/m, the stiffest wall the passivity controller renders stably on ``spec`` at
-    ``rate_hz``: the Z-width bench's measured fraction of ``2 (b' + max_damping) / T``, Colgate's
-    bound with the controller's most damping added to the share ``b'`` of the device's damper
-    it counts on (``haptic.passivity.DAMPER_MARGIN``); wall damping B only raises it, as the
-    bench measures."""
-    counted = (1.0 - DAMPER_MARGIN) * spec.physical_damping_nspm
-    return CONTROL_BOUND_FRACTION * 2.0 * (counted + spec.max_damping_nspm) * rate_hz
+def measured_preset(spec: DeviceSpec) -> str | None:
+    """The preset whose dynamics ``spec`` has (physical and max damping, max force), so that
+    its measured Z-width applies; None for a device no bench run has measured."""
+    for name, preset in PRESETS.items():
+        if (preset.physical_damping_nspm, preset.max_damping_nspm, preset.max_force_n) == (
+                spec.physical_damping_nspm, spec.max_damping_nspm, spec.max_force_n):
+            return name
+    return None
+
+
+def controlled_bound_npm(spec: DeviceSpec, rate_hz: float) -> float | None:
+    """N/m, the stiffest wall the config check lets the passivity controller render on
+    ``spec`` at ``rate_hz``: ``CHECK_FRACTION`` of what the Z-width bench measured for its
+    preset, at the nearest measured rate at or above ``rate_hz`` scaled by the square of the
+    rate ratio (at or beyond 1 kHz, by the ratio): both conservative, since the measured bound
+    grows between linearly (damping-limited) and quadratically (mass-limited) with the rate.
+    None when the device's dynamics match no measured preset."""
+    name = measured_preset(spec)
+    if name is None:
+        return None
+    measured = MEASURED_CONTROL_NPM[name]
+    above = [r for r in sorted(measured) if r >= rate_hz]
+    if above:
+        rate0 = above[0]
+        bound = measured[rate0] * (rate_hz / rate0) ** 2
+    else:
+        rate0 = max(measured)
+        bound = measured[rate0] * rate_hz / rate0
+    return CHECK_FRACTION * bound
 
 
 def passivity_problem(haptic: HapticParams, spec: DeviceSpec) -> str | None:
     """Why the impedance wall of ``haptic`` may be unstable on ``spec``, naming the bound it
-    was checked against, or None: Colgate's condition with ``passivity`` off or observing,
-    the bound the Z-width bench measured with the controller on."""
+    was checked against, or None: with ``passivity = "control"`` the bound the Z-width bench
+    measured for the device's preset, else (or for a device not measured) Colgate's
+    condition."""
     k, b, rate = haptic.stiffness, haptic.damping, haptic.rate_hz
-    if haptic.passivity == "control":
-        bound = controlled_bound_npm(spec, rate)
-        if k <= bound:
+    controlled = controlled_bound_npm(spec, rate)
+    if haptic.passivity == "control" and controlled is not None:
+        if k <= controlled:
             return None
-        return (f"[haptic] stiffness {k:g} N/m is beyond the {bound:.0f} N/m that the "
-                f"passivity controller renders stably on this device at {rate:g} Hz (the bound "
-                f"haptic bench --only zwidth measured: {CONTROL_BOUND_FRACTION:g} x 2 "
-                f"({1.0 - DAMPER_MARGIN:g} b_device + max_damping) / T, b_device "
-                f"{spec.physical_damping_nspm:g} and max_damping {spec.max_damping_nspm:g} "
-                f"N s/m)")
+        return (f"[haptic] stiffness {k:g} N/m is beyond the {controlled:.0f} N/m that the "
+                f"passivity controller renders stably on the {measured_preset(spec)} device at "
+                f"{rate:g} Hz (the bound used: {CHECK_FRACTION:g} x what haptic bench --only "
+                f"zwidth measured)")
     margin = passivity_margin(spec, k, b, rate)
     if margin > 0:
         return None
+    if haptic.passivity == "control":
+        why = ("the bound used with passivity = 'control' on a device whose Z-width was not "
+               "measured (its damping matches no preset)")
+    elif controlled is None:
+        why = f"the bound used with passivity = {haptic.passivity!r}"
+    else:
+        why = (f"the bound used with passivity = {haptic.passivity!r}; passivity = \"control\" "
+               f"renders up to {controlled:.0f} N/m stably on this device")
     return (f"[haptic] stiffness {k:g} N/m and damping {b:g} N s/m break Colgate's passivity "
             f"condition b_device > K T/2 + |B| ({spec.physical_damping_nspm:g} <= "
-            f"{spec.physical_damping_nspm - margin:g} N s/m at {rate:g} Hz; the bound used with "
-            f"passivity = {haptic.passivity!r}); passivity = \"control\" renders up to "
-            f"{controlled_bound_npm(spec, rate):.0f} N/m stably")
+            f"{spec.physical_damping_nspm - margin:g} N s/m at {rate:g} Hz; {why})")
 
 
 def force_limit_n(haptic: HapticParams, spec: DeviceSpec) -> float:

@@ -32,6 +32,7 @@ from firmware_iface.realtime import (
 )
 from haptic.machine import MachineCheck, due, machine_check
 from haptic.params import HapticParams
+from haptic.passivity import PassivityCounts
 from haptic.render import RENDERERS, Gains, Rendered, Renderer
 from haptic.tunables import Refused, Tunables
 
@@ -107,10 +108,22 @@ class LoopCounters:
     max_penetration_m: float = 0.0
 
 
+class PassivityView(NamedTuple):
+    """The rendering's passivity observer as the view found it: its mode (``"observe"`` |
+    ``"control"``), a copy of its counts (J, N s/m, ticks) and whether the controller hit the
+    device's ``max_damping`` on a real deficit within ``haptic.passivity.SATURATION_SHOW_S``."""
+
+    mode: str
+    counts: PassivityCounts
+    saturated: bool
+
+
 class LoopView(NamedTuple):
     """What the loop last published, as one frozen record (:meth:`HapticLoop.view`): read
     from the loop's own thread (its slack), so it needs no lock; what the telemetry frame is
-    made of. ``scan_stamp_s`` is when the newest boundary arrived (None before any)."""
+    made of. ``scan_stamp_s`` is when the newest boundary arrived (None before any);
+    ``passivity`` is None when the renderer has no observer (admittance, or ``[haptic]
+    passivity = "off"``)."""
 
     setpoint: Setpoint | None
     state: LoopState
@@ -128,6 +141,7 @@ class LoopView(NamedTuple):
     device_health: DeviceHealth
     device_state: DeviceState | None
     scan_stamp_s: float | None
+    passivity: PassivityView | None
 
 
 class HapticLoop:
@@ -324,7 +338,8 @@ class HapticLoop:
     # -- end of the real-time section: what follows runs in the slack or on other threads.
 
     def view(self) -> LoopView:
-        """The loop as it stands, frozen (counters and device health copied)."""
+        """The loop as it stands, frozen (counters, device health and the passivity counts
+        copied)."""
         latest = self.mailbox.latest()
         sp = self.setpoint
         device = self.device
@@ -334,7 +349,19 @@ class HapticLoop:
             dataclasses.replace(self.counters), self.stats.recent_rate_hz(),
             self.stats.recent_lateness_us(), self.stats.overruns, device.ok,
             dataclasses.replace(device.health), device.state,
-            None if latest is None else latest[1])
+            None if latest is None else latest[1], self._passivity_view())
+
+    def _passivity_view(self) -> PassivityView | None:
+        """The renderer's passivity observer, copied (None when it has none: only the
+        god-object renderer carries one, and only with ``passivity`` on); saturated only
+        while the wall is rendered (not under an e-stop or a fault, which stop the
+        observer's clock)."""
+        obs = self.renderer.passivity
+        if obs is None:
+            return None
+        rendering = self.state in (LoopState.OK, LoopState.STALE_SCAN)
+        return PassivityView(obs.mode, dataclasses.replace(obs.counts),
+                             rendering and obs.saturated_recently())
 
     @property
     def degraded(self) -> bool:

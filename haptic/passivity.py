@@ -18,10 +18,10 @@ booked.
 
 The controller adds, in contact only, the damping ``alpha = -E / (|v|^2 T)`` along the
 velocity estimate ``v = dx / T`` that dissipates a negative balance within one tick, at most
-the device's ``max_damping``. It acts on a second balance that counts only half the damper
-(``DAMPER_MARGIN``), so that what it leaves is strictly dissipative. Both balances restart at
-0 at each new contact and keep at most ``CREDIT_CAP_J`` of credit, so a long, well-damped
-contact cannot mask a new burst.
+the device's ``max_damping`` and at most ``K T`` (see :meth:`PortObserver.step`). It acts on
+a second balance that counts only half the damper (``DAMPER_MARGIN``), so that what it leaves
+is strictly dissipative. Both balances restart at 0 at each new contact and keep at most
+``CREDIT_CAP_J`` of credit, so a long, well-damped contact cannot mask a new burst.
 
 Real-time section: :meth:`PortObserver.step` runs inside the tick, once, on plain floats;
 nothing here allocates beyond its one tuple.
@@ -47,11 +47,19 @@ CREDIT_CAP_J = 1e-5
 create at most this much before the controller acts; on a 3000 N/m wall that is an oscillation
 of 0.08 mm (``sqrt(2 E / K)``)."""
 
-CONTROL_BOUND_FRACTION = 0.9
-"""The stiffest wall the controller rendered stably in ``haptic bench --only zwidth`` (Touch
-preset, B = 0, 1 kHz and 500 Hz), as a fraction of ``2 (b_device + max_damping) / T``, the
-bound of a wall given the controller's most damping all the time; the config check warns
-beyond it (``haptic.limits.controlled_bound_npm``)."""
+MEASURED_CONTROL_NPM: dict[str, dict[float, float]] = {
+    "touch": {1000.0: 4861.0, 500.0: 2484.0},
+    "falcon": {1000.0: 15657.0, 500.0: 9310.0},
+    "omega": {1000.0: 17722.0, 500.0: 9663.0},
+    "sim": {1000.0: 17563.0, 500.0: 13839.0},
+}
+"""N/m, the stiffest wall (B = 0) each device preset rendered stably with the controller, per
+loop rate, as ``haptic bench --only zwidth`` measured it (its ``presets`` section, which also
+reports any drift from these figures). Colgate's bound for the same presets: 1000, 4000, 6000
+and 10000 N/m at 1 kHz."""
+
+CHECK_FRACTION = 0.9
+"""The config check warns beyond this fraction of the measured bound."""
 
 SATURATED_J = 1e-4
 """J: a tick counts as saturated when the controller needed more than ``max_damping`` while the
@@ -111,13 +119,16 @@ class PortObserver:
         self.counts.damping_nspm = 0.0
 
     def step(self, position_m: Vec3, ideal_n: Vec3, contact: bool, command_n: Vec3,
-             engaged: bool, limit_n: float) -> Vec3:
+             engaged: bool, limit_n: float, stiffness_npm: float) -> Vec3:
         """One tick: book the hold interval that ended with the handle at ``position_m`` (m),
         where the continuous rendering asks for ``ideal_n`` (N), then give the force to send
         (N): the rendering's ``command_n`` plus, in ``"control"`` and in contact, the damping
-        ``alpha`` (at most ``max_damping``) that works off a negative balance, the sum within
-        ``limit_n``. The force sent is held as the next interval's (zero while not
-        ``engaged``: the motors are off)."""
+        ``alpha`` that works off a negative balance, the sum within ``limit_n``. ``alpha`` is at
+        most ``max_damping`` and at most ``K T`` for the wall's ``stiffness_npm`` (twice what
+        a held spring needs, ``K T / 2``): near a velocity reversal the formula asks for far
+        more, on a velocity one tick stale, and a damper that large on a stale velocity
+        creates energy itself (Colgate's ``|B|``). The force sent is held as the next
+        interval's (zero while not ``engaged``: the motors are off)."""
         c = self.counts
         c.ticks += 1
         x0 = self._x
@@ -154,8 +165,11 @@ class PortObserver:
         alpha = 0.0
         if self.controls and contact and m < 0.0 and dd > 0.0:
             alpha = -m * self.dt_s / dd
-            if alpha > self.max_damping_nspm:
-                alpha = self.max_damping_nspm
+            cap = stiffness_npm * self.dt_s
+            if cap > self.max_damping_nspm:
+                cap = self.max_damping_nspm
+            if alpha > cap:
+                alpha = cap
                 if m < -SATURATED_J:
                     c.saturated_ticks += 1
                     c.last_saturated_tick = c.ticks

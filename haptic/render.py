@@ -71,6 +71,8 @@ class Renderer(ABC):
         self.dt_s = 1.0 / haptic.rate_hz
         self.engage = Engage(haptic.engage_ramp_s)
         self.hint: tuple[int, ...] = ()
+        self.passivity: PortObserver | None = None
+        """The port's passivity observer and controller (impedance with ``passivity`` on)."""
 
     @abstractmethod
     def reset(self, handle_m: Vec3) -> None:
@@ -167,12 +169,14 @@ class GodObjectRenderer(Renderer):
     The proxy is ``p = P_R(xi)``, on the boundary surface for both shapes (at most three
     active planes in 3-D for halfspace; the exact projection of a convex region cannot pop
     through). The force ``K (p - xi) - B v_n`` damps only along the surface normal and only in
-    contact, plus the centering spring; it is clamped by scaling to the force limit and
-    slew-limited beyond what the handle's own motion explains (``(K + K_c) |dxi| + B |dv|``
-    per tick), so that a scan update never jolts the hand while the wall follows the hand
-    without lag: a lagging spring creates energy, and a stiff wall entered fast would throw
-    the hand out (docs/method.md). With ``[haptic] passivity`` on,
-    a :class:`~haptic.passivity.PortObserver` books the energy at the device port and (in
+    contact (beyond ``proxy_epsilon``), plus the centering spring; the spring itself has no
+    dead zone, since a force that jumps by ``K proxy_epsilon`` at contact, sampled, creates
+    energy at every crossing (a 9500 N/m wall chattered on it). The force is clamped by
+    scaling to the force limit and slew-limited beyond what the handle's own motion explains
+    (``(K + K_c) |dxi| + B |dv|`` per tick), so that a scan update never jolts the hand while
+    the wall follows the hand without lag: a lagging spring creates energy, and a stiff wall
+    entered fast would throw the hand out (docs/method.md). With ``[haptic] passivity`` on, a
+    :class:`~haptic.passivity.PortObserver` books the energy at the device port and (in
     ``"control"``) adds its dissipating damping after the slew limit, within the force limit.
     """
 
@@ -183,9 +187,8 @@ class GodObjectRenderer(Renderer):
         self.force: Vec3 = ZERO
         self.command: Vec3 = ZERO
         self.limit_n = force_limit_n(haptic, spec)
-        self.passivity = (None if haptic.passivity == "off"
-                          else PortObserver(haptic.passivity, spec, haptic.rate_hz))
-        """The port's observer and controller (None with ``passivity = "off"``)."""
+        if haptic.passivity != "off":
+            self.passivity = PortObserver(haptic.passivity, spec, haptic.rate_hz)
 
     def reset(self, handle_m: Vec3) -> None:
         self.previous = handle_m
@@ -209,12 +212,11 @@ class GodObjectRenderer(Renderer):
         proxy = scale(setpoint, gains.k_s)
         d = sub(proxy, xi)
         depth = norm(d)
-        force = scale(xi, -p.centering)
+        force = add(scale(xi, -p.centering), scale(d, gains.stiffness))
         contact = depth > p.proxy_epsilon
         if contact:
             n = scale(d, -1.0 / depth)
-            force = add(force, sub(scale(d, gains.stiffness),
-                                   scale(n, gains.damping * dot(vel, n))))
+            force = sub(force, scale(n, gains.damping * dot(vel, n)))
         else:
             proxy = xi
             depth = 0.0
@@ -229,17 +231,21 @@ class GodObjectRenderer(Renderer):
         self.force = clamp_norm(slew(self.force, target, p.force_slew * dt + follow), limit)
         command = self.force
         if self.passivity is not None:
-            command = self.passive(command, xi, target, contact)
+            command = self.passive(command, xi, target, contact, gains.stiffness)
         self.command = command
         mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
         return Rendered(mode, command, setpoint, v_ref, xi, proxy, command, depth, gain, mod)
 
-    def passive(self, command: Vec3, xi: Vec3, ideal: Vec3, contact: bool) -> Vec3:
+    def passive(self, command: Vec3, xi: Vec3, ideal: Vec3, contact: bool,
+                stiffness_npm: float) -> Vec3:
         """The tick's force command after the port's observer has booked the last interval
         against ``ideal``, the force the continuous rendering asks for now (before the slew
         limit), and, in ``"control"``, added its damping."""
-        return self.passivity.step(xi, ideal, contact, command,  # type: ignore[union-attr]
-                                   self.engage.gain > 0.0, self.limit_n)
+        obs = self.passivity
+        if obs is None:
+            return command
+        return obs.step(xi, ideal, contact, command, self.engage.gain > 0.0, self.limit_n,
+                        stiffness_npm)
 
 
 RENDERERS: dict[str, type[Renderer]] = {"admittance": AdmittanceRenderer,

@@ -7,7 +7,9 @@ display bearings, what the console draws and the recorder keeps of each boundary
 
 Costs on the 2-core development machine (Python 3.11, numpy 2.4, median / p99 of 2000 calls):
 ``snapshot`` of a running loop with a link and a vehicle view 24 / 47 us (the link's latency
-percentiles are refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are);
+percentiles are refreshed at most every ``LATENCY_REFRESH_S``, ~0.5 ms when they are). The
+impedance rendering's passivity counts add about a sixth (an impedance loop without a link,
+on a slower machine: 91 against 78 us median with ``passivity = "off"``).
 ``boundary_outline`` with 72 bearings of a 1081-beam 270-degree scan (1082 rows) 116 / 228 us
 (halfspace), 14 / 29 us (radial). A Python thread doing this beside the loop competes for the
 GIL (a 20 Hz thread raised the loop's period error p99 from 3-16 us to 80-560 us), so the
@@ -158,6 +160,18 @@ def _rendered(r: Rendered | None) -> dict[str, Any]:
             "energies": frame.Energies(num(m.e_p), num(m.e_k_hat), num(m.e_d))}
 
 
+def _passivity(v: LoopView) -> frame.Passivity | None:
+    """The rendering's passivity observer and controller (None when it has none)."""
+    p = v.passivity
+    if p is None:
+        return None
+    c = p.counts
+    return frame.Passivity(
+        mode=p.mode, energy_j=num(c.energy_j), min_energy_j=num(c.min_energy_j),
+        damping_nspm=num(c.damping_nspm), acted_ticks=int(c.acted_ticks),
+        saturated_ticks=int(c.saturated_ticks), ticks=int(c.ticks), saturated=bool(p.saturated))
+
+
 def _device(v: LoopView) -> frame.DeviceHealth:
     h, raw = v.device_health, v.device_state
     return frame.DeviceHealth(
@@ -190,7 +204,7 @@ def telemetry_frame(loop: HapticLoop, link: LinkLike | None = None,
         loop=frame.LoopHealth(num(v.rate_hz), num(v.lateness_us[0]), num(v.lateness_us[1]),
                               int(v.overruns), int(c.ticks), int(c.stale_ticks),
                               int(c.exceptions)),
-        device=_device(v),
+        device=_device(v), passivity=_passivity(v),
         link=None if link is None else link_health(link),
         vehicle=None if link is None and view is None else vehicle(view, link, t),
         **_rendered(v.rendered))

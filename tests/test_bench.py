@@ -222,3 +222,24 @@ def test_guard_structure_through_the_whole_system() -> None:
         assert isinstance(run["within_tolerance"], bool) and isinstance(run["above_bound"], bool)
     assert 0.0 < scene["lemma2_bound_m"] < scene["offline_m"]
     assert isinstance(g["all_within_tolerance"], bool)
+
+
+def test_zwidth_finds_colgates_bound_off_and_more_with_the_controller() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["zwidth"], tiny=True))["zwidth"]
+    per = r["1000_hz"]
+    assert per["colgate_npm"] == pytest.approx(1000.0)
+    off, control = per["off"][0], per["control"][0]
+    assert off["max_stable_x"] == pytest.approx(math.sqrt(0.5))  # stable below the bound
+    assert off["unstable_from_x"] == pytest.approx(math.sqrt(2.0))  # and not above it
+    assert control["max_stable_x"] == pytest.approx(math.sqrt(2.0))
+    assert control["unstable_from_x"] is None and control["transparency"] >= 0.9
+    assert control["pc_acted_ticks"] > 0 and off["pc_acted_ticks"] == 0
+    assert per["admittance"]["generates"] is False
+    assert r["sign"].startswith("energy absorbed by the device counts as positive")
+
+
+def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
+    r = strict_json(run_benchmarks(quick=True, only=["tick_us"], tiny=True))["tick_us"]
+    po = r["passivity"]
+    assert po["acted"] > 0 and 0.0 < po["p50"] < r["impedance"]["p50"]
+    assert set(r["impedance_passivity_off"]) == {"p50", "p99"}

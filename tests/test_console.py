@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from haptic.console import ConsoleApp, HelpScreen
+from haptic.console import PASSIVITY_LEGEND, WALL_TOO_STIFF, ConsoleApp, HelpScreen
 from haptic.console_link import ConsoleClient
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys and signals as on Linux")
@@ -232,8 +232,19 @@ def test_mode_key_switches_the_rendering(sim: ConsoleClient) -> None:
         await until(pilot, "impedance rendering", lambda: shown(app)["mode"] == "impedance"
                      and shown(app)["command_mode"] == "force")
         assert "mode impedance" in panel(app, "#render")
+        # the impedance rendering's passivity controller (the default) on the panel, with its
+        # key; a wall within the sim joystick's reach never saturates it
+        await until(pilot, "the passivity shown", lambda: "passivity control" in panel(
+            app, "#render"))
+        passivity = shown(app)["passivity"]
+        assert passivity["mode"] == "control" and passivity["saturated"] is False
+        render = panel(app, "#render")
+        assert PASSIVITY_LEGEND in render and "α " in render and " N s/m  acted " in render
+        assert WALL_TOO_STIFF not in panel(app, "#state")
         await pilot.press("m")
         await until(pilot, "admittance again", lambda: shown(app)["command_mode"] == "position")
+        await until(pilot, "the passivity gone", lambda: shown(app)["passivity"] is None
+                     and "passivity" not in panel(app, "#render"))
 
     pilot(sim, test)
 

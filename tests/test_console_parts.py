@@ -18,6 +18,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -37,7 +38,17 @@ from firmware_iface.params import DeviceParams
 from firmware_iface.transports import device_from_params
 from haptic import console_link, frame
 from haptic.config import Config, defaults
-from haptic.console import BANNERS, HELP_WIDTH, WAITING_TO_ENGAGE, ConsoleApp, banner, help_text
+from haptic.console import (
+    BANNERS,
+    HELP_WIDTH,
+    PASSIVITY_LEGEND,
+    WAITING_TO_ENGAGE,
+    WALL_TOO_STIFF,
+    ConsoleApp,
+    banner,
+    help_text,
+    passivity_text,
+)
 from haptic.console_draw import (
     SCAN_MARKS,
     WORKSPACE_MARKS,
@@ -50,12 +61,15 @@ from haptic.console_draw import (
     workspace_panel,
     workspace_view,
 )
-from haptic.console_keys import KEY_NAMES, KEYS, bindings, help_lines, markdown_table
+from haptic.console_keys import KEY_NAMES, KEYS, bindings, help_lines, key_for, markdown_table
 from haptic.console_link import PROTOCOL_VERSION, ConsoleServer, decode_line
 from haptic.frame import ConsoleTelemetry, from_message
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
+from haptic.params import HapticParams
+from haptic.passivity import SATURATED_J, SATURATION_SHOW_S
 from haptic.session import MasterSession
-from sim_device.emulator import LockstepJoystick
+from haptic.telemetry import snapshot
+from sim_device.emulator import LockstepJoystick, lockstep_rig
 from sim_device.hand import ForceScript, SteeredHand, TargetHand
 
 DT = 1e-3
@@ -706,6 +720,12 @@ def test_help_text_lists_every_binding_key_and_row() -> None:
     assert "param_ramp_s" in plain and "bold" in {str(s.style) for s in text.spans}
 
 
+def test_key_for_names_the_key_of_an_action() -> None:
+    assert key_for("tune('stiffness', -1)") == "s"
+    assert key_for("quit_console") == "q" and key_for("help") == "?"
+    assert "(s, or [haptic] stiffness)" in WALL_TOO_STIFF
+
+
 def test_markdown_table_has_one_row_per_key_row_with_code_keys() -> None:
     rows = markdown_table().splitlines()
     assert rows[:2] == ["| key | does |", "|---|---|"]
@@ -1258,3 +1278,184 @@ def test_the_banner_says_what_the_autopilot_does_not_send_and_the_fix(
     quiet = banner(typed({"snapshot": {"t": 0.0, "state": "ok", "gain": 1.0,
                                        "vehicle": {"autopilot": autopilot}}}))
     assert "AUTOPILOT" not in quiet.plain
+
+
+# --- haptic.console: the passivity observer and controller -----------------------------
+
+SATURATING = {"mode": "control", "energy_j": -2.5e-4, "min_energy_j": -8.3e-2,
+              "damping_nspm": 2.0, "acted_ticks": 1532, "saturated_ticks": 1428, "ticks": 3000,
+              "saturated": True}
+"""A passivity frame of a wall too stiff for the device (as a Touch at 8000 N/m reports)."""
+
+
+def impedance(passivity: dict | None, **snap: object) -> ConsoleTelemetry:
+    """A console message of an impedance rendering with ``passivity`` (None: off)."""
+    return typed({"snapshot": {"t": 0.0, "state": "ok", "gain": 1.0, "mode": "impedance",
+                               "passivity": passivity} | snap})
+
+
+def spans_over(text: Text, needle: str) -> set[str]:
+    """The styles of the spans of ``text`` that cover the start of ``needle``."""
+    start = text.plain.find(needle)
+    assert start >= 0, f"{needle!r} not in {text.plain!r}"
+    return {str(s.style) for s in text.spans if s.start <= start < s.end}
+
+
+@pytest.mark.parametrize("saturated", [True, False, None])
+def test_the_banner_says_the_wall_is_too_stiff_exactly_while_the_controller_saturates(
+        saturated: bool | None) -> None:
+    text = banner(impedance(SATURATING | {"saturated": saturated}))
+    assert (WALL_TOO_STIFF in text.plain) is bool(saturated)
+    assert text.plain.startswith("OK")
+    if saturated:
+        assert spans_over(text, "WALL TOO STIFF") == {"bold red"}
+    assert WALL_TOO_STIFF not in banner(impedance(None)).plain  # passivity off
+    assert WALL_TOO_STIFF not in banner(typed({"snapshot": {"t": 0.0, "state": "ok",
+                                                            "mode": "admittance"}})).plain
+
+
+def test_the_rendering_panel_shows_the_balance_the_damping_how_often_it_acted_and_a_key(
+) -> None:
+    snap = impedance(SATURATING).snapshot
+    assert snap is not None
+    text = passivity_text(snap)
+    lines = text.plain.split("\n")
+    assert lines[:3] == ["passivity control  E -0.250 mJ (min -83.000)",
+                         "α 2.00 N s/m  acted 51.1 %  saturated 1428", PASSIVITY_LEGEND]
+    assert "E: port energy balance, absorbed +" in PASSIVITY_LEGEND
+    assert "α: passivity damping" in PASSIVITY_LEGEND
+    assert "bold red" in spans_over(text, "α 2.00")  # red while saturated
+    assert spans_over(text, PASSIVITY_LEGEND) == {"dim"}
+    calm = impedance(SATURATING | {"saturated": False, "energy_j": 1e-5}).snapshot
+    assert calm is not None
+    calm_text = passivity_text(calm)
+    assert "E +0.010 mJ" in calm_text.plain and not spans_over(calm_text, "α 2.00")
+    blank = impedance({"mode": "observe", "ticks": 0}).snapshot
+    assert blank is not None
+    assert passivity_text(blank).plain.split("\n")[:2] == [
+        "passivity observe  E — mJ (min —)", "α — N s/m  acted — %  saturated —"]
+    off = impedance(None).snapshot
+    assert off is not None and passivity_text(off).plain == "passivity off\n"
+    admittance = typed({"snapshot": {"t": 0.0, "mode": "admittance"}}).snapshot
+    assert admittance is not None and passivity_text(admittance).plain == ""
+
+
+def test_the_rendering_panel_holds_the_passivity_lines() -> None:
+    class Client:
+        hello: ClassVar[dict] = {"dims": 2}
+
+    app = ConsoleApp(Client())  # type: ignore[arg-type]
+    snap = impedance(SATURATING, handle_m=[0.01, 0.0, 0.0], force_n=[3.3, 0.0, 0.0]).snapshot
+    assert snap is not None
+    plain = app.render_text(snap).plain
+    assert passivity_text(snap).plain in plain
+    assert plain.index("force 3.30 N") < plain.index("passivity control") < plain.index(
+        "handle [")
+
+
+TOUCH_PRESS_N = 2.0
+TOUCH_PRESS_S = (0.3, 0.8)
+"""The hand presses the Touch's handle into the wall with 2 N from 0.3 s (hands off before,
+so forces engage) to 0.8 s, then lets go."""
+
+
+def touch_wall_polls(scene: Boundary, stiffness: float, passivity: str = "control",
+                     ticks: int = 3000, every: int = 50) -> tuple[HapticLoop, list]:
+    """A real loop on a lockstep Touch (3.3 N, max_damping 2 N s/m, 0.5 N s/m of its own)
+    rendering ``scene``'s wall ahead at ``stiffness`` N/m with no wall damping or centering,
+    pressed as :data:`TOUCH_PRESS_S` says; the loop and the console's message (typed) every
+    ``every`` ticks (1 ms each)."""
+    start, end = TOUCH_PRESS_S
+    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [start, TOUCH_PRESS_N, 0.0, 0.0],
+                        [end, 0.0, 0.0, 0.0]])
+    now = [0.0]
+    joystick, device = lockstep_rig(_channel(), DeviceParams(preset="touch", kind="impedance"),
+                                    lambda: now[0], hand=hand)
+    try:
+        params = HapticParams(mode="impedance", stiffness=stiffness, damping=0.0, centering=0.0,
+                              passivity=passivity, engage_ramp_s=0.05)
+        mailbox = BoundaryMailbox()
+        loop = HapticLoop(params, defaults().ebsm, device, mailbox, dims=2,
+                          clock=lambda: now[0])
+        polls = []
+        for k in range(1, ticks + 1):
+            now[0] += DT
+            mailbox.publish(scene, now[0])
+            joystick.tick(DT)
+            loop.tick(now[0])
+            if k % every == 0:
+                polls.append(typed({"snapshot": snapshot(loop)}))
+        return loop, polls
+    finally:
+        device.close()
+        joystick.close()
+
+
+def test_a_wall_too_stiff_for_the_touch_saturates_the_controller_and_the_banner_says_so(
+        scene: Boundary) -> None:
+    """8000 N/m on a Touch (Colgate's bound 1000 N/m): the controller runs out of damping
+    once the hand presses; the frame says saturated while a saturated tick is less than
+    ``SATURATION_SHOW_S`` old, and the banner shows exactly while the frame says so."""
+    every = 50
+    loop, polls = touch_wall_polls(scene, 8000.0, every=every)
+    snaps = [p.snapshot for p in polls]
+    rises = [b.t for a, b in itertools.pairwise(snaps)
+             if b.passivity.saturated_ticks > a.passivity.saturated_ticks]
+    start, end = TOUCH_PRESS_S
+    assert rises and start < rises[0] < end  # saturated once pressing, not before
+    for p, snap in zip(polls, snaps, strict=True):
+        now = snap.passivity.saturated
+        assert snap.state == "ok"
+        assert (WALL_TOO_STIFF in banner(p).plain) is now
+        assert ("bold red" in spans_over(passivity_text(snap), "α ")) is now
+        seen = [t for t in rises if t <= snap.t]
+        if seen and seen[-1] == snap.t:
+            assert now, snap.t  # a saturated tick since the last poll
+        if not seen or snap.t - seen[-1] > SATURATION_SHOW_S + every * DT:
+            assert not now, snap.t  # none within the last second
+    assert not snaps[-1].passivity.saturated  # the hand let go, the handle came to rest
+    counts = snaps[-1].passivity
+    assert counts.mode == "control" and counts.saturated_ticks > 0
+    assert counts.acted_ticks >= counts.saturated_ticks
+    assert counts.min_energy_j < -SATURATED_J
+    assert counts.ticks == loop.counters.ticks
+    view = loop.view().passivity  # a copy of the observer's counts, not the live record
+    assert view is not None and view.mode == "control"
+    obs = loop.renderer.passivity
+    assert view.counts == obs.counts and view.counts is not obs.counts
+
+
+@pytest.mark.parametrize(("stiffness", "passivity"), [(400.0, "control"), (8000.0, "observe")])
+def test_a_stable_wall_or_an_observer_alone_never_shows_the_banner(
+        scene: Boundary, stiffness: float, passivity: str) -> None:
+    """Under Colgate's bound the controller never acts; observing only, it never damps (so it
+    cannot saturate) but still books the energy the too-stiff wall creates."""
+    _loop, polls = touch_wall_polls(scene, stiffness, passivity)
+    for p in polls:
+        assert p.snapshot.passivity.mode == passivity
+        assert not p.snapshot.passivity.saturated
+        assert WALL_TOO_STIFF not in banner(p).plain
+    last = polls[-1].snapshot.passivity
+    assert last.acted_ticks == 0 and last.saturated_ticks == 0 and last.damping_nspm == 0.0
+    if stiffness > 1000.0:
+        assert last.min_energy_j < -SATURATED_J
+
+
+def test_without_passivity_the_frame_carries_none_and_the_panel_says_off(
+        scene: Boundary) -> None:
+    _loop, polls = touch_wall_polls(scene, 400.0, "off", ticks=200)
+    assert all(p.snapshot.passivity is None for p in polls)
+    assert passivity_text(polls[-1].snapshot).plain == "passivity off\n"
+
+
+def test_admittance_has_no_observer_and_impedance_its_default_controller(
+        console: Console) -> None:
+    console.ticks(50)
+    assert console.loop.view().passivity is None
+    assert snapshot(console.loop)["passivity"] is None
+    console.received()
+    assert console.command({"cmd": "mode"})["ok"] and console.loop.mode == "impedance"
+    console.ticks(50)
+    passivity = snapshot(console.loop)["passivity"]
+    assert passivity["mode"] == console.cfg.haptic.passivity == "control"
+    assert passivity["ticks"] > 0 and passivity["saturated"] is False

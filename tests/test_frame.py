@@ -22,8 +22,8 @@ from haptic.recorder import SCHEMAS
 from haptic.telemetry import boundary_outline, scan_points, side_outline, vehicle
 
 PARTS = (frame.TelemetryFrame, frame.Gains, frame.Energies, frame.LoopHealth,
-         frame.DeviceHealth, frame.LinkHealth, frame.Vehicle, frame.Outline, frame.Nearest,
-         frame.SideOutline, frame.ScanPoints)
+         frame.DeviceHealth, frame.LinkHealth, frame.Vehicle, frame.Passivity, frame.Outline,
+         frame.Nearest, frame.SideOutline, frame.ScanPoints)
 
 
 @pytest.mark.parametrize("cls", PARTS, ids=lambda c: c.__name__)
@@ -52,6 +52,44 @@ def test_a_message_keeps_the_declared_order_and_nests() -> None:
     assert list(msg) == [f.name for f in dataclasses.fields(frame.TelemetryFrame)]
     assert msg["gains"] == {"k_s": 0.1, "stiffness": 1000.0, "damping": 2.0}
     assert msg["link"] is None
+
+
+PASSIVITY = frame.Passivity(mode="control", energy_j=-2.5e-4, min_energy_j=-8.3e-2,
+                            damping_nspm=2.0, acted_ticks=1532, saturated_ticks=1428,
+                            ticks=3000, saturated=True)
+
+
+def test_the_passivity_round_trips_through_its_message() -> None:
+    snap = frame.TelemetryFrame(t=1.0, mode="impedance", passivity=PASSIVITY)
+    msg = frame.as_message(snap)
+    assert msg["passivity"] == {"mode": "control", "energy_j": -2.5e-4, "min_energy_j": -8.3e-2,
+                                "damping_nspm": 2.0, "acted_ticks": 1532,
+                                "saturated_ticks": 1428, "ticks": 3000, "saturated": True}
+    assert list(msg["passivity"]) == [f.name for f in dataclasses.fields(frame.Passivity)]
+    back = frame.from_message(frame.TelemetryFrame, msg)
+    assert back == snap and isinstance(back.passivity, frame.Passivity)
+    bare = frame.from_message(frame.TelemetryFrame, frame.as_message(frame.TelemetryFrame(t=1.0)))
+    assert bare is not None and bare.passivity is None  # passivity off, or admittance
+
+
+def test_the_device_channel_carries_the_passivity_with_its_schema() -> None:
+    assert "passivity" in frame.RENDER_FIELDS
+    device = SCHEMAS["/device"]["properties"]
+    telemetry = SCHEMAS["/telemetry"]["properties"]
+    assert device["passivity"] == telemetry["passivity"]
+    docs = {f.name: f.metadata["doc"] for f in dataclasses.fields(frame.TelemetryFrame)}
+    assert device["passivity"] == frame.json_schema(frame.Passivity) | {
+        "description": docs["passivity"]}
+    props = device["passivity"]["properties"]
+    assert {k: v["type"] for k, v in props.items()} == {
+        "mode": "string", "energy_j": "number", "min_energy_j": "number",
+        "damping_nspm": "number", "acted_ticks": "integer", "saturated_ticks": "integer",
+        "ticks": "integer", "saturated": "boolean"}
+    assert props["energy_j"]["description"].startswith("J, ")
+    assert props["damping_nspm"]["description"].startswith("N s/m, ")
+    msg = frame.as_message(frame.TelemetryFrame(t=1.0, passivity=PASSIVITY))
+    _conforms({"t": 1.0, "mode": "impedance"} | {k: msg[k] for k in frame.RENDER_FIELDS}
+              | {"health": None}, SCHEMAS["/device"])
 
 
 def test_the_vehicles_state_fields_name_real_attributes_of_the_state_message() -> None:

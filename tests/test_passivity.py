@@ -8,9 +8,9 @@ double's true mechanics measured.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,7 +27,7 @@ from haptic.limits import (
     passivity_margin,
 )
 from haptic.params import HapticParams
-from haptic.passivity import CREDIT_CAP_J, PortObserver
+from haptic.passivity import CREDIT_CAP_J, MEASURED_CONTROL_NPM, PortObserver
 from sim_device.joystick import zoh_coefficients
 
 TOUCH = PRESETS["touch"]
@@ -148,11 +148,11 @@ def test_the_controller_never_acts_in_free_space() -> None:
 def test_a_new_contact_starts_a_fresh_balance_and_credit_is_capped() -> None:
     obs = PortObserver("control", TOUCH, 1000.0)
     zero = (0.0, 0.0, 0.0)
-    obs.step(zero, zero, False, zero, True, 3.3)
+    obs.step(zero, zero, False, zero, True, 3.3, 1000.0)
     for k in range(1, 200):  # a steady move: the damper's credit piles up, capped
-        obs.step((1e-4 * k, 0.0, 0.0), zero, False, zero, True, 3.3)
+        obs.step((1e-4 * k, 0.0, 0.0), zero, False, zero, True, 3.3, 1000.0)
     assert obs.counts.energy_j == CREDIT_CAP_J
-    obs.step((0.0201, 0.0, 0.0), (-0.1, 0.0, 0.0), True, zero, True, 3.3)
+    obs.step((0.0201, 0.0, 0.0), (-0.1, 0.0, 0.0), True, zero, True, 3.3, 1000.0)
     assert obs.counts.energy_j == 0.0
 
 
@@ -162,11 +162,11 @@ def test_the_balance_of_a_held_spring_is_colgates_condition_tick_by_tick() -> No
     k, rate = 3000.0, 1000.0
     obs = PortObserver("observe", TOUCH, rate)
     xs = [1e-4 * (1.0 + math.sin(0.05 * i)) for i in range(100)]
-    obs.step((xs[0], 0.0, 0.0), (-k * xs[0], 0.0, 0.0), True, (-k * xs[0], 0.0, 0.0), True, 9.0)
+    obs.step((xs[0], 0.0, 0.0), (-k * xs[0], 0.0, 0.0), True, (-k * xs[0], 0.0, 0.0), True, 9.0, k)
     expected = 0.0
     for x0, x1 in itertools.pairwise(xs):
         f = (-k * x1, 0.0, 0.0)
-        obs.step((x1, 0.0, 0.0), f, True, f, True, 9.0)
+        obs.step((x1, 0.0, 0.0), f, True, f, True, 9.0, k)
         expected = min(CREDIT_CAP_J, expected + (TOUCH.physical_damping_nspm * rate - k / 2)
                        * (x1 - x0) ** 2)
     assert obs.counts.energy_j == pytest.approx(expected, rel=1e-9)
@@ -181,14 +181,15 @@ def _impedance(**haptic: object) -> HapticParams:
 
 
 def test_the_check_warns_at_colgates_bound_off_and_at_the_measured_bound_with_control() -> None:
-    spec = dataclasses.replace(TOUCH, max_stiffness_npm=10_000.0)
+    spec = DeviceParams(preset="touch", max_stiffness=10_000.0).spec  # a stiffer linkage
     ebsm = EbsmParams(v_max=0.3)
     k = 2000.0
     off = check_limits(_impedance(stiffness=k, damping=0.0, passivity="off", k_s=0.1), ebsm, spec)
-    assert any("Colgate" in w and "'off'" in w for w in off.warnings)
+    assert any("Colgate" in w and "'off'" in w and "control" in w for w in off.warnings)
     on = check_limits(_impedance(stiffness=k, damping=0.0, k_s=0.1), ebsm, spec)
     assert not on.warnings and not on.errors
     bound = controlled_bound_npm(spec, 1000.0)
+    assert bound == pytest.approx(0.9 * MEASURED_CONTROL_NPM["touch"][1000.0])
     beyond = check_limits(_impedance(stiffness=1.05 * bound, damping=0.0, k_s=0.1), ebsm, spec)
     assert any("passivity controller" in w and "zwidth" in w for w in beyond.warnings)
     strict = check_limits(_impedance(stiffness=1.05 * bound, damping=0.0, k_s=0.1,
@@ -196,10 +197,43 @@ def test_the_check_warns_at_colgates_bound_off_and_at_the_measured_bound_with_co
     assert any("passivity controller" in e for e in strict.errors)
 
 
-@pytest.mark.parametrize("rate_hz", RATES)
-def test_what_the_check_allows_with_control_is_stable_in_the_bench(rate_hz: float) -> None:
-    bound = controlled_bound_npm(TOUCH, rate_hz)
-    t = Trial("touch", rate_hz, "control", bound, 0.0)
-    tap, hit = press_and_tap(t), impact(t)
-    assert tap.stable and tap.transparency >= 0.9
-    assert hit.stable
+def test_a_device_no_bench_measured_keeps_colgates_bound_with_control() -> None:
+    spec = DeviceParams(preset="touch", physical_damping=0.7, max_stiffness=10_000.0).spec
+    assert controlled_bound_npm(spec, 1000.0) is None
+    report = check_limits(_impedance(stiffness=2000.0, damping=0.0, k_s=0.1),
+                          EbsmParams(v_max=0.3), spec)
+    assert any("Colgate" in w and "not measured" in w for w in report.warnings)
+
+
+def test_the_checks_bound_scales_conservatively_between_measured_rates() -> None:
+    spec = TOUCH
+    at_1k, at_500 = controlled_bound_npm(spec, 1000.0), controlled_bound_npm(spec, 500.0)
+    at_800 = controlled_bound_npm(spec, 800.0)
+    assert at_800 == pytest.approx(at_1k * 0.64) and at_800 > at_500
+    assert controlled_bound_npm(spec, 2000.0) == pytest.approx(2 * at_1k)
+
+
+@pytest.mark.parametrize("preset", list(MEASURED_CONTROL_NPM))
+def test_what_the_check_allows_with_control_is_stable_in_the_bench(preset: str) -> None:
+    spec = PRESETS[preset]
+    for rate_hz in RATES:
+        bound = controlled_bound_npm(spec, rate_hz)
+        t = Trial(preset, rate_hz, "control", bound, 0.0)
+        tap, hit = press_and_tap(t), impact(t)
+        assert tap.stable and tap.transparency >= 0.9, (preset, rate_hz, tap)
+        assert hit.stable, (preset, rate_hz, hit)
+
+
+def test_the_readme_preset_table_is_the_measured_one() -> None:
+    """The README's line per preset gives the figures the check uses."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    for name, measured in MEASURED_CONTROL_NPM.items():
+        row = next(line for line in readme.splitlines() if line.startswith(f"| `{name}`"))
+        spec = PRESETS[name]
+        cells = [f"{colgate_bound_npm(spec, 0.0, 1000.0):.0f} / "
+                 f"{colgate_bound_npm(spec, 0.0, 500.0):.0f} N/m",
+                 f"{measured[1000.0]:.0f} / {measured[500.0]:.0f} N/m",
+                 f"{controlled_bound_npm(spec, 1000.0):.0f} / "
+                 f"{controlled_bound_npm(spec, 500.0):.0f} N/m",
+                 f"{spec.max_stiffness_npm:.0f} N/m"]
+        assert all(cell in row for cell in cells), (row, cells)

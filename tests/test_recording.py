@@ -25,6 +25,7 @@ from ebsm.params import EbsmParams
 from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.params import DeviceParams
+from haptic import frame
 from haptic.errors import UserError
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
@@ -297,6 +298,7 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     dev = messages["/device"][-1]
     assert dev["health"] == last["device"] and dev["handle_m"] == last["handle_m"]
     assert dev["command_mode"] == "position"
+    assert dev["passivity"] is None and last["passivity"] is None  # admittance: no observer
     link = messages["/link"][-1]
     assert link["up"] and link["control"] == "granted" and link["latency_us_p50"] == 850.0
     assert link["scans"] == TICKS // POLL_TICKS - LINK_FROM_POLL
@@ -387,6 +389,50 @@ def test_scan_ranges_keep_the_nearest_point_per_bin() -> None:
     np.testing.assert_array_equal(got, want.astype(np.float32))
     assert np.isposinf(scan_ranges({"azimuth_rad": [], "range_m": []})).all()
     assert np.isposinf(scan_ranges({"azimuth_rad": [0.0, 1.0], "range_m": [1.0]}, 8)).all()
+
+
+def test_the_device_channel_records_the_passivity_controller(tmp_path: Path) -> None:
+    """A Touch rendering a wall at 8000 N/m (8x Colgate's bound), pressed at 2 N: the /device
+    channel carries the observer's balance, the controller's damping and its counts, in the
+    schema the frame declares, and the saturation it ran into."""
+    now = [0.0]
+    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 2.0, 0.0, 0.0]])
+    joystick, device = lockstep_rig(f"recording-{next(_CHANNELS)}",
+                                    DeviceParams(preset="touch", kind="impedance"),
+                                    lambda: now[0], hand=hand)
+    mailbox = BoundaryMailbox()
+    params = HapticParams(mode="impedance", stiffness=8000.0, damping=0.0, centering=0.0,
+                          passivity="control", engage_ramp_s=0.05)
+    loop = HapticLoop(params, EBSM, device, mailbox, dims=2, clock=lambda: now[0])
+    boundary = wall_ahead(1.2)
+    path = tmp_path / "stiff.mcap"
+    try:
+        with Recorder(path, started_s=0.0) as rec:
+            for k in range(1, TICKS + 1):
+                now[0] += DT
+                mailbox.publish(boundary, now[0])
+                joystick.tick(DT)
+                loop.tick(now[0])
+                if k % POLL_TICKS == 0:
+                    rec.record(snapshot(loop))
+    finally:
+        device.close()
+        joystick.close()
+    channels, messages, _ = read_back(path)
+    schema = json.loads(channels["/device"][1].data)
+    assert schema["properties"]["passivity"]["properties"] == frame.json_schema(
+        frame.Passivity)["properties"]
+    devices = messages["/device"]
+    for m, tel in zip(devices, messages["/telemetry"], strict=True):
+        conforms(m, schema, "/device")
+        assert m["passivity"] == tel["passivity"] and tel["passivity"] is not None
+    first, last = devices[0]["passivity"], devices[-1]["passivity"]
+    assert first["mode"] == "control" and not first["saturated"] and first["acted_ticks"] == 0
+    assert last["saturated"] is True and last["saturated_ticks"] > 0
+    assert last["acted_ticks"] >= last["saturated_ticks"] and last["ticks"] == TICKS
+    assert last["min_energy_j"] < 0.0 and 0.0 <= last["damping_nspm"] <= 2.0
+    obs = loop.renderer.passivity
+    assert obs is not None and last["saturated_ticks"] == obs.counts.saturated_ticks
 
 
 def test_a_recording_process_writes_the_ros2_channels_in_its_writer(tmp_path: Path) -> None:
