@@ -111,8 +111,9 @@ class PortObserver:
     def reset(self) -> None:
         """Forget the last tick (forces off, fault, engage): the next tick books nothing."""
         self._x: Vec3 | None = None
-        self._f: Vec3 = ZERO
-        self._ideal: Vec3 = ZERO
+        self._held: Vec3 = ZERO
+        """The force held over the coming interval minus half the continuous rendering's
+        now (N): the interval's booking needs only this and the next tick's half."""
         self._contact = False
         self._margin_j = 0.0
         self.counts.energy_j = 0.0
@@ -131,41 +132,43 @@ class PortObserver:
         interval's (zero while not ``engaged``: the motors are off)."""
         c = self.counts
         c.ticks += 1
-        x0 = self._x
-        self._x = position_m
-        d0 = d1 = d2 = dd = 0.0
+        i0, i1, i2 = ideal_n
+        x0, self._x = self._x, position_m
         m = self._margin_j
-        if x0 is not None:
+        if x0 is None:
+            d0 = d1 = d2 = dd = 0.0
+        else:
             d0 = position_m[0] - x0[0]
             d1 = position_m[1] - x0[1]
             d2 = position_m[2] - x0[2]
             dd = d0 * d0 + d1 * d1 + d2 * d2
-            f, g = self._f, self._ideal
-            created = ((f[0] - 0.5 * (g[0] + ideal_n[0])) * d0
-                       + (f[1] - 0.5 * (g[1] + ideal_n[1])) * d1
-                       + (f[2] - 0.5 * (g[2] + ideal_n[2])) * d2)
-            e = c.energy_j + self.damper_credit * dd - created
-            m += self.margin_credit * dd - created
+            h0, h1, h2 = self._held
+            created = (h0 - 0.5 * i0) * d0 + (h1 - 0.5 * i1) * d1 + (h2 - 0.5 * i2) * d2
             if contact and not self._contact:
                 e = m = 0.0
-            if e > CREDIT_CAP_J:
-                e = CREDIT_CAP_J
-            if m > CREDIT_CAP_J:
-                m = CREDIT_CAP_J
+            else:
+                e = c.energy_j + self.damper_credit * dd - created
+                m += self.margin_credit * dd - created
+                if e > CREDIT_CAP_J:
+                    e = CREDIT_CAP_J
+                    if m > CREDIT_CAP_J:
+                        m = CREDIT_CAP_J
+                elif m > CREDIT_CAP_J:
+                    m = CREDIT_CAP_J
+                if e < c.min_energy_j:
+                    c.min_energy_j = e
             c.energy_j = e
             self._margin_j = m
-            if e < c.min_energy_j:
-                c.min_energy_j = e
-        self._ideal = ideal_n
         self._contact = contact
+        f0, f1, f2 = command_n
         if not engaged:
-            self._f = ZERO
+            self._held = (-0.5 * i0, -0.5 * i1, -0.5 * i2)
             c.damping_nspm = 0.0
             return command_n
-        alpha = 0.0
-        if self.controls and contact and m < 0.0 and dd > 0.0:
-            alpha = -m * self.dt_s / dd
-            cap = stiffness_npm * self.dt_s
+        if m < 0.0 and contact and dd > 0.0 and self.controls:
+            dt = self.dt_s
+            alpha = -m * dt / dd
+            cap = stiffness_npm * dt
             if cap > self.max_damping_nspm:
                 cap = self.max_damping_nspm
             if alpha > cap:
@@ -174,15 +177,17 @@ class PortObserver:
                     c.saturated_ticks += 1
                     c.last_saturated_tick = c.ticks
             c.acted_ticks += 1
-            k = alpha / self.dt_s
-            f0, f1, f2 = command_n[0] - k * d0, command_n[1] - k * d1, command_n[2] - k * d2
+            c.damping_nspm = alpha
+            k = alpha / dt
+            f0, f1, f2 = f0 - k * d0, f1 - k * d1, f2 - k * d2
             n2 = f0 * f0 + f1 * f1 + f2 * f2
             if n2 > limit_n * limit_n:
                 r = limit_n / math.sqrt(n2)
                 f0, f1, f2 = f0 * r, f1 * r, f2 * r
             command_n = (f0, f1, f2)
-        c.damping_nspm = alpha
-        self._f = command_n
+        elif c.damping_nspm:
+            c.damping_nspm = 0.0
+        self._held = (f0 - 0.5 * i0, f1 - 0.5 * i1, f2 - 0.5 * i2)
         return command_n
 
     def saturated_recently(self) -> bool:

@@ -230,23 +230,12 @@ class GodObjectRenderer(Renderer):
                   + gains.damping * norm(sub(vel, prev_vel)))
         self.force = clamp_norm(slew(self.force, target, p.force_slew * dt + follow), limit)
         command = self.force
-        if self.passivity is not None:
-            command = self.passive(command, xi, target, contact, gains.stiffness)
+        obs = self.passivity
+        if obs is not None:  # books the last interval against the continuous force, damps
+            command = obs.step(xi, target, contact, command, gain > 0.0, limit, gains.stiffness)
         self.command = command
         mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
         return Rendered(mode, command, setpoint, v_ref, xi, proxy, command, depth, gain, mod)
-
-    def passive(self, command: Vec3, xi: Vec3, ideal: Vec3, contact: bool,
-                stiffness_npm: float) -> Vec3:
-        """The tick's force command after the port's observer has booked the last interval
-        against ``ideal``, the force the continuous rendering asks for now (before the slew
-        limit), and, in ``"control"``, added its damping."""
-        obs = self.passivity
-        if obs is None:
-            return command
-        return obs.step(xi, ideal, contact, command, self.engage.gain > 0.0, self.limit_n,
-                        stiffness_npm)
-
 
 RENDERERS: dict[str, type[Renderer]] = {"admittance": AdmittanceRenderer,
                                         "impedance": GodObjectRenderer}

@@ -242,4 +242,6 @@ def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     r = strict_json(run_benchmarks(quick=True, only=["tick_us"], tiny=True))["tick_us"]
     po = r["passivity"]
     assert po["acted"] > 0 and 0.0 < po["p50"] < r["impedance"]["p50"]
-    assert set(r["impedance_passivity_off"]) == {"p50", "p99"}
+    side = po["tick_side_by_side"]
+    assert side["control"]["p50"] > 0.0 and side["off"]["p50"] > 0.0
+    assert side["p50_difference_us"] == side["control"]["p50"] - side["off"]["p50"]
