@@ -74,9 +74,9 @@ def passivity_problem(haptic: HapticParams, spec: DeviceSpec) -> str | None:
         if k <= controlled:
             return None
         return (f"[haptic] stiffness {k:g} N/m is beyond the {controlled:.0f} N/m that the "
-                f"passivity controller renders stably on the {measured_preset(spec)} device at "
-                f"{rate:g} Hz (the bound used: {CHECK_FRACTION:g} x what haptic bench --only "
-                f"zwidth measured)")
+                f"passivity controller renders stably on this device (preset "
+                f"{measured_preset(spec)!r}) at {rate:g} Hz (the bound used: {CHECK_FRACTION:g} "
+                f"x what haptic bench --only zwidth measured)")
     margin = passivity_margin(spec, k, b, rate)
     if margin > 0:
         return None
