@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -62,6 +62,9 @@ SWEEP = tuple(0.25 * math.sqrt(2.0) ** i for i in range(11))
 """K over Colgate's bound (B = 0): 0.25x to 8x in steps of sqrt(2)."""
 
 _CHANNELS = itertools.count()
+
+Script = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
+"""A hand's force (N) from time (s), handle position (m) and velocity (m/s)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +133,7 @@ class MeteredHand:
     firmware's substeps, so the work of a substep is that force times the displacement that
     the next call reveals. ``script(t, x, v)`` gives the force (N, 3-vector)."""
 
-    def __init__(self, script) -> None:
+    def __init__(self, script: Script) -> None:
         self.script = script
         self.work_j = 0.0
         self._last: tuple[np.ndarray, np.ndarray] | None = None
