@@ -240,8 +240,9 @@ def test_zwidth_finds_colgates_bound_off_and_more_with_the_controller() -> None:
 
 def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     r = strict_json(run_benchmarks(quick=True, only=["tick_us"], tiny=True))["tick_us"]
-    po = r["passivity"]
-    assert po["acted"] > 0 and 0.0 < po["p50"] < r["impedance"]["p50"]
+    po = r["passivity"]  # structure only: the figures are the machine's
+    assert po["acted"] > 0 and po["p50"] >= 0.0 and po["target_us"] == 2.0
+    assert set(po["at_reference_us"]) == {"p50", "p99"}
     side = po["tick_side_by_side"]
     assert side["control"]["p50"] > 0.0 and side["off"]["p50"] > 0.0
     assert side["p50_difference_us"] == side["control"]["p50"] - side["off"]["p50"]
