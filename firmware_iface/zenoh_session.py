@@ -137,8 +137,9 @@ def _existing(params: LinkParams, name: str) -> str:
     return str(path)
 
 
-def zenoh_config(params: LinkParams) -> zenoh.Config:
-    """The zenoh config of ``params``; LinkError names the key when a file is missing or bad."""
+def zenoh_config(params: LinkParams, mode: str | None = None) -> zenoh.Config:
+    """The zenoh config of ``params`` (in ``mode`` when given, e.g. ``"router"``, else
+    ``[link] mode``); LinkError names the key when a file is missing or bad."""
     if params.zenoh_config:
         path = _existing(params, "zenoh_config")
         try:
@@ -147,12 +148,14 @@ def zenoh_config(params: LinkParams) -> zenoh.Config:
             raise LinkError(f"[link] zenoh_config {path}: {exc}") from None
     else:
         cfg = zenoh.Config()
-        _insert(cfg, "mode", params.mode)
+        _insert(cfg, "mode", mode or params.mode)
         _insert(cfg, "scouting/multicast/enabled", params.scouting)
         _insert(cfg, "transport/link/tx/lease", params.lease_ms)
     listen = endpoints(params.listen)
     if listen or not params.zenoh_config:
         _insert(cfg, "listen/endpoints", listen)
+    if mode is not None and params.zenoh_config:
+        _insert(cfg, "mode", mode)
     if params.connect:
         _insert(cfg, "connect/endpoints", endpoints(params.connect))
     if params.tls:
@@ -168,9 +171,10 @@ def zenoh_config(params: LinkParams) -> zenoh.Config:
 
 
 @contextlib.contextmanager
-def open_session(params: LinkParams) -> Iterator[zenoh.Session]:
-    """A zenoh session for ``params``, closed on exit whatever happens."""
-    cfg = zenoh_config(params)
+def open_session(params: LinkParams, mode: str | None = None) -> Iterator[zenoh.Session]:
+    """A zenoh session for ``params`` (in ``mode`` when given), closed on exit whatever
+    happens."""
+    cfg = zenoh_config(params, mode)
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:

@@ -174,6 +174,25 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
     return _print_summary(args, summary, _vehicle_line)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    import threading
+
+    from firmware_iface.zenoh_session import LinkError
+    from haptic.router import run_router
+    from sim_device.pacing import stopped_by_signals
+
+    cfg = checked(load_all(list(args.config or [])))
+    stop = threading.Event()
+    try:
+        with stopped_by_signals(stop.set):
+            summary = run_router(cfg.link, args.listen, args.duration, stop)
+    except LinkError as exc:
+        raise UserError(str(exc)) from None
+    return _print_summary(args, summary, lambda s: (
+        f"haptic router: served {s['served_s']:.1f} s on {', '.join(s['listen'])}; saw "
+        f"{len(s['seen'])} liveliness tokens, {len(s['alive'])} alive at the end"))
+
+
 def _cmd_autopilot_sim(args: argparse.Namespace) -> int:
     from haptic.scenario import vehicle_scenario
     from sim_device.autopilot import DoubleOptions, run_autopilot_sim
@@ -378,6 +397,17 @@ def build_parser() -> argparse.ArgumentParser:
                       "scenario TOML file: world, vehicle, scanner (simulated adapters)")
         vs.add_argument("--listen", help="zenoh endpoints to listen on (overrides [link])")
         vs.set_defaults(func=_cmd_vehicle)
+
+    ro = sub.add_parser("router", help="a zenoh router for a fleet: vehicles and masters "
+                        "connect to it as clients ([link] mode = \"client\")")
+    ro.add_argument("--config", action="append", help="config TOML file (repeatable): its "
+                    "[link] prefix and TLS keys")
+    ro.add_argument("--listen", action="append", metavar="EP", help="zenoh endpoint to listen "
+                    "on (repeatable or comma-separated; default [link] listen, else "
+                    "tcp/0.0.0.0:7447, tls/ with TLS)")
+    ro.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    ro.add_argument("--json", action="store_true", help="print the summary as JSON")
+    ro.set_defaults(func=_cmd_router)
 
     ap = run_args(sub.add_parser("autopilot-sim", help="a MAVLink autopilot double: a simulated "
                                  "copter and range sensor speaking MAVLink 2 as PX4 or "
