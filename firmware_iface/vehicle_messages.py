@@ -89,6 +89,9 @@ class StateFlag(enum.IntFlag):
     SETPOINTS_HELD = 256
     """The node withholds set points: the autopilot is on the ground, taking off or landing,
     and flies itself."""
+    CONTROLLED = 512
+    """A master holds control of the vehicle (which one is not said: a master's id proves
+    nothing; the holder knows from its own grant)."""
 
 
 @dataclasses.dataclass(frozen=True)

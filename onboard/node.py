@@ -231,6 +231,8 @@ class OnboardNode:
             flags |= vm.StateFlag.NO_RANGES
         if status.held and status.alive:
             flags |= vm.StateFlag.SETPOINTS_HELD
+        if self.control.holder is not None:
+            flags |= vm.StateFlag.CONTROLLED
         self._log_problems(status.problems)
         boundary = self._boundary
         nearest = math.inf if boundary is None else boundary.nearest_lambda_m

@@ -26,7 +26,7 @@ from haptic.router import router_listen
 PREFIX = "ebsm"
 
 
-def _haptic() -> list[str]:
+def haptic_command() -> list[str]:
     exe = shutil.which("haptic")
     return [exe] if exe else [sys.executable, "-m", "haptic.cli"]
 
@@ -37,7 +37,7 @@ def router(tmp_path: Path, listen: str, toml: str = "") -> Iterator[tuple[subpro
     the process and its first line, and ends it (SIGINT, then kill) whatever happens."""
     cfg = tmp_path / "router.toml"
     cfg.write_text(toml)
-    proc = subprocess.Popen([*_haptic(), "router", "--config", str(cfg), "--listen", listen,
+    proc = subprocess.Popen([*haptic_command(), "router", "--config", str(cfg), "--listen", listen,
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, cwd=tmp_path, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
@@ -128,7 +128,7 @@ def test_plain_endpoints_are_refused_when_tls_is_set(tmp_path: Path) -> None:
     cfg = tmp_path / "tls.toml"
     cfg.write_text(f'[link]\ntls_root_ca = "{certs.ca}"\ntls_cert = "{certs.server[0]}"\n'
                    f'tls_key = "{certs.server[1]}"\n')
-    proc = subprocess.run([*_haptic(), "router", "--config", str(cfg), "--listen",
+    proc = subprocess.run([*haptic_command(), "router", "--config", str(cfg), "--listen",
                            "tcp/127.0.0.1:7447", "--duration", "0.1"], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
@@ -139,7 +139,7 @@ def test_plain_endpoints_are_refused_when_tls_is_set(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("listen", ["not an endpoint", "tcp/127.0.0.1:1,nope"])
 def test_a_bad_endpoint_is_one_line(listen: str) -> None:
-    proc = subprocess.run([*_haptic(), "router", "--listen", listen, "--duration", "0.1"],
+    proc = subprocess.run([*haptic_command(), "router", "--listen", listen, "--duration", "0.1"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
