@@ -130,7 +130,8 @@ def _write(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
-def _haptic() -> list[str]:
+def haptic_command() -> list[str]:
+    """The ``haptic`` command as installed, or the module run by this interpreter."""
     exe = shutil.which("haptic")
     return [exe] if exe else [sys.executable, "-m", "haptic.cli"]
 
@@ -228,7 +229,7 @@ def test_config_check_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture
 def test_config_check_bad_file_subprocess(tmp_path: Path) -> None:
     _write(tmp_path, "bad.toml", "[haptic]\nmode = 'admittance'\nk_s = -1\n")
     proc = subprocess.run(
-        [*_haptic(), "config", "check", "bad.toml"],
+        [*haptic_command(), "config", "check", "bad.toml"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -508,7 +509,7 @@ def test_simulate_writes_the_trace_as_it_goes(
 def test_sim_without_the_firmware_says_where_to_get_it_in_one_line(tmp_path: Path,
                                                                     vehicle: str) -> None:
     proc = subprocess.run(
-        [*_haptic(), "sim", "--vehicle", vehicle, "--sitl", str(tmp_path / "none"),
+        [*haptic_command(), "sim", "--vehicle", vehicle, "--sitl", str(tmp_path / "none"),
          "--headless", "--duration", "1"],
         cwd=tmp_path, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
     )

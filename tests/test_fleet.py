@@ -8,17 +8,18 @@ import contextlib
 import json
 import math
 import os
-import signal
 import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from test_router import haptic_command, router
+from test_cli import haptic_command
+from test_router import router
 from zenoh_util import endpoint, free_port, link, raw_session, wait_for
 
 from firmware_iface import vehicle_messages as vm
 from haptic.fleet import ANOTHER_MASTER, FREE, THIS_MASTER, Fleet, FleetWatcher
+from haptic.processes import interrupt_and_reap
 
 SCENARIO = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "paper_static.toml"
 """The paper's static scene: an obstacle ahead, so each guard has a nearest range to report."""
@@ -72,13 +73,7 @@ def vehicle(tmp_path: Path, ep: str, name: str) -> Iterator[subprocess.Popen]:
         assert "ready" in line, line
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt_and_reap(proc, 10.0)
 
 
 def test_three_vehicles_through_a_router_come_go_and_show_who_holds_them(tmp_path: Path) -> None:

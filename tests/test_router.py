@@ -7,28 +7,24 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
+from test_cli import haptic_command
 from zenoh_util import endpoint, free_port, link, make_certs, raw_session, wait_for
 
 from firmware_iface.vehicle_messages import Keys
 from firmware_iface.zenoh_session import LinkError, LinkParams
+from haptic.processes import interrupt_and_reap
 from haptic.router import router_listen
 
 PREFIX = "ebsm"
 
-
-def haptic_command() -> list[str]:
-    exe = shutil.which("haptic")
-    return [exe] if exe else [sys.executable, "-m", "haptic.cli"]
 
 
 @contextlib.contextmanager
@@ -46,13 +42,7 @@ def router(tmp_path: Path, listen: str, toml: str = "") -> Iterator[tuple[subpro
         assert first.startswith("haptic router: listening on"), first + proc.stderr.read()
         yield proc, first
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt_and_reap(proc, 10.0)
 
 
 def _client(ep: str, **kw: object) -> LinkParams:
