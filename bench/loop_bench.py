@@ -291,18 +291,19 @@ def _passivity_cost(repeats: int) -> dict:
     spec = DeviceParams(preset="touch").spec
     obs = PortObserver("control", spec, 1000.0)
     handles = [(0.003 + 2e-5 * math.sin(0.3 * k), 1e-5 * math.cos(0.2 * k), 0.0)
-               for k in range(64)]
-    ideals = [(-4000.0 * (h[0] - 0.0024), 0.0, 0.0) for h in handles]
+               for k in range(65)]
+    moves = [(b[0] - a[0], b[1] - a[1], b[2] - a[2]) for a, b in itertools.pairwise(handles)]
+    ideals = [(-4000.0 * (h[0] - 0.0024), 0.0, 0.0) for h in handles[1:]]
     state = itertools.count()
     step = obs.step
 
     def one() -> None:
         k = next(state) & 63
-        step(handles[k], ideals[k], True, (-2.0, 0.0, 0.0), True, 3.3, 4000.0)
+        step(moves[k], ideals[k], True, (-2.0, 0.0, 0.0), True, 3.3, 4000.0)
 
     def frame() -> None:
         k = next(state) & 63
-        handles[k], ideals[k]  # the arguments' cost, without the call
+        moves[k], ideals[k]  # the arguments' cost, without the call
 
     costs, cal = time_calls_calibrated(one, repeats, warmup=200)
     overhead, _ = time_calls_calibrated(frame, repeats, warmup=200)

@@ -109,8 +109,7 @@ class PortObserver:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last tick (forces off, fault, engage): the next tick books nothing."""
-        self._x: Vec3 | None = None
+        """Forget the last tick (forces off, fault, engage): nothing is held any more."""
         self._held: Vec3 = ZERO
         """The force held over the coming interval minus half the continuous rendering's
         now (N): the interval's booking needs only this and the next tick's half."""
@@ -119,12 +118,13 @@ class PortObserver:
         self.counts.energy_j = 0.0
         self.counts.damping_nspm = 0.0
 
-    def step(self, position_m: Vec3, ideal_n: Vec3, contact: bool, command_n: Vec3,
+    def step(self, moved_m: Vec3, ideal_n: Vec3, contact: bool, command_n: Vec3,
              engaged: bool, limit_n: float, stiffness_npm: float) -> Vec3:
-        """One tick: book the hold interval that ended with the handle at ``position_m`` (m),
-        where the continuous rendering asks for ``ideal_n`` (N), then give the force to send
-        (N): the rendering's ``command_n`` plus, in ``"control"`` and in contact, the damping
-        ``alpha`` that works off a negative balance, the sum within ``limit_n``. ``alpha`` is at
+        """One tick: book the hold interval over which the handle moved by ``moved_m`` (m, the
+        renderer's own difference of its readings), at whose end the continuous rendering
+        asks for ``ideal_n`` (N), then give the force to send (N): the rendering's
+        ``command_n`` plus, in ``"control"`` and in contact, the damping ``alpha`` that works
+        off a negative balance, the sum within ``limit_n``. ``alpha`` is at
         most ``max_damping`` and at most ``K T`` for the wall's ``stiffness_npm`` (twice what
         a held spring needs, ``K T / 2``): near a velocity reversal the formula asks for far
         more, on a velocity one tick stale, and a damper that large on a stale velocity
@@ -133,32 +133,25 @@ class PortObserver:
         c = self.counts
         c.ticks += 1
         i0, i1, i2 = ideal_n
-        x0, self._x = self._x, position_m
-        m = self._margin_j
-        if x0 is None:
-            d0 = d1 = d2 = dd = 0.0
+        d0, d1, d2 = moved_m
+        dd = d0 * d0 + d1 * d1 + d2 * d2
+        h0, h1, h2 = self._held
+        created = (h0 - 0.5 * i0) * d0 + (h1 - 0.5 * i1) * d1 + (h2 - 0.5 * i2) * d2
+        if contact and not self._contact:
+            e = m = 0.0
         else:
-            d0 = position_m[0] - x0[0]
-            d1 = position_m[1] - x0[1]
-            d2 = position_m[2] - x0[2]
-            dd = d0 * d0 + d1 * d1 + d2 * d2
-            h0, h1, h2 = self._held
-            created = (h0 - 0.5 * i0) * d0 + (h1 - 0.5 * i1) * d1 + (h2 - 0.5 * i2) * d2
-            if contact and not self._contact:
-                e = m = 0.0
-            else:
-                e = c.energy_j + self.damper_credit * dd - created
-                m += self.margin_credit * dd - created
-                if e > CREDIT_CAP_J:
-                    e = CREDIT_CAP_J
-                    if m > CREDIT_CAP_J:
-                        m = CREDIT_CAP_J
-                elif m > CREDIT_CAP_J:
+            e = c.energy_j + self.damper_credit * dd - created
+            m = self._margin_j + self.margin_credit * dd - created
+            if e > CREDIT_CAP_J:
+                e = CREDIT_CAP_J
+                if m > CREDIT_CAP_J:
                     m = CREDIT_CAP_J
-                if e < c.min_energy_j:
-                    c.min_energy_j = e
-            c.energy_j = e
-            self._margin_j = m
+            elif m > CREDIT_CAP_J:
+                m = CREDIT_CAP_J
+            if e < c.min_energy_j:
+                c.min_energy_j = e
+        c.energy_j = e
+        self._margin_j = m
         self._contact = contact
         f0, f1, f2 = command_n
         if not engaged:

@@ -185,7 +185,6 @@ class GodObjectRenderer(Renderer):
         self.velocity = LowPass(VELOCITY_CUTOFF_HZ, self.dt_s)
         self.previous: Vec3 | None = None
         self.force: Vec3 = ZERO
-        self.command: Vec3 = ZERO
         self.limit_n = force_limit_n(haptic, spec)
         if haptic.passivity != "off":
             self.passivity = PortObserver(haptic.passivity, spec, haptic.rate_hz)
@@ -194,7 +193,6 @@ class GodObjectRenderer(Renderer):
         self.previous = handle_m
         self.velocity.reset(ZERO)
         self.force = ZERO
-        self.command = ZERO
         self.engage.reset()
         if self.passivity is not None:
             self.passivity.reset()
@@ -203,9 +201,9 @@ class GodObjectRenderer(Renderer):
         p = self.params
         dt = self.dt_s
         xi = handle_m
-        prev = xi if self.previous is None else self.previous
+        moved = ZERO if self.previous is None else sub(xi, self.previous)
         prev_vel = self.velocity.value
-        vel = self.velocity(scale(sub(xi, prev), 1.0 / dt))
+        vel = self.velocity(scale(moved, 1.0 / dt))
         self.previous = xi
         v_ref = scale(xi, 1.0 / gains.k_s)
         setpoint, mod = self._modulate(v_ref, boundary)
@@ -226,14 +224,14 @@ class GodObjectRenderer(Renderer):
         force = clamp_norm(force, limit)
         gain = self.engage.update(norm(force), dt)
         target = clamp_norm(scale(force, gain), limit)
-        follow = ((gains.stiffness + p.centering) * norm(sub(xi, prev))
+        follow = ((gains.stiffness + p.centering) * norm(moved)
                   + gains.damping * norm(sub(vel, prev_vel)))
         self.force = clamp_norm(slew(self.force, target, p.force_slew * dt + follow), limit)
         command = self.force
         obs = self.passivity
         if obs is not None:  # books the last interval against the continuous force, damps
-            command = obs.step(xi, target, contact, command, gain > 0.0, limit, gains.stiffness)
-        self.command = command
+            command = obs.step(moved, target, contact, command, gain > 0.0, limit,
+                               gains.stiffness)
         mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
         return Rendered(mode, command, setpoint, v_ref, xi, proxy, command, depth, gain, mod)
 

@@ -149,10 +149,10 @@ def test_a_new_contact_starts_a_fresh_balance_and_credit_is_capped() -> None:
     obs = PortObserver("control", TOUCH, 1000.0)
     zero = (0.0, 0.0, 0.0)
     obs.step(zero, zero, False, zero, True, 3.3, 1000.0)
-    for k in range(1, 200):  # a steady move: the damper's credit piles up, capped
-        obs.step((1e-4 * k, 0.0, 0.0), zero, False, zero, True, 3.3, 1000.0)
+    for _ in range(1, 200):  # a steady move: the damper's credit piles up, capped
+        obs.step((1e-4, 0.0, 0.0), zero, False, zero, True, 3.3, 1000.0)
     assert obs.counts.energy_j == CREDIT_CAP_J
-    obs.step((0.0201, 0.0, 0.0), (-0.1, 0.0, 0.0), True, zero, True, 3.3, 1000.0)
+    obs.step((2e-4, 0.0, 0.0), (-0.1, 0.0, 0.0), True, zero, True, 3.3, 1000.0)
     assert obs.counts.energy_j == 0.0
 
 
@@ -162,11 +162,11 @@ def test_the_balance_of_a_held_spring_is_colgates_condition_tick_by_tick() -> No
     k, rate = 3000.0, 1000.0
     obs = PortObserver("observe", TOUCH, rate)
     xs = [1e-4 * (1.0 + math.sin(0.05 * i)) for i in range(100)]
-    obs.step((xs[0], 0.0, 0.0), (-k * xs[0], 0.0, 0.0), True, (-k * xs[0], 0.0, 0.0), True, 9.0, k)
+    obs.step((0.0, 0.0, 0.0), (-k * xs[0], 0.0, 0.0), True, (-k * xs[0], 0.0, 0.0), True, 9.0, k)
     expected = 0.0
     for x0, x1 in itertools.pairwise(xs):
         f = (-k * x1, 0.0, 0.0)
-        obs.step((x1, 0.0, 0.0), f, True, f, True, 9.0, k)
+        obs.step((x1 - x0, 0.0, 0.0), f, True, f, True, 9.0, k)
         expected = min(CREDIT_CAP_J, expected + (TOUCH.physical_damping_nspm * rate - k / 2)
                        * (x1 - x0) ** 2)
     assert obs.counts.energy_j == pytest.approx(expected, rel=1e-9)
