@@ -16,9 +16,9 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -1359,15 +1359,23 @@ TOUCH_PRESS_S = (0.3, 0.8)
 so forces engage) to 0.8 s, then lets go."""
 
 
+def console_poll(loop: HapticLoop) -> Any:
+    """The console's message of ``loop`` now, typed."""
+    return typed({"snapshot": snapshot(loop)})
+
+
 def touch_wall_polls(scene: Boundary, stiffness: float, passivity: str = "control",
-                     ticks: int = 3000, every: int = 50) -> tuple[HapticLoop, list]:
+                     ticks: int = 3000, every: int = 50,
+                     press_s: tuple[float, float | None] = TOUCH_PRESS_S,
+                     poll: Callable[[HapticLoop], Any] = console_poll
+                     ) -> tuple[HapticLoop, list]:
     """A real loop on a lockstep Touch (3.3 N, max_damping 2 N s/m, 0.5 N s/m of its own)
     rendering ``scene``'s wall ahead at ``stiffness`` N/m with no wall damping or centering,
-    pressed as :data:`TOUCH_PRESS_S` says; the loop and the console's message (typed) every
-    ``every`` ticks (1 ms each)."""
-    start, end = TOUCH_PRESS_S
-    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [start, TOUCH_PRESS_N, 0.0, 0.0],
-                        [end, 0.0, 0.0, 0.0]])
+    pressed with :data:`TOUCH_PRESS_N` over ``press_s`` (an end of None: never let go); the
+    loop and ``poll`` of it every ``every`` ticks (1 ms each)."""
+    start, end = press_s
+    rows = [[0.0, 0.0, 0.0, 0.0], [start, TOUCH_PRESS_N, 0.0, 0.0]]
+    hand = ForceScript(rows if end is None else [*rows, [end, 0.0, 0.0, 0.0]])
     now = [0.0]
     joystick, device = lockstep_rig(_channel(), DeviceParams(preset="touch", kind="impedance"),
                                     lambda: now[0], hand=hand)
@@ -1384,7 +1392,7 @@ def touch_wall_polls(scene: Boundary, stiffness: float, passivity: str = "contro
             joystick.tick(DT)
             loop.tick(now[0])
             if k % every == 0:
-                polls.append(typed({"snapshot": snapshot(loop)}))
+                polls.append(poll(loop))
         return loop, polls
     finally:
         device.close()

@@ -17,6 +17,7 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from test_console_parts import touch_wall_polls
 
 from ebsm.boundary import Boundary, build_boundary, radial_bounds_mps
 from ebsm.energy import potential_energy, signed_bound
@@ -395,29 +396,12 @@ def test_the_device_channel_records_the_passivity_controller(tmp_path: Path) -> 
     """A Touch rendering a wall at 8000 N/m (8x Colgate's bound), pressed at 2 N: the /device
     channel carries the observer's balance, the controller's damping and its counts, in the
     schema the frame declares, and the saturation it ran into."""
-    now = [0.0]
-    hand = ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 2.0, 0.0, 0.0]])
-    joystick, device = lockstep_rig(f"recording-{next(_CHANNELS)}",
-                                    DeviceParams(preset="touch", kind="impedance"),
-                                    lambda: now[0], hand=hand)
-    mailbox = BoundaryMailbox()
-    params = HapticParams(mode="impedance", stiffness=8000.0, damping=0.0, centering=0.0,
-                          passivity="control", engage_ramp_s=0.05)
-    loop = HapticLoop(params, EBSM, device, mailbox, dims=2, clock=lambda: now[0])
-    boundary = wall_ahead(1.2)
+    loop, snapshots = touch_wall_polls(wall_ahead(1.2), 8000.0, ticks=TICKS,
+                                       every=POLL_TICKS, press_s=(0.3, None), poll=snapshot)
     path = tmp_path / "stiff.mcap"
-    try:
-        with Recorder(path, started_s=0.0) as rec:
-            for k in range(1, TICKS + 1):
-                now[0] += DT
-                mailbox.publish(boundary, now[0])
-                joystick.tick(DT)
-                loop.tick(now[0])
-                if k % POLL_TICKS == 0:
-                    rec.record(snapshot(loop))
-    finally:
-        device.close()
-        joystick.close()
+    with Recorder(path, started_s=0.0) as rec:
+        for snap in snapshots:  # stamped by their own t: as if written while it ran
+            rec.record(snap)
     channels, messages, _ = read_back(path)
     schema = json.loads(channels["/device"][1].data)
     assert schema["properties"]["passivity"]["properties"] == frame.json_schema(
