@@ -216,15 +216,15 @@ def loop_benchmark(quick: bool) -> dict:
 
 
 def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
-                    calibrations: list[float] | None = None,
-                    passivity: str = "control") -> np.ndarray:
+                    calibrations: list[float] | None = None) -> np.ndarray:
     """Cost (ns) of ``HapticLoop.tick`` against ``boundary`` (the scene's by default) with the
     hand pushing into it, lockstep joystick, under the loop's own collector policy (frozen,
     automatic collection off, a young-generation pass every ``GC_EVERY_TICKS`` ticks outside
     the timed tick, as ``run_fixed_rate`` does it in the slack). With ``calibrations``, the
     calibration is measured after every ``CALIBRATION_BLOCK`` ticks, outside the timing, and
     appended there once per tick (this machine's speed changes from second to second)."""
-    return _interleaved_costs(mode, ticks, (passivity,), boundary, calibrations)[0]
+    return _interleaved_costs(mode, ticks, (HapticParams().passivity,), boundary,
+                              calibrations)[0]
 
 
 def _interleaved_costs(mode: str, ticks: int, passivities: tuple[str, ...],
@@ -275,11 +275,10 @@ def _interleaved_costs(mode: str, ticks: int, passivities: tuple[str, ...],
     return costs
 
 
-def _lockstep_runs(mode: str, ticks: int, passivity: str = "control"
-                   ) -> tuple[np.ndarray, list[float]]:
+def _lockstep_runs(mode: str, ticks: int) -> tuple[np.ndarray, list[float]]:
     """Tick costs (ns) and each tick's calibration (us)."""
     cals: list[float] = []
-    return _lockstep_costs(mode, ticks, calibrations=cals, passivity=passivity), cals
+    return _lockstep_costs(mode, ticks, calibrations=cals), cals
 
 
 def _passivity_cost(repeats: int) -> dict:
