@@ -25,6 +25,8 @@ from ebsm.params import ParamError, at_least, at_most, param, positive
 from firmware_iface.vehicle_messages import Keys
 
 _KEY_CHUNK = re.compile(r"^[^/*$#?\s]+$")
+DEFAULT_VEHICLE = "uav1"
+"""The name of a vehicle whose ``[link] vehicle`` is empty."""
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 BOOT_ID = Path("/proc/sys/kernel/random/boot_id")
 
@@ -46,7 +48,8 @@ def endpoints_problem(value: Any) -> str | None:
     return None
 
 
-def _key_chunk(value: Any) -> str | None:
+def key_chunk_problem(value: Any) -> str | None:
+    """Why ``value`` is not one key chunk (a vehicle's name), or None when it is."""
     ok = bool(_KEY_CHUNK.match(value))
     return None if ok else f"must be one key chunk without / * $ # ? or blanks, got {value!r}"
 
@@ -76,7 +79,13 @@ class LinkParams:
         "", 'endpoints to connect to, comma-separated or a list, e.g. "tcp/192.168.1.10:7447"',
         endpoints_problem, kind="endpoints",
     )
-    vehicle: str = param("uav1", "vehicle id: the keys are {prefix}/{vehicle}/...", _key_chunk)
+    vehicle: str = param(
+        "",
+        "vehicle id: the keys are {prefix}/{vehicle}/...; a vehicle without one is "
+        f"{DEFAULT_VEHICLE}, a master without one starts with none selected (zero set point; "
+        "pick one from the console's fleet panel or with --select)",
+        lambda v: None if v == "" else key_chunk_problem(v),
+    )
     prefix: str = param("ebsm", "key expression prefix", _key_prefix)
     setpoint_rate_hz: float = param(
         100.0, "Hz, rate at which set points are put on the wire", positive, at_most(1000.0)
@@ -122,8 +131,8 @@ class LinkParams:
 
     @property
     def keys(self) -> Keys:
-        """The key expressions of the configured vehicle."""
-        return Keys(self.prefix, self.vehicle)
+        """The key expressions of the configured vehicle (``DEFAULT_VEHICLE`` when none is)."""
+        return Keys(self.prefix, self.vehicle or DEFAULT_VEHICLE)
 
 
 def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:

@@ -14,6 +14,7 @@ import os
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 
 from firmware_iface.lines import LineWriter
@@ -21,8 +22,9 @@ from haptic.config import Config
 from haptic.devices import SIM_MASTER_WATCHDOG_MS
 from haptic.processes import console_fds, free_tcp_port, joystick_process
 from haptic.reload import ConfigWatcher
-from haptic.session import MasterSession
-from haptic.vehicle import signals_stop, simulated_vehicle
+from haptic.router import loopback_bytes, router_process
+from haptic.session import MasterSession, Selection
+from haptic.vehicle import fleet_names, signals_stop, simulated_fleet, simulated_vehicle
 
 VEHICLE_GRACE_S = 30.0
 """The simulated vehicle outlives the master's planned duration by this much at most."""
@@ -32,17 +34,19 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
                connect: str | None = None, files: list[str] | None = None,
                record: str | None = None, serve_console: bool = False,
                steer: LineWriter | None = None,
-               finish: Callable[[dict], dict] | None = None) -> dict:
+               finish: Callable[[dict], dict] | None = None,
+               script: list[Selection] | None = None) -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 and what it saw of
     the vehicle. Edits of the tunables in ``files`` apply while running (validated, ramped);
     ``record`` names an MCAP file for the session. With ``serve_console`` the operator
     console is served on stdin/stdout (its quitting ends the run), ``steer`` carries its hand
-    keys to a simulated joystick; ``finish`` completes the summary before it is sent."""
+    keys to a simulated joystick; ``finish`` completes the summary before it is sent;
+    ``script`` selects vehicles at given times (``--select``)."""
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
         stack.enter_context(signals_stop(stop))
-        session = stack.enter_context(MasterSession.open(cfg, connect, record, steer))
+        session = stack.enter_context(MasterSession.open(cfg, connect, record, steer, script))
         if record is not None:
             session.recording.start()
         console = session.serve_console(*console_fds()) if serve_console else None
@@ -71,29 +75,50 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
             record: str | None = None, serve_console: bool = False, vehicle: str = "sim",
-            sitl: str | None = None) -> dict:
+            sitl: str | None = None, fleet: int | None = None,
+            script: list[Selection] | None = None) -> dict:
     """``haptic sim``: the vehicle side (``vehicle``: the simulated vehicle, or a PX4 or
     ArduPilot double behind the onboard node, a ROS 2 robot double, or real firmware in SITL
     from the folder ``sitl``) and the simulated
     joystick each in their own processes (so no Python thread competes with the loop), the
     master here; zenoh on a free loopback port, the joystick on a pseudo-terminal with the
     scenario's scripted hand. With ``serve_console`` the console is served on stdin/stdout
-    and steers the hand, and the run lasts until it quits (or ``duration_s``)."""
+    and steers the hand, and the run lasts until it quits (or ``duration_s``). With ``fleet``
+    the vehicle side is a router and that many simulated vehicles, its clients, as is the
+    master (flying ``[link] vehicle``, else uav1); ``script`` selects vehicles at given
+    times (``--select``)."""
     duration = duration_s if serve_console or duration_s is not None else cfg.scenario.duration
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
     vehicle_s = None if duration is None else duration + VEHICLE_GRACE_S
-    with joystick_process(files, link_path, steer=serve_console) as (port, steer), \
-            simulated_vehicle(files, vehicle, endpoint, vehicle_s, sitl) as finish:
+    with contextlib.ExitStack() as stack:
+        port, steer = stack.enter_context(joystick_process(files, link_path, steer=serve_console))
+        if fleet is None:
+            finish = stack.enter_context(
+                simulated_vehicle(files, vehicle, endpoint, vehicle_s, sitl))
+            link = dataclasses.replace(cfg.link, vehicle=cfg.link.keys.vehicle)
+
+            def with_vehicle(master: dict) -> dict:
+                summary = finish()
+                return summary | master | {"vehicle_link": summary.get("link", {})}
+        else:
+            stack.enter_context(router_process(files, endpoint))
+            finish_fleet = stack.enter_context(simulated_fleet(files, fleet, endpoint, vehicle_s))
+            first = cfg.link.vehicle or fleet_names(fleet)[0]
+            link = dataclasses.replace(cfg.link, mode="client", listen="", connect=endpoint,
+                                       vehicle=first)
+            before, since = loopback_bytes(), time.monotonic()
+
+            def with_vehicle(master: dict) -> dict:
+                after, over_s = loopback_bytes(), time.monotonic() - since
+                traffic = None if before is None or after is None else {
+                    "loopback_bytes": after - before, "over_s": over_s,
+                    "bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
+                return {"vehicles": finish_fleet(), "router": traffic} | master
         device = dataclasses.replace(
             cfg.device_params, transport="serial", url=port, baud=1_000_000,
             master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
         )
-
-        def with_vehicle(master: dict) -> dict:
-            summary = finish()
-            return summary | master | {"vehicle_link": summary.get("link", {})}
-
-        return run_master(dataclasses.replace(cfg, device=device), duration, live,
+        return run_master(dataclasses.replace(cfg, device=device, link=link), duration, live,
                           connect=endpoint, record=record, serve_console=serve_console,
-                          steer=steer, finish=with_vehicle)
+                          steer=steer, finish=with_vehicle, script=script)

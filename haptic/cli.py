@@ -14,7 +14,7 @@ from haptic.config import Config, ConfigError, defaults, load, load_all, render_
 from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
 from haptic.output import CsvWriter
-from haptic.vehicle import VEHICLES
+from haptic.vehicle import MAX_FLEET, VEHICLES
 
 DISTRIBUTION = "ebsm-haptics"
 PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
@@ -250,7 +250,8 @@ def _console_ui(args: argparse.Namespace, command: str) -> int:
     argv = [sys.executable, "-m", "haptic.cli", command, "--headless", "--serve-console"]
     for f in args.config or []:
         argv += ["--config", f]
-    for flag in ("scenario", "duration", "record", "connect", "vehicle", "sitl"):
+    for flag in ("scenario", "duration", "record", "connect", "vehicle", "sitl", "fleet",
+                 "select"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag}", str(value)]
@@ -278,11 +279,12 @@ def _cmd_console(args: argparse.Namespace) -> int:
 
     files = _files(args)
     cfg = checked(load_all(files))
+    script = _script(args)
     if _interactive(args):
         return _console_ui(args, "console")
     summary = run_master(cfg, args.duration, live=not (args.json or args.serve_console),
                          connect=args.connect, files=files, record=args.record,
-                         serve_console=args.serve_console)
+                         serve_console=args.serve_console, script=script)
     if args.json and not args.serve_console:
         print(json.dumps(summary))
     return 0
@@ -293,14 +295,41 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     files = _files(args, DEFAULT_SIM_SCENARIO)
     cfg = checked(load_all(files))
+    script = _script(args)
+    if args.fleet is not None and not 1 <= args.fleet <= MAX_FLEET:
+        raise UserError(f"haptic sim: --fleet must be 1 to {MAX_FLEET}, got {args.fleet}")
+    if args.fleet is not None and args.vehicle != "sim":
+        raise UserError("haptic sim: --fleet flies simulated vehicles (no --vehicle)")
     if _interactive(args):
         return _console_ui(args, "sim")
     summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
                       record=args.record, serve_console=args.serve_console,
-                      vehicle=args.vehicle, sitl=args.sitl)
+                      vehicle=args.vehicle, sitl=args.sitl, fleet=args.fleet, script=script)
     if args.serve_console:
         return 0
-    return _print_summary(args, summary, _summary_line)
+    return _print_summary(args, summary, _fleet_line if args.fleet else _summary_line)
+
+
+def _script(args: argparse.Namespace) -> list | None:
+    """The ``--select`` script, or None; UserError in one line when it is not one."""
+    from haptic.session import selection_script
+
+    if args.select is None:
+        return None
+    try:
+        return selection_script(args.select)
+    except ValueError as exc:
+        raise UserError(f"haptic {args.command}: {exc}") from None
+
+
+def _fleet_line(s: dict) -> str:
+    """One line of a fleet run: what each vehicle's world saw, and which were flown."""
+    parts = [f"{name}: min distance "
+             + ("n/a" if v.get("min_distance") is None else f"{v['min_distance']:.3f} m")
+             + (", COLLISION" if v.get("collision") else "")
+             for name, v in sorted(s.get("vehicles", {}).items())]
+    flown = " -> ".join(str(sel["vehicle"]) for sel in s.get("fleet", {}).get("selections", []))
+    return f"fleet of {len(parts)} ({'; '.join(parts)}); flown: {flown or 'none'}"
 
 
 def _master_line(s: dict) -> str:
@@ -360,6 +389,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--record", metavar="MCAP", help="record the session to this MCAP file "
                        "(Foxglove opens it; haptic plot draws it)")
 
+    def select_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--select", metavar="T:NAME,...", help="a script of selections: fly "
+                       "vehicle NAME from T seconds after the start (e.g. 0:uav1,8:uav2; "
+                       "NAME - : none), as the console's fleet keys would")
+
     def serve_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--serve-console", action="store_true", help=argparse.SUPPRESS)
 
@@ -375,6 +409,11 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--sitl", metavar="PATH", help="folder of the SITL firmware, tarballs or "
                     "unpacked (default: $HAPTIC_AUTOPILOTS, ~/.local/share/haptic/autopilots, "
                     "../shared/autopilots)")
+    sm.add_argument("--fleet", type=int, metavar="N", help="a fleet: a zenoh router and N "
+                    "simulated vehicles (uav1 ... uavN, each its own copy of the scenario's "
+                    "world; lighter from 6 on), the master flying uav1 ([link] vehicle) and "
+                    "picking the others from the console's fleet panel")
+    select_arg(sm)
     record_arg(sm)
     serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)
@@ -384,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
                   "scenario: the scripted pilot of a simulated device")
     co.add_argument("--headless", action="store_true", help="no console UI, a status line")
     co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
+    select_arg(co)
     record_arg(co)
     serve_arg(co)
     co.set_defaults(func=_cmd_console)

@@ -22,7 +22,9 @@ validated, ramped), ``{"cmd": "estop"}`` (engage; ``"engaged"``, if given, must 
 ``{"cmd": "release"}`` (the only way out of an e-stop), ``{"cmd": "record"}`` (start or stop
 recording), ``{"cmd": "steer", "target": [x, y, z]}`` (2 or 3 finite numbers, m, each within
 the workspace radius; or ``null``: hands off; the simulated hand of ``haptic sim``),
-``{"cmd": "tare"}``, ``{"cmd": "ready"}`` (the console's first line, once it draws),
+``{"cmd": "tare"}``, ``{"cmd": "select", "vehicle": "uav2"}`` (fly another vehicle; ``null``:
+none; or ``"step": 1`` / ``-1`` for the next or previous in the fleet, ``"index": 3`` for the
+fleet's third, from 1), ``{"cmd": "ready"}`` (the console's first line, once it draws),
 ``{"cmd": "quit"}``. A line that is not a known command gets a reply
 with ``ok`` false, and the master goes on; fields are typed strictly (a flag is a JSON boolean,
 a number a JSON number: ``[]`` is not false, ``"123"`` not a target).
@@ -52,6 +54,7 @@ from haptic.telemetry import (
     LinkLike,
     ViewLike,
     boundary_outline,
+    fleet_frame,
     scan_points,
     side_outline,
     snapshot,
@@ -62,7 +65,12 @@ TELEMETRY_PERIOD_S = 0.1
 """The console's refresh. 10 Hz is enough to watch (the pilot feels the boundary through the
 joystick at 1 kHz) and keeps the console's drawing to about a fifth of a core (15 Hz: about
 0.3 of a core, measured on the 2-core development machine); a message costs the loop's slack
-~0.2-0.4 ms (snapshot, outlines, scan points, JSON), spread over five slices."""
+~0.2-0.4 ms (snapshot, outlines, scan points, fleet, JSON), spread over
+``SLICES_PER_MESSAGE`` slices."""
+STAGES = ("snapshot", "outline", "scan", "side", "fleet")
+"""The parts of a telemetry message, built one per slice of slack (:meth:`ConsoleServer._stage`)."""
+SLICES_PER_MESSAGE = len(STAGES) + 1
+"""Slices a telemetry message takes: one per stage, and one to encode and write it."""
 MAX_BACKLOG = 64
 """Commands waiting beyond this are refused (a console does not type that fast)."""
 MAX_PENDING_BYTES = 32 * 1024
@@ -146,6 +154,8 @@ class ConsoleActions:
     tare: Callable[[], str]
     steer: Callable[[list[float] | None], str] | None = None
     recording_error: Callable[[], str | None] = lambda: None
+    select: Callable[..., str] | None = None
+    """Fly another vehicle (``vehicle=``, ``step=`` or ``index=``); None without a link."""
 
 
 class ConsoleServer:
@@ -237,6 +247,10 @@ class ConsoleServer:
             b = parts["boundary"]
             three_d = b is not None and self.loop.dims == 3
             parts["side"] = side_outline(b, self._k_s()) if three_d else None
+        elif "fleet" not in parts:
+            link = self.link
+            parts["fleet"] = (frame.as_message(fleet_frame(link))
+                              if hasattr(link, "fleet_vehicles") else None)
         else:
             self._parts = None
             if self.writer.write(encode_pickled(self._message(parts))):
@@ -249,7 +263,7 @@ class ConsoleServer:
         """The telemetry message: a :class:`haptic.frame.ConsoleTelemetry` of the parts."""
         return {"type": "telemetry"} | frame.as_message(frame.ConsoleTelemetry(
             parts["snapshot"], parts["outline"], parts["side"], parts["scan"],
-            self.actions.recording(), self.actions.recording_error(),
+            parts["fleet"], self.actions.recording(), self.actions.recording_error(),
             frame.ConsoleCounters(self.sent, self.writer.dropped, self.rejected, self.failed)))
 
     def _command(self, line: bytes) -> tuple[bool, str]:
@@ -288,6 +302,8 @@ class ConsoleServer:
             if target is None:
                 return a.steer(None)
             return a.steer(target_m(target, self.workspace_radius_m))
+        if name == "select":
+            return self._select(cmd)
         if name == "ready":
             return "console ready"
         if name == "tare":
@@ -297,6 +313,24 @@ class ConsoleServer:
             a.quit()
             return "quitting"
         raise ValueError(f"unknown command {name!r}")
+
+    def _select(self, cmd: dict[str, Any]) -> str:
+        if self.actions.select is None:
+            raise ValueError("no vehicle link to select a vehicle on")
+        given = [k for k in ("vehicle", "step", "index") if k in cmd]
+        if len(given) != 1:
+            raise ValueError('select: give exactly one of "vehicle", "step" and "index"')
+        if "vehicle" in cmd:
+            vehicle = cmd["vehicle"]
+            if vehicle is not None and not isinstance(vehicle, str):
+                raise ValueError(f"vehicle must be a string or null, got "
+                                 f"{json.dumps(vehicle)[:40]}")
+            return self.actions.select(vehicle=vehicle)
+        key = given[0]
+        value = _field(cmd, key, int)
+        if key == "step" and value not in (-1, 1):
+            raise ValueError(f"step must be 1 or -1, got {value}")
+        return self.actions.select(**{key: value})
 
     def _reply(self, ok: bool, text: str) -> None:
         self.writer.write(encode_json({"type": "reply", "ok": ok, "text": text}), droppable=False)

@@ -6,7 +6,9 @@ does; it leaves the list when its token goes, or when nothing (state or scan) ha
 for ``link_timeout_s`` (a killed vehicle's token outlives it by the zenoh lease). Who holds
 control is only ever "this master" (the caller's own grant), "another master" (the state's
 ``CONTROLLED`` flag without our grant) or "free": a master's id proves nothing, so none is
-shown. :class:`FleetWatcher` feeds a :class:`Fleet` from a zenoh session.
+shown. :class:`FleetWatcher` feeds a :class:`Fleet` from a zenoh session: its samples wait in
+zenoh's own bounded channels until :meth:`FleetWatcher.poll` takes a few (from the loop's
+slack), so no Python runs on zenoh's threads and a large fleet costs the loop a bounded slice.
 """
 
 from __future__ import annotations
@@ -24,13 +26,21 @@ from firmware_iface import vehicle_messages as vm
 
 THIS_MASTER, ANOTHER_MASTER, FREE = "this master", "another master", "free"
 HOLDERS = (THIS_MASTER, ANOTHER_MASTER, FREE)
+CHANNEL_SAMPLES = 256
+"""Samples each of the watcher's channels keeps (the oldest go first): about a quarter of a
+second of states and scans from 20 vehicles at 50 Hz; only the newest of each matters."""
+POLL_SAMPLES = 32
+"""Samples one :meth:`FleetWatcher.poll` takes at most (each costs a few microseconds; the
+states decoded are only the newest per vehicle)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class FleetVehicle:
     """One vehicle as the fleet sees it: ``guard`` is its onboard guard's status (None before
     its first state), ``nearest_m`` its nearest range (m, None when unknown or none) and
-    ``scan_age_s`` the age of its newest scan (s, None before one)."""
+    ``scan_age_s`` the age of its newest scan (s, None before one); ``hovering`` is True while
+    its guard has no fresh set point (it flies ``v_in = 0``, discharging), ``position`` its
+    world position (m) when its state carries one."""
 
     name: str
     alive: bool
@@ -38,10 +48,13 @@ class FleetVehicle:
     guard: str | None
     nearest_m: float | None
     scan_age_s: float | None
+    hovering: bool = True
+    position: tuple[float, float, float] | None = None
 
 
 @dataclasses.dataclass
 class _Seen:
+    appeared_s: float | None = None
     token: bool = False
     heard_s: float = -math.inf
     scan_s: float | None = None
@@ -59,6 +72,13 @@ class Fleet:
     def _entry(self, name: str) -> _Seen:
         return self._seen.setdefault(name, _Seen())
 
+    def appeared_s(self) -> dict[str, float]:
+        """When each vehicle ever listed first appeared (its token first seen; s, the fleet's
+        clock), by name."""
+        with self._lock:
+            return {name: seen.appeared_s for name, seen in sorted(self._seen.items())
+                    if seen.appeared_s is not None}
+
     def token(self, name: str, present: bool, now_s: float) -> None:
         """Vehicle ``name``'s liveliness token came (``present``) or went."""
         with self._lock:
@@ -66,6 +86,8 @@ class Fleet:
             seen.token = present
             if present:
                 seen.heard_s = now_s
+                if seen.appeared_s is None:
+                    seen.appeared_s = now_s
 
     def state(self, name: str, message: vm.StateMessage, now_s: float) -> None:
         """A state message from vehicle ``name``."""
@@ -96,10 +118,18 @@ class Fleet:
                     holder = FREE
                 nearest = None if state is None or not math.isfinite(state.nearest_m) \
                     else float(state.nearest_m)
+                flags = 0 if state is None else int(state.flags)
+                position = state.position if flags & vm.StateFlag.HAS_POSITION else None
                 out.append(FleetVehicle(
                     name, True, holder, None if state is None else state.guard, nearest,
-                    None if seen.scan_s is None else now_s - seen.scan_s))
+                    None if seen.scan_s is None else now_s - seen.scan_s,
+                    state is None or bool(flags & vm.StateFlag.HOVERING),
+                    None if state is None else position))
         return out
+
+    def names(self, now_s: float) -> list[str]:
+        """The names of the vehicles alive now, sorted."""
+        return [v.name for v in self.vehicles(now_s)]
 
 
 def _vehicle_of(prefix: str, key: str) -> str | None:
@@ -113,7 +143,8 @@ def _vehicle_of(prefix: str, key: str) -> str | None:
 class FleetWatcher:
     """Feeds a :class:`Fleet` from ``session``: the vehicles' liveliness tokens (with their
     history, so that the ones already there appear at once), their states and their scans
-    under ``prefix``; :meth:`close` undeclares everything."""
+    under ``prefix``, each kept in a bounded zenoh channel until :meth:`poll` takes them;
+    :meth:`close` undeclares everything."""
 
     def __init__(self, session: zenoh.Session, prefix: str, fleet: Fleet,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -122,29 +153,48 @@ class FleetWatcher:
         self.clock = clock
         self.rejected = 0
         live = session.liveliness()
-        self._entities: list[Any] = [
-            live.declare_subscriber(f"{prefix}/*/alive/vehicle", self._on_token, history=True),
-            session.declare_subscriber(f"{prefix}/*/state", self._on_state),
-            session.declare_subscriber(f"{prefix}/*/scan", self._on_scan),
-        ]
+        self._tokens = live.declare_subscriber(
+            f"{prefix}/*/alive/vehicle", zenoh.handlers.FifoChannel(CHANNEL_SAMPLES),
+            history=True)
+        self._states = session.declare_subscriber(
+            f"{prefix}/*/state", zenoh.handlers.RingChannel(CHANNEL_SAMPLES))
+        self._scans = session.declare_subscriber(
+            f"{prefix}/*/scan", zenoh.handlers.RingChannel(CHANNEL_SAMPLES))
+        self._entities: list[Any] = [self._tokens, self._states, self._scans]
 
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        name = _vehicle_of(self.prefix, str(sample.key_expr))
-        if name is not None:
-            self.fleet.token(name, sample.kind == zenoh.SampleKind.PUT, self.clock())
-
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        name = _vehicle_of(self.prefix, str(sample.key_expr))
-        msg = vm.decode(sample.payload.to_bytes(), vm.Kind.STATE)
-        if name is None or not isinstance(msg, vm.StateMessage):
-            self.rejected += 1
-            return
-        self.fleet.state(name, msg, self.clock())
-
-    def _on_scan(self, sample: zenoh.Sample) -> None:
-        name = _vehicle_of(self.prefix, str(sample.key_expr))
-        if name is not None:
-            self.fleet.scan(name, self.clock())
+    def poll(self, max_samples: int = POLL_SAMPLES) -> int:
+        """Take up to ``max_samples`` waiting samples into the fleet (tokens first, then
+        states, then scans; of the states taken, only each vehicle's newest is decoded); how
+        many were taken."""
+        if not self._entities:
+            return 0
+        now = self.clock()
+        taken = 0
+        while taken < max_samples and (sample := self._tokens.try_recv()) is not None:
+            taken += 1
+            name = _vehicle_of(self.prefix, str(sample.key_expr))
+            if name is not None:
+                self.fleet.token(name, sample.kind == zenoh.SampleKind.PUT, now)
+        newest: dict[str, zenoh.Sample] = {}
+        while taken < max_samples and (sample := self._states.try_recv()) is not None:
+            taken += 1
+            name = _vehicle_of(self.prefix, str(sample.key_expr))
+            if name is None:
+                self.rejected += 1
+            else:
+                newest[name] = sample
+        for name, sample in newest.items():
+            msg = vm.decode(sample.payload.to_bytes(), vm.Kind.STATE)
+            if isinstance(msg, vm.StateMessage):
+                self.fleet.state(name, msg, now)
+            else:
+                self.rejected += 1
+        while taken < max_samples and (sample := self._scans.try_recv()) is not None:
+            taken += 1
+            name = _vehicle_of(self.prefix, str(sample.key_expr))
+            if name is not None:
+                self.fleet.scan(name, now)
+        return taken
 
     def close(self) -> None:
         """Undeclare the subscriptions."""

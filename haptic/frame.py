@@ -168,6 +168,30 @@ class Passivity:
                                    "device even with it")
 
 
+@dataclasses.dataclass(frozen=True)
+class FleetEntry:
+    """One vehicle under ``[link] prefix`` as the master heard it (``haptic.fleet``)."""
+
+    name: str | None = field("the vehicle's name: its keys are {prefix}/{name}/...")
+    selected: bool | None = field("this master flies it")
+    holder: str | None = field("who holds its control: this master | another master | free")
+    guard: str | None = field("its onboard guard's status (None before its first state)")
+    hovering: bool | None = field("its guard has no fresh set point: it flies v_in = 0, "
+                                  "discharging away from what closes in")
+    nearest_m: float | None = field("m, its onboard node's nearest range")
+    scan_age_s: float | None = field("s, age of its newest scan")
+    position: Vec | None = field("m, world position (when its state carries one)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fleet:
+    """Every vehicle under ``[link] prefix`` and the one this master flies (the ``/fleet``
+    channel, 1 Hz, and the console's fleet panel)."""
+
+    selected: str | None = field("the vehicle this master flies (None: none selected)")
+    vehicles: list[FleetEntry] | None = field("the vehicles alive, by name")
+
+
 SETPOINT_FIELDS = ("v_ref", "v_star", "state", "modulated")
 """The frame's fields of the set point (the ``/setpoint`` channel)."""
 RENDER_FIELDS = ("command_mode", "handle_m", "proxy_m", "command", "force_n", "gain",
@@ -180,6 +204,7 @@ class TelemetryFrame:
     """One moment of the master (time on its monotonic clock)."""
 
     t: float = field("s, the master's clock")
+    vehicle_name: str | None = field("the vehicle flown (selected); None: none selected")
     state: str | None = field("the loop's state (haptic.loop.LoopState)")
     degraded: bool | None = field("the loop runs below degraded_hz")
     estop_release_pending: bool | None = field("released, waiting for the stick at centre")
@@ -271,6 +296,7 @@ class ConsoleTelemetry:
     outline: Outline | None = field("the E-DKB from above")
     side: SideOutline | None = field("the E-DKB from the side (3-D)")
     scan: ScanPoints | None = field("the scan's nearest returns")
+    fleet: Fleet | None = field("the fleet (a master with a link)")
     recording: str | None = field("the recording being written")
     recording_error: str | None = field("why the recording failed")
     console: ConsoleCounters | None = field("the console server's counts")
@@ -295,8 +321,11 @@ def from_message(cls: type[T], message: dict[str, Any] | None) -> T | None:
                   for f in fields_of(cls)})
 
 
-def _typed(part: type | None, value: Any) -> Any:
-    return value if part is None or value is None else from_message(part, value)
+def _typed(part: tuple[type, bool] | None, value: Any) -> Any:
+    if part is None or value is None:
+        return value
+    cls, many = part
+    return [from_message(cls, v) for v in value] if many else from_message(cls, value)
 
 
 @functools.cache
@@ -311,10 +340,18 @@ def _hints(cls: type) -> dict[str, Any]:
 
 
 @functools.cache
-def _parts_of(cls: type) -> dict[str, type]:
-    """The fields of ``cls`` that are frame classes themselves, with their classes."""
-    parts = {name: _not_none(hint) for name, hint in _hints(cls).items()}
-    return {name: part for name, part in parts.items() if dataclasses.is_dataclass(part)}
+def _parts_of(cls: type) -> dict[str, tuple[type, bool]]:
+    """The fields of ``cls`` that are frame classes themselves (or lists of them), with their
+    classes and whether they are lists."""
+    out: dict[str, tuple[type, bool]] = {}
+    for name, hint in _hints(cls).items():
+        part = _not_none(hint)
+        many = typing.get_origin(part) is list
+        if many:
+            part = typing.get_args(part)[0]
+        if dataclasses.is_dataclass(part):
+            out[name] = (part, many)
+    return out
 
 
 def _not_none(hint: Any) -> Any:

@@ -24,6 +24,14 @@ The onboard node's ``[ebsm]`` is authoritative: the master reads it from the nod
 when the vehicle appears, and ``ebsm_differences`` lists what its own config says otherwise
 (the console shows a banner).
 
+The fleet (``haptic.fleet``): the link watches every vehicle under ``[link] prefix`` and flies
+the one selected (:meth:`MasterLink.select`, ``[link] vehicle`` at start; none, with a zero set
+point, without one). Selecting another puts a zero set point to the current vehicle and
+releases its control with the grant's proof (its node then hovers on ``v_in = 0``, still
+discharging), drops its boundary, and asks the new one for control; whatever the old vehicle
+still answers (a late reply, a boundary in the builder) is recognised by the selection's
+generation and dropped.
+
 Latency (``latency_us``) is the scan's CLOCK_MONOTONIC stamp against the receive time, counted
 only when the vehicle reported the same clock (same kernel boot id, in its control reply):
 stamps of two machines' monotonic clocks do not compare.
@@ -51,6 +59,7 @@ from ebsm.vec3 import vec3
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
 from haptic.builder import BoundaryBuilder, Built
+from haptic.fleet import Fleet, FleetVehicle, FleetWatcher
 from haptic.loop import BoundaryMailbox, LoopState, Setpoint
 from haptic.telemetry import attach_views
 from haptic.tunables import Refused
@@ -107,6 +116,8 @@ class MasterLink:
     ``in_loop`` the link starts no threads of its own: its owner calls :meth:`service` in the
     slack of its real-time loop, so no other Python thread competes with the loop for the GIL
     (zenoh's callbacks only copy bytes), and its scans are built in a builder process.
+    ``vehicle`` is the vehicle flown first (default ``params.keys.vehicle``; None: none until
+    :meth:`select`).
     """
 
     def __init__(
@@ -120,6 +131,7 @@ class MasterLink:
         tunables: Tunables | None = None,
         on_set: OnSet | None = None,
         in_loop: bool = False,
+        vehicle: str | None = ...,  # type: ignore[assignment]
     ) -> None:
         if not 0 <= int(master_id) < 2**63:
             raise ValueError(f"master_id must be in [0, 2**63), got {master_id}")
@@ -128,7 +140,21 @@ class MasterLink:
         self.clock = clock
         self.ebsm = ebsm or EbsmParams()
         self.mailbox = mailbox or BoundaryMailbox()
-        self.keys = params.keys
+        self.vehicle: str | None = params.keys.vehicle if vehicle is ... else vehicle
+        """The vehicle flown (selected), or None."""
+        self.keys: vm.Keys | None = None if self.vehicle is None else vm.Keys(
+            params.prefix, self.vehicle)
+        self.fleet = Fleet(params.link_timeout_s)
+        """Every vehicle under the prefix, as heard (``haptic.fleet``)."""
+        self._watcher: FleetWatcher | None = None
+        self._generation = 0
+        """Counts the selections: what belongs to an older one is dropped."""
+        self._io = threading.RLock()
+        """Held while the vehicle's entities change and while a set point is put."""
+        self._vehicle_entities: list[Any] = []
+        self._token: Any = None
+        self._parting: list[tuple[Any, threading.Event, float]] = []
+        """Liveliness tokens of vehicles let go, kept until their release is answered."""
         self.counters = LinkCounters()
         self._tunables = tunables
         self._on_set = on_set
@@ -154,7 +180,6 @@ class MasterLink:
         self._init_control()
         self._session: zenoh.Session | None = None
         self._closing = contextlib.ExitStack()
-        self._entities: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._publisher: Any = None
 
@@ -187,30 +212,9 @@ class MasterLink:
         self._closing = contextlib.ExitStack()
         self._session = session = self._closing.enter_context(open_session(self.params))
         try:
-            k = self.keys
-            self._publisher = session.declare_publisher(
-                k.setpoint,
-                express=True,
-                priority=zenoh.Priority.REAL_TIME,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
-            live = session.liveliness()
-            if self.in_loop:  # polled from the slack: no Python runs on zenoh's threads
-                scans = session.declare_subscriber(k.scan, zenoh.handlers.RingChannel(1))
-                states = session.declare_subscriber(k.state, zenoh.handlers.RingChannel(1))
-                self._rings = (scans, states)
-            else:
-                scans = session.declare_subscriber(k.scan, self._on_scan)
-                states = session.declare_subscriber(k.state, self._on_state)
-            self._entities = [
-                self._publisher,
-                scans,
-                states,
-                live.declare_token(k.alive("master", str(self.master_id))),
-                live.declare_subscriber(k.alive("vehicle"), self._on_vehicle_alive, history=True),
-            ]
-            if self._tunables is not None:
-                self._entities.append(session.declare_queryable(k.params, self._on_params))
+            self._watcher = FleetWatcher(session, self.params.prefix, self.fleet, self.clock)
+            with self._io:
+                self._declare_vehicle(session)
             self._stop.clear()
             if self.in_loop:
                 self._builder = self._closing.enter_context(BoundaryBuilder(self.ebsm))
@@ -225,6 +229,123 @@ class MasterLink:
             self.close()
             raise
 
+    def _declare_vehicle(self, session: zenoh.Session) -> None:
+        """Declare what concerns the selected vehicle (none when none is): its set point
+        publisher, scan and state subscribers, liveliness watch, this master's liveliness
+        token (its node releases control when the token goes) and params queryable, under
+        its keys."""
+        k = self.keys
+        if k is None:
+            return
+        generation = self._generation
+        self._publisher = session.declare_publisher(
+            k.setpoint,
+            express=True,
+            priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        if self.in_loop:  # polled from the slack: no Python runs on zenoh's threads
+            scans = session.declare_subscriber(k.scan, zenoh.handlers.RingChannel(1))
+            states = session.declare_subscriber(k.state, zenoh.handlers.RingChannel(1))
+            self._rings = (scans, states)
+        else:
+            scans = session.declare_subscriber(
+                k.scan, lambda sample: self._on_scan(sample, generation))
+            states = session.declare_subscriber(
+                k.state, lambda sample: self._on_state(sample, generation))
+        live = session.liveliness()
+        self._token = live.declare_token(k.alive("master", str(self.master_id)))
+        self._vehicle_entities = [
+            self._publisher, scans, states,
+            live.declare_subscriber(
+                k.alive("vehicle"), lambda sample: self._on_vehicle_alive(sample, generation),
+                history=True),
+        ]
+        if self._tunables is not None:
+            self._vehicle_entities.append(session.declare_queryable(k.params, self._on_params))
+
+    def _undeclare_vehicle(self, parting: threading.Event | None = None) -> None:
+        """Undeclare the vehicle's entities; this master's liveliness token, while a release
+        is on its way (``parting`` set by its answer), only once answered or after
+        ``CONTROL_TIMEOUT_S``: the node must see the proven release before the token goes,
+        which would release control on its own, unproven."""
+        entities, self._vehicle_entities = self._vehicle_entities, []
+        token, self._token = self._token, None
+        if token is not None:
+            if parting is None:
+                entities.append(token)
+            else:
+                self._parting.append((token, parting, time.monotonic() + CONTROL_TIMEOUT_S))
+        for e in reversed(entities):
+            with contextlib.suppress(zenoh.ZError):
+                e.undeclare()
+        self._rings = None
+        self._publisher = None
+
+    def _retire_tokens(self, everything: bool = False) -> None:
+        """Undeclare the liveliness tokens of vehicles let go whose release was answered or
+        is overdue (``everything``: all of them)."""
+        now = time.monotonic()
+        keep = []
+        for token, answered, deadline in self._parting:
+            if everything or answered.is_set() or now >= deadline:
+                with contextlib.suppress(zenoh.ZError):
+                    token.undeclare()
+            else:
+                keep.append((token, answered, deadline))
+        self._parting = keep
+
+    def select(self, vehicle: str | None) -> None:
+        """Fly ``vehicle`` (None: none) from now on. The current one gets a zero set point
+        and a proven release (never blocking: its reply is not awaited), its boundary is
+        dropped from the mailbox (the loop renders the collapsed one, zero set point, until
+        the new vehicle's first scan), and the new one is asked for control at once."""
+        if vehicle == self.vehicle:
+            return
+        with self._io:
+            session = self._session
+            if session is not None:
+                self._undeclare_vehicle(self._let_go(session, blocking=False))
+            with self._lock:
+                self._generation += 1
+                self.vehicle = vehicle
+                self.keys = None if vehicle is None else vm.Keys(self.params.prefix, vehicle)
+                self._forget_vehicle()
+                self.mailbox.clear()
+            if session is not None:
+                self._declare_vehicle(session)
+
+    def _let_go(self, session: zenoh.Session, blocking: bool) -> threading.Event | None:
+        """A zero set point and a proven release to the vehicle, when this master holds it
+        (``blocking``: the master ends, so the set point carries the e-stop flag and the
+        release's answer is awaited); the event its answer sets, when one is on its way."""
+        answered = None
+        if self._control is Control.GRANTED:
+            flags = int(vm.SetpointFlag.ESTOP) if blocking else 0
+            self._put(np.zeros(3), np.zeros(3), flags)
+            answered = threading.Event()
+            self._ask(session, "release", blocking=blocking, answered=answered)
+        self._grant = None
+        return None if blocking else answered
+
+    def _forget_vehicle(self) -> None:
+        """Forget what the previous vehicle told (its state, scans, control, latencies)."""
+        self._init_control()
+        self._vehicle_alive = False
+        self._state = None
+        self._last_rx = self._last_scan_rx = -math.inf
+        self._scan_slot = None
+        self._scan_seq = None
+        self._same_clock = False
+        self._latency_count = 0
+        self._sent = None
+
+    def fleet_vehicles(self, now_s: float | None = None) -> list[FleetVehicle]:
+        """Every vehicle heard under the prefix, by name; the selected one is "this master"'s
+        while it grants control."""
+        held = self.vehicle if self._control is Control.GRANTED else None
+        return self.fleet.vehicles(self.clock() if now_s is None else now_s, held)
+
     def close(self) -> None:
         """Send a zero set point, give control back, stop the threads and close the session."""
         self._stop.set()
@@ -236,16 +357,16 @@ class MasterLink:
         if session is None:
             return
         try:
-            if self._control is Control.GRANTED:
-                self._put(np.zeros(3), np.zeros(3), int(vm.SetpointFlag.ESTOP))
-                self._ask(session, "release", blocking=True)
-            self._grant = None
-            for e in reversed(self._entities):
-                e.undeclare()
+            with self._io:
+                self._let_go(session, blocking=True)
+                self._undeclare_vehicle()
+                self._retire_tokens(everything=True)
+            if self._watcher is not None:
+                self._watcher.close()
         except zenoh.ZError:
             pass
         finally:
-            self._entities = []
+            self._watcher = None
             self._rings = None
             self._publisher = None
             if self._control is Control.GRANTED:
@@ -309,6 +430,7 @@ class MasterLink:
                 "p50": lat[0],
                 "p99": lat[1],
             },
+            "vehicle": self.vehicle,
             "control": self._control.value,
             "control_refused_reason": self._refused,
             "ebsm_differences": self.ebsm_differences,
@@ -331,9 +453,11 @@ class MasterLink:
         with self._lock:
             self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + 1
 
-    def _on_scan(self, sample: zenoh.Sample) -> None:
+    def _on_scan(self, sample: zenoh.Sample, generation: int | None = None) -> None:
+        if generation is not None and generation != self._generation:
+            return  # a scan of the vehicle flown before
         data = sample.payload.to_bytes()
-        item = (data, self.clock(), time.monotonic_ns())
+        item = (data, self.clock(), time.monotonic_ns(), self._generation)
         seq = vm.header_seq(data)
         with self._lock:
             if self._scan_slot is not None:
@@ -353,7 +477,8 @@ class MasterLink:
             if item is not None:
                 self._handle_scan(*item)
 
-    def _handle_scan(self, data: bytes, received_s: float, received_ns: int) -> None:
+    def _handle_scan(self, data: bytes, received_s: float, received_ns: int,
+                     generation: int) -> None:
         msg = vm.decode(data, vm.Kind.SCAN)
         if isinstance(msg, vm.Rejected):
             self._reject(f"scan: {msg.reason}")
@@ -366,11 +491,14 @@ class MasterLink:
         except Exception as exc:
             self._reject(f"scan: boundary failed ({type(exc).__name__})")
             return
-        self._publish(boundary, msg.stamp_ns, received_s, received_ns)
+        self._publish(boundary, msg.stamp_ns, received_s, received_ns, generation)
 
     def _publish(self, boundary: Boundary, stamp_ns: int, received_s: float,
-                 received_ns: int) -> None:
-        self.mailbox.publish(boundary, received_s)
+                 received_ns: int, generation: int) -> None:
+        with self._lock:
+            if generation != self._generation:
+                return  # built from the vehicle flown before
+            self.mailbox.publish(boundary, received_s)
         if self._same_clock and 0 <= received_ns - stamp_ns < 10**10:
             self._latency_us[self._latency_count % LATENCY_SAMPLES] = (
                 (received_ns - stamp_ns) / 1e3)
@@ -379,7 +507,9 @@ class MasterLink:
         self._last_scan_rx = received_s
         self._last_rx = max(self._last_rx, received_s)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
+    def _on_state(self, sample: zenoh.Sample, generation: int | None = None) -> None:
+        if generation is not None and generation != self._generation:
+            return
         now = self.clock()
         msg = vm.decode(sample.payload.to_bytes(), vm.Kind.STATE)
         if isinstance(msg, vm.Rejected):
@@ -389,7 +519,9 @@ class MasterLink:
         self.counters.states += 1
         self._last_rx = max(self._last_rx, now)
 
-    def _on_vehicle_alive(self, sample: zenoh.Sample) -> None:
+    def _on_vehicle_alive(self, sample: zenoh.Sample, generation: int) -> None:
+        if generation != self._generation:
+            return
         alive = sample.kind == zenoh.SampleKind.PUT
         if alive and not self._vehicle_alive:
             with self._lock:
@@ -410,16 +542,23 @@ class MasterLink:
 
     def _send_due(self) -> None:
         """Put the newest offered set point (once) and do the housekeeping of a send slot."""
-        sp = self._offered
-        if sp is not None and sp is not self._sent and self._control is Control.GRANTED:
-            self._sent = sp
-            self._put(sp.v_star, sp.v_ref, setpoint_flags(sp))
-        self._housekeeping()
+        with self._io:
+            sp = self._offered
+            if sp is not None and sp is not self._sent and self._control is Control.GRANTED:
+                self._sent = sp
+                self._put(sp.v_star, sp.v_ref, setpoint_flags(sp))
+            self._housekeeping()
+        watcher = self._watcher
+        if watcher is not None and not self.in_loop:
+            watcher.poll()
 
     def service(self) -> None:
         """One slice of the link's work for an owner that runs it in its own thread's slack
         time (the loop's, see ``in_loop``): hand a pending scan to the builder, publish what
         it built, put a due set point. Bounded: no scan is decoded or built here."""
+        watcher = self._watcher
+        if watcher is not None:
+            watcher.poll()
         rings = self._rings
         if rings is not None:
             sample = rings[0].try_recv()
@@ -438,11 +577,12 @@ class MasterLink:
 
     def _serve_builder(self, builder: BoundaryBuilder) -> None:
         for result in builder.results():
-            received_s, received_ns = result.ticket  # type: ignore[misc]
+            received_s, received_ns, generation = result.ticket  # type: ignore[misc]
             if isinstance(result, Built):
                 attach_views(result.boundary, result.views)
-                self._publish(result.boundary, result.stamp_ns, received_s, received_ns)
-            else:
+                self._publish(result.boundary, result.stamp_ns, received_s, received_ns,
+                              generation)
+            elif generation == self._generation:
                 self._reject(result.reason)
         if builder.params is not self.ebsm:
             builder.params = self.ebsm
@@ -473,14 +613,18 @@ class MasterLink:
         self.counters.setpoints_sent += 1
 
     def _housekeeping(self) -> None:
+        if self._parting:
+            self._retire_tokens()
         mono = time.monotonic()
-        session = self._session
-        if session is None or self._control is Control.REFUSED:
+        session, keys = self._session, self.keys
+        if session is None or keys is None or self._control is Control.REFUSED:
             return
         if self._vehicle_alive and self.vehicle_params is None and (
                 mono - self._vehicle_asked >= CONTROL_TIMEOUT_S):
             self._vehicle_asked = mono
-            session.get(self.keys.onboard, self._on_onboard_reply, timeout=CONTROL_TIMEOUT_S)
+            generation = self._generation
+            session.get(keys.onboard, lambda reply: self._on_onboard_reply(reply, generation),
+                        timeout=CONTROL_TIMEOUT_S)
         if mono >= self._ask_at and mono - self._asked_at >= CONTROL_TIMEOUT_S:
             self._asked_at = mono
             self._ask(session, "renew" if self._control is Control.GRANTED else "acquire")
@@ -496,21 +640,30 @@ class MasterLink:
                         "tag": vm.control_tag(grant[1], action, grant[0], seq)}
         return json.dumps(request).encode()
 
-    def _ask(self, session: zenoh.Session, action: str, blocking: bool = False) -> None:
-        """Query the vehicle's control queryable; replies arrive in :meth:`_on_control_reply`."""
-        payload = self._request(action)
-        if blocking:
-            for reply in session.get(self.keys.control, payload=payload, timeout=0.3):
-                self._on_control_reply(reply, action)
+    def _ask(self, session: zenoh.Session, action: str, blocking: bool = False,
+             answered: threading.Event | None = None) -> None:
+        """Query the vehicle's control queryable; replies arrive in :meth:`_on_control_reply`
+        (a release's only set ``answered``)."""
+        keys = self.keys
+        if keys is None:
             return
-        session.get(
-            self.keys.control,
-            lambda reply: self._on_control_reply(reply, action),
-            payload=payload,
-            timeout=CONTROL_TIMEOUT_S,
-        )
+        payload = self._request(action)
+        generation = self._generation
 
-    def _on_control_reply(self, reply: zenoh.Reply, action: str) -> None:
+        def on_reply(reply: zenoh.Reply) -> None:
+            if answered is not None:
+                answered.set()
+            self._on_control_reply(reply, action, generation)
+
+        if blocking:
+            for reply in session.get(keys.control, payload=payload, timeout=0.3):
+                on_reply(reply)
+            return
+        session.get(keys.control, on_reply, payload=payload, timeout=CONTROL_TIMEOUT_S)
+
+    def _on_control_reply(self, reply: zenoh.Reply, action: str, generation: int) -> None:
+        if action == "release" or generation != self._generation:
+            return  # a release is not answered to anyone; an older selection's reply is void
         if reply.ok is None:
             self._reject("control: reply error")
             return
@@ -522,10 +675,10 @@ class MasterLink:
         except (ValueError, KeyError, TypeError):
             self._reject("control: reply malformed")
             return
-        if action == "release":
-            return
         self._same_clock = answer.get("clock_id") == self._clock_id
         with self._lock:
+            if generation != self._generation:
+                return
             self._asked_at = -math.inf
             if self._control is Control.REFUSED:
                 return
@@ -549,7 +702,9 @@ class MasterLink:
                 self._grant = None
                 self._refused = str(answer.get("reason") or "refused by the vehicle")
 
-    def _on_onboard_reply(self, reply: zenoh.Reply) -> None:
+    def _on_onboard_reply(self, reply: zenoh.Reply, generation: int) -> None:
+        if generation != self._generation:
+            return
         try:
             answer = json.loads(reply.ok.payload.to_bytes()) if reply.ok is not None else None
         except ValueError:

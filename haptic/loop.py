@@ -91,6 +91,10 @@ class BoundaryMailbox:
         """The newest (boundary, received time), or None before the first."""
         return self._latest
 
+    def clear(self) -> None:
+        """Forget the boundary (another vehicle is selected): the loop waits for a new one."""
+        self._latest = None
+
 
 @dataclasses.dataclass
 class LoopCounters:
@@ -216,6 +220,13 @@ class HapticLoop:
     def estopped(self) -> bool:
         """True while the e-stop holds (including a release waiting for the stick)."""
         return self._estop
+
+    def handover(self) -> None:
+        """Another vehicle is flown from now on: its boundary is not yet known, so the tick
+        renders the collapsed one (zero set point), and the forces re-engage safely, as at
+        start (the handle free first: the requested force small for a few ticks, then the
+        engage ramp). The link clears the mailbox (:meth:`BoundaryMailbox.clear`)."""
+        self._needs_reset = True
 
     def tare(self) -> None:
         """Zero the force sensor at the next tick, hands off (admittance only)."""

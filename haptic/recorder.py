@@ -69,12 +69,16 @@ SESSION_METADATA = "session"
 # derived from the frame's declarations (haptic.frame), the outline and scan points included.
 _T = {"type": "number", "description": "s, the master's clock"}
 _TELEMETRY = json_schema(frame.TelemetryFrame)["properties"]
+_NAMED = ("t", "vehicle_name")
+"""What every channel's message starts with: the master's time and the vehicle flown."""
 
 
 def _with_t(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    """The JSON schema of a channel: ``props`` after the master's time ``t``."""
+    """The JSON schema of a channel: ``props`` after the master's time ``t`` and the name of
+    the vehicle flown."""
+    head = {"t": _T, "vehicle_name": _TELEMETRY["vehicle_name"]}
     return {"title": title, "type": "object",
-            "properties": {"t": _T} | {k: v for k, v in props.items() if k != "t"}}
+            "properties": head | {k: v for k, v in props.items() if k not in _NAMED}}
 
 
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -87,6 +91,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                        | {"health": json_schema(frame.DeviceHealth)}),
     "/link": _with_t("haptic.Link", json_schema(frame.LinkHealth)["properties"]),
     "/vehicle": _with_t("haptic.Vehicle", json_schema(frame.Vehicle)["properties"]),
+    "/fleet": json_schema(frame.Fleet, "haptic.Fleet") | {
+        "properties": {"t": _T} | json_schema(frame.Fleet)["properties"]},
 }
 JSON_CHANNELS = tuple(SCHEMAS)
 """The JSON channels (what :mod:`haptic.plot` reads)."""
@@ -104,30 +110,33 @@ float32 (every finite range kept, ``+inf`` beyond it: no return)."""
 CHANNELS = JSON_CHANNELS + tuple(ROS2_TYPES)
 """Every channel a recording holds (``/link`` and ``/vehicle`` only get messages when the
 snapshots carry them, ``/ros/scan`` with the scan's points, ``/ros/setpoint`` once there is a
-set point)."""
+set point, ``/fleet`` once a second from a master with a link)."""
 
 
 def split(snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
-          scan: dict[str, Any] | None = None) -> dict[str, dict]:
+          scan: dict[str, Any] | None = None,
+          fleet: dict[str, Any] | None = None) -> dict[str, dict]:
     """The channel messages of one poll: topic -> message (``/boundary`` only with an outline,
     ``/scan`` only with the scan's points, ``/link`` and ``/vehicle`` only when the snapshot
-    has them)."""
-    t = snapshot["t"]
+    has them, ``/fleet`` only with a fleet); each names the vehicle flown."""
+    head = {k: snapshot.get(k) for k in _NAMED}
     out: dict[str, dict] = {
         "/telemetry": snapshot,
-        "/setpoint": {"t": t} | {k: snapshot.get(k) for k in SETPOINT_FIELDS},
-        "/device": {"t": t, "mode": snapshot.get("mode")}
+        "/setpoint": head | {k: snapshot.get(k) for k in SETPOINT_FIELDS},
+        "/device": head | {"mode": snapshot.get("mode")}
         | {k: snapshot.get(k) for k in RENDER_FIELDS}
         | {"health": snapshot.get("device")},
     }
     if outline is not None:
-        out["/boundary"] = {"t": t} | outline
+        out["/boundary"] = head | outline
     if scan is not None:
-        out["/scan"] = {"t": t} | scan
+        out["/scan"] = head | scan
     if snapshot.get("link") is not None:
-        out["/link"] = {"t": t} | snapshot["link"]
+        out["/link"] = head | snapshot["link"]
     if snapshot.get("vehicle") is not None:
-        out["/vehicle"] = {"t": t} | snapshot["vehicle"]
+        out["/vehicle"] = head | snapshot["vehicle"]
+    if fleet is not None:
+        out["/fleet"] = {"t": snapshot["t"]} | fleet
     return out
 
 
@@ -264,11 +273,11 @@ class Recorder:
             raise UserError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
 
     def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
-               scan: dict[str, Any] | None = None) -> None:
-        """Write one poll: the snapshot (with the E-DKB outline and the scan's points, see
-        :func:`split` and :func:`ros2_messages`) split into its channels at its time ``t``;
-        ignored once closed or failed."""
-        messages = split(snapshot, outline, scan)
+               scan: dict[str, Any] | None = None, fleet: dict[str, Any] | None = None) -> None:
+        """Write one poll: the snapshot (with the E-DKB outline, the scan's points and the
+        fleet, see :func:`split` and :func:`ros2_messages`) split into its channels at its time
+        ``t``; ignored once closed or failed."""
+        messages = split(snapshot, outline, scan, fleet)
         stamp = max(0, round(float(snapshot["t"]) * 1e9))
         encoded = [(topic, encode_json(m)) for topic, m in messages.items()]
         encoded.extend(ros2_messages(snapshot, scan).items())
@@ -347,13 +356,14 @@ class RecordingProcess:
                                          metadata or {})), droppable=False)
 
     def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
-               scan: dict[str, Any] | None = None) -> None:
+               scan: dict[str, Any] | None = None, fleet: dict[str, Any] | None = None) -> None:
         """Hand one poll to the writer (see :meth:`Recorder.record`); dropped (counted) while
         the writer lags; ignored once closed or failed."""
         if self._closed or self.error is not None:
             return
         self._notices()
-        packet = pickle.dumps(("poll", snapshot, outline, scan), protocol=pickle.HIGHEST_PROTOCOL)
+        packet = pickle.dumps(("poll", snapshot, outline, scan, fleet),
+                              protocol=pickle.HIGHEST_PROTOCOL)
         if self._writer.write(packet):
             self.handed += 1
         elif self._writer.broken:

@@ -12,11 +12,15 @@ ROS 2's ``rmw_zenohd`` (``ZENOH_ROUTER_CONFIG_URI`` names its config) work in it
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
+import select
+import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from typing import Any, TextIO
 
 import zenoh
@@ -32,6 +36,8 @@ from firmware_iface.zenoh_session import (
 
 DEFAULT_PORT = 7447
 """zenoh's own default port, as zenohd and rmw_zenohd listen on."""
+START_TIMEOUT_S = 30.0
+"""How long a router child may take to say where it listens."""
 
 
 def router_listen(link: LinkParams, listen: Iterable[str] | None) -> list[str]:
@@ -122,3 +128,44 @@ def run_router(link: LinkParams, listen: Iterable[str] | None = None,
     with seen.lock:
         return {"listen": eps, "tls": params.tls, "served_s": time.monotonic() - started,
                 "seen": sorted(seen.seen), "alive": sorted(seen.alive)}
+
+
+@contextlib.contextmanager
+def router_process(files: list[str], listen: str) -> Iterator[subprocess.Popen]:
+    """``haptic router --listen listen`` (with ``files`` as its config) as a child process,
+    listening; always ended and reaped. Its stderr (one line per token that comes or goes)
+    is discarded."""
+    from haptic.errors import UserError
+    from haptic.processes import interrupt_and_reap
+
+    args = [sys.executable, "-m", "haptic.cli", "router", "--listen", listen, "--json"]
+    for f in files:
+        args += ["--config", f]
+    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True,
+                            env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout is not None
+        ready, _, _ = select.select([proc.stdout], [], [], START_TIMEOUT_S)
+        first = proc.stdout.readline() if ready else ""
+        if not first.startswith("haptic router: listening"):
+            raise UserError(f"the router did not start on {listen}: {first.strip() or 'silent'}")
+        yield proc
+    finally:
+        interrupt_and_reap(proc, 5.0)
+
+
+def loopback_bytes() -> int | None:
+    """Bytes the loopback interface has carried so far (Linux's ``/proc/net/dev``, ``lo``
+    transmit), or None where that is not to be read. With a router and its clients all on
+    127.0.0.1 (``haptic sim --fleet``), every zenoh byte crosses loopback once, to or from the
+    router, headers included; anything else on loopback adds to it."""
+    try:
+        with open("/proc/net/dev", encoding="ascii") as fh:
+            for line in fh:
+                name, sep, counters = line.partition(":")
+                if sep and name.strip() == "lo":
+                    return int(counters.split()[8])
+    except (OSError, ValueError, IndexError):
+        pass
+    return None

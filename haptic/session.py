@@ -28,22 +28,27 @@ from typing import Any
 
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.lines import LineWriter
+from firmware_iface.zenoh_session import key_chunk_problem
+from haptic import frame
 from haptic.config import Config
 from haptic.console_link import ConsoleActions, ConsoleServer
 from haptic.devices import open_device
 from haptic.errors import UserError
+from haptic.fleet import ANOTHER_MASTER
 from haptic.link import MasterLink
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import TUNABLES
 from haptic.recorder import RecordingProcess
 from haptic.reload import ConfigWatcher
-from haptic.telemetry import boundary_outline, scan_points, snapshot
+from haptic.telemetry import boundary_outline, fleet_frame, scan_points, snapshot
 from haptic.tunables import Refused
 from haptic.vehicle import master_link
 
 STATUS_PERIOD_S = 0.5
 VIEW_PERIOD_S = 0.05
 RECORD_PERIOD_S = 0.05
+FLEET_RECORD_PERIOD_S = 1.0
+"""The recording's ``/fleet`` channel gets every vehicle's status this often."""
 
 
 @dataclasses.dataclass
@@ -69,11 +74,43 @@ class VehicleView:
         if state.flags & vm.StateFlag.HAS_POSITION:
             self.position = state.position
 
+    def reset(self) -> None:
+        """Start afresh (another vehicle is flown)."""
+        self.min_clearance_m, self.position, self.states = math.inf, None, 0
+
     def as_dict(self) -> dict:
         """JSON-ready form."""
         clearance = self.min_clearance_m if math.isfinite(self.min_clearance_m) else None
         return {"min_clearance_m": clearance,
                 "position": None if self.position is None else list(self.position)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """One entry of a selection script (``--select 0:uav1,8:uav2``): fly ``vehicle`` (None:
+    none) from ``at_s`` seconds after the session opened."""
+
+    at_s: float
+    vehicle: str | None
+
+
+def selection_script(text: str) -> list[Selection]:
+    """The selections of ``--select``: comma-separated ``SECONDS:NAME`` (``NAME`` ``-`` or
+    empty: none); ValueError in one line when it is not one."""
+    out = []
+    for item in (i.strip() for i in text.split(",") if i.strip()):
+        at, sep, name = item.partition(":")
+        try:
+            at_s = float(at)
+        except ValueError:
+            at_s = math.nan
+        if not sep or not math.isfinite(at_s) or at_s < 0:
+            raise ValueError(f"--select: {item!r} is not SECONDS:VEHICLE (e.g. 0:uav1,8:uav2)")
+        name = name.strip()
+        if name not in ("", "-") and (problem := key_chunk_problem(name)):
+            raise ValueError(f"--select: vehicle {problem}")
+        out.append(Selection(at_s, None if name in ("", "-") else name))
+    return out
 
 
 class RecordingSlot:
@@ -87,6 +124,7 @@ class RecordingSlot:
         self.recorder: RecordingProcess | None = None
         self.finished: RecordingProcess | None = None
         """The last recording that was stopped."""
+        self._fleet_due_s = -math.inf
 
     def start(self) -> str:
         """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
@@ -157,7 +195,11 @@ class RecordingSlot:
         if boundary is not None:
             parts["outline"] = boundary_outline(boundary, self.loop.tunables.gains().k_s)
             parts["scan"] = scan_points(boundary)
-        self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"])
+        fleet = None
+        if link is not None and now_s >= self._fleet_due_s:
+            self._fleet_due_s = now_s + FLEET_RECORD_PERIOD_S
+            fleet = parts["fleet"] = frame.as_message(fleet_frame(link, now_s))
+        self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"], fleet)
         return parts
 
 
@@ -166,11 +208,21 @@ class MasterSession:
     the vehicle, its recording and, when served, its console."""
 
     def __init__(self, cfg: Config, loop: HapticLoop, link: MasterLink | None,
-                 record: str | None = None, steer: LineWriter | None = None) -> None:
+                 record: str | None = None, steer: LineWriter | None = None,
+                 script: list[Selection] | None = None) -> None:
         self.cfg = cfg
         self.loop = loop
         self.link = link
         self.view = VehicleView()
+        self.started_s = loop.clock()
+        self.selections: list[dict[str, Any]] = []
+        """Which vehicle was flown from when: ``{"t_s": s since the session opened,
+        "vehicle": name or None}``, the first entry the one it started with."""
+        self.script = sorted(script or [], key=lambda sel: sel.at_s)
+        """Selections still to make (``--select``), by time."""
+        self._handover: tuple[dict[str, Any], float] | None = None
+        if link is not None:
+            self.selections.append({"t_s": 0.0, "vehicle": link.vehicle})
         self.recording = RecordingSlot(loop, cfg, record)
         self.steer_writer = steer
         self.console: ConsoleServer | None = None
@@ -179,7 +231,8 @@ class MasterSession:
     @classmethod
     @contextlib.contextmanager
     def open(cls, cfg: Config, connect: str | None = None, record: str | None = None,
-             steer: LineWriter | None = None) -> Iterator[MasterSession]:
+             steer: LineWriter | None = None,
+             script: list[Selection] | None = None) -> Iterator[MasterSession]:
         """The master's parts, opened: device (simulated or real), the loop on its boundary
         mailbox, and the zenoh link that fills the mailbox, takes the loop's set points and
         serves the session's tunables (the loop is not yet running: ``loop.run(idle=
@@ -189,10 +242,13 @@ class MasterSession:
         with open_device(cfg) as (device, _joystick), contextlib.ExitStack() as stack:
             mailbox = BoundaryMailbox()
             loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=cfg.scenario.dims)
-            session = cls(cfg, loop, None, record, steer)
+            session = cls(cfg, loop, None, record, steer, script)
             session.link = stack.enter_context(MasterLink(
                 master_link(cfg.link, connect), master_id, ebsm=cfg.ebsm, mailbox=mailbox,
-                tunables=loop.tunables.values, on_set=session.set_tunable, in_loop=True))
+                tunables=loop.tunables.values, on_set=session.set_tunable, in_loop=True,
+                vehicle=cfg.link.vehicle or None))
+            session.started_s = loop.clock()  # the selection script's times are from here
+            session._selected(session.link.vehicle)
             loop.on_setpoint = session.link.offer
             stack.callback(session.recording.stop)
             yield session
@@ -253,6 +309,80 @@ class MasterSession:
         """Start a recording, or stop the one running."""
         return self.recording.toggle()
 
+    def select(self, vehicle: str | None = None, step: int | None = None,
+               index: int | None = None) -> str:
+        """Fly another vehicle: ``vehicle`` by name (None, with no ``step`` or ``index``:
+        none), the next (``step`` 1) or previous (-1) in the fleet's order, or the fleet's
+        ``index``-th (from 1, as the console numbers them). The current vehicle is let go
+        (zero set point, proven release: it hovers on its guard), the new one asked for
+        control, and the forces re-engage once the handle is free. A vehicle another master
+        holds is refused, and the current one kept."""
+        link = self.link
+        if link is None:
+            raise Refused("no vehicle link")
+        names = link.fleet.names(self.loop.clock())
+        if step is not None or index is not None:
+            vehicle = self._pick(names, link.vehicle, step, index)
+        if vehicle is not None and (problem := key_chunk_problem(vehicle)):
+            raise Refused(f"vehicle {problem}")
+        if vehicle == link.vehicle:
+            return "already flying none" if vehicle is None else f"already flying {vehicle}"
+        held = {v.name: v.holder for v in link.fleet_vehicles()}
+        if vehicle is not None and held.get(vehicle) == ANOTHER_MASTER:
+            raise Refused(f"{vehicle} is held by another master: it cannot be taken until "
+                          "that master lets it go (it says which vehicle it flies, not who "
+                          "it is)")
+        before = link.vehicle
+        link.select(vehicle)
+        self.loop.handover()
+        self.view.reset()
+        self._selected(vehicle)
+        let_go = "" if before is None else f"{before} let go (it hovers on its guard); "
+        if vehicle is None:
+            return let_go + "no vehicle selected: zero set point"
+        unseen = "" if vehicle in names else " (not heard yet: waiting for it)"
+        return (f"{let_go}flying {vehicle}{unseen}: asking for control; forces re-engage once "
+                "the handle is free")
+
+    def _selected(self, vehicle: str | None) -> None:
+        """Note that ``vehicle`` is flown from now on, and time its hand-over (see
+        :meth:`_flying`)."""
+        assert self.link is not None
+        entry: dict[str, Any] = {"t_s": self.loop.clock() - self.started_s, "vehicle": vehicle}
+        self.selections.append(entry)
+        self._handover = None if vehicle is None else (entry, self.link.clock())
+
+    def _flying(self) -> None:
+        """Close the pending hand-over once the new vehicle's state says it flies this
+        master's set points (control held here, its guard no longer hovering on a missing set
+        point): ``flying_after_s`` of its selection is from the selection to that state's
+        arrival."""
+        assert self._handover is not None and self.link is not None
+        entry, since = self._handover
+        latest = self.link.latest_state()
+        if latest is None or latest[1] < since or not self.link.has_control:
+            return
+        flags = int(latest[0].flags)
+        if flags & vm.StateFlag.CONTROLLED and not flags & vm.StateFlag.HOVERING:
+            entry["flying_after_s"] = latest[1] - since
+            self._handover = None
+
+    @staticmethod
+    def _pick(names: list[str], current: str | None, step: int | None,
+              index: int | None) -> str:
+        """The vehicle ``step`` places from ``current`` in ``names`` (wrapping), or the
+        ``index``-th (from 1)."""
+        if not names:
+            raise Refused("no vehicle found under [link] prefix yet")
+        if index is not None:
+            if not 1 <= index <= len(names):
+                raise Refused(f"no vehicle {index}: the fleet has {len(names)}")
+            return names[index - 1]
+        assert step is not None
+        if current not in names:
+            return names[0] if step > 0 else names[-1]
+        return names[(names.index(current) + step) % len(names)]
+
     # -- the console -------------------------------------------------------------------------
 
     def console_actions(self) -> ConsoleActions:
@@ -261,7 +391,8 @@ class MasterSession:
                               record=self.record, recording=lambda: self.recording.current,
                               recording_error=lambda: self.recording.failure,
                               quit=self.loop.stop, tare=self.tare,
-                              steer=self.steer if self.steer_writer is not None else None)
+                              steer=self.steer if self.steer_writer is not None else None,
+                              select=self.select)
 
     def hello(self) -> dict[str, Any]:
         """What the console needs to know once: the scene's dimensions, the device and the
@@ -271,7 +402,7 @@ class MasterSession:
                 "workspace_radius_m": spec.workspace_radius_m,
                 "steer": self.steer_writer is not None, "config": self.cfg.source,
                 "d_sf_m": self.cfg.ebsm.d_sf, "v_max_mps": self.cfg.ebsm.v_max,
-                "vehicle": self.cfg.link.vehicle}
+                "vehicle": None if self.link is None else self.link.vehicle}
 
     def serve_console(self, rx_fd: int, tx_fd: int) -> ConsoleServer:
         """Serve the operator console on a pipe, from the loop's slack."""
@@ -290,11 +421,24 @@ class MasterSession:
         if self.link is not None:
             loop.guarded(self.link.service)
         now = loop.clock()
+        if self.script and now - self.started_s >= self.script[0].at_s:
+            loop.guarded(lambda: self._scripted(self.script.pop(0)))
+        if self._handover is not None:
+            loop.guarded(self._flying)
         if self.recording.recorder is not None and now >= self._record_due_s:
             self._record_due_s = max(self._record_due_s + RECORD_PERIOD_S, now - RECORD_PERIOD_S)
             loop.guarded(lambda: self._record(now))
         elif self.console is not None:
             loop.guarded(self.console.service)
+
+    def _scripted(self, selection: Selection) -> None:
+        """One selection of the ``--select`` script, its outcome on stderr."""
+        try:
+            text = self.select(selection.vehicle)
+        except Refused as exc:
+            text = f"select {selection.vehicle} refused: {exc}"
+        print(f"haptic: t = {self.loop.clock() - self.started_s:.2f} s: {text}",
+              file=sys.stderr, flush=True)
 
     def _record(self, now_s: float) -> None:
         parts = self.recording.record(self.link, self.view, now_s)
@@ -360,6 +504,12 @@ class MasterSession:
                        "device_fault_ticks": c.device_fault_ticks, "exceptions": c.exceptions},
             "vehicle": self.view.as_dict(),
         }
+        if self.link is not None:
+            appeared = self.link.fleet.appeared_s()
+            out["fleet"] = {"selected": self.link.vehicle, "selections": self.selections,
+                            "appeared_after_s": {name: t - self.started_s
+                                                 for name, t in appeared.items()},
+                            "vehicles": frame.as_message(fleet_frame(self.link)).get("vehicles")}
         if self.recording.recorder is not None or self.recording.finished is not None:
             out["recording"] = self.recording.stop_and_report()
         return out

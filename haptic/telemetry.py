@@ -194,7 +194,8 @@ def telemetry_frame(loop: HapticLoop, link: LinkLike | None = None,
     v = loop.view()
     sp, c = v.setpoint, v.counters
     return frame.TelemetryFrame(
-        t=float(t), state=v.state.value, degraded=bool(v.degraded),
+        t=float(t), vehicle_name=getattr(link, "vehicle", None), state=v.state.value,
+        degraded=bool(v.degraded),
         estop_release_pending=bool(v.release_pending), mode=v.mode, shape=v.shape,
         gains=frame.Gains(v.gains.k_s, v.gains.stiffness, v.gains.damping),
         v_ref=_vec(sp.v_ref) if sp is not None else None,
@@ -208,6 +209,17 @@ def telemetry_frame(loop: HapticLoop, link: LinkLike | None = None,
         link=None if link is None else link_health(link),
         vehicle=None if link is None and view is None else vehicle(view, link, t),
         **_rendered(v.rendered))
+
+
+def fleet_frame(link: Any, now_s: float | None = None) -> frame.Fleet:
+    """The fleet as the link heard it (:meth:`haptic.link.MasterLink.fleet_vehicles`) and
+    the vehicle it flies."""
+    selected = link.vehicle
+    return frame.Fleet(selected, [
+        frame.FleetEntry(v.name, v.name == selected, v.holder, v.guard, v.hovering,
+                         None if v.nearest_m is None else num(v.nearest_m),
+                         None if v.scan_age_s is None else num(v.scan_age_s), _vec(v.position))
+        for v in link.fleet_vehicles(now_s)])
 
 
 def snapshot(loop: HapticLoop, link: LinkLike | None = None, view: ViewLike | None = None,

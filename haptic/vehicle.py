@@ -249,6 +249,63 @@ or a ROS 2 robot double behind the onboard node, or real PX4 or ArduCopter firmw
 (its world the scenario's, seen by the simulated scanner placed by the firmware's pose)."""
 
 
+MAX_FLEET = 64
+"""The most vehicles ``haptic sim --fleet`` starts (each is a process)."""
+FLEET_NAME = "uav{}"
+"""The names of ``haptic sim --fleet``'s vehicles, from 1."""
+LIGHT_FLEET = 6
+"""From this many vehicles on, ``haptic sim --fleet`` gives each a lighter simulation (see
+``LIGHT_OVERRIDE``): 2 cores hold about five full ones beside the master."""
+LIGHT_OVERRIDE = (
+    "[scanner]\nrate_hz = 20.0\n\n[onboard]\nsim_physics_hz = 100.0\nrate_hz = 20.0\n"
+    "state_rate_hz = 10.0\n"
+)
+"""A large fleet's lighter vehicles: scans at 20 Hz, guard and physics at 20 and 100 Hz, and
+states at 10 Hz."""
+
+
+def fleet_names(count: int) -> list[str]:
+    """The names of a fleet of ``count`` simulated vehicles: uav1, uav2, ..."""
+    return [FLEET_NAME.format(k + 1) for k in range(count)]
+
+
+@contextlib.contextmanager
+def simulated_fleet(files: list[str], count: int, router: str,
+                    duration_s: float | None) -> Iterator[Any]:
+    """``count`` simulated vehicles (``haptic vehicle-sim``, each its own process with its
+    own copy of the scenario's world, lighter from ``LIGHT_FLEET`` on), clients of the router
+    at ``router``, all ready. Yields a function that ends them and returns their summaries by
+    name; they are always ended and reaped."""
+    import tempfile
+
+    duration = "inf" if duration_s is None else str(duration_s)
+    procs: dict[str, subprocess.Popen] = {}
+    with tempfile.TemporaryDirectory(prefix="haptic-fleet-") as tmp:
+        try:
+            for name in fleet_names(count):
+                override = os.path.join(tmp, f"{name}.toml")
+                with open(override, "w", encoding="utf-8") as fh:
+                    fh.write((LIGHT_OVERRIDE + "\n" if count >= LIGHT_FLEET else "")
+                             + f'[link]\nmode = "client"\nlisten = ""\nconnect = "{router}"\n'
+                             f'vehicle = "{name}"\n')
+                procs[name] = _child([sys.executable, "-m", "haptic.cli", "vehicle-sim",
+                                      "--duration", duration, "--json"], [*files, override])
+            for name, proc in procs.items():
+                _await_ready(proc, f"vehicle {name}", READY_TIMEOUT_S + count)
+
+            def finish() -> dict[str, dict]:
+                for proc in procs.values():
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGINT)
+                return {name: summary_of(proc, f"vehicle {name}", interrupted=True)
+                        for name, proc in procs.items()}
+
+            yield finish
+        finally:
+            for proc in procs.values():
+                interrupt_and_reap(proc, 5.0)
+
+
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
     import socket
@@ -272,14 +329,17 @@ STOP_WAIT_S = 15.0
 before it is killed (a SITL or a starved double can take long)."""
 
 
-def summary_of(proc: subprocess.Popen, what: str, wait_s: float = STOP_WAIT_S) -> dict:
-    """Interrupt a child that prints its JSON summary last, and read that summary. A child
+def summary_of(proc: subprocess.Popen, what: str, wait_s: float = STOP_WAIT_S,
+               interrupted: bool = False) -> dict:
+    """Interrupt a child that prints its JSON summary last (unless ``interrupted`` already: a
+    second Ctrl-C could cut its summary short), and read that summary. A child
     that does not stop in time is terminated, then killed; never raises for that: the
     summary says ``{"stopped": "terminated" | "killed", "child": what}`` (with whatever it
     printed), and a child that printed no summary gives ``{"error": ...}``."""
     import json
 
-    proc.send_signal(signal.SIGINT)
+    if not interrupted:
+        proc.send_signal(signal.SIGINT)
     stopped = ""
     try:
         out, err = proc.communicate(timeout=wait_s)

@@ -78,7 +78,7 @@ class OnboardNode:
         self.catch_up = catch_up
         self.clock = clock
         self.keys = link.keys
-        self.control = ControlArbiter(link.vehicle, onboard.control_release_s,
+        self.control = ControlArbiter(link.keys.vehicle, onboard.control_release_s,
                                       onboard.setpoint_timeout_s, clock)
         self.counters = NodeCounters()
         self.stats = TickStats(1.0 / onboard.rate_hz)
@@ -271,7 +271,7 @@ class OnboardNode:
     def _on_control(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         answer = self.control.answer(payload)
-        answer.update(vehicle=self.link.vehicle, clock_id=self._clock_id)
+        answer.update(vehicle=self.keys.vehicle, clock_id=self._clock_id)
         query.reply(query.key_expr, json.dumps(answer).encode())
 
     def _on_onboard(self, query: zenoh.Query) -> None:
@@ -280,7 +280,7 @@ class OnboardNode:
     def description(self) -> dict[str, Any]:
         """What the onboard queryable answers: the node's ``[ebsm]`` (authoritative),
         ``[onboard]`` and the wire version."""
-        return {"vehicle": self.link.vehicle, "version": vm.VERSION,
+        return {"vehicle": self.keys.vehicle, "version": vm.VERSION,
                 "ebsm": dataclasses.asdict(self.ebsm), "onboard": dataclasses.asdict(self.params)}
 
     def _on_master_alive(self, sample: zenoh.Sample) -> None:

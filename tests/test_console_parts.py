@@ -62,7 +62,12 @@ from haptic.console_draw import (
     workspace_view,
 )
 from haptic.console_keys import KEY_NAMES, KEYS, bindings, help_lines, key_for, markdown_table
-from haptic.console_link import PROTOCOL_VERSION, ConsoleServer, decode_line
+from haptic.console_link import (
+    PROTOCOL_VERSION,
+    SLICES_PER_MESSAGE,
+    ConsoleServer,
+    decode_line,
+)
 from haptic.frame import ConsoleTelemetry, from_message
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.params import HapticParams
@@ -871,7 +876,7 @@ def test_hello_comes_first_then_a_telemetry_message_built_in_stages(console: Con
         console.server.service()
     assert console.received() == []
     console.now[0] += console.server.period_s
-    for _ in range(5):
+    for _ in range(SLICES_PER_MESSAGE):
         console.server.service()
     again = console.received()
     assert [m["type"] for m in again] == ["telemetry"]
@@ -1046,7 +1051,7 @@ def test_a_console_that_stops_reading_loses_telemetry_but_never_replies(
     console.ticks(10)
     for _ in range(2000):  # the console reads nothing: the pipe fills, then the queue
         console.now[0] += server.period_s
-        for _ in range(5):
+        for _ in range(SLICES_PER_MESSAGE):
             server.service()
         if server.writer.dropped >= 3:
             break
@@ -1069,7 +1074,7 @@ def test_a_console_that_stops_reading_loses_telemetry_but_never_replies(
     assert server.writer.pending_bytes == 0
 
     console.now[0] += server.period_s  # once read again, telemetry flows and tells the drops
-    for _ in range(5):
+    for _ in range(SLICES_PER_MESSAGE):
         server.service()
     latest = [m for m in console.received() if m["type"] == "telemetry"]
     assert len(latest) == 1

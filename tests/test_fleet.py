@@ -84,8 +84,12 @@ def test_three_vehicles_through_a_router_come_go_and_show_who_holds_them(tmp_pat
         watcher = FleetWatcher(session, client.prefix, fleet)
         stack.callback(watcher.close)
 
+        def seen() -> list:
+            watcher.poll(10_000)
+            return fleet.vehicles(time.monotonic())
+
         def names() -> list[str]:
-            return [v.name for v in fleet.vehicles(time.monotonic())]
+            return [v.name for v in seen()]
 
         procs = {n: stack.enter_context(vehicle(tmp_path, ep, n)) for n in ("uav1", "uav2")}
         assert wait_for(lambda: names() == ["uav1", "uav2"], 3.0)
@@ -95,13 +99,13 @@ def test_three_vehicles_through_a_router_come_go_and_show_who_holds_them(tmp_pat
         appeared_s = time.monotonic() - started
         assert wait_for(lambda: all(
             v.guard == "no_setpoint" and v.holder == FREE and v.scan_age_s is not None
-            and v.nearest_m is not None for v in fleet.vehicles(time.monotonic())), 3.0)
+            and v.nearest_m is not None and v.hovering for v in seen()), 3.0)
 
         reply = session.get(vm.Keys(client.prefix, "uav2").control,
                             payload=json.dumps({"master_id": 9, "action": "acquire"}))
         assert any(json.loads(r.ok.payload.to_bytes()).get("granted") for r in reply
                    if r.ok is not None)
-        assert wait_for(lambda: {v.name: v.holder for v in fleet.vehicles(time.monotonic())}
+        assert wait_for(lambda: {v.name: v.holder for v in seen()}
                         == {"uav1": FREE, "uav2": ANOTHER_MASTER, "uav3": FREE}, 3.0)
 
         procs["uav1"].kill()
