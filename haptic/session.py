@@ -131,6 +131,7 @@ class RecordingSlot:
         time to the millisecond), written by its own process (``haptic.recorder``)."""
         if self.recorder is not None:
             return f"recording to {self.recorder.path}"
+        self._fleet_due_s = -math.inf  # a new recording starts with the fleet
         wall = time.time()
         path = self.path or (time.strftime("recordings/haptic-%Y%m%d-%H%M%S", time.localtime(wall))
                              + f"{wall % 1.0:.3f}"[1:] + ".mcap")
@@ -183,7 +184,8 @@ class RecordingSlot:
     def record(self, link: MasterLink | None, view: VehicleView | None,
                now_s: float) -> dict[str, Any]:
         """One poll into the open recording (there must be one); the parts it was made of
-        (``t``, ``snapshot``, ``boundary``, ``outline``, ``scan``), which the console reuses
+        (``t``, ``snapshot``, ``boundary``, ``outline``, ``scan``, and ``fleet`` when one was
+        due: every ``FLEET_RECORD_PERIOD_S`` with a link), which the console reuses
         (:meth:`haptic.console_link.ConsoleServer.offer`)."""
         assert self.recorder is not None
         latest = self.loop.mailbox.latest()
@@ -475,8 +477,8 @@ class MasterSession:
         dev = loop.device.health
         flag = " DEGRADED" if loop.degraded else ""
         link_text = "no link" if link is None else (
-            f"link {'up' if link.link_up else 'DOWN'} control {link.control.value}  "
-            f"scans {link.counters.scans}")
+            f"{link.vehicle or 'no vehicle selected'}: link {'up' if link.link_up else 'DOWN'} "
+            f"control {link.control.value}  scans {link.counters.scans}")
         return (f"{state:12s}{flag} loop {loop.stats.recent_rate_hz():6.0f} Hz  v* [{v}] m/s  "
                 f"device ok {dev.frames_ok} bad {dev.frames_bad}  {link_text}")
 

@@ -49,6 +49,7 @@ class LinkLike(Protocol):
     """What a snapshot reads of the vehicle link (:class:`haptic.link.MasterLink`)."""
 
     counters: Any
+    vehicle: str | None
 
     @property
     def link_up(self) -> bool: ...
@@ -194,7 +195,7 @@ def telemetry_frame(loop: HapticLoop, link: LinkLike | None = None,
     v = loop.view()
     sp, c = v.setpoint, v.counters
     return frame.TelemetryFrame(
-        t=float(t), vehicle_name=getattr(link, "vehicle", None), state=v.state.value,
+        t=float(t), vehicle_name=None if link is None else link.vehicle, state=v.state.value,
         degraded=bool(v.degraded),
         estop_release_pending=bool(v.release_pending), mode=v.mode, shape=v.shape,
         gains=frame.Gains(v.gains.k_s, v.gains.stiffness, v.gains.damping),

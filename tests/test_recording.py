@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from test_console_parts import touch_wall_polls
 
+from ebsm import guard
 from ebsm.boundary import Boundary, build_boundary, radial_bounds_mps
 from ebsm.energy import potential_energy, signed_bound
 from ebsm.geometry import ScanGrid
@@ -27,7 +28,9 @@ from ebsm.scan import Scan
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.params import DeviceParams
 from haptic import frame
+from haptic.config import defaults
 from haptic.errors import UserError
+from haptic.fleet import FREE, THIS_MASTER, FleetVehicle
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.plot import plot_recording, read_recording
@@ -40,11 +43,12 @@ from haptic.recorder import (
     RecordingProcess,
     scan_ranges,
 )
-from haptic.session import VehicleView
+from haptic.session import FLEET_RECORD_PERIOD_S, RecordingSlot, VehicleView
 from haptic.telemetry import (
     SCAN_BINS,
     boundary_outline,
     display_bearings,
+    fleet_frame,
     outline_extent_m,
     scan_points,
     snapshot,
@@ -60,6 +64,11 @@ K_S = 0.1
 POLL_TICKS = 50
 TICKS = 600
 LINK_FROM_POLL = 4
+SWITCH_POLL = 8
+"""The session's poll from which the link flies uav2 instead of uav1."""
+FLEET_POLLS = 4
+"""The session records the fleet every this many polls once it has a link."""
+FLEET = ("uav1", "uav2")
 _CHANNELS = itertools.count()
 TS = get_typestore(Stores.ROS2_JAZZY)
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
@@ -75,13 +84,15 @@ def wall_ahead(distance_m: float, params: EbsmParams = EBSM) -> Boundary:
 
 
 class FakeLink:
-    """The parts of ``MasterLink`` a snapshot reads, with a vehicle closing in on the wall."""
+    """The parts of ``MasterLink`` a snapshot and the fleet read, with the vehicle flown
+    (``vehicle``, one of ``FLEET``) closing in on the wall."""
 
     def __init__(self) -> None:
         self.counters = SimpleNamespace(scans=0, states=0, setpoints_sent=0, dropped=0)
         self.link_up = True
         self.vehicle_alive = True
         self.control = "granted"
+        self.vehicle: str | None = FLEET[0]
         self.clearance_m = 1.2
         self._state: tuple[vm.StateMessage, float] | None = None
 
@@ -106,14 +117,24 @@ class FakeLink:
     def latest_state(self) -> tuple[vm.StateMessage, float] | None:
         return self._state
 
+    def fleet_vehicles(self, now_s: float | None = None) -> list[FleetVehicle]:
+        """``FLEET``: the vehicle flown held here and flying its set points, the others free
+        and hovering on their guards, each 1 m further along y."""
+        return [FleetVehicle(name, True, THIS_MASTER if name == self.vehicle else FREE,
+                             guard.FREE if name == self.vehicle else guard.NO_SETPOINT,
+                             self.clearance_m + k, 0.02 * (k + 1),
+                             hovering=name != self.vehicle, position=(0.0, float(k), 1.0))
+                for k, name in enumerate(FLEET)]
+
 
 @dataclasses.dataclass
 class Session:
-    """A recorded run: the file, the snapshots taken and the loop."""
+    """A recorded run: the file, the snapshots taken, the fleets and the loop."""
 
     path: Path
     snapshots: list[dict]
     outlines: list[dict]
+    fleets: list[dict]
     loop: HapticLoop
 
 
@@ -138,11 +159,13 @@ def rig() -> Iterator[tuple[HapticLoop, LockstepJoystick, BoundaryMailbox, list[
 
 @pytest.fixture
 def session(rig, tmp_path: Path) -> Session:
-    """600 ticks, a poll every 50 (the first four without link and vehicle view)."""
+    """600 ticks, a poll every 50 (the first four without link and vehicle view, hence no
+    vehicle flown; then uav1, uav2 from ``SWITCH_POLL``), the fleet with every ``FLEET_POLLS``-th
+    poll that has a link."""
     loop, joystick, mailbox, now = rig
     boundary = wall_ahead(1.2)
     link, view = FakeLink(), VehicleView()
-    snaps, outlines = [], []
+    snaps, outlines, fleets = [], [], []
     path = tmp_path / "session.mcap"
     with Recorder(path, started_s=0.0, metadata={"scenario": "wall at 1.2 m"}) as rec:
         for k in range(1, TICKS + 1):
@@ -155,18 +178,23 @@ def session(rig, tmp_path: Path) -> Session:
                 continue
             poll = k // POLL_TICKS - 1
             with_link = poll >= LINK_FROM_POLL
+            fleet = None
             if with_link:
+                link.vehicle = FLEET[1] if poll >= SWITCH_POLL else FLEET[0]
                 link.step(now[0])
                 view.update(link)
+                if (poll - LINK_FROM_POLL) % FLEET_POLLS == 0:
+                    fleet = frame.as_message(fleet_frame(link, now[0]))
+                    fleets.append(fleet)
             snap = snapshot(loop, link if with_link else None, view if with_link else None,
                             now_s=now[0])
             latest = loop.mailbox.latest()
             assert latest is not None
             outline = boundary_outline(latest[0], loop.tunables.gains().k_s)
-            rec.record(snap, outline, scan_points(latest[0]))
+            rec.record(snap, outline, scan_points(latest[0]), fleet)
             snaps.append(snap)
             outlines.append(outline)
-    return Session(path, snaps, outlines, loop)
+    return Session(path, snaps, outlines, fleets, loop)
 
 
 def strict(name: str) -> None:
@@ -206,8 +234,8 @@ def test_a_recording_holds_every_channel_with_its_messages(session: Session) -> 
     polls = TICKS // POLL_TICKS
     linked = polls - LINK_FROM_POLL
     expected = {"/telemetry": polls, "/boundary": polls, "/scan": polls, "/setpoint": polls,
-                "/device": polls, "/link": linked, "/vehicle": linked, ROS_SCAN: polls,
-                ROS_SETPOINT: polls}
+                "/device": polls, "/link": linked, "/vehicle": linked,
+                "/fleet": -(-linked // FLEET_POLLS), ROS_SCAN: polls, ROS_SETPOINT: polls}
     assert {t: len(m) for t, m in messages.items()} == expected
     for topic in ROS2_TYPES:
         assert times[topic] == times["/telemetry"]
@@ -230,7 +258,8 @@ FOXGLOVE_SCALARS = {"number": (int, float), "integer": (int,), "boolean": (bool,
 
 def check_foxglove_schema(schema: dict, where: str) -> None:
     """The subset of JSON Schema Foxglove's reader accepts (``parseJsonSchema`` of its
-    mcap-support package): objects with properties, typed arrays, one type name per field."""
+    mcap-support package): objects with properties, arrays of scalars or of such objects (not
+    of arrays), one type name per field."""
     assert schema["type"] == "object" and isinstance(schema["properties"], dict), where
     for name, field in schema["properties"].items():
         kind = field["type"]
@@ -238,7 +267,11 @@ def check_foxglove_schema(schema: dict, where: str) -> None:
         if kind == "object":
             check_foxglove_schema(field, f"{where}.{name}")
         elif kind == "array":
-            assert field["items"]["type"] in FOXGLOVE_SCALARS, f"{where}.{name}"
+            items = field["items"]
+            if items["type"] == "object":
+                check_foxglove_schema(items, f"{where}.{name}[]")
+            else:
+                assert items["type"] in FOXGLOVE_SCALARS, f"{where}.{name}[]"
         else:
             assert kind in FOXGLOVE_SCALARS, f"{where}.{name}: {kind}"
 
@@ -268,17 +301,32 @@ def test_every_message_fits_a_schema_foxglove_reads(session: Session) -> None:
     for topic in JSON_CHANNELS:
         js = json.loads(channels[topic][1].data)
         check_foxglove_schema(js, topic)
+        assert messages[topic], topic  # none is checked on nothing
         for m in messages[topic]:
             conforms(m, js, topic)
+    entry = json.loads(channels["/fleet"][1].data)["properties"]["vehicles"]["items"]
+    assert entry["type"] == "object" and entry["properties"]["position"]["type"] == "array"
+
+
+def test_the_foxglove_check_refuses_what_its_reader_refuses() -> None:
+    number = {"type": "number"}
+    check_foxglove_schema({"type": "object", "properties": {"a": {
+        "type": "array", "items": {"type": "object", "properties": {"x": number}}}}}, "ok")
+    for bad in ({"type": "array", "items": {"type": "array", "items": number}},
+                {"type": "array", "items": {"type": "object", "properties": {
+                    "x": {"type": ["number", "null"]}}}},
+                {"type": "null"}):
+        with pytest.raises(AssertionError):
+            check_foxglove_schema({"type": "object", "properties": {"a": bad}}, "bad")
 
 
 def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Session) -> None:
     _, messages, _ = read_back(session.path)
     assert messages["/telemetry"] == session.snapshots
     last = messages["/telemetry"][-1]
-    for key in ("t", "state", "degraded", "mode", "shape", "gains", "handle_m", "proxy_m",
-                "command", "force_n", "gain", "penetration_m", "v_ref", "v_star", "modulated",
-                "energies", "loop", "device", "link", "vehicle"):
+    for key in ("t", "vehicle_name", "state", "degraded", "mode", "shape", "gains", "handle_m",
+                "proxy_m", "command", "force_n", "gain", "penetration_m", "v_ref", "v_star",
+                "modulated", "energies", "loop", "device", "link", "vehicle"):
         assert key in last, key
     assert last["state"] == "ok" and last["mode"] == "admittance" and last["shape"] == "halfspace"
     assert last["gains"] == {"k_s": K_S, "stiffness": 1000.0, "damping": 2.0}
@@ -293,9 +341,11 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     first = messages["/telemetry"][0]
     assert first["link"] is None and first["vehicle"] is None
 
+    assert last["vehicle_name"] == FLEET[1] and first["vehicle_name"] is None
+
     sp = messages["/setpoint"][-1]
-    assert sp == {"t": last["t"], "v_ref": last["v_ref"], "v_star": last["v_star"],
-                  "state": "ok", "modulated": last["modulated"]}
+    assert sp == {"t": last["t"], "vehicle_name": FLEET[1], "v_ref": last["v_ref"],
+                  "v_star": last["v_star"], "state": "ok", "modulated": last["modulated"]}
     dev = messages["/device"][-1]
     assert dev["health"] == last["device"] and dev["handle_m"] == last["handle_m"]
     assert dev["command_mode"] == "position"
@@ -312,6 +362,91 @@ def test_the_telemetry_is_the_snapshot_and_the_channels_split_it(session: Sessio
     bnd = messages["/boundary"][-1]
     assert bnd["extent_m"] == pytest.approx(session.outlines[-1]["extent_m"])
     assert bnd["nearest"]["lambda_m"] == pytest.approx(1.2)
+
+
+# --- the fleet and the vehicle flown ------------------------------------------------------
+
+
+def test_the_fleet_channel_carries_every_vehicle_in_its_schema(session: Session) -> None:
+    channels, messages, _ = read_back(session.path)
+    schema = json.loads(channels["/fleet"][1].data)
+    assert schema == SCHEMAS["/fleet"] and schema["title"] == "haptic.Fleet"
+    assert schema["properties"] == {"t": SCHEMAS["/telemetry"]["properties"]["t"]} | (
+        frame.json_schema(frame.Fleet)["properties"])
+    assert schema["properties"]["vehicles"]["items"] == frame.json_schema(frame.FleetEntry)
+    fleets = messages["/fleet"]
+    linked = session.snapshots[LINK_FROM_POLL::FLEET_POLLS]
+    assert [m["t"] for m in fleets] == [s["t"] for s in linked]
+    assert [m["selected"] for m in fleets] == [FLEET[0], FLEET[1]]  # before, after the switch
+    for m, fed in zip(fleets, session.fleets, strict=True):
+        assert list(m) == list(schema["properties"])
+        assert m == {"t": m["t"]} | fed
+        assert [v["name"] for v in m["vehicles"]] == list(FLEET)
+        for v in m["vehicles"]:
+            assert list(v) == [f.name for f in dataclasses.fields(frame.FleetEntry)]
+            flown = v["name"] == m["selected"]
+            assert v["selected"] is flown and v["hovering"] is not flown
+            assert v["holder"] == (THIS_MASTER if flown else FREE)
+            assert v["guard"] == (guard.FREE if flown else guard.NO_SETPOINT)
+        typed = frame.from_message(frame.Fleet, {k: v for k, v in m.items() if k != "t"})
+        assert typed is not None and typed.vehicles is not None
+        assert all(isinstance(v, frame.FleetEntry) for v in typed.vehicles)
+        assert typed.vehicles[1].position == [0.0, 1.0, 1.0]
+    first = fleets[0]["vehicles"][0]
+    assert first["nearest_m"] == pytest.approx(1.2 - 0.02) and first["scan_age_s"] == 0.02
+
+
+def test_every_channel_names_the_vehicle_flown_from_its_switch_on(session: Session) -> None:
+    channels, messages, _ = read_back(session.path)
+    flown = [s["vehicle_name"] for s in session.snapshots]
+    assert flown == [None] * LINK_FROM_POLL + [FLEET[0]] * (SWITCH_POLL - LINK_FROM_POLL) + [
+        FLEET[1]] * (TICKS // POLL_TICKS - SWITCH_POLL)
+    at_t = {s["t"]: s["vehicle_name"] for s in session.snapshots}
+    named = SCHEMAS["/telemetry"]["properties"]["vehicle_name"]
+    for topic in JSON_CHANNELS:
+        if topic == "/fleet":  # the fleet names it as the one selected
+            assert [m["selected"] for m in messages[topic]] == [
+                at_t[m["t"]] for m in messages[topic]]
+            continue
+        props = json.loads(channels[topic][1].data)["properties"]
+        assert list(props)[:2] == ["t", "vehicle_name"], topic
+        assert props["vehicle_name"] == named, topic
+        assert [m["vehicle_name"] for m in messages[topic]] == [
+            at_t[m["t"]] for m in messages[topic]], topic
+        assert all(list(m)[:2] == ["t", "vehicle_name"] for m in messages[topic]), topic
+    assert [m["vehicle_name"] for m in messages["/setpoint"]] == flown  # every poll
+    assert {m["vehicle_name"] for m in messages["/link"]} == set(FLEET)  # a link flies one
+
+
+def test_the_session_records_the_fleet_once_a_second_not_every_poll(rig, tmp_path: Path) -> None:
+    loop, _joystick, _mailbox, now = rig
+    slot = RecordingSlot(loop, defaults(), str(tmp_path / "slot.mcap"))
+    link, view = FakeLink(), VehicleView()
+    polls, step_s = 50, 0.05  # 2.5 s at the session's RECORD_PERIOD_S
+    slot.start()
+    try:
+        for k in range(polls):
+            now[0] = k * step_s
+            link.vehicle = FLEET[1] if now[0] >= 1.5 else FLEET[0]
+            link.step(now[0])
+            view.update(link)
+            parts = slot.record(link, view, now[0])
+            assert ("fleet" in parts) == (k in (0, 20, 40))
+    finally:
+        slot.stop()
+    assert slot.finished is not None and slot.finished.error is None
+    assert slot.finished.counts["/fleet"] == 3 and slot.finished.counts["/telemetry"] == polls
+    _, messages, _ = read_back(slot.finished.path)
+    fleets = messages["/fleet"]
+    assert [m["t"] for m in fleets] == pytest.approx([0.0, 1.0, 2.0])
+    assert all(b["t"] - a["t"] >= FLEET_RECORD_PERIOD_S - 1e-9
+               for a, b in itertools.pairwise(fleets))
+    assert [m["selected"] for m in fleets] == [FLEET[0], FLEET[0], FLEET[1]]
+    for m in fleets:
+        conforms(m, SCHEMAS["/fleet"], "/fleet")
+        assert [v["selected"] for v in m["vehicles"]] == [n == m["selected"] for n in FLEET]
+    names = [m["vehicle_name"] for m in messages["/telemetry"]]
+    assert names == [FLEET[1] if k * step_s >= 1.5 else FLEET[0] for k in range(polls)]
 
 
 # --- the ROS 2 channels -------------------------------------------------------------------
@@ -482,8 +617,10 @@ def test_a_poll_without_outline_link_or_view_writes_the_core_channels(rig, tmp_p
     _, messages, _ = read_back(path)
     assert {t: len(m) for t, m in messages.items()} == {
         "/telemetry": 2, "/boundary": 0, "/scan": 0, "/setpoint": 2, "/device": 2, "/link": 0,
-        "/vehicle": 0, ROS_SCAN: 0, ROS_SETPOINT: 0,  # no scan, no set point yet
+        "/vehicle": 0, "/fleet": 0, ROS_SCAN: 0, ROS_SETPOINT: 0,  # no scan, no set point yet
     }
+    for topic in ("/telemetry", "/setpoint", "/device"):
+        assert [m["vehicle_name"] for m in messages[topic]] == [None, None], topic  # no link
     first = messages["/telemetry"][0]
     assert first["handle_m"] is None and first["energies"]["E_p"] is None
     assert first["loop"]["rate_hz"] == 0.0 and first["scan_age_s"] is None

@@ -61,6 +61,9 @@ move_after = {move_after}
 
 [operator]
 v_ref = [[0.0, 0.5, 0.0]]
+
+[link]
+vehicle = "uav1"  # the vehicle's name, and the one the master flies (without it: none)
 """
 
 
