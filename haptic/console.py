@@ -4,10 +4,13 @@ The master runs as a child process serving the console on a pipe (``haptic.conso
 so rendering the screen never takes the loop's GIL. The screen shows the joystick workspace
 from above (and from the side in 3-D) with the E-DKB, the handle, the proxy and the set point;
 the vehicle's scan with the d_sf circle; v_ref, v*, the energies; the rendering and its
-tunables; and the health of the loop, the device and the link, in green when fine, yellow when
-degraded and red on a fault. Keys switch the rendering mode, tune k_s, stiffness and damping
-(ramped on the master), stop and release, record, and in ``haptic sim`` steer the simulated
-hand.
+tunables; the health of the loop, the device and the link (with the vehicle flown), in green
+when fine, yellow when degraded and red on a fault; and, for a master with a link, the fleet:
+every vehicle heard under ``[link] prefix``, numbered as the number keys pick them, with who
+holds it, its guard, its nearest range and the age of its scan. Keys switch the rendering
+mode, tune k_s, stiffness and damping (ramped on the master), stop and release, record, fly
+another vehicle of the fleet (next, previous, by number, none), and in ``haptic sim`` steer
+the simulated hand.
 """
 
 from __future__ import annotations
@@ -15,9 +18,11 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Collection, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
+from rich.console import Console
 from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding, BindingType
@@ -28,8 +33,9 @@ from textual.widgets import Footer, Header, Static
 from ebsm import guard
 from haptic import frame
 from haptic.console_draw import scan_panel, workspace_panel
-from haptic.console_keys import bindings, help_lines, key_for
+from haptic.console_keys import KEYS, bindings, help_lines, key_for
 from haptic.console_link import ConsoleClient
+from haptic.fleet import ANOTHER_MASTER, FREE, THIS_MASTER
 from haptic.loop import LoopState
 from haptic.processes import lower_priority
 from onboard.streams import fix_for
@@ -67,6 +73,34 @@ energy deficit (``haptic.passivity``): the wall creates more energy than the dev
 dissipate, so it may buzz or throw the hand."""
 PASSIVITY_LEGEND = "E: port energy balance, absorbed +; α: passivity damping"
 """The rendering panel's key to its passivity lines (``E``, ``α``)."""
+
+FLEET_ROWS = 9
+"""The fleet panel lists at most this many vehicles (a window about the one flown, so that a
+large fleet does not push the views off the screen); ``]`` / ``[`` reach the others."""
+SCAN_OLD_S = 0.5
+"""s; a vehicle whose newest scan is older than this shows its scan age in the warning
+colour: its onboard guard is working from old ranges (and hovers once they time out)."""
+NO_FLEET_VEHICLE = "no vehicle heard under the prefix yet"
+"""The fleet panel of a master whose link has heard no vehicle (``[link] prefix``)."""
+NO_FLEET_VEHICLE_NOW = "no vehicle heard under the prefix now"
+"""The fleet panel once every vehicle heard before has gone silent."""
+LOG_ROWS = 3
+"""Rows of the log panel: the newest replies and master log lines that fit, once wrapped."""
+LOG_KEPT = 10
+"""Log lines the console keeps to fill the log panel from."""
+NONE_FLOWN = "none selected: zero set point"
+"""Said where the link is shown while the master flies no vehicle (``x``, or ``[link] vehicle``
+empty): every vehicle hovers on its own guard."""
+FLOWN, HELD_ELSEWHERE = "bold", "dim"
+"""The fleet panel's row of the vehicle flown, and of one another master holds."""
+FLEET_GUARD_STYLES: dict[str | None, str | None] = {
+    guard.FREE: None, guard.MODULATED: None, guard.NO_SETPOINT: None, guard.DISCHARGE: WARN,
+    guard.SENSOR_STALE: BAD,
+}
+"""The colour of a fleet vehicle's guard status: only the ones that tell of trouble stand out
+(a vehicle nobody flies has ``no_setpoint`` as it should; the flown one is warned of it)."""
+HOLDER_STYLES: dict[str | None, str | None] = {THIS_MASTER: OK, ANOTHER_MASTER: WARN, FREE: None}
+"""The colour of who holds a fleet vehicle (``haptic.fleet.HOLDERS``)."""
 
 HELP_WIDTH = 82
 """Cells of the help screen's text: its box is 90 wide, less the border, the padding and a
@@ -136,11 +170,128 @@ def passivity_text(snap: frame.TelemetryFrame) -> Text:
     return t
 
 
+def _row_keys(action: str) -> str:
+    """The keys of the :data:`haptic.console_keys.KEYS` row whose first key runs an action
+    starting ``action``, as the pilot reads them (``1 … 9`` for ``select_index``)."""
+    return next(row.shown_as for row in KEYS if row.keys[0].action.startswith(action))
+
+
+FLEET_STEP_KEYS = f"{key_for('select_step(1)')} next  {key_for('select_step(-1)')} previous"
+FLEET_KEYS = (f"{FLEET_STEP_KEYS}  {_row_keys('select_index')} by number  "
+              f"{key_for('select_none')} let go")
+"""The fleet panel's reminder of its keys (made from the key table, so never out of date)."""
+NO_VEHICLE_FLOWN = (f"NO VEHICLE FLOWN: zero set point ({key_for('select_step(1)')}, "
+                    f"{key_for('select_step(-1)')} or {_row_keys('select_index')} flies one)")
+"""The banner's note while a master with a link flies no vehicle."""
+
+
+def _fleet_window(count: int, selected: int | None) -> range:
+    """Which of ``count`` vehicles the panel lists: all of them, or :data:`FLEET_ROWS` about
+    the one flown (index ``selected``; the first ones when none is)."""
+    if count <= FLEET_ROWS:
+        return range(count)
+    start = 0 if selected is None else min(max(selected - FLEET_ROWS // 2, 0),
+                                           count - FLEET_ROWS)
+    return range(start, start + FLEET_ROWS)
+
+
+def _fleet_row(t: Text, number: str, width: int, v: frame.FleetEntry,
+               d_sf_m: float | None) -> None:
+    """One vehicle's line of the fleet panel, appended to ``t`` (see :func:`fleet_text`):
+    ``number`` already padded, the name padded to ``width``."""
+    row = FLOWN if v.selected else HELD_ELSEWHERE if v.holder == ANOTHER_MASTER else None
+
+    def put(words: str, style: str | None = None) -> None:
+        t.append(words, " ".join(s for s in (row, style) if s) or None)
+
+    put("▶ " if v.selected else "  ", "cyan")
+    put(f"{number} {v.name or '?':<{width}}  ")
+    put(f"{v.holder or '—':<14}", HOLDER_STYLES.get(v.holder))
+    guard_style = FLEET_GUARD_STYLES.get(v.guard, WARN)
+    if v.selected and v.guard == guard.NO_SETPOINT:
+        guard_style = WARN  # flown, yet not (or not yet) flying this master's set points
+    put("  guard ")
+    put(f"{v.guard or '—':<12}", guard_style)
+    put("  ")
+    put("hovering" if v.hovering else "flying  ", None if v.hovering else OK)
+    near = v.nearest_m
+    put("  nearest ")
+    put("      —" if near is None else f"{near:5.2f} m",
+        WARN if near is not None and d_sf_m is not None and near < d_sf_m else None)
+    age = v.scan_age_s
+    put("  scan ")
+    put("      —" if age is None else f"{age * 1e3:4.0f} ms",
+        WARN if age is None or age > SCAN_OLD_S else None)
+
+
+def fleet_text(fleet: frame.Fleet, d_sf_m: float | None = None,
+               heard_before: Collection[str] = ()) -> Text:
+    """The fleet panel: one line per vehicle heard, by name, numbered from 1 as the number
+    keys pick them: ``▶`` and bold for the one flown, who holds it (green this master, yellow
+    another master, whose row is dim: it cannot be taken), its guard's status (yellow
+    discharging, red on a stale sensor, yellow ``no_setpoint`` on the one flown), hovering or
+    flying, its nearest range (yellow inside ``d_sf_m``) and the age of its newest scan
+    (yellow past :data:`SCAN_OLD_S` or before the first); then how many a long fleet's window
+    leaves out, the vehicle flown when it is not heard (yet), and those of ``heard_before``
+    not heard now (silent past ``[link] link_timeout_s``, or gone): the numbers count only the
+    vehicles heard now, as the master does when a number key picks one."""
+    vehicles = fleet.vehicles or []
+    names = [v.name for v in vehicles]
+    silent = sorted(set(heard_before) - set(names) - {fleet.selected})
+    t = Text(no_wrap=True, overflow="ellipsis")
+    if not vehicles:
+        t.append(NO_FLEET_VEHICLE_NOW if heard_before else NO_FLEET_VEHICLE, WARN)
+    at = names.index(fleet.selected) if fleet.selected in names else None
+    window = _fleet_window(len(vehicles), at)
+    width = max((len(n or "?") for n in names), default=0)
+    digits = len(str(len(vehicles)))
+    for i in window:
+        if i != window.start:
+            t.append("\n")
+        _fleet_row(t, f"{i + 1:>{digits}}", width, vehicles[i], d_sf_m)
+    if len(window) < len(vehicles):
+        t.append(f"\n  {window.start} above, {len(vehicles) - window.stop} below of "
+                 f"{len(vehicles)} ({FLEET_STEP_KEYS} reach them)", "dim")
+    if fleet.selected is not None and at is None:
+        t.append(f"\n▶ {fleet.selected}: not heard under the prefix (waiting for it)", WARN)
+    if silent:
+        t.append(f"\n  not heard now: {', '.join(silent)} (the numbers skip them)", WARN)
+    return t
+
+
+def log_text(messages: Sequence[tuple[bool, str]], width: int, rows: int = LOG_ROWS) -> Text:
+    """The log panel: the newest of ``messages`` (``(ok, line)``, oldest first) that fit
+    ``rows`` lines of ``width`` cells once wrapped, oldest first, the errors in red; the
+    newest always, so that the last reply or refusal is never the one cut off."""
+    width = max(width, 20)
+    console = Console(width=width, color_system=None)
+    chosen: list[tuple[bool, str]] = []
+    used = 0
+    for ok, line in reversed(messages):
+        lines = len(Text(line).wrap(console, width))
+        if chosen and used + lines > rows:
+            break
+        chosen.append((ok, line))
+        used += lines
+    text = Text()
+    for i, (ok, line) in enumerate(reversed(chosen)):
+        text.append(("" if i == 0 else "\n") + line, None if ok else BAD)
+    return text
+
+
+def flown_text(snap: frame.TelemetryFrame) -> Text:
+    """The vehicle flown, for the link's lines: ``flying`` and its name, or
+    :data:`NONE_FLOWN` (yellow)."""
+    if snap.vehicle_name is not None:
+        return Text.assemble("flying ", (snap.vehicle_name, "bold"), "\n")
+    return Text(NONE_FLOWN + "\n", WARN)
+
+
 def banner(tele: frame.ConsoleTelemetry) -> Text:
     """The state banner of one telemetry message: the loop's state in its colour, then what
     else the pilot must know now (forces waiting for a free handle, a degraded loop, a wall
-    too stiff for the device even with the passivity controller, the vehicle's stale sensor
-    or differing rules, the recording)."""
+    too stiff for the device even with the passivity controller, no vehicle flown, the
+    vehicle's stale sensor or differing rules, the recording)."""
     snap = tele.snapshot
     assert snap is not None
     state = LoopState(snap.state)
@@ -155,6 +306,8 @@ def banner(tele: frame.ConsoleTelemetry) -> Text:
         text.append("   DEGRADED LOOP", "bold black on yellow")
     if snap.passivity is not None and snap.passivity.saturated:
         text.append(f"   {WALL_TOO_STIFF}", BAD)
+    if tele.fleet is not None and snap.vehicle_name is None:
+        text.append(f"   {NO_VEHICLE_FLOWN}", "bold black on yellow")
     if snap.vehicle is not None and snap.vehicle.sensor_stale:
         text.append("   VEHICLE SENSOR STALE: it hovers", BAD)
     for words, style in vehicle_warnings(snap.vehicle):
@@ -194,7 +347,7 @@ class ConsoleApp(App[dict | None]):
     #numbers { height: auto; }
     .panel { width: 1fr; border: round $primary-darken-2; padding: 0 1; height: auto; }
     #state { height: 1; content-align: center middle; text-style: bold; }
-    #log { height: 4; border: round $primary-darken-3; padding: 0 1; }
+    #log { border: round $primary-darken-3; padding: 0 1; }
     HelpScreen { align: center middle; }
     #help-box { width: 90; height: auto; max-height: 100%; border: thick $accent;
                 background: $surface; padding: 1 2; }
@@ -213,6 +366,8 @@ class ConsoleApp(App[dict | None]):
         """How many telemetry messages had arrived when the one shown did."""
         """The telemetry message the panels show now (tests read it)."""
         self.messages: list[tuple[bool, str]] = []
+        self.fleet_heard: set[str] = set()
+        """Every vehicle the fleet panel has listed (to name those not heard any more)."""
         self.hand_target: np.ndarray | None = None
         self.panels: dict[str, Static] = {}
         """The main screen's panels by id (the help screen may be on top of it)."""
@@ -228,18 +383,22 @@ class ConsoleApp(App[dict | None]):
             yield Static(id="setpoint", classes="panel")
             yield Static(id="render", classes="panel")
             yield Static(id="health", classes="panel")
+        yield Static(id="fleet", classes="panel")
         yield Static(id="log")
         yield Footer()
 
     def on_mount(self) -> None:
         titles = {"top": "joystick from above", "side": "joystick from the side",
                   "scan": "scan", "setpoint": "set point", "render": "rendering",
-                  "health": "health", "state": None, "log": None}
+                  "health": "health", "fleet": "fleet", "state": None, "log": None}
         for name, title in titles.items():
             self.panels[name] = self.query_one(f"#{name}", Static)
             if title is not None:
                 self.panels[name].border_title = title
         self.panels["side"].display = False
+        self.panels["log"].styles.height = LOG_ROWS + 2  # and its border
+        self.panels["fleet"].display = False  # until a telemetry message has a fleet
+        self.panels["fleet"].border_subtitle = Text(FLEET_KEYS)
         self.set_interval(REFRESH_S, self.refresh_panels)
         self.client.send({"cmd": "ready"})
         if self.quit_after_s is not None:
@@ -259,7 +418,7 @@ class ConsoleApp(App[dict | None]):
         self._drain_messages()
         hello = self.hello
         if hello:
-            self.sub_title = f"{hello.get('vehicle', '')} · {hello.get('config', '')}"
+            self.sub_title = f"{self._flown_name(hello)} · {hello.get('config', '')}"
             self.panels["side"].display = hello["dims"] == 3
         tele = self.client.telemetry
         if tele is not None and tele is not self.shown:
@@ -275,6 +434,15 @@ class ConsoleApp(App[dict | None]):
             if silent > TELEMETRY_LATE_S:
                 self.panels["state"].update(Text.assemble(
                     (f"NO TELEMETRY for {silent:.0f} s: the master is not answering", BAD)))
+
+    def _flown_name(self, hello: dict[str, Any]) -> str:
+        """The vehicle the title names: the one the newest telemetry shown says is flown, or
+        before any the one the master started with."""
+        if self.shown is not None and "snapshot" in self.shown:
+            name = (self.shown["snapshot"] or {}).get("vehicle_name")
+        else:
+            name = hello.get("vehicle")
+        return name or "no vehicle flown"
 
     def _draw(self, message: dict[str, Any]) -> None:
         tele = frame.from_message(frame.ConsoleTelemetry, message)
@@ -296,6 +464,11 @@ class ConsoleApp(App[dict | None]):
         self.panels["setpoint"].update(self.setpoint_text(snap))
         self.panels["render"].update(self.render_text(snap))
         self.panels["health"].update(self.health_text(snap, tele))
+        fleet = self.panels["fleet"]
+        fleet.display = tele.fleet is not None
+        if tele.fleet is not None:
+            fleet.update(fleet_text(tele.fleet, hello.get("d_sf_m"), self.fleet_heard))
+            self.fleet_heard.update(v.name for v in tele.fleet.vehicles or [] if v.name)
 
     def setpoint_text(self, snap: frame.TelemetryFrame) -> Text:
         """v_ref, v*, whether modulated, and the energies."""
@@ -336,7 +509,8 @@ class ConsoleApp(App[dict | None]):
         return t
 
     def health_text(self, snap: frame.TelemetryFrame, tele: frame.ConsoleTelemetry) -> Text:
-        """Loop, device, link and scan health, each in its colour."""
+        """Loop, device, link (with the vehicle flown) and scan health, each in its
+        colour."""
         t = Text()
         loop = snap.loop or frame.LoopHealth()
         t.append(f"loop {_f(loop.rate_hz, '.0f')} Hz  period error p99 "
@@ -348,7 +522,9 @@ class ConsoleApp(App[dict | None]):
                  f"watchdog {d.watchdog_trips}\n", OK if d.ok else BAD)
         link = snap.link
         if link is not None:
-            t.append_text(self._link_text(link, snap.vehicle or frame.Vehicle()))
+            t.append_text(flown_text(snap))
+            t.append_text(self._link_text(link, snap.vehicle or frame.Vehicle(),
+                                          snap.vehicle_name is not None))
         age = snap.scan_age_s
         stale = snap.state == LoopState.STALE_SCAN.value
         t.append(f"scan age {_f(None if age is None else age * 1e3, '.0f')} ms  "
@@ -360,10 +536,12 @@ class ConsoleApp(App[dict | None]):
         return t
 
     @staticmethod
-    def _link_text(link: frame.LinkHealth, v: frame.Vehicle) -> Text:
-        """The link's line and, when the vehicle names one, the autopilot's."""
+    def _link_text(link: frame.LinkHealth, v: frame.Vehicle, flown: bool = True) -> Text:
+        """The link's line and, when the vehicle names one, the autopilot's. With no
+        vehicle ``flown`` the link is down by choice: yellow, not red."""
         t = Text()
-        style = OK if link.up and link.vehicle_alive and link.control == "granted" else BAD
+        fine = link.up and link.vehicle_alive and link.control == "granted"
+        style = OK if fine else BAD if flown else WARN
         t.append(f"link {'up' if link.up else 'DOWN'}  vehicle "
                  f"{'alive' if link.vehicle_alive else 'GONE'}  control {link.control}  "
                  f"latency p50 {_f(link.latency_us_p50, '.0f')} / "
@@ -377,15 +555,13 @@ class ConsoleApp(App[dict | None]):
         return t
 
     def _drain_messages(self) -> None:
-        """New replies and master log lines into the log panel (the newest three)."""
+        """New replies and master log lines into the log panel (the newest that fit)."""
         new = self.client.take_messages()
         if not new:
             return
-        self.messages = (self.messages + new)[-3:]
-        text = Text()
-        for i, (ok, line) in enumerate(self.messages):
-            text.append(("" if i == 0 else "\n") + line, None if ok else BAD)
-        self.panels["log"].update(text)
+        self.messages = (self.messages + new)[-LOG_KEPT:]
+        log = self.panels["log"]
+        log.update(log_text(self.messages, log.content_size.width))
 
     # -- the keys ---------------------------------------------------------------------------
 
@@ -423,6 +599,15 @@ class ConsoleApp(App[dict | None]):
             return
         self.hand_target = np.zeros(3)
         self.client.send({"cmd": "steer", "target": [0.0, 0.0, 0.0]})
+
+    def action_select_step(self, step: int) -> None:
+        self.client.send({"cmd": "select", "step": step})
+
+    def action_select_index(self, index: int) -> None:
+        self.client.send({"cmd": "select", "index": index})
+
+    def action_select_none(self) -> None:
+        self.client.send({"cmd": "select", "vehicle": None})
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen())

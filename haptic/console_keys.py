@@ -14,7 +14,8 @@ from rich.text import Text
 from textual.binding import Binding
 
 KEY_NAMES = {"question_mark": "?", "up": "↑", "down": "↓", "left": "←", "right": "→",
-             "pageup": "PgUp", "pagedown": "PgDn"}
+             "pageup": "PgUp", "pagedown": "PgDn", "right_square_bracket": "]",
+             "left_square_bracket": "["}
 """How a key Textual names otherwise is written for the pilot."""
 
 
@@ -42,18 +43,39 @@ class Key:
 
 @dataclasses.dataclass(frozen=True)
 class KeyRow:
-    """Keys explained together (down and up of one tunable, the arrows): one help line."""
+    """Keys explained together (down and up of one tunable, the arrows): one help line.
+    A ``run`` of keys (``1`` to ``9``) is written as its first and last, ``1 … 9``."""
 
     keys: tuple[Key, ...]
     help: str
+    run: bool = False
 
     @property
     def shown_as(self) -> str:
-        """The row's keys as the pilot reads them, e.g. ``k / K``."""
-        return " / ".join(k.shown_as for k in self.keys)
+        """The row's keys as the pilot reads them, e.g. ``k / K`` (``1 … 9`` for a run)."""
+        return self._joint.join(self._names())
+
+    @property
+    def markdown(self) -> str:
+        """The row's keys as code for the README's table, e.g. ```k` / `K```."""
+        return self._joint.join(f"`{k}`" for k in self._names())
+
+    @property
+    def _joint(self) -> str:
+        return " … " if self.run else " / "
+
+    def _names(self) -> list[str]:
+        """Each key as the pilot reads it, or only the first and last of a run."""
+        names = [k.shown_as for k in self.keys]
+        return [names[0], names[-1]] if self.run else names
 
 
 _SIM = "`haptic sim`: "
+_HANDOVER = ("the vehicle flown till now is let go (it hovers on its own guard), the new one asked "
+             "for control; forces re-engage once the handle is free. A vehicle another master "
+             "holds is refused (the one flown is kept)")
+FLEET_NUMBERS = 9
+"""The number keys pick the fleet panel's vehicles 1 to this (``0`` centres the hand)."""
 _TUNED = ("checked against the device's limits, ramped over `[haptic] param_ramp_s`; a refused "
           "value keeps the old one and says why")
 
@@ -90,6 +112,18 @@ KEYS: tuple[KeyRow, ...] = (
            _SIM + "push the simulated hand up / down (3-D)"),
     KeyRow((Key("0", "centre_hand", show=False),),
            _SIM + "bring the simulated hand (and the stick) back to centre"),
+    KeyRow((Key("right_square_bracket", "select_step(1)", "next uav", show=False),
+            Key("left_square_bracket", "select_step(-1)", "prev uav", show=False)),
+           f"fly the next / previous vehicle of the fleet panel (in its order, wrapping): "
+           f"{_HANDOVER}"),
+    KeyRow(tuple(Key(str(n), f"select_index({n})", f"uav no. {n}", show=False)
+                 for n in range(1, FLEET_NUMBERS + 1)),
+           f"fly the fleet panel's vehicle of that number (1 to {FLEET_NUMBERS}; the "
+           "`]` / `[` keys reach the others), handed over as with `]`", run=True),
+    KeyRow((Key("x", "select_none", "let go", show=False),),
+           "let go of the vehicle flown and fly none: it hovers on its own onboard guard "
+           "(which still discharges away from what closes in) and the master sends a zero set "
+           "point until a vehicle is flown again"),
     KeyRow((Key("question_mark", "help", "help"),),
            "show this key table (escape or `?` closes it)"),
     KeyRow((Key("q", "quit_console", "quit"),
@@ -144,8 +178,7 @@ def markdown_table() -> str:
     """The README's key table, one row per :class:`KeyRow`."""
     lines = ["| key | does |", "|---|---|"]
     for row in KEYS:
-        keys = " / ".join(f"`{k.shown_as}`" for k in row.keys)
-        lines.append(f"| {_cell(keys)} | {_cell(row.help)} |")
+        lines.append(f"| {_cell(row.markdown)} | {_cell(row.help)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -29,6 +29,10 @@ HOLDERS = (THIS_MASTER, ANOTHER_MASTER, FREE)
 CHANNEL_SAMPLES = 256
 """Samples each of the watcher's channels keeps (the oldest go first): about a quarter of a
 second of states and scans from 20 vehicles at 50 Hz; only the newest of each matters."""
+LET_GO_GRACE_S = 0.5
+"""After this master let a vehicle go, its states keep the CONTROLLED flag until its node has
+taken the release; for this long (or until a state without the flag) the flag is not read as
+another master's hold."""
 POLL_SAMPLES = 32
 """Samples one :meth:`FleetWatcher.poll` takes at most (each costs a few microseconds; the
 states decoded are only the newest per vehicle)."""
@@ -59,6 +63,8 @@ class _Seen:
     heard_s: float = -math.inf
     scan_s: float | None = None
     state: vm.StateMessage | None = None
+    state_s: float = -math.inf
+    let_go_s: float | None = None
 
 
 class Fleet:
@@ -93,7 +99,15 @@ class Fleet:
         """A state message from vehicle ``name``."""
         with self._lock:
             seen = self._entry(name)
-            seen.state, seen.heard_s = message, now_s
+            seen.state, seen.heard_s, seen.state_s = message, now_s, now_s
+            if not message.flags & vm.StateFlag.CONTROLLED:
+                seen.let_go_s = None
+
+    def let_go(self, name: str, now_s: float) -> None:
+        """This master let vehicle ``name`` go: its next states' CONTROLLED flag is its own
+        grant still being released (see ``LET_GO_GRACE_S``)."""
+        with self._lock:
+            self._entry(name).let_go_s = now_s
 
     def scan(self, name: str, now_s: float) -> None:
         """A scan from vehicle ``name`` (only its arrival matters here)."""
@@ -110,9 +124,12 @@ class Fleet:
                 if not seen.token or now_s - seen.heard_s > self.link_timeout_s:
                     continue
                 state = seen.state
+                releasing = (seen.let_go_s is not None
+                             and seen.state_s - seen.let_go_s < LET_GO_GRACE_S)
                 if name == held_here:
                     holder = THIS_MASTER
-                elif state is not None and state.flags & vm.StateFlag.CONTROLLED:
+                elif state is not None and state.flags & vm.StateFlag.CONTROLLED \
+                        and not releasing:
                     holder = ANOTHER_MASTER
                 else:
                     holder = FREE

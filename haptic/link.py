@@ -305,6 +305,8 @@ class MasterLink:
         with self._io:
             session = self._session
             if session is not None:
+                if self.vehicle is not None and self._control is Control.GRANTED:
+                    self.fleet.let_go(self.vehicle, self.clock())
                 self._undeclare_vehicle(self._let_go(session, blocking=False))
             with self._lock:
                 self._generation += 1

@@ -32,7 +32,7 @@ from test_console import (
 )
 from zenoh_util import endpoint, free_port
 
-from haptic.console import ConsoleApp
+from haptic.console import NO_FLEET_VEHICLE, ConsoleApp
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys and signals as on Linux")
 
@@ -58,6 +58,9 @@ def test_faults_and_degraded_state_are_visible_and_quit_ends_the_master(
             assert "yellow" in styles(app, "#health", "loop")
             assert "link DOWN" in panel(app, "#health")
             assert "bold red" in styles(app, "#health", "link DOWN")
+            assert "flying uav1" in panel(app, "#health")
+            assert panel(app, "#fleet").splitlines() == [
+                NO_FLEET_VEHICLE, "▶ uav1: not heard under the prefix (waiting for it)"]
             await until(pilot, "the device fault", lambda: shown(app)["state"] == "device_fault"
                          and not shown(app)["device"]["ok"], timeout_s=WAIT_S)
             assert "DEVICE FAULT" in panel(app, "#state")

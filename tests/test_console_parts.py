@@ -712,10 +712,12 @@ def test_bindings_are_the_key_table_and_every_action_exists() -> None:
 def test_help_text_lists_every_binding_key_and_row() -> None:
     text = help_text()
     plain = text.plain
+    inside_runs = {k.name for row in KEYS if row.run for k in row.keys[1:-1]}
     for binding in ConsoleApp.BINDINGS:
         assert isinstance(binding, Binding)
-        assert KEY_NAMES.get(binding.key, binding.key) in plain, binding.key
-    for shown in ("?", "space", "↑", "PgUp", "ctrl+c", "k / K"):
+        if binding.key not in inside_runs:  # a run of keys is written first … last: 1 … 9
+            assert KEY_NAMES.get(binding.key, binding.key) in plain, binding.key
+    for shown in ("?", "space", "↑", "PgUp", "ctrl+c", "k / K", "] / [", "1 … 9"):
         assert shown in plain
     lines = help_lines(HELP_WIDTH).plain.split("\n")
     for row in KEYS:

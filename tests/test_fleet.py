@@ -18,7 +18,14 @@ from test_router import router
 from zenoh_util import endpoint, free_port, link, raw_session, wait_for
 
 from firmware_iface import vehicle_messages as vm
-from haptic.fleet import ANOTHER_MASTER, FREE, THIS_MASTER, Fleet, FleetWatcher
+from haptic.fleet import (
+    ANOTHER_MASTER,
+    FREE,
+    LET_GO_GRACE_S,
+    THIS_MASTER,
+    Fleet,
+    FleetWatcher,
+)
 from haptic.processes import interrupt_and_reap
 
 SCENARIO = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "paper_static.toml"
@@ -55,6 +62,22 @@ def test_who_holds_control_is_this_master_another_or_free() -> None:
     fleet.state("c", state(flags=int(vm.StateFlag.CONTROLLED)), 0.0)
     held = {v.name: v.holder for v in fleet.vehicles(0.1, held_here="c")}
     assert held == {"a": FREE, "b": ANOTHER_MASTER, "c": THIS_MASTER}
+
+
+def test_a_vehicle_let_go_is_free_while_its_node_takes_the_release() -> None:
+    fleet = Fleet(1.0)
+    held = state(flags=int(vm.StateFlag.CONTROLLED))
+    fleet.token("a", True, 0.0)
+    fleet.state("a", held, 0.0)
+    fleet.let_go("a", 0.1)
+    fleet.state("a", held, 0.15)  # sent before its node took the release
+    assert fleet.vehicles(0.2)[0].holder == FREE
+    fleet.state("a", held, 0.1 + LET_GO_GRACE_S)  # still held after the grace: someone else's
+    assert fleet.vehicles(0.7)[0].holder == ANOTHER_MASTER
+    fleet.let_go("a", 1.0)
+    fleet.state("a", state(), 1.05)  # released; a hold seen after that is another master's
+    fleet.state("a", held, 1.1)
+    assert fleet.vehicles(1.1)[0].holder == ANOTHER_MASTER
 
 
 @contextlib.contextmanager
