@@ -66,6 +66,13 @@ from haptic.tunables import Refused
 
 CONTROL_RENEW_S = 1.0
 CONTROL_TIMEOUT_S = 0.5
+ACQUIRE_TIMEOUT_S = 2.0
+"""How long an acquire may wait for its answer; only one is on its way at a time. An
+acquire granted but answered too late (a starved vehicle) leaves a grant this master never
+learnt of: the node releases it after ``[onboard] control_release_s`` without set points,
+so a refusal that follows an unanswered acquire is asked again once after that."""
+UNCLAIMED_RELEASE_S = 2.0
+"""``[onboard] control_release_s`` when the node has not said its own."""
 LATENCY_SAMPLES = 1024
 """Scan latencies kept for the percentiles (the newest; ~10 s of scans at 100 Hz)."""
 _FLAGS = {
@@ -199,6 +206,10 @@ class MasterLink:
         self._vehicle_asked = -math.inf
         self._ask_at = 0.0
         self._asked_at = -math.inf
+        self._acquire_until = -math.inf
+        """While an acquire is on its way: when it gives up waiting (monotonic s)."""
+        self._unanswered = False
+        """An acquire went unanswered: a refusal may be of this master's own orphan grant."""
 
     def __enter__(self) -> MasterLink:
         self.start()
@@ -527,7 +538,7 @@ class MasterLink:
         alive = sample.kind == zenoh.SampleKind.PUT
         if alive and not self._vehicle_alive:
             with self._lock:
-                self._ask_at = 0.0
+                self._ask_at = self._acquire_until = 0.0
                 self.vehicle_params = None  # a new node: read its [ebsm] again
                 self.ebsm_differences = []
         self._vehicle_alive = alive
@@ -627,9 +638,14 @@ class MasterLink:
             generation = self._generation
             session.get(keys.onboard, lambda reply: self._on_onboard_reply(reply, generation),
                         timeout=CONTROL_TIMEOUT_S)
+        granted = self._control is Control.GRANTED
+        if not granted and math.isfinite(self._acquire_until):
+            if mono < self._acquire_until:
+                return  # one acquire at a time: a second would be refused by the first's grant
+            self._acquire_until, self._unanswered = -math.inf, True
         if mono >= self._ask_at and mono - self._asked_at >= CONTROL_TIMEOUT_S:
             self._asked_at = mono
-            self._ask(session, "renew" if self._control is Control.GRANTED else "acquire")
+            self._ask(session, "renew" if granted else "acquire")
 
     def _request(self, action: str) -> bytes:
         """A control request; ``renew`` and ``release`` carry the grant's tag over a fresh
@@ -661,7 +677,11 @@ class MasterLink:
             for reply in session.get(keys.control, payload=payload, timeout=0.3):
                 on_reply(reply)
             return
-        session.get(keys.control, on_reply, payload=payload, timeout=CONTROL_TIMEOUT_S)
+        timeout = CONTROL_TIMEOUT_S
+        if action == "acquire":
+            timeout = ACQUIRE_TIMEOUT_S
+            self._acquire_until = time.monotonic() + ACQUIRE_TIMEOUT_S
+        session.get(keys.control, on_reply, payload=payload, timeout=timeout)
 
     def _on_control_reply(self, reply: zenoh.Reply, action: str, generation: int) -> None:
         if action == "release" or generation != self._generation:
@@ -682,6 +702,8 @@ class MasterLink:
             if generation != self._generation:
                 return
             self._asked_at = -math.inf
+            if action == "acquire":
+                self._acquire_until = -math.inf
             if self._control is Control.REFUSED:
                 return
             if action == "renew":
@@ -698,11 +720,24 @@ class MasterLink:
                     self._reject("control: reply malformed")
                     return
                 self._control = Control.GRANTED
+                self._unanswered, self._refused = False, None
                 self._ask_at = time.monotonic() + CONTROL_RENEW_S
+            elif self._unanswered:  # perhaps refused by our own orphan grant: once more, later
+                self._unanswered = False
+                self._refused = (str(answer.get("reason") or "refused by the vehicle")
+                                 + " (asking once more: an earlier request went unanswered)")
+                self._ask_at = time.monotonic() + self._unclaimed_release_s() + CONTROL_TIMEOUT_S
             else:
                 self._control = Control.REFUSED
                 self._grant = None
                 self._refused = str(answer.get("reason") or "refused by the vehicle")
+
+    def _unclaimed_release_s(self) -> float:
+        """How long the node keeps a grant nobody claims (its ``control_release_s``)."""
+        onboard = (self.vehicle_params or {}).get("onboard")
+        value = onboard.get("control_release_s") if isinstance(onboard, dict) else None
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and value > 0
+        return float(value) if ok and math.isfinite(value) else UNCLAIMED_RELEASE_S
 
     def _on_onboard_reply(self, reply: zenoh.Reply, generation: int) -> None:
         if generation != self._generation:

@@ -45,15 +45,23 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         self._v_world = np.zeros(3)
 
     def poll(self, now_s: float, dt_s: float) -> None:
-        """Advance the simulation by ``dt_s`` of simulated time."""
+        """Advance the simulation by ``dt_s`` of simulated time. Of the scans due within it
+        only the last is computed (the guard reads only the newest): a starved process handed a
+        long step catches up instead of spending it on scans nobody reads. The ones skipped
+        still count in the sequence, as a real sensor's overwritten scans would."""
         if dt_s <= 0.0:
             return
         n = max(1, math.ceil(dt_s * self.physics_hz - 1e-9))
         h = dt_s / n
+        end_s = self.t_s + dt_s
         veh = self.vehicle
         for _ in range(n):
-            if self._scan_period_s == 0.0 or self.t_s >= self._next_scan_s - 1e-12:
+            due = self._scan_period_s == 0.0 or self.t_s >= self._next_scan_s - 1e-12
+            if due and self.t_s + self._scan_period_s >= end_s - h - 1e-12:
                 self._take_scan()
+            elif due:  # a later one falls due within this step: skip this one
+                self._seq += 1
+                self._next_scan_s += self._scan_period_s
             before = veh.position_m
             veh.step(self._v_world, h)
             self.t_s += h

@@ -434,3 +434,48 @@ def test_tls_mutual_authentication(tmp_path: Path) -> None:
             assert wait_for(lambda: master.counters.scans > 0 and master.has_control, 3.0)
             assert wait_for(lambda: node.control.counters.setpoints > 0, 2.0)
             assert wait_for(lambda: abs(sim(node).vehicle.velocity_mps[1]) > 0.29, 2.0)
+
+
+def test_a_grant_answered_too_late_does_not_lock_its_master_out(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # a starved vehicle answers the first acquire after the master stopped waiting: the grant
+    # it made is this master's, unknown to it, and refuses its next acquire; once the node
+    # released that unclaimed grant (no set point for release_s), the master asks once more
+    import haptic.link as link_module
+    from onboard.control import ControlArbiter
+
+    monkeypatch.setattr(link_module, "ACQUIRE_TIMEOUT_S", 0.3)
+    monkeypatch.setattr(link_module, "UNCLAIMED_RELEASE_S", 1.0)
+    arbiter = ControlArbiter("uav1", release_s=1.0, setpoint_timeout_s=0.2, clock=time.monotonic)
+    keys = vm.Keys("ebsm", "uav1")
+    answered: list[bool] = []
+
+    def on_control(query: Any) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        first = not answered
+
+        def later() -> None:
+            arbiter.setpoint(time.monotonic())  # the node's step: expires an unclaimed grant
+            answer = arbiter.answer(payload)
+            if first:
+                time.sleep(0.6)  # granted, but answered past the master's 0.3 s
+            query.reply(query.key_expr, json.dumps(answer).encode())
+            query.drop()
+
+        answered.append(first)
+        threading.Thread(target=later, daemon=True).start()
+
+    ep = endpoint(free_port())
+    with raw_session(link(listen=ep)) as vehicle:
+        entities = [vehicle.declare_queryable(keys.control, on_control),
+                    vehicle.liveliness().declare_token(keys.alive("vehicle"))]
+        try:
+            with MasterLink(link(connect=ep), 42, vehicle="uav1") as master:
+                assert wait_for(lambda: master.control is Control.GRANTED, 10.0), (
+                    master.control, master.control_refused_reason, answered)
+                assert master.control_refused_reason is None
+                c = arbiter.counters
+                assert c.refused >= 1 and c.grants == 2 and c.releases == {"silent": 1}
+        finally:
+            for e in entities:
+                e.undeclare()

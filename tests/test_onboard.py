@@ -314,12 +314,17 @@ def test_a_peer_claiming_the_holders_id_gets_no_control_on_tls(tmp_path: Path) -
 
 def test_the_simulated_vehicle_steps_in_simulated_time() -> None:
     # one long step (a starved process) and many short ones reach the same simulated time and
-    # take the same scans (at the scanner's period in simulated time, not per step)
+    # the same scan (at the scanner's period in simulated time, not per step): the long step
+    # computes only its last, and counts the ones it skipped
+    calls = []
     sc = closing_scenario(0.2, x0=2.0)
     a, b = SimVehicle(sc, 250.0), SimVehicle(sc, 250.0)
     a.command(np.array([0.1, 0.0, 0.0]), 0.0)
     b.command(np.array([0.1, 0.0, 0.0]), 0.0)
+    scan = a.scanner.scan
+    a.scanner.scan = lambda *args: calls.append(args) or scan(*args)  # type: ignore[method-assign]
     a.poll(0.0, 0.5)
+    assert len(calls) == 1
     for _ in range(25):
         b.poll(0.0, 0.02)
     assert a.t_s == pytest.approx(0.5) and b.t_s == pytest.approx(0.5)
