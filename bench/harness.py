@@ -21,7 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from bench import device_bench, guard_bench, link_bench, loop_bench, micro, safety, zwidth
+from bench import (
+    device_bench,
+    fleet_bench,
+    guard_bench,
+    link_bench,
+    loop_bench,
+    micro,
+    safety,
+    zwidth,
+)
 from bench.timing import (
     CALIBRATION_CODE,
     REFERENCE_CALIBRATION_US,
@@ -115,6 +124,7 @@ register("loop", loop_bench.loop_benchmark, loop_bench.loop_line)
 register("link", link_bench.link_benchmark, link_bench.link_line)
 register("guard", guard_bench.guard_benchmark, guard_bench.guard_line)
 register("zwidth", zwidth.zwidth_benchmark, zwidth.zwidth_line)
+register("fleet", fleet_bench.fleet_benchmark, fleet_bench.fleet_line)
 
 
 def _selection(only: Iterable[str] | None) -> list[str]:

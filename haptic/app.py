@@ -113,7 +113,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
                 after, over_s = loopback_bytes(), time.monotonic() - since
                 traffic = None if before is None or after is None else {
                     "loopback_bytes": after - before, "over_s": over_s,
-                    "bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
+                    "loopback_bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
                 return {"vehicles": finish_fleet(), "router": traffic} | master
         device = dataclasses.replace(
             cfg.device_params, transport="serial", url=port, baud=1_000_000,

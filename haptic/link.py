@@ -742,8 +742,11 @@ class MasterLink:
     def _on_onboard_reply(self, reply: zenoh.Reply, generation: int) -> None:
         if generation != self._generation:
             return
+        if reply.ok is None:
+            self._reject("onboard: reply error")
+            return
         try:
-            answer = json.loads(reply.ok.payload.to_bytes()) if reply.ok is not None else None
+            answer = json.loads(reply.ok.payload.to_bytes())
         except ValueError:
             answer = None
         if not isinstance(answer, dict) or not isinstance(answer.get("ebsm"), dict):

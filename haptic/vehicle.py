@@ -258,10 +258,9 @@ LIGHT_FLEET = 6
 ``LIGHT_OVERRIDE``): 2 cores hold about five full ones beside the master."""
 LIGHT_OVERRIDE = (
     "[scanner]\nrate_hz = 20.0\n\n[onboard]\nsim_physics_hz = 100.0\nrate_hz = 20.0\n"
-    "state_rate_hz = 10.0\n"
+    "state_rate_hz = 20.0\n"
 )
-"""A large fleet's lighter vehicles: scans at 20 Hz, guard and physics at 20 and 100 Hz, and
-states at 10 Hz."""
+"""A large fleet's lighter vehicles: scans, guard and states at 20 Hz, physics at 100 Hz."""
 
 
 def fleet_names(count: int) -> list[str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -11,7 +12,7 @@ import threading
 import numpy as np
 import pytest
 
-from bench import harness
+from bench import fleet_bench, harness
 from bench.baselines import default_alpha_per_s, linear_cbf, modulate_linear_cbf
 from bench.harness import run_benchmarks
 from bench.safety import METHODS
@@ -21,6 +22,7 @@ from ebsm.geometry import ScanGrid
 from ebsm.modulation import Modulation
 from ebsm.params import EbsmParams
 from haptic.cli import main
+from haptic.session import selection_script
 from sim_device.scanner import Scanner
 from sim_device.world import Point, World
 
@@ -246,3 +248,60 @@ def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     side = po["tick_side_by_side"]
     assert side["control"]["p50"] > 0.0 and side["off"]["p50"] > 0.0
     assert side["p50_difference_us"] == side["control"]["p50"] - side["off"]["p50"]
+
+
+def test_fleet_selection_script_cycles_and_a_lone_vehicle_is_let_go_and_taken_again() -> None:
+    assert fleet_bench.selection_script(3, 4, 1.5) == "1.5:uav2,3:uav3,4.5:uav1,6:uav2"
+    assert fleet_bench.selection_script(1, 2, 1.5) == "1:-,1.5:uav1,2.5:-,3:uav1"
+    assert [s.vehicle for s in selection_script(fleet_bench.selection_script(1, 2, 1.0))] == [
+        None, "uav1", None, "uav1"]
+
+
+def test_fleet_handovers_not_made_count_as_infinitely_long() -> None:
+    selections = [{"t_s": 0.0, "vehicle": "uav1", "flying_after_s": 0.05},
+                  {"t_s": 1.5, "vehicle": "uav2", "flying_after_s": 0.1},
+                  {"t_s": 3.0, "vehicle": "uav3"}]  # never flying; a third one refused
+    h = fleet_bench.handover_figures(selections, 3)
+    assert h["first_flying_after_s"] == 0.05
+    assert h["scheduled"] == 3 and h["completed"] == 1
+    assert h["times_s"] == [0.1, math.inf, math.inf]
+    assert h["p50_s"] == math.inf and h["p99_s"] == math.inf and h["min_s"] == 0.1
+    done = fleet_bench.handover_figures(selections[:2], 1)
+    assert done["p50_s"] == done["p99_s"] == done["max_s"] == 0.1
+
+
+def test_fleet_structure_through_a_router_and_nothing_left_running() -> None:
+    lines: list[str] = []
+    r = strict_json(run_benchmarks(quick=True, only=["fleet"], log=lines.append, tiny=True))
+    f = r["fleet"]  # structure only: the figures are this machine's, and it is noisy
+    assert f["counts"] == [1, 2] and f["handovers"] == 2
+    single = f["single"]
+    assert len(single["runs"]) == fleet_bench.BASELINES
+    for base in single["runs"]:
+        assert base["error"] is None
+        assert base["loop"]["period_error_us"]["p99"] > 0
+    assert single["p99_us"] > 0 and single["spread"] >= 0
+    for run, count in zip(f["runs"], f["counts"], strict=True):
+        assert run["vehicles"] == count and run["error"] is None
+        assert run["appeared"] == count and 0 <= run["discovery_s"] < run["duration_s"]
+        assert run["ready_after_s"] > 0 and run["wall_s"] > run["duration_s"]
+        h = run["handover"]
+        assert h["first_flying_after_s"] > 0
+        assert h["scheduled"] == len(h["times_s"]) == 2
+        assert h["completed"] == sum(t is not None for t in h["times_s"])
+        assert run["loop"]["period_error_us"]["p99"] > 0 and run["loop_p99_over_single"] > 0
+        assert run["router"]["loopback_bytes_per_s_per_vehicle"] > 0
+        assert run["router"]["socket_bytes_per_s_per_vehicle"] > 0
+        assert run["vehicle_guard_hz"]["min"] > 0
+        m = run["machine"]
+        assert 0 <= m["machine_busy_share"] <= 1 and m["run_cores"] > 0
+        assert set(run["meets"]) == {"discovery", "handover", "loop"}
+        assert all(isinstance(v, bool) for v in run["meets"].values())
+    assert "kind" in f["runs"][0]["handover"]  # a lone vehicle is let go and taken again
+    assert set(f["bends_at"]) == set(f["meets"]) == {"discovery", "handover", "loop"}
+    assert isinstance(f["meets_target"], bool) and f["discovery_at"] == 2
+    assert f["calibration_us"] > 0
+    assert lines and lines[0].startswith("fleet: single p99")
+    left = [pid for pid in fleet_bench.descendants(os.getpid())
+            if "haptic.cli" in fleet_bench._cmdline(pid)]
+    assert not left

@@ -350,4 +350,4 @@ def test_a_selection_script_flies_three_vehicles_in_turn_headless() -> None:
     for name, v in vehicles.items():
         assert v["collision"] is False, (name, v)
         assert v["guard"]["steps"]["no_setpoint"] > 0 and v["link"]["setpoints"] > 0
-    assert summary["router"] is None or summary["router"]["bytes_per_s_per_vehicle"] > 0
+    assert summary["router"] is None or summary["router"]["loopback_bytes_per_s_per_vehicle"] > 0
