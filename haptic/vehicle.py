@@ -263,6 +263,11 @@ LIGHT_OVERRIDE = (
 """A large fleet's lighter vehicles: scans, guard and states at 20 Hz, physics at 100 Hz."""
 
 
+FLEET_SPACING_M = 20.0
+"""How far apart along world y ``haptic sim --fleet`` places its vehicles' copies of the world
+(``[vehicle] origin``), so that their reported positions do not coincide."""
+
+
 def fleet_names(count: int) -> list[str]:
     """The names of a fleet of ``count`` simulated vehicles: uav1, uav2, ..."""
     return [FLEET_NAME.format(k + 1) for k in range(count)]
@@ -272,21 +277,26 @@ def fleet_names(count: int) -> list[str]:
 def simulated_fleet(files: list[str], count: int, router: str,
                     duration_s: float | None) -> Iterator[Any]:
     """``count`` simulated vehicles (``haptic vehicle-sim``, each its own process with its
-    own copy of the scenario's world, lighter from ``LIGHT_FLEET`` on), clients of the router
+    own copy of the scenario's world, the copies ``FLEET_SPACING_M`` apart, lighter from
+    ``LIGHT_FLEET`` on), clients of the router
     at ``router``, all ready. Yields a function that ends them and returns their summaries by
     name; they are always ended and reaped."""
     import tempfile
 
+    from haptic.config import load_all
+
     duration = "inf" if duration_s is None else str(duration_s)
+    dims = load_all(files).scenario.dims
     procs: dict[str, subprocess.Popen] = {}
     with tempfile.TemporaryDirectory(prefix="haptic-fleet-") as tmp:
         try:
-            for name in fleet_names(count):
+            for k, name in enumerate(fleet_names(count)):
+                origin = [0.0, k * FLEET_SPACING_M, 0.0][:dims]
                 override = os.path.join(tmp, f"{name}.toml")
                 with open(override, "w", encoding="utf-8") as fh:
                     fh.write((LIGHT_OVERRIDE + "\n" if count >= LIGHT_FLEET else "")
                              + f'[link]\nmode = "client"\nlisten = ""\nconnect = "{router}"\n'
-                             f'vehicle = "{name}"\n')
+                             f'vehicle = "{name}"\n\n[vehicle]\norigin = {origin}\n')
                 procs[name] = _child([sys.executable, "-m", "haptic.cli", "vehicle-sim",
                                       "--duration", duration, "--json"], [*files, override])
             for name, proc in procs.items():

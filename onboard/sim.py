@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from ebsm.scan import Scan
+from ebsm.vec3 import vec3
 from onboard.adapters import AutopilotAdapter, AutopilotStatus, Reading, SensorAdapter
 from sim_device.closed_loop import Scenario, scenario_scanner, scenario_vehicle
 from sim_device.summary import RunTracker
@@ -43,6 +44,7 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         self._scan_t_s = 0.0
         self._seq = -1
         self._v_world = np.zeros(3)
+        self._origin = np.asarray(vec3(sc.vehicle.origin), dtype=float)
 
     def poll(self, now_s: float, dt_s: float) -> None:
         """Advance the simulation by ``dt_s`` of simulated time. Of the scans due within it
@@ -87,11 +89,11 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
     def status(self) -> AutopilotStatus:
         veh = self.vehicle
         v_body = self._rot.T @ veh.velocity_mps
+        shared = veh.position_m + self._origin  # in the frame shared with other vehicles
         return AutopilotStatus(
             kind="sim", alive=True, mode="SIM", armed=1, offboard=True,
             velocity_body=(float(v_body[0]), float(v_body[1]), float(v_body[2])),
-            position_world=(float(veh.position_m[0]), float(veh.position_m[1]),
-                            float(veh.position_m[2])),
+            position_world=(float(shared[0]), float(shared[1]), float(shared[2])),
             clearance_m=float(self.tracker.clearance_m),
         )
 

@@ -57,6 +57,13 @@ class VehicleParams:
         choices=("perfect", "first_order"),
     )
     tau: float = param(0.1, "s, time constant of first_order tracking", positive)
+    origin: list = param(
+        [0.0, 0.0],
+        "m, where this vehicle's copy of the world sits in a frame shared with other vehicles "
+        "(a fleet): the world position its states report is offset by it (haptic sim --fleet "
+        "places the copies side by side)",
+        kind="vector",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

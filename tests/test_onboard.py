@@ -334,6 +334,20 @@ def test_the_simulated_vehicle_steps_in_simulated_time() -> None:
     assert a.reading().age_s == pytest.approx(0.024, abs=1e-9)
 
 
+def test_a_vehicle_reports_its_position_in_the_frame_its_world_copy_sits_in() -> None:
+    sc = closing_scenario(0.2, x0=2.0)
+    here = SimVehicle(sc, 250.0)
+    placed = SimVehicle(dataclasses.replace(
+        sc, vehicle=dataclasses.replace(sc.vehicle, origin=[0.0, 20.0])), 250.0)
+    for v in (here, placed):
+        v.command(np.array([0.1, 0.0, 0.0]), 0.0)
+        v.poll(0.0, 0.2)
+    a, b = here.status().position_world, placed.status().position_world
+    assert a is not None and b is not None
+    np.testing.assert_allclose(np.subtract(b, a), [0.0, 20.0, 0.0], atol=1e-12)
+    assert placed.tracker.clearance_m == here.tracker.clearance_m  # its own world, unmoved
+
+
 # --- the simulated scanner carried by a real autopilot (sensor = "sim", issue 19) ------------
 
 
