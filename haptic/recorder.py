@@ -21,7 +21,8 @@ turn of bin centres, ``+inf`` (REP 117: no return) in a bin without one. ``/ros/
 The master does not write the file itself: encoding a poll costs ~0.1-0.2 ms, closing a chunk
 several (4.3 ms p99 on the slowest machine), and a full disk can block. :class:`RecordingProcess`
 hands each poll (a pickle, ~30 us) over a pipe to a writer process (``python -m
-haptic.recorder``) that runs the :class:`Recorder` (every encoding, JSON and CDR, is done
+haptic.recorder``; its pipe is a :class:`haptic.fed_process.FedProcess`, as the live view's
+is) that runs the :class:`Recorder` (every encoding, JSON and CDR, is done
 there). Nothing handed over is lost on a clean stop (:meth:`RecordingProcess.close` waits for
 the writer to finish the file); a poll the writer is too far behind to take is dropped and
 counted (``dropped``); a failing disk or a writer that died is reported (``error``) and never
@@ -36,24 +37,22 @@ import functools
 import importlib.util
 import json
 import math
-import os
 import pickle
-import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
 
-from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
+from firmware_iface.pipes import read_packet, write_packet
 from haptic import frame
 from haptic.errors import UserError
+from haptic.fed_process import FedProcess, poll_packet
 from haptic.frame import RENDER_FIELDS, SETPOINT_FIELDS, json_schema
 from haptic.output import encode_json
-from haptic.processes import lower_priority, spawn_piped
+from haptic.processes import lower_priority
 from haptic.telemetry import SCAN_BINS
 
 CHUNK_BYTES = 64 * 1024
@@ -329,92 +328,42 @@ MAX_PENDING_BYTES = 1 << 20
 a writer that far behind is stuck (a disk that blocks)."""
 CLOSE_TIMEOUT_S = 30.0
 """How long a clean stop waits for the writer to take every poll and finish the file."""
+GONE = "recording stopped: its writer process is gone"
 
 
-class RecordingProcess:
-    """A recording written by a writer process; the master's end. :meth:`record` never blocks
-    (call it from the loop's slack); :meth:`close` finishes the file (it waits, and is called
-    once the loop is done or from a console command). ``counts`` (messages per channel) are
-    the writer's, known after :meth:`close`."""
+class RecordingProcess(FedProcess):
+    """A recording written by a writer process; the master's end (a
+    :class:`haptic.fed_process.FedProcess`). :meth:`record` never blocks (call it from the
+    loop's slack); :meth:`close` finishes the file (it waits, and is called once the loop is
+    done or from a console command). ``counts`` (messages per channel) are the writer's, known
+    after :meth:`close`."""
 
     def __init__(self, path: str | Path, started_s: float,
                  metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
         self.started_s = float(started_s)
         self.counts = dict.fromkeys(CHANNELS, 0)
-        self.handed = 0
-        self.dropped = 0
-        self.error: str | None = None
         if importlib.util.find_spec("mcap") is None:
             raise UserError("recording needs the mcap package: pip install 'ebsm-haptics[plot]'")
         _check_writable(self.path)
-        self._proc, to_child_w, to_parent_r = spawn_piped("haptic.recorder")
-        self._writer = PacketWriter(to_child_w, MAX_PENDING_BYTES)
-        self._reader = PacketReader(to_parent_r)
-        self._closed = False
-        self._writer.write(pickle.dumps(("open", str(self.path), self.started_s,
-                                         metadata or {})), droppable=False)
+        super().__init__("haptic.recorder", ("open", str(self.path), self.started_s,
+                                             metadata or {}), MAX_PENDING_BYTES, GONE)
 
     def record(self, snapshot: dict[str, Any], outline: dict[str, Any] | None = None,
                scan: dict[str, Any] | None = None, fleet: dict[str, Any] | None = None) -> None:
         """Hand one poll to the writer (see :meth:`Recorder.record`); dropped (counted) while
         the writer lags; ignored once closed or failed."""
-        if self._closed or self.error is not None:
-            return
-        self._notices()
-        packet = pickle.dumps(("poll", snapshot, outline, scan, fleet),
-                              protocol=pickle.HIGHEST_PROTOCOL)
-        if self._writer.write(packet):
-            self.handed += 1
-        elif self._writer.broken:
-            self.error = self.error or "recording stopped: its writer process is gone"
-        else:
-            self.dropped += 1
-
-    def _notices(self) -> None:
-        """Read what the writer reported (a failure), without waiting."""
-        for packet in self._reader.packets():
-            reply = pickle.loads(packet)
-            if reply[0] == "error" and self.error is None:
-                self.error = str(reply[1])
-        if self._reader.eof and self.error is None and not self._closed:
-            self.error = "recording stopped: its writer process is gone"
+        self.hand(poll_packet(snapshot, outline, scan, fleet))
 
     def close(self) -> None:
         """Hand over what is still queued, finish the file and end the writer (waits up to
         ``CLOSE_TIMEOUT_S``); safe to call twice; a one-line UserError when it failed."""
-        if self._closed:
+        if self.closed:
             return
-        self._closed = True
-        deadline = time.monotonic() + CLOSE_TIMEOUT_S
-        try:
-            os.set_blocking(self._writer.fd, True)
-            self._writer.flush()
-            if not self._writer.broken:
-                write_packet(self._writer.fd, pickle.dumps(("close",)))
-            os.set_blocking(self._reader.fd, True)
-            while time.monotonic() < deadline:
-                reply = read_packet(self._reader.fd)
-                if reply is None:
-                    self.error = self.error or "recording stopped: its writer process is gone"
-                    break
-                kind, *rest = pickle.loads(reply)
-                if kind == "error":
-                    self.error = self.error or str(rest[0])
-                elif kind == "closed":
-                    self.counts, error = rest
-                    self.error = self.error or error
-                    break
-        except OSError as exc:
-            self.error = self.error or f"recording stopped: {exc.strerror or exc}"
-        finally:
-            self._writer.close()
-            self._reader.close()
-            try:
-                self._proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
+        closed = self.finish(CLOSE_TIMEOUT_S)
+        if closed is not None:
+            self.counts, error = closed
+            self.error = self.error or error
         if self.dropped and self.error is None:
             self.error = f"{self.dropped} polls dropped: the writer fell behind"
         if self.error is not None:
@@ -446,7 +395,9 @@ def _serve(rx_fd: int, tx_fd: int) -> None:
                     write_packet(tx_fd, pickle.dumps(("error", text)))
                     reported = True
             elif kind == "poll" and recorder is not None:
-                recorder.record(*rest)
+                parts = rest[0]
+                recorder.record(parts["snapshot"], parts["outline"], parts["scan"],
+                                parts["fleet"])
                 if recorder.error is not None and not reported:
                     write_packet(tx_fd, pickle.dumps(("error", recorder.error)))
                     reported = True
