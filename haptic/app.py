@@ -35,20 +35,23 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
                record: str | None = None, serve_console: bool = False,
                steer: LineWriter | None = None,
                finish: Callable[[dict], dict] | None = None,
-               script: list[Selection] | None = None) -> dict:
+               script: list[Selection] | None = None, live_view: str = "") -> dict:
     """``haptic console --headless``: the master loop against the configured device and
     vehicle for ``duration_s`` (or until a signal); the summary of SPEC §6 and what it saw of
     the vehicle. Edits of the tunables in ``files`` apply while running (validated, ramped);
     ``record`` names an MCAP file for the session. With ``serve_console`` the operator
     console is served on stdin/stdout (its quitting ends the run), ``steer`` carries its hand
     keys to a simulated joystick; ``finish`` completes the summary before it is sent;
-    ``script`` selects vehicles at given times (``--select``)."""
+    ``script`` selects vehicles at given times (``--select``); ``live_view`` is where the live
+    view in Foxglove listens (HOST:PORT; "" none)."""
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
         stack.enter_context(signals_stop(stop))
-        session = stack.enter_context(MasterSession.open(cfg, connect, record, steer, script))
+        session = stack.enter_context(MasterSession.open(cfg, connect, record, steer, script,
+                                                         live_view))
         if record is not None:
             session.recording.start()
+        session.live.start()
         console = session.serve_console(*console_fds()) if serve_console else None
         reload = ConfigWatcher(files or [], cfg, session.set_tunable)
         watcher = threading.Thread(target=session.watch, args=(live, stop, reload), daemon=True)
@@ -61,6 +64,8 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
             error = (summary.get("recording") or {}).get("error")
             if error:
                 print(f"haptic: {error}", file=sys.stderr)
+            for line in session.live.news():
+                print(f"haptic: {line}", file=sys.stderr)
             if finish is not None:
                 summary = finish(summary)
         finally:
@@ -76,7 +81,7 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
             record: str | None = None, serve_console: bool = False, vehicle: str = "sim",
             sitl: str | None = None, fleet: int | None = None,
-            script: list[Selection] | None = None) -> dict:
+            script: list[Selection] | None = None, live_view: str = "") -> dict:
     """``haptic sim``: the vehicle side (``vehicle``: the simulated vehicle, or a PX4 or
     ArduPilot double behind the onboard node, a ROS 2 robot double, or real firmware in SITL
     from the folder ``sitl``) and the simulated
@@ -86,7 +91,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     and steers the hand, and the run lasts until it quits (or ``duration_s``). With ``fleet``
     the vehicle side is a router and that many simulated vehicles, its clients, as is the
     master (flying ``[link] vehicle``, else uav1); ``script`` selects vehicles at given
-    times (``--select``)."""
+    times (``--select``); ``live_view`` is where the live view listens ("" none)."""
     duration = duration_s if serve_console or duration_s is not None else cfg.scenario.duration
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
@@ -121,4 +126,4 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
         )
         return run_master(dataclasses.replace(cfg, device=device, link=link), duration, live,
                           connect=endpoint, record=record, serve_console=serve_console,
-                          steer=steer, finish=with_vehicle, script=script)
+                          steer=steer, finish=with_vehicle, script=script, live_view=live_view)

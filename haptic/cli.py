@@ -13,6 +13,7 @@ from pathlib import Path
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
 from haptic.limits import check_limits, device_warnings
+from haptic.live import DEFAULT_LISTEN
 from haptic.output import CsvWriter
 from haptic.vehicle import MAX_FLEET, VEHICLES
 
@@ -251,7 +252,7 @@ def _console_ui(args: argparse.Namespace, command: str) -> int:
     for f in args.config or []:
         argv += ["--config", f]
     for flag in ("scenario", "duration", "record", "connect", "vehicle", "sitl", "fleet",
-                 "select"):
+                 "select", "foxglove"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag}", str(value)]
@@ -284,7 +285,8 @@ def _cmd_console(args: argparse.Namespace) -> int:
         return _console_ui(args, "console")
     summary = run_master(cfg, args.duration, live=not (args.json or args.serve_console),
                          connect=args.connect, files=files, record=args.record,
-                         serve_console=args.serve_console, script=script)
+                         serve_console=args.serve_console, script=script,
+                         live_view=_listen(args, cfg))
     if args.json and not args.serve_console:
         print(json.dumps(summary))
     return 0
@@ -304,10 +306,25 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         return _console_ui(args, "sim")
     summary = run_sim(cfg, files, args.duration, live=not (args.json or args.serve_console),
                       record=args.record, serve_console=args.serve_console,
-                      vehicle=args.vehicle, sitl=args.sitl, fleet=args.fleet, script=script)
+                      vehicle=args.vehicle, sitl=args.sitl, fleet=args.fleet, script=script,
+                      live_view=_listen(args, cfg))
     if args.serve_console:
         return 0
     return _print_summary(args, summary, _fleet_line if args.fleet else _summary_line)
+
+
+def _listen(args: argparse.Namespace, cfg: Config) -> str:
+    """Where the live view listens: ``--foxglove`` (checked: UserError in one line), else
+    ``[foxglove] listen`` ("" none)."""
+    from haptic.live import parse_listen
+
+    if args.foxglove is None:
+        return cfg.foxglove.listen
+    try:
+        parse_listen(args.foxglove)
+    except ValueError as exc:
+        raise UserError(f"haptic {args.command}: --foxglove: {exc}") from None
+    return args.foxglove
 
 
 def _script(args: argparse.Namespace) -> list | None:
@@ -394,6 +411,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "vehicle NAME from T seconds after the start (e.g. 0:uav1,8:uav2; "
                        "NAME - : none), as the console's fleet keys would")
 
+    def foxglove_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--foxglove", nargs="?", const=DEFAULT_LISTEN, metavar="HOST:PORT",
+                       help="serve the session live to the Foxglove app over its WebSocket "
+                       f"protocol (default {DEFAULT_LISTEN}; overrides [foxglove] listen): "
+                       "the recording's channels, the scan and the boundary in 3-D")
+
     def serve_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--serve-console", action="store_true", help=argparse.SUPPRESS)
 
@@ -415,6 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "picking the others from the console's fleet panel")
     select_arg(sm)
     record_arg(sm)
+    foxglove_arg(sm)
     serve_arg(sm)
     sm.set_defaults(func=_cmd_sim)
 
@@ -425,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--connect", help="zenoh endpoints of the vehicle (overrides [link])")
     select_arg(co)
     record_arg(co)
+    foxglove_arg(co)
     serve_arg(co)
     co.set_defaults(func=_cmd_console)
 

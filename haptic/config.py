@@ -15,7 +15,7 @@ from typing import Any
 from ebsm.params import EbsmParams, ParamError, from_table
 from firmware_iface.params import DeviceParams
 from firmware_iface.zenoh_session import LinkParams
-from haptic.params import HapticParams
+from haptic.params import FoxgloveParams, HapticParams
 from onboard.params import MavlinkParams, OnboardParams
 from onboard.ros2_params import Ros2Params
 from sim_device.params import (
@@ -41,6 +41,7 @@ SECTIONS: dict[str, type] = {
     "mavlink": MavlinkParams,
     "ros2": Ros2Params,
     "operator": OperatorParams,
+    "foxglove": FoxgloveParams,
 }
 SECTION_DOCS: dict[str, str] = {
     "ebsm": "the method: energies, bounds and unknown bearings (SPEC §2)",
@@ -56,6 +57,7 @@ SECTION_DOCS: dict[str, str] = {
             "Twist out)",
     "vehicle": "the simulated vehicle (scenarios)",
     "operator": "the scripted pilot (scenarios): exactly one of v_ref, hand_force, hand_target",
+    "foxglove": "the live view in Foxglove (--foxglove): the SDK's WebSocket server",
     "world": "obstacles (scenarios): [[world.obstacles]] tables, see examples/scenarios",
 }
 OPERATOR_SCRIPTS = ("v_ref", "hand_force", "hand_target")
@@ -85,6 +87,7 @@ class Config:
     operator: OperatorParams
     world: World
     has_scenario: bool
+    foxglove: FoxgloveParams
 
     @property
     def device_params(self) -> DeviceParams:
@@ -182,6 +185,7 @@ def parse(data: dict, source: str = "<config>") -> Config:
         operator,
         world,
         has_scenario,
+        sections["foxglove"],
     )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ebsm.params import at_least, at_most, non_negative, param, positive
+from haptic.live import DEFAULT_LISTEN, listen_problem
 
 TUNABLES = ("k_s", "stiffness", "damping")
 PASSIVITY_MODES = ("off", "observe", "control")
@@ -88,3 +89,23 @@ class HapticParams:
         at_most(99),
     )
     cpu: int = param(-1, "pin the loop to this CPU (-1 = don't)", at_least(-1))
+
+
+@dataclasses.dataclass(frozen=True)
+class FoxgloveParams:
+    """The live view in Foxglove (``haptic.live``): the SDK's WebSocket server, in its own
+    process fed from the loop's slack."""
+
+    listen: str = param(
+        "",
+        'HOST:PORT the live view listens on (ws://HOST:PORT in the Foxglove app): "" = off; '
+        f'--foxglove alone gives "{DEFAULT_LISTEN}"',
+        listen_problem,
+    )
+    backlog: int = param(
+        256,
+        "messages the server queues per client: past this a stalled client loses its oldest "
+        "(about 1 s of every channel at 20 Hz)",
+        at_least(8),
+        at_most(65536),
+    )

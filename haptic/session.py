@@ -8,7 +8,8 @@ its reply and raises :class:`haptic.tunables.Refused` (a ``ValueError``) with a 
 reason when it will not act; the edges turn that into text.
 
 Process architecture: the 1 kHz loop owns the device; the zenoh link's decoding, the
-recording and the console are served in the loop's own slack (:meth:`MasterSession.serve_slack`),
+recording, the live view and the console are served in the loop's own slack
+(:meth:`MasterSession.serve_slack`),
 so zenoh's callbacks only copy bytes and no other Python thread competes for the GIL; a slow
 thread (:meth:`MasterSession.watch`) keeps the vehicle view, the status line and the reload.
 """
@@ -36,11 +37,18 @@ from haptic.devices import open_device
 from haptic.errors import UserError
 from haptic.fleet import ANOTHER_MASTER
 from haptic.link import MasterLink
+from haptic.live import LiveProcess
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import TUNABLES
 from haptic.recorder import RecordingProcess
 from haptic.reload import ConfigWatcher
-from haptic.telemetry import boundary_outline, fleet_frame, scan_points, snapshot
+from haptic.telemetry import (
+    boundary_outline,
+    fleet_frame,
+    scan_points,
+    side_outline,
+    snapshot,
+)
 from haptic.tunables import Refused
 from haptic.vehicle import master_link
 
@@ -184,25 +192,115 @@ class RecordingSlot:
     def record(self, link: MasterLink | None, view: VehicleView | None,
                now_s: float) -> dict[str, Any]:
         """One poll into the open recording (there must be one); the parts it was made of
-        (``t``, ``snapshot``, ``boundary``, ``outline``, ``scan``, and ``fleet`` when one was
-        due: every ``FLEET_RECORD_PERIOD_S`` with a link), which the console reuses
+        (:func:`poll_parts`, with ``fleet`` when one was due: every ``FLEET_RECORD_PERIOD_S``
+        with a link), which the live view and the console reuse
         (:meth:`haptic.console_link.ConsoleServer.offer`)."""
         assert self.recorder is not None
-        latest = self.loop.mailbox.latest()
-        boundary = None if latest is None else latest[0]
-        parts: dict[str, Any] = {
-            "t": now_s, "snapshot": snapshot(self.loop, link, view, now_s=now_s),
-            "boundary": boundary, "outline": None, "scan": None,
-        }
-        if boundary is not None:
-            parts["outline"] = boundary_outline(boundary, self.loop.tunables.gains().k_s)
-            parts["scan"] = scan_points(boundary)
-        fleet = None
-        if link is not None and now_s >= self._fleet_due_s:
+        fleet = link is not None and now_s >= self._fleet_due_s
+        if fleet:
             self._fleet_due_s = now_s + FLEET_RECORD_PERIOD_S
-            fleet = parts["fleet"] = frame.as_message(fleet_frame(link, now_s))
-        self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"], fleet)
+        parts = poll_parts(self.loop, link, view, now_s, fleet)
+        self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"],
+                             parts.get("fleet"))
         return parts
+
+
+class LiveSlot:
+    """The session's live view in Foxglove (``--foxglove``, ``[foxglove] listen``): served
+    from the loop's slack by its own process (:class:`haptic.live.LiveProcess`), at the
+    recording's cadence and from the recording's parts while recording. Its failures are
+    told once on the master's log (:meth:`news`) and kept for the summary; the session goes
+    on without it."""
+
+    def __init__(self, loop: HapticLoop, cfg: Config, listen: str) -> None:
+        self.loop = loop
+        self.cfg = cfg
+        self.listen = listen
+        self.server: LiveProcess | None = None
+        self.error: str | None = None
+        """Why it could not start (the server's own failures are ``server.error``)."""
+        self._fleet_due_s = -math.inf
+        self._told: set[str] = set()
+        self._report: dict[str, Any] | None = None
+
+    def start(self) -> None:
+        """Start the server process (when ``listen`` names an address)."""
+        if not self.listen or self.server is not None:
+            return
+        try:
+            self.server = LiveProcess(self.listen, self.loop.dims, self.cfg.foxglove.backlog,
+                                      self.loop.clock())
+        except (UserError, ValueError, OSError) as exc:
+            self.error = f"live view: {exc}"
+
+    def serve(self, link: MasterLink | None, view: VehicleView | None, now_s: float,
+              parts: dict[str, Any] | None = None) -> dict[str, Any]:
+        """One poll to the server (there must be one): ``parts`` (the recording's) or new ones
+        (:func:`poll_parts`, the fleet every ``FLEET_RECORD_PERIOD_S``), with the side outline
+        in 3-D; the parts, for the console."""
+        assert self.server is not None
+        if parts is None:
+            fleet = link is not None and now_s >= self._fleet_due_s
+            if fleet:
+                self._fleet_due_s = now_s + FLEET_RECORD_PERIOD_S
+            parts = poll_parts(self.loop, link, view, now_s, fleet)
+        boundary = parts.get("boundary")
+        side = None
+        if boundary is not None and self.loop.dims == 3:
+            side = side_outline(boundary, self.loop.tunables.gains().k_s)
+        self.server.offer(parts | {"side": side})
+        return parts
+
+    def news(self) -> list[str]:
+        """Lines for the master's log, each told once: where it serves, or why it stopped."""
+        server = self.server
+        lines = []
+        if server is not None and server.url is not None:
+            lines.append(f"live view: open {server.url} in the Foxglove app (layout: "
+                         "examples/foxglove/layout.json)")
+        error = self.error if server is None else server.error
+        if error is not None:
+            lines.append(f"{error} (the session goes on without it)")
+        fresh = [line for line in lines if line not in self._told]
+        self._told.update(fresh)
+        return fresh
+
+    def stop(self) -> None:
+        """Stop the server, if it runs."""
+        server, self.server = self.server, None
+        if server is not None:
+            self._report = server.close()
+
+    def stop_and_report(self) -> dict[str, Any] | None:
+        """Stop the server and say what it did (the summary's ``live``: ``listen``, ``url``,
+        ``handed``, ``dropped``, ``clients``, ``messages``, ``error``); None when it was never
+        asked for."""
+        if not self.listen:
+            return None
+        self.stop()
+        if self._report is None:
+            return {"listen": self.listen, "url": None, "handed": 0, "dropped": 0,
+                    "clients": 0, "messages": {}, "error": self.error}
+        return self._report
+
+
+def poll_parts(loop: HapticLoop, link: MasterLink | None, view: VehicleView | None,
+               now_s: float, fleet: bool) -> dict[str, Any]:
+    """One poll of the master for its helpers: ``t``, the telemetry ``snapshot``, the
+    ``boundary`` it was drawn from, the E-DKB ``outline`` from above and the ``scan``'s
+    points (None without a boundary), and with ``fleet`` the fleet (a link's)."""
+    latest = loop.mailbox.latest()
+    boundary = None if latest is None else latest[0]
+    parts: dict[str, Any] = {
+        "t": now_s, "snapshot": snapshot(loop, link, view, now_s=now_s),
+        "boundary": boundary, "outline": None, "scan": None,
+    }
+    if boundary is not None:
+        parts["outline"] = boundary_outline(boundary, loop.tunables.gains().k_s)
+        parts["scan"] = scan_points(boundary)
+    if fleet and link is not None:
+        parts["fleet"] = frame.as_message(fleet_frame(link, now_s))
+    return parts
 
 
 class MasterSession:
@@ -211,7 +309,7 @@ class MasterSession:
 
     def __init__(self, cfg: Config, loop: HapticLoop, link: MasterLink | None,
                  record: str | None = None, steer: LineWriter | None = None,
-                 script: list[Selection] | None = None) -> None:
+                 script: list[Selection] | None = None, live: str = "") -> None:
         self.cfg = cfg
         self.loop = loop
         self.link = link
@@ -226,6 +324,8 @@ class MasterSession:
         if link is not None:
             self.selections.append({"t_s": 0.0, "vehicle": link.vehicle})
         self.recording = RecordingSlot(loop, cfg, record)
+        self.live = LiveSlot(loop, cfg, live)
+        """The live view in Foxglove (``live``: HOST:PORT, "" none); started by ``live.start``."""
         self.steer_writer = steer
         self.console: ConsoleServer | None = None
         self._record_due_s = 0.0
@@ -233,18 +333,19 @@ class MasterSession:
     @classmethod
     @contextlib.contextmanager
     def open(cls, cfg: Config, connect: str | None = None, record: str | None = None,
-             steer: LineWriter | None = None,
-             script: list[Selection] | None = None) -> Iterator[MasterSession]:
+             steer: LineWriter | None = None, script: list[Selection] | None = None,
+             live: str = "") -> Iterator[MasterSession]:
         """The master's parts, opened: device (simulated or real), the loop on its boundary
         mailbox, and the zenoh link that fills the mailbox, takes the loop's set points and
         serves the session's tunables (the loop is not yet running: ``loop.run(idle=
-        session.serve_slack)`` runs it); everything is closed on exit, forces off, the
-        recording finished."""
+        session.serve_slack)`` runs it); ``live`` is where the live view will listen
+        (``session.live.start()``). Everything is closed on exit, forces off, the recording
+        finished, the live view stopped."""
         master_id = random.SystemRandom().getrandbits(62)
         with open_device(cfg) as (device, _joystick), contextlib.ExitStack() as stack:
             mailbox = BoundaryMailbox()
             loop = HapticLoop(cfg.haptic, cfg.ebsm, device, mailbox, dims=cfg.scenario.dims)
-            session = cls(cfg, loop, None, record, steer, script)
+            session = cls(cfg, loop, None, record, steer, script, live)
             session.link = stack.enter_context(MasterLink(
                 master_link(cfg.link, connect), master_id, ebsm=cfg.ebsm, mailbox=mailbox,
                 tunables=loop.tunables.values, on_set=session.set_tunable, in_loop=True,
@@ -253,6 +354,7 @@ class MasterSession:
             session._selected(session.link.vehicle)
             loop.on_setpoint = session.link.offer
             stack.callback(session.recording.stop)
+            stack.callback(session.live.stop)
             yield session
 
     # -- operations --------------------------------------------------------------------------
@@ -415,10 +517,11 @@ class MasterSession:
     # -- running -----------------------------------------------------------------------------
 
     def serve_slack(self) -> None:
-        """The loop's idle work: the link's slice, a recording poll every
-        ``RECORD_PERIOD_S`` while recording, and the console's slice. Each slice does one of
-        the recording and the console (the link always), so no slack runs long; each part
-        is guarded on its own. While recording, the console reuses the recording's parts."""
+        """The loop's idle work: the link's slice, a poll every ``RECORD_PERIOD_S`` while
+        recording or serving the live view (both from one poll's parts), and the console's
+        slice. Each slice does one of the poll and the console (the link always), so no
+        slack runs long; each part is guarded on its own. The console reuses the poll's
+        parts."""
         loop = self.loop
         if self.link is not None:
             loop.guarded(self.link.service)
@@ -427,7 +530,8 @@ class MasterSession:
             loop.guarded(lambda: self._scripted(self.script.pop(0)))
         if self._handover is not None:
             loop.guarded(self._flying)
-        if self.recording.recorder is not None and now >= self._record_due_s:
+        polling = self.recording.recorder is not None or self.live.server is not None
+        if polling and now >= self._record_due_s:
             self._record_due_s = max(self._record_due_s + RECORD_PERIOD_S, now - RECORD_PERIOD_S)
             loop.guarded(lambda: self._record(now))
         elif self.console is not None:
@@ -443,8 +547,14 @@ class MasterSession:
               file=sys.stderr, flush=True)
 
     def _record(self, now_s: float) -> None:
-        parts = self.recording.record(self.link, self.view, now_s)
-        if self.console is not None:
+        """One poll: into the recording, then (from its parts) the live view, then the
+        console's next message."""
+        parts = None
+        if self.recording.recorder is not None:
+            parts = self.recording.record(self.link, self.view, now_s)
+        if self.live.server is not None:
+            parts = self.live.serve(self.link, self.view, now_s, parts)
+        if self.console is not None and parts is not None:
             self.console.offer(parts)
 
     def watch(self, live: bool, stop: threading.Event, reload: ConfigWatcher | None) -> None:
@@ -459,6 +569,7 @@ class MasterSession:
             if k % round(STATUS_PERIOD_S / VIEW_PERIOD_S):
                 continue
             lines = reload.poll() if reload is not None else []
+            lines += self.live.news()
             machine = None if told else self.loop.check_machine()
             if machine is not None:
                 told = True
@@ -484,7 +595,8 @@ class MasterSession:
 
     def summary(self) -> dict[str, Any]:
         """``loop``, ``device``, ``link``, ``machine`` and ``haptic`` of the run (SPEC §6),
-        what it saw of the vehicle, and its recording when there was one."""
+        what it saw of the vehicle, its recording when there was one and its live view when
+        one was asked for (both stopped here)."""
         loop = self.loop
         r = loop.stats.report()
         h = loop.device.health
@@ -514,4 +626,7 @@ class MasterSession:
                             "vehicles": frame.as_message(fleet_frame(self.link)).get("vehicles")}
         if self.recording.recorder is not None or self.recording.finished is not None:
             out["recording"] = self.recording.stop_and_report()
+        live = self.live.stop_and_report()
+        if live is not None:
+            out["live"] = live
         return out
