@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import pickle
 import sys
+import threading
 from typing import Any
 
 from firmware_iface.pipes import read_packet, write_packet
@@ -65,11 +66,17 @@ class LiveServer:
         self.wall_offset_s = wall_offset_s
         self.counts = dict.fromkeys(TOPICS, 0)
         self.clients: set[int] = set()
-        clients = self.clients
+        self.subscriptions = 0
+        """Subscriptions made so far, by every client (the SDK's thread counts them)."""
+        self._subscribed = threading.Condition()
+        owner = self
 
         class _Listener(ServerListener):
             def on_subscribe(self, client: Any, channel: Any) -> None:
-                clients.add(client.id)
+                with owner._subscribed:
+                    owner.clients.add(client.id)
+                    owner.subscriptions += 1
+                    owner._subscribed.notify_all()
 
         self.context = foxglove.Context()
         self._json = {topic: foxglove.Channel(topic, schema=schema, context=self.context)
@@ -82,6 +89,11 @@ class LiveServer:
             name=SERVER_NAME, host=host, port=port, message_backlog_size=backlog,
             context=self.context, server_listener=_Listener())
         self.port = int(self.server.port)
+
+    def wait_subscribed(self, n: int, timeout_s: float) -> bool:
+        """Wait until ``n`` subscriptions were made in all (False: not within ``timeout_s``)."""
+        with self._subscribed:
+            return self._subscribed.wait_for(lambda: self.subscriptions >= n, timeout_s)
 
     def _ns(self, t: float) -> int:
         """The poll's time ``t`` (the master's clock, s) as wall-clock ns."""
