@@ -435,3 +435,23 @@ def test_a_real_sim_serves_the_session_live_at_the_recordings_rate() -> None:
                 math.hypot(*v_star) * ls.HORIZON_S)
         else:
             assert math.hypot(*v_star) < 1e-6
+
+
+def test_the_shipped_layout_shows_what_the_live_view_serves() -> None:
+    layout = json.loads((ROOT / "examples/foxglove/layout.json").read_text())
+    panels = layout["configById"]
+    three_d = panels["3D!live"]
+    assert three_d["followTf"] == ls.BASE_FRAME
+    assert set(three_d["topics"]) == {SCAN_TOPIC, SCENE_TOPIC, FLEET_TOPIC}
+    paths = [p["value"] for p in panels["Plot!setpoint"]["paths"]]
+    assert paths == [f"/setpoint.{f}[{i}]" for f in ("v_ref", "v_star") for i in range(3)]
+    assert {"v_ref", "v_star"} <= set(SCHEMAS["/setpoint"]["properties"])
+    assert panels["RawMessages!telemetry"]["topicPath"] in TOPICS
+
+    def leaves(node: object) -> list[str]:
+        if isinstance(node, str):
+            return [node]
+        assert isinstance(node, dict)
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
