@@ -186,13 +186,14 @@ def connect_when_up(url: str, timeout_s: float) -> FoxgloveClient:
 
 
 def watch(url: str, seconds: float, up_timeout_s: float = 60.0) -> dict[str, Any]:
-    """Subscribe to every channel of ``url`` and read for ``seconds``: messages and bytes per
-    topic."""
+    """Subscribe to every channel of ``url`` (then say ``subscribed`` on stdout) and read for
+    ``seconds`` or until interrupted: messages and bytes per topic."""
     counts: collections.Counter[str] = collections.Counter()
     size: collections.Counter[str] = collections.Counter()
     with connect_when_up(url, up_timeout_s) as client:
         client.advertised(["/telemetry"])
         client.subscribe(list(client.channels))
+        print("subscribed", flush=True)
         end = time.monotonic() + seconds
         try:
             while (left := end - time.monotonic()) > 0:
@@ -200,7 +201,7 @@ def watch(url: str, seconds: float, up_timeout_s: float = 60.0) -> dict[str, Any
                 if m is not None:
                     counts[m[0]] += 1
                     size[m[0]] += len(m[2])
-        except ConnectionClosed:
+        except (ConnectionClosed, KeyboardInterrupt):
             pass
     return {"messages": dict(counts), "bytes": dict(size)}
 

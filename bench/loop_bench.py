@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import gc
 import itertools
+import json
 import math
 import os
 import select
@@ -153,11 +154,34 @@ def _console_process(seconds: float) -> Iterator[tuple[int, int, subprocess.Pope
                 os.close(fd)
 
 
-def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0) -> dict:
+@contextlib.contextmanager
+def _live_client(port: int, seconds: float) -> Iterator[subprocess.Popen]:
+    """A client of the live view (``bench.foxglove_client``) in its own process, subscribed
+    to every channel of ``ws://127.0.0.1:PORT`` by the time this yields; interrupted (it then
+    prints what it received, JSON, on stdout) and reaped by the end."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bench.foxglove_client", f"ws://127.0.0.1:{port}", "--seconds",
+         str(seconds)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None
+        ready, _, _ = select.select([proc.stdout], [], [], 60.0)
+        if not ready or proc.stdout.readline().strip() != "subscribed":
+            raise RuntimeError("the live view's client did not subscribe")
+        yield proc
+    finally:
+        interrupt_and_reap(proc, 10.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0,
+               live: bool = False) -> dict:
     """The real master (``haptic.session.MasterSession``: loop, zenoh link served in the
     loop's slack) against the emulator and ``haptic vehicle-sim`` flying the paper's static
     scenario; with ``console`` the operator console in its own process served from the slack
-    too; the loop thread at SCHED_FIFO ``rt_priority`` when given (``[haptic] rt_priority``)."""
+    too; the loop thread at SCHED_FIFO ``rt_priority`` when given (``[haptic] rt_priority``);
+    with ``live`` the live view in Foxglove served too (its own process, fed from the slack)
+    and a client of it (its own process) subscribed to every channel throughout."""
     files = [str(scenario_path("paper_static.toml"))]
     cfg = load_all(files)
     cfg = dataclasses.replace(
@@ -168,11 +192,25 @@ def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0) 
         if console:  # started first and drawing, as when the console starts the master
             cmd_r, tel_w, _proc = stack.enter_context(_console_process(duration + 60.0))
         stack.enter_context(vehicle_process(files, endpoint, duration + 30.0))
-        session = stack.enter_context(MasterSession.open(cfg, endpoint))
+        port = free_tcp_port()
+        session = stack.enter_context(MasterSession.open(
+            cfg, endpoint, live=f"127.0.0.1:{port}" if live else ""))
         loop, link = session.loop, session.link
+        client = None
+        if live:
+            session.live.start()
+            client = stack.enter_context(_live_client(port, duration + 60.0))
         server = session.serve_console(cmd_r, tel_w) if console else None
         stats = loop.run(duration, idle=session.serve_slack)
         out = _figures(stats, loop.device)
+        if client is not None:
+            served = session.live.stop_and_report() or {}
+            interrupt_and_reap(client, 10.0)
+            assert client.stdout is not None
+            received = json.loads(client.stdout.read() or "{}")
+            out["live"] = {k: served.get(k) for k in ("handed", "dropped", "clients", "error")}
+            out["live"]["received"] = sum(received.get("messages", {}).values())
+            out["live"]["received_bytes"] = sum(received.get("bytes", {}).values())
         out["link"] = {k: link.stats()[k] for k in ("scans", "setpoints", "latency_us",
                                                     "dropped")}
         if server is not None:
@@ -191,6 +229,7 @@ def loop_benchmark(quick: bool) -> dict:
     link = os.path.join(tempfile.mkdtemp(prefix="ebsm-bench-"), "joystick")
     with joystick_process([], link) as (path, _):
         with_console = _with_link(path, duration, console=True, rt_priority=rt)
+        with_live_client = _with_link(path, duration, console=True, rt_priority=rt, live=True)
         default_scheduling = _with_link(path, duration, console=True) if rt else None
         without_console = _with_link(path, duration, console=False)
         alone = _device_only(path, duration)
@@ -199,6 +238,7 @@ def loop_benchmark(quick: bool) -> dict:
         "rt_priority": rt,
         "machine_stalls_per_s": stalls,
         "machine_overruns_expected": stalls["over_1000us"] * duration,
+        "with_live_client": with_live_client,
         "default_scheduling": default_scheduling,
         "without_console": without_console,
         "device_only": alone,
@@ -206,7 +246,10 @@ def loop_benchmark(quick: bool) -> dict:
                  "over zenoh on loopback (the paper's static scene); the operator console "
                  "(Textual, headless) in its own process, served from the loop's slack at "
                  f"10 Hz; the loop thread at SCHED_FIFO {rt} ([haptic] rt_priority; 0 = not "
-                 "permitted here). default_scheduling: the same without SCHED_FIFO; "
+                 "permitted here). with_live_client: the same, run right after it, with the "
+                 "live view in Foxglove served (its own process, fed from the slack at 20 Hz) "
+                 "and a WebSocket client process subscribed to every channel. "
+                 "default_scheduling: the same without SCHED_FIFO; "
                  "without_console: no console, no SCHED_FIFO; device_only: no link either; "
                  "machine_stalls_per_s: a bare timing loop at the same priority, how often "
                  "this machine takes the CPU away (machine_overruns_expected: its stalls over "
@@ -395,7 +438,8 @@ def loop_line(r: dict) -> str:
 
     e = r["period_error_us"]
     others = [f"{name.replace('_', ' ')}: {brief(r[name])}"
-              for name in ("default_scheduling", "without_console", "device_only") if r.get(name)]
+              for name in ("with_live_client", "default_scheduling", "without_console",
+                           "device_only") if r.get(name)]
     return (f"{r['rate_hz']:.1f} Hz for {r['duration_s']:g} s with link and console, "
             f"SCHED_FIFO {r['rt_priority']}: period error p50 {e['p50']:.0f} p99 {e['p99']:.0f} "
             f"p999 {e['p999']:.0f} max {e['max']:.0f} us, overruns {r['overruns']} (target p99 "
