@@ -209,7 +209,7 @@ def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0,
             assert client.stdout is not None
             received = json.loads(client.stdout.read() or "{}")
             out["live"] = {k: served.get(k) for k in ("handed", "dropped", "clients", "error")}
-            out["live"]["received"] = sum(received.get("messages", {}).values())
+            out["live"]["received"] = received.get("messages", {})
             out["live"]["received_bytes"] = sum(received.get("bytes", {}).values())
         out["link"] = {k: link.stats()[k] for k in ("scans", "setpoints", "latency_us",
                                                     "dropped")}

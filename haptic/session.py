@@ -218,7 +218,7 @@ class LiveSlot:
         self.listen = listen
         self.server: LiveProcess | None = None
         self.error: str | None = None
-        """Why it could not start (the server's own failures are ``server.error``)."""
+        """Why it could not start, or (once stopped) why its server failed."""
         self._fleet_due_s = -math.inf
         self._told: set[str] = set()
         self._report: dict[str, Any] | None = None
@@ -270,6 +270,7 @@ class LiveSlot:
         server, self.server = self.server, None
         if server is not None:
             self._report = server.close()
+            self.error = self.error or server.error
 
     def stop_and_report(self) -> dict[str, Any] | None:
         """Stop the server and say what it did (the summary's ``live``: ``listen``, ``url``,
