@@ -322,14 +322,14 @@ class MasterSession:
         self.script = sorted(script or [], key=lambda sel: sel.at_s)
         """Selections still to make (``--select``), by time."""
         self._handover: tuple[dict[str, Any], float] | None = None
-        if link is not None:
-            self.selections.append({"t_s": 0.0, "vehicle": link.vehicle})
         self.recording = RecordingSlot(loop, cfg, record)
         self.live = LiveSlot(loop, cfg, live)
         """The live view in Foxglove (``live``: HOST:PORT, "" none); started by ``live.start``."""
         self.steer_writer = steer
         self.console: ConsoleServer | None = None
         self._record_due_s = 0.0
+        if link is not None:
+            self._selected(link.vehicle)
 
     @classmethod
     @contextlib.contextmanager
