@@ -19,13 +19,11 @@ started by us with our interpreter: its pickles are trusted like our own memory.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import pickle
 import select
 import subprocess
-import sys
 import time
 
 from ebsm.boundary import Boundary, build_boundary
@@ -33,7 +31,7 @@ from ebsm.budget import Budget, OverBudgetError
 from ebsm.params import EbsmParams
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.pipes import PacketReader, PacketWriter, read_packet, write_packet
-from haptic.processes import interrupt_and_reap, lower_priority, spawn_piped
+from haptic.processes import interrupt_and_reap, serve_helper, spawn_piped
 from haptic.telemetry import BoundaryViews, boundary_views
 
 RESTART_PERIOD_S = 1.0
@@ -237,10 +235,7 @@ def _serve(rx_fd: int, tx_fd: int) -> None:
 
 def main() -> None:
     """``python -m haptic.builder RX_FD TX_FD``."""
-    rx_fd, tx_fd = int(sys.argv[1]), int(sys.argv[2])
-    lower_priority()
-    with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
-        _serve(rx_fd, tx_fd)
+    serve_helper(_serve)
 
 
 if __name__ == "__main__":

@@ -31,14 +31,13 @@ from __future__ import annotations
 
 import contextlib
 import pickle
-import sys
 import threading
 from typing import Any
 
 from firmware_iface.pipes import read_packet, write_packet
 from haptic import live_scene as ls
 from haptic.output import encode_json
-from haptic.processes import lower_priority
+from haptic.processes import serve_helper
 from haptic.recorder import SCHEMAS, split
 
 SCAN_TOPIC = "/live/scan"
@@ -229,9 +228,7 @@ def _reason(exc: BaseException) -> str:
 
 def main() -> None:
     """``python -m haptic.live_server RX_FD TX_FD``: the live view's server process."""
-    lower_priority()
-    with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
-        _serve(int(sys.argv[1]), int(sys.argv[2]))
+    serve_helper(_serve)
 
 
 if __name__ == "__main__":

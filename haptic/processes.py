@@ -11,7 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from firmware_iface.lines import LineWriter
 from firmware_iface.realtime import AUTO_PRIORITY, realtime_permitted
@@ -56,6 +56,15 @@ def spawn_piped(module: str) -> tuple[subprocess.Popen, int, int]:
         os.close(to_child_r)
         os.close(to_parent_w)
     return proc, to_child_w, to_parent_r
+
+
+def serve_helper(serve: Callable[[int, int], None]) -> None:
+    """The entry point of a helper process started by :func:`spawn_piped` (``python -m
+    module TO_CHILD_FD TO_PARENT_FD``): lower its priority, serve its two pipe ends, and end
+    quietly on Ctrl-C or when the master is gone."""
+    lower_priority()
+    with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
+        serve(int(sys.argv[1]), int(sys.argv[2]))
 
 
 def interrupt_and_reap(proc: subprocess.Popen, timeout_s: float) -> None:

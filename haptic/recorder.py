@@ -38,7 +38,6 @@ import importlib.util
 import json
 import math
 import pickle
-import sys
 import threading
 from pathlib import Path
 from types import TracebackType
@@ -52,7 +51,7 @@ from haptic.errors import UserError
 from haptic.fed_process import FedProcess, poll_packet
 from haptic.frame import RENDER_FIELDS, SETPOINT_FIELDS, json_schema
 from haptic.output import encode_json
-from haptic.processes import lower_priority
+from haptic.processes import serve_helper
 from haptic.telemetry import SCAN_BINS
 
 CHUNK_BYTES = 64 * 1024
@@ -418,9 +417,7 @@ def _serve(rx_fd: int, tx_fd: int) -> None:
 
 def main() -> None:
     """``python -m haptic.recorder RX_FD TX_FD``: the writer process."""
-    lower_priority()
-    with contextlib.suppress(KeyboardInterrupt, BrokenPipeError):
-        _serve(int(sys.argv[1]), int(sys.argv[2]))
+    serve_helper(_serve)
 
 
 if __name__ == "__main__":

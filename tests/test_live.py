@@ -35,7 +35,7 @@ from haptic.live_server import (
     TOPICS,
     LiveServer,
 )
-from haptic.processes import free_tcp_port
+from haptic.processes import free_tcp_port, interrupt_and_reap
 from haptic.recorder import SCHEMAS, scan_ranges
 from haptic.session import RECORD_PERIOD_S
 
@@ -362,13 +362,7 @@ def sim(port: int, duration_s: float) -> Iterator[subprocess.Popen]:
     try:
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=WAIT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt_and_reap(proc, WAIT_S)
         for stream in (proc.stdout, proc.stderr):
             if stream is not None:
                 stream.close()
