@@ -93,6 +93,21 @@ class VehicleView:
                 "position": None if self.position is None else list(self.position)}
 
 
+@dataclasses.dataclass
+class Cadence:
+    """Due at once, then at most once every ``period_s`` (s, the loop's clock)."""
+
+    period_s: float
+    due_s: float = -math.inf
+
+    def take(self, now_s: float) -> bool:
+        """True when due at ``now_s``, which then counts as done."""
+        if now_s < self.due_s:
+            return False
+        self.due_s = now_s + self.period_s
+        return True
+
+
 @dataclasses.dataclass(frozen=True)
 class Selection:
     """One entry of a selection script (``--select 0:uav1,8:uav2``): fly ``vehicle`` (None:
@@ -132,14 +147,14 @@ class RecordingSlot:
         self.recorder: RecordingProcess | None = None
         self.finished: RecordingProcess | None = None
         """The last recording that was stopped."""
-        self._fleet_due_s = -math.inf
+        self._fleet = Cadence(FLEET_RECORD_PERIOD_S)
 
     def start(self) -> str:
         """Open a recording (at ``path``, else a new file in ``recordings/`` named for the
         time to the millisecond), written by its own process (``haptic.recorder``)."""
         if self.recorder is not None:
             return f"recording to {self.recorder.path}"
-        self._fleet_due_s = -math.inf  # a new recording starts with the fleet
+        self._fleet = Cadence(FLEET_RECORD_PERIOD_S)  # a new recording starts with the fleet
         wall = time.time()
         path = self.path or (time.strftime("recordings/haptic-%Y%m%d-%H%M%S", time.localtime(wall))
                              + f"{wall % 1.0:.3f}"[1:] + ".mcap")
@@ -196,9 +211,7 @@ class RecordingSlot:
         with a link), which the live view and the console reuse
         (:meth:`haptic.console_link.ConsoleServer.offer`)."""
         assert self.recorder is not None
-        fleet = link is not None and now_s >= self._fleet_due_s
-        if fleet:
-            self._fleet_due_s = now_s + FLEET_RECORD_PERIOD_S
+        fleet = link is not None and self._fleet.take(now_s)
         parts = poll_parts(self.loop, link, view, now_s, fleet)
         self.recorder.record(parts["snapshot"], parts["outline"], parts["scan"],
                              parts.get("fleet"))
@@ -219,7 +232,7 @@ class LiveSlot:
         self.server: LiveProcess | None = None
         self.error: str | None = None
         """Why it could not start, or (once stopped) why its server failed."""
-        self._fleet_due_s = -math.inf
+        self._fleet = Cadence(FLEET_RECORD_PERIOD_S)
         self._told: set[str] = set()
         self._report: dict[str, Any] | None = None
 
@@ -240,9 +253,7 @@ class LiveSlot:
         in 3-D; the parts, for the console."""
         assert self.server is not None
         if parts is None:
-            fleet = link is not None and now_s >= self._fleet_due_s
-            if fleet:
-                self._fleet_due_s = now_s + FLEET_RECORD_PERIOD_S
+            fleet = link is not None and self._fleet.take(now_s)
             parts = poll_parts(self.loop, link, view, now_s, fleet)
         boundary = parts.get("boundary")
         side = None
