@@ -103,6 +103,15 @@ class Boundary(Compact):
         )
 
     @functools.cached_property
+    def tick_constants(self) -> tuple[bool, float, float, float]:
+        """What every modulation against this boundary repeats, computed once: whether the
+        shape is radial, ``E_p`` and ``|E_max - E_p|`` of the binding bearing (J), and ``m /
+        2`` (kg) for ``E_d`` (``ebsm.modulation.modulate_floats``, the 1 kHz path)."""
+        p = self.params
+        e_p = self.nearest_e_p
+        return p.shape == "radial", e_p, abs(p.e_max - e_p), 0.5 * p.mass
+
+    @functools.cached_property
     def no_approach(self) -> np.ndarray:
         """Normals ``eta_i`` of the measured rows inside ``d_sf`` (``b_i < 0``), as few as
         describe the same cone ``{v : <v, eta_i> <= 0}``: in a squeeze no set point has a

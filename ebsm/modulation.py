@@ -144,22 +144,24 @@ def modulate_floats(x: Vec3, boundary: Boundary, hint: Sequence[int] = ()) -> Mo
     """Algorithm 1 for a command ``x`` given as a 3-tuple of floats (m/s, body frame): the
     hot path of :func:`modulate`, with the same result."""
     status_override = None
+    x0, x1, x2 = x
     if not finite(x):
         x = ZERO
+        x0 = x1 = x2 = 0.0
         status_override = INVALID
-    else:
-        big = max(abs(x[0]), abs(x[1]), abs(x[2]))
-        if big > HUGE_MPS:
-            x = scale(x, HUGE_MPS / big)
-    if boundary.params.shape == "radial":
+    elif not (-HUGE_MPS <= x0 <= HUGE_MPS and -HUGE_MPS <= x1 <= HUGE_MPS
+              and -HUGE_MPS <= x2 <= HUGE_MPS):
+        big = max(abs(x0), abs(x1), abs(x2))
+        x = scale(x, HUGE_MPS / big)
+        x0, x1, x2 = x
+    radial, e_p, e_k_hat, half_mass = boundary.tick_constants
+    if radial:
         va, status, active = modulate_radial(np.array(x), boundary)
         v: Vec3 = (float(va[0]), float(va[1]), float(va[2]))
     else:
         v, status, active = modulate_halfspace(x, boundary, hint)
-    params = boundary.params
-    e_p = boundary.nearest_e_p
-    return Modulated(v, status_override or status, active, e_p, abs(params.e_max - e_p),
-                     0.5 * params.mass * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]))
+    return Modulated(v, status_override or status, active, e_p, e_k_hat,
+                     half_mass * (x0 * x0 + x1 * x1 + x2 * x2))
 
 
 def modulate(v_ref: Sequence[float], boundary: Boundary, hint: Sequence[int] = ()

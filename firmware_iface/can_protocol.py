@@ -19,6 +19,7 @@ _POS = LAYOUTS["DEVICE_STATE_POS"]
 _FORCE = LAYOUTS["DEVICE_STATE_FORCE"]
 _CMD = LAYOUTS["MASTER_COMMAND"]
 _HB = LAYOUTS["DEVICE_HEARTBEAT"]
+_CMD_PACK = _CMD.codec.pack
 
 STATE_POS_ID = _POS.base_id
 STATE_FORCE_ID = _FORCE.base_id
@@ -146,11 +147,18 @@ def encode_command(mode: Mode, values: tuple[float, float, float], counter: int,
     """(CAN id, payload) of a ``MASTER_COMMAND``: :func:`encode` of a :class:`Command`
     without building one (the loop sends one a tick)."""
     if mode == Mode.IDLE:
-        return COMMAND_ID + node_id, _CMD.codec.pack(0, counter & 0xFF, 0, 0, 0)
+        return COMMAND_ID + node_id, _CMD_PACK(0, counter & 0xFF, 0, 0, 0)
     lsb = POSITION_LSB_M if mode == Mode.POSITION else FORCE_LSB_N
+    x, y, z = values
+    limit = _RAW_MAX * lsb
+    if -limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit:
+        # finite and in range (the common case): _raw's clamps cannot bind, since |v| /
+        # lsb <= 32767 rounds to at most 32767
+        return COMMAND_ID + node_id, _CMD_PACK(int(mode), counter & 0xFF, round(x / lsb),
+                                               round(y / lsb), round(z / lsb))
     x, y, z = _fit_vector(values, lsb)
-    return COMMAND_ID + node_id, _CMD.codec.pack(int(mode), counter & 0xFF, _raw(x, lsb),
-                                                 _raw(y, lsb), _raw(z, lsb))
+    return COMMAND_ID + node_id, _CMD_PACK(int(mode), counter & 0xFF, _raw(x, lsb),
+                                           _raw(y, lsb), _raw(z, lsb))
 
 
 def _pack_state(layout: MessageLayout, vector: tuple[float, float, float], lsb: float,

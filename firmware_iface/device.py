@@ -19,7 +19,6 @@ from typing import NamedTuple
 
 from firmware_iface.can_protocol import (
     PROTOCOL_VERSION,
-    Command,
     DecodeError,
     Fault,
     Heartbeat,
@@ -232,43 +231,51 @@ class Device:
         return sent
 
     def _handle(self, can_id: int, data: bytes, now: float) -> None:
+        """Count and keep one frame (the state frames first: they are every tick's)."""
         try:
             msg = decode(can_id, data, self.node_id)
         except DecodeError:
             self.health.frames_bad += 1
             return
-        if msg is None or isinstance(msg, Command):
-            return
-        self.health.frames_ok += 1
+        kind = type(msg)
+        if kind is not StatePosition and kind is not StateForce and kind is not Heartbeat:
+            return  # another node's frame, or a command (ours, echoed)
+        health = self.health
+        health.frames_ok += 1
         if self._on_frame is not None:
             self._on_frame(can_id, data, True)
-        if isinstance(msg, Heartbeat):
-            if msg.protocol_version != PROTOCOL_VERSION:
-                self.health.wrong_version += 1
-                if self.health.version_ok:
-                    self.health.faults += 1
-                self.health.version_ok = False
-                return
-            self.health.version_ok = True
-            if msg.fault_flags & ~self.health.fault_flags & SERIOUS_FAULTS:
-                self.health.faults += 1
-            self.health.fault_flags = msg.fault_flags
-            self.heartbeat = msg
+        if kind is Heartbeat:
+            self._heartbeat(msg)  # type: ignore[arg-type]
             return
         self._last_rx_s = now
-        if isinstance(msg, StatePosition):
-            gap = counter_gap(self._last_pos_counter, msg.counter)
+        if kind is StatePosition:
+            gap = counter_gap(self._last_pos_counter, msg.counter)  # type: ignore[union-attr]
             if gap > 0:
-                self.health.lost += gap
+                health.lost += gap
             elif gap < 0:
-                self.health.reordered += 1
+                health.reordered += 1
                 return
-            self._last_pos_counter = msg.counter
-            self._pos = msg
-            self.health.states += 1
+            self._last_pos_counter = msg.counter  # type: ignore[union-attr]
+            self._pos = msg  # type: ignore[assignment]
+            health.states += 1
         else:
-            self._force = msg
+            self._force = msg  # type: ignore[assignment]
         self._fresh = True
+
+    def _heartbeat(self, msg: Heartbeat) -> None:
+        """A heartbeat: the protocol version checked, the fault flags taken."""
+        health = self.health
+        if msg.protocol_version != PROTOCOL_VERSION:
+            health.wrong_version += 1
+            if health.version_ok:
+                health.faults += 1
+            health.version_ok = False
+            return
+        health.version_ok = True
+        if msg.fault_flags & ~health.fault_flags & SERIOUS_FAULTS:
+            health.faults += 1
+        health.fault_flags = msg.fault_flags
+        self.heartbeat = msg
 
     def _update_state(self, now: float) -> None:
         """The state made of the newest position and its force (same sample counter; else
@@ -277,16 +284,13 @@ class Device:
         if pos is None:
             return
         force = self._force
-        self.state = DeviceState(
-            pos.position_m,
-            force.force_n if force is not None and force.counter == pos.counter else (
-                self.state.force_n if self.state is not None else (0.0, 0.0, 0.0)
-            ),
-            force.buttons if force is not None else 0,
-            pos.status,
-            pos.counter,
-            now,
-        )
+        if force is not None and force.counter == pos.counter:
+            force_n = force.force_n
+        else:
+            force_n = self.state.force_n if self.state is not None else (0.0, 0.0, 0.0)
+        self.state = DeviceState(pos.position_m, force_n,
+                                 force.buttons if force is not None else 0, pos.status,
+                                 pos.counter, now)
 
     def _watchdog(self, now: float) -> None:
         stale = self._last_rx_s is None or now - self._last_rx_s > self.master_watchdog_s

@@ -49,14 +49,15 @@ def release(channel: str) -> None:
 
 
 def drain(queue: collections.deque[Frame]) -> list[Frame]:
-    """Every frame in ``queue``, oldest first, taken out."""
-    out: list[Frame] = []
+    """Every frame in ``queue`` when called, oldest first, taken out (one consumer: frames a
+    producer thread appends meanwhile stay for the next call). Counted first rather than
+    popped until empty: the ``IndexError`` that ends the other way costs more than the frames
+    of a tick."""
+    n = len(queue)
+    if n == 0:
+        return []
     pop = queue.popleft
-    try:
-        while True:
-            out.append(pop())
-    except IndexError:
-        return out
+    return [pop() for _ in range(n)]
 
 
 class MemoryLink(FrameLink):

@@ -174,6 +174,7 @@ class HapticLoop:
         self.last: Rendered | None = None
         self.setpoint: Setpoint | None = None
         self.stats = TickStats(1.0 / haptic.rate_hz)
+        self._dt_s = 1.0 / haptic.rate_hz
         self.tunables = Tunables(haptic, ebsm, device.spec)
         """The live tunables: their ramps and the one path that validates a change."""
         self._estop = False
@@ -259,7 +260,7 @@ class HapticLoop:
         tick, take the boundary, render and write the command."""
         self.counters.ticks += 1
         state = self.device.poll(now)
-        self.tunables.step(1.0 / self.haptic.rate_hz)
+        self.tunables.step(self._dt_s)
         stopped = self._stopped(state)
         if stopped is not None or state is None:
             return self._safe(now, stopped or LoopState.DEVICE_FAULT)
@@ -306,12 +307,16 @@ class HapticLoop:
 
     def _write(self, rendered: Rendered) -> None:
         """Send the tick's command to the device and keep what it rendered."""
-        self.device.send(rendered.mode, rendered.command)
+        mode, command = rendered.mode, rendered.command
+        self.device.send(mode, command)
         self.last = rendered
         c = self.counters
-        c.max_penetration_m = max(c.max_penetration_m, rendered.penetration_m)
-        if rendered.mode is Mode.FORCE:
-            c.max_force_n = max(c.max_force_n, norm(rendered.command))
+        if rendered.penetration_m > c.max_penetration_m:
+            c.max_penetration_m = rendered.penetration_m
+        if mode is Mode.FORCE:
+            f = norm(command)
+            if f > c.max_force_n:
+                c.max_force_n = f
 
     def _centred(self, state: DeviceState) -> bool:
         """True when the handle is within ``RELEASE_CENTRE_FRACTION`` of full deflection

@@ -14,12 +14,13 @@ its projection's warm start (``hint``, the active rows of its last tick).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
 from ebsm.boundary import Boundary
 from ebsm.modulation import Modulated, modulate_floats
-from ebsm.vec3 import ZERO, Vec3, add, clamp_norm, dot, norm, planar, scale, sub
+from ebsm.vec3 import ZERO, Vec3, clamp_norm, planar
 from firmware_iface.can_protocol import Mode
 from firmware_iface.params import DeviceSpec
 from haptic.engage import Engage
@@ -29,6 +30,7 @@ from haptic.params import HapticParams
 from haptic.passivity import PortObserver
 
 VELOCITY_CUTOFF_HZ = 100.0
+_FORCE, _IDLE, _POSITION = Mode.FORCE, Mode.IDLE, Mode.POSITION
 
 
 class Gains(NamedTuple):
@@ -91,7 +93,8 @@ class Renderer(ABC):
         """The set point of ``v_ref`` (planar for a 2-D vehicle) and its modulation."""
         mod = modulate_floats(v_ref, boundary, self.hint)
         self.hint = mod.active
-        return planar(mod.v_star, self.dims), mod
+        v = mod.v_star
+        return ((v[0], v[1], 0.0) if self.dims == 2 else v), mod
 
 
 class AdmittanceRenderer(Renderer):
@@ -108,6 +111,8 @@ class AdmittanceRenderer(Renderer):
     def __init__(self, haptic: HapticParams, spec: DeviceSpec, dims: int = 3) -> None:
         super().__init__(haptic, spec, dims)
         self.filter = LowPass(haptic.force_cutoff_hz, self.dt_s)
+        self._virtual = (haptic.virtual_mass, haptic.virtual_damping, haptic.centering)
+        self._slew_step = haptic.position_slew * self.dt_s
         self.tare_n: Vec3 = ZERO
         self.xi: Vec3 = ZERO
         self.xi_dot: Vec3 = ZERO
@@ -127,40 +132,53 @@ class AdmittanceRenderer(Renderer):
         self.engage.reset()
 
     def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
-        p = self.params
+        """The class docstring's steps, on plain floats in the order of the vector helpers'
+        own arithmetic (the tick's hot path: a call costs more than its flops)."""
+        f_h = self._hand_force(force_n)
         dt = self.dt_s
-        f_h = deadband(self.filter(sub(force_n, self.tare_n)), p.deadband)
         if self.engage.gain <= 0.0:
-            xi = planar(handle_m, self.dims)
+            xi = (handle_m[0], handle_m[1], 0.0) if self.dims == 2 else handle_m
             xi_dot = ZERO
         else:
-            xd, x = self.xi_dot, self.xi
-            m, b, k = p.virtual_mass, p.virtual_damping, p.centering
-            acc = ((f_h[0] - b * xd[0] - k * x[0]) / m, (f_h[1] - b * xd[1] - k * x[1]) / m,
-                   (f_h[2] - b * xd[2] - k * x[2]) / m)
-            xi_dot = planar(add(xd, scale(acc, dt)), self.dims)
-            xi = add(x, scale(xi_dot, dt))
+            (d0, d1, d2), (x0, x1, x2) = self.xi_dot, self.xi
+            m, b, k = self._virtual
+            a0, a1, a2 = ((f_h[0] - b * d0 - k * x0) / m, (f_h[1] - b * d1 - k * x1) / m,
+                          (f_h[2] - b * d2 - k * x2) / m)
+            xi_dot = (d0 + a0 * dt, d1 + a1 * dt, 0.0 if self.dims == 2 else d2 + a2 * dt)
+            xi = (x0 + xi_dot[0] * dt, x1 + xi_dot[1] * dt, x2 + xi_dot[2] * dt)
         xi = clamp_norm(xi, self.spec.workspace_radius_m)
         k_s = gains.k_s
-        v_ref = scale(xi, 1.0 / k_s)
+        ik = 1.0 / k_s
+        v_ref = (xi[0] * ik, xi[1] * ik, xi[2] * ik)
         setpoint, mod = self._modulate(v_ref, boundary)
-        xi_ref = scale(setpoint, k_s)
-        out = sub(xi, xi_ref)
-        depth = norm(out)
-        if depth > p.proxy_epsilon:
-            n = scale(out, 1.0 / depth)
-            xi_dot = sub(xi_dot, scale(n, max(0.0, dot(xi_dot, n))))
+        xi_ref = (setpoint[0] * k_s, setpoint[1] * k_s, setpoint[2] * k_s)
+        o0, o1, o2 = xi[0] - xi_ref[0], xi[1] - xi_ref[1], xi[2] - xi_ref[2]
+        depth = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        if depth > self.params.proxy_epsilon:
+            k = 1.0 / depth
+            n0, n1, n2 = o0 * k, o1 * k, o2 * k
+            out = max(0.0, xi_dot[0] * n0 + xi_dot[1] * n1 + xi_dot[2] * n2)
+            xi_dot = (xi_dot[0] - n0 * out, xi_dot[1] - n1 * out, xi_dot[2] - n2 * out)
             xi = xi_ref
         self.xi, self.xi_dot = xi, xi_dot
-        gain = self.engage.update(norm(f_h), dt)
+        gain = self.engage.update(math.sqrt(f_h[0] * f_h[0] + f_h[1] * f_h[1]
+                                            + f_h[2] * f_h[2]), dt)
         if gain <= 0.0:
             self.command = handle_m
-            mode = Mode.IDLE
+            mode = _IDLE
         else:
-            target = add(handle_m, scale(sub(xi_ref, handle_m), gain))
-            self.command = slew(self.command, target, p.position_slew * dt)
-            mode = Mode.POSITION
+            h0, h1, h2 = handle_m
+            target = (h0 + (xi_ref[0] - h0) * gain, h1 + (xi_ref[1] - h1) * gain,
+                      h2 + (xi_ref[2] - h2) * gain)
+            self.command = slew(self.command, target, self._slew_step)
+            mode = _POSITION
         return Rendered(mode, self.command, setpoint, v_ref, xi, xi_ref, f_h, depth, gain, mod)
+
+    def _hand_force(self, force_n: Vec3) -> Vec3:
+        """The pilot's force: the reading less the tare, low-passed, past the deadband."""
+        t0, t1, t2 = self.tare_n
+        raw = (force_n[0] - t0, force_n[1] - t1, force_n[2] - t2)
+        return deadband(self.filter(raw), self.params.deadband)
 
 
 class GodObjectRenderer(Renderer):
@@ -186,6 +204,10 @@ class GodObjectRenderer(Renderer):
         self.previous: Vec3 | None = None
         self.force: Vec3 = ZERO
         self.limit_n = force_limit_n(haptic, spec)
+        self._inv_dt = 1.0 / self.dt_s
+        self._slew_step = haptic.force_slew * self.dt_s
+        self._centering = haptic.centering
+        self._epsilon = haptic.proxy_epsilon
         if haptic.passivity != "off":
             self.passivity = PortObserver(haptic.passivity, spec, haptic.rate_hz)
 
@@ -198,42 +220,92 @@ class GodObjectRenderer(Renderer):
             self.passivity.reset()
 
     def step(self, handle_m: Vec3, force_n: Vec3, boundary: Boundary, gains: Gains) -> Rendered:
-        p = self.params
-        dt = self.dt_s
-        xi = handle_m
-        moved = ZERO if self.previous is None else sub(xi, self.previous)
-        prev_vel = self.velocity.value
-        vel = self.velocity(scale(moved, 1.0 / dt))
-        self.previous = xi
-        v_ref = scale(xi, 1.0 / gains.k_s)
-        setpoint, mod = self._modulate(v_ref, boundary)
-        proxy = scale(setpoint, gains.k_s)
-        d = sub(proxy, xi)
-        depth = norm(d)
-        force = add(scale(xi, -p.centering), scale(d, gains.stiffness))
-        contact = depth > p.proxy_epsilon
-        if contact:
-            n = scale(d, -1.0 / depth)
-            force = sub(force, scale(n, gains.damping * dot(vel, n)))
+        """The wall's force from the handle's motion and the proxy (the class docstring),
+        then :meth:`_command`. Written out on plain floats, in the order of the vector
+        helpers' own arithmetic (the tick's hot path: a call costs more than its flops)."""
+        x0, x1, x2 = handle_m
+        prev = self.previous
+        if prev is None:
+            m0 = m1 = m2 = 0.0
         else:
-            proxy = xi
+            m0, m1, m2 = x0 - prev[0], x1 - prev[1], x2 - prev[2]
+        lp = self.velocity
+        prev_vel = lp.value
+        inv = self._inv_dt
+        s0, s1, s2 = m0 * inv, m1 * inv, m2 * inv
+        if lp.primed:
+            a = lp.alpha
+            u0, u1, u2 = prev_vel
+            vel = (u0 + a * (s0 - u0), u1 + a * (s1 - u1), u2 + a * (s2 - u2))
+        else:
+            vel = (s0, s1, s2)
+            lp.primed = True
+        lp.value = vel
+        self.previous = handle_m
+        k_s, stiffness, damping = gains
+        ik = 1.0 / k_s
+        v_ref = (x0 * ik, x1 * ik, x2 * ik)
+        setpoint, mod = self._modulate(v_ref, boundary)
+        proxy = (setpoint[0] * k_s, setpoint[1] * k_s, setpoint[2] * k_s)
+        d0, d1, d2 = proxy[0] - x0, proxy[1] - x1, proxy[2] - x2
+        depth = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        c = -self._centering
+        f0, f1, f2 = x0 * c + d0 * stiffness, x1 * c + d1 * stiffness, x2 * c + d2 * stiffness
+        contact = depth > self._epsilon
+        if contact:
+            k = -1.0 / depth
+            n0, n1, n2 = d0 * k, d1 * k, d2 * k
+            along = damping * (vel[0] * n0 + vel[1] * n1 + vel[2] * n2)
+            f0, f1, f2 = f0 - n0 * along, f1 - n1 * along, f2 - n2 * along
+        else:
+            proxy = handle_m
             depth = 0.0
         if self.dims == 2:
-            force = (force[0], force[1], -gains.stiffness * xi[2])
-        limit = self.limit_n
-        force = clamp_norm(force, limit)
-        gain = self.engage.update(norm(force), dt)
-        target = clamp_norm(scale(force, gain), limit)
-        follow = ((gains.stiffness + p.centering) * norm(moved)
-                  + gains.damping * norm(sub(vel, prev_vel)))
-        self.force = clamp_norm(slew(self.force, target, p.force_slew * dt + follow), limit)
-        command = self.force
+            f2 = -stiffness * x2
+        u0, u1, u2 = vel[0] - prev_vel[0], vel[1] - prev_vel[1], vel[2] - prev_vel[2]
+        follow = ((stiffness + self._centering) * math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+                  + damping * math.sqrt(u0 * u0 + u1 * u1 + u2 * u2))
+        command, gain, target = self._command(f0, f1, f2, follow)
         obs = self.passivity
         if obs is not None:  # books the last interval against the continuous force, damps
-            command = obs.step(moved, target, contact, command, gain > 0.0, limit,
-                               gains.stiffness)
-        mode = Mode.FORCE if gain > 0.0 else Mode.IDLE
-        return Rendered(mode, command, setpoint, v_ref, xi, proxy, command, depth, gain, mod)
+            command = obs.step((m0, m1, m2), target, contact, command, gain > 0.0,
+                               self.limit_n, stiffness)
+        mode = _FORCE if gain > 0.0 else _IDLE
+        return Rendered(mode, command, setpoint, v_ref, handle_m, proxy, command, depth, gain,
+                        mod)
+
+    def _command(self, f0: float, f1: float, f2: float, follow: float
+                 ) -> tuple[Vec3, float, Vec3]:
+        """The force ``(f0, f1, f2)`` clamped to the limit, the engage gain on it (the
+        target, clamped again), and the force sent: the last one slewed toward the target by
+        at most ``force_slew dt + follow``, clamped; (sent, gain, target)."""
+        limit = self.limit_n
+        n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+        if n > limit:
+            r = limit / n
+            f0, f1, f2 = f0 * r, f1 * r, f2 * r
+            n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+        gain = self.engage.update(n, self.dt_s)
+        t0, t1, t2 = f0 * gain, f1 * gain, f2 * gain
+        n = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        if n > limit:
+            r = limit / n
+            t0, t1, t2 = t0 * r, t1 * r, t2 * r
+        g0, g1, g2 = self.force
+        e0, e1, e2 = t0 - g0, t1 - g1, t2 - g2
+        step = self._slew_step + follow
+        n = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if n > step:
+            r = step / n
+            e0, e1, e2 = e0 * r, e1 * r, e2 * r
+        g0, g1, g2 = g0 + e0, g1 + e1, g2 + e2
+        n = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        if n > limit:
+            r = limit / n
+            g0, g1, g2 = g0 * r, g1 * r, g2 * r
+        self.force = (g0, g1, g2)
+        return self.force, gain, (t0, t1, t2)
+
 
 RENDERERS: dict[str, type[Renderer]] = {"admittance": AdmittanceRenderer,
                                         "impedance": GodObjectRenderer}

@@ -32,16 +32,32 @@ class Tunables:
         self.ebsm = ebsm
         self.spec = spec
         self._ramps = {k: Ramp(getattr(haptic, k), haptic.param_ramp_s) for k in TUNABLES}
+        self._gains = self._current()
+        self._changes = 0
+        """Bumped by :meth:`set` after it aims a ramp (any thread)."""
+        self._settled_at = 0
+        """The value of ``_changes`` after which every ramp was found at its target."""
 
     # -- real-time section: called by the loop's tick, no allocation beyond one tuple --------
 
     def step(self, dt_s: float) -> None:
-        """Advance every ramp by one tick."""
-        for ramp in self._ramps.values():
+        """Advance every ramp by one tick; nothing to do once all have settled and no change
+        came since (the common tick)."""
+        changes = self._changes
+        if self._settled_at == changes:
+            return
+        ramps = self._ramps.values()
+        for ramp in ramps:
             ramp.step(dt_s)
+        self._gains = self._current()
+        if all(r.value == r.target for r in ramps):
+            self._settled_at = changes
 
     def gains(self) -> Gains:
         """The tunables as they stand this tick."""
+        return self._gains
+
+    def _current(self) -> Gains:
         r = self._ramps
         return Gains(r["k_s"].value, r["stiffness"].value, r["damping"].value)
 
@@ -81,4 +97,5 @@ class Tunables:
         params, _ = self.candidate(mode, **{name: value})
         taken = float(getattr(params, name))
         self._ramps[name].set(taken)
+        self._changes += 1
         return taken
