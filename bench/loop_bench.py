@@ -21,6 +21,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from bench.adversarial import crafted_scans
+from bench.delta_rig import kinematic_rig
 from bench.timing import (
     FULL,
     QUICK,
@@ -57,6 +58,8 @@ from haptic.processes import free_tcp_port, interrupt_and_reap, joystick_process
 from haptic.reproduce import scenario_path
 from haptic.session import MasterSession
 from haptic.vehicle import vehicle_process
+from kinematics.delta import preset as delta_preset
+from kinematics.linkage import Linkage, transpose_times
 from sim_device.emulator import lockstep_rig
 from sim_device.hand import ForceScript, TargetHand
 
@@ -68,6 +71,9 @@ RT_PRIORITY = 50
 ``[haptic] rt_priority`` (needs root or CAP_SYS_NICE; the run says when it was refused)."""
 TARGETS = {"p99_us": 50.0, "p999_us": 250.0, "overruns": 0, "tick_p99_us": 100.0,
            "passivity_us": 2.0}
+DELTA_LINKAGE = "omega-like"
+"""The delta geometry of ``tick_us``'s ``delta`` row (its workspace holds the bench hand's
+reach; the cost is the same for any geometry)."""
 CALIBRATION_BLOCK = 250
 """Ticks between two calibrations in ``tick_us`` (each tick is set against the one after it)."""
 _CHANNELS = itertools.count()
@@ -272,34 +278,48 @@ def _lockstep_costs(mode: str, ticks: int, boundary: Boundary | None = None,
 
 def _interleaved_costs(mode: str, ticks: int, passivities: tuple[str, ...],
                        boundary: Boundary | None = None,
-                       calibrations: list[float] | None = None) -> np.ndarray:
+                       calibrations: list[float] | None = None,
+                       linkages: tuple[Linkage | None, ...] | None = None) -> np.ndarray:
     """:func:`_lockstep_costs` of one rig per ``passivities`` entry, stepped in turn tick by
     tick (side by side: the machine's speed, which swings from second to second here, is the
-    same for all of them); costs (ns), one row per rig."""
+    same for all of them); costs (ns), one row per rig. A rig with a ``linkages`` entry runs
+    through a :class:`bench.delta_rig.KinematicWire`: the tick with the forward kinematics,
+    the Jacobian and ``J^T`` as a joint device runs them, its encoders fed the inverse
+    kinematics of the double's reading before the tick (not timed)."""
     ebsm = EbsmParams()
     kind = "admittance" if mode == "admittance" else "impedance"
     boundary = build_boundary(_scene_scan(), ebsm) if boundary is None else boundary
     now = [0.0]
     rigs = []
-    for passivity in passivities:
+    for passivity, linkage in zip(passivities, linkages or (None,) * len(passivities),
+                                  strict=True):
         hand = (ForceScript([[0.0, 0.0, 0.0, 0.0], [0.3, 6.0, 1.0, 0.0]])
                 if kind == "admittance"
                 else TargetHand([[0.0, 0.0, 0.0, 0.0], [0.3, 0.06, 0.01, 0.0]], 600.0, 8.0))
         channel = f"bench-loop-{os.getpid()}-{next(_CHANNELS)}"
-        joystick, device = lockstep_rig(channel, DeviceParams(kind=kind), lambda: now[0],
-                                        hand=hand)
+        params = DeviceParams(kind=kind)
+        if linkage is None:
+            joystick, device = lockstep_rig(channel, params, lambda: now[0], hand=hand)
+            wire = None
+        else:
+            joystick, device = kinematic_rig(channel, params, linkage, lambda: now[0],
+                                                    hand)
+            wire = device
         mailbox = BoundaryMailbox()
         loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.1, passivity=passivity),
                           ebsm, device, mailbox, dims=2, clock=lambda: now[0])
-        rigs.append((joystick, device, mailbox, loop))
+        rigs.append((joystick, device, mailbox, loop, wire))
     costs = np.zeros((len(rigs), ticks))
     try:
         with gc_out_of_ticks():
             for k in range(600 + ticks):
                 now[0] += 1e-3
-                for r, (joystick, _, mailbox, loop) in enumerate(rigs):
+                for r, (joystick, _, mailbox, loop, wire) in enumerate(rigs):
                     mailbox.publish(boundary, now[0])
                     joystick.tick(1e-3)
+                    if wire is not None:
+                        p = joystick.firmware.sensed_position_m
+                        wire.feed((float(p[0]), float(p[1]), float(p[2])))
                     t0 = time.perf_counter_ns()
                     loop.tick(now[0])
                     if k >= 600:
@@ -312,7 +332,7 @@ def _interleaved_costs(mode: str, ticks: int, passivities: tuple[str, ...],
                     block = done - len(calibrations)
                     calibrations.extend([calibration_us(7, 20)] * block)
     finally:
-        for joystick, device, _, _ in rigs:
+        for joystick, device, _, _, _ in rigs:
             device.close()
             joystick.close()
     return costs
@@ -362,6 +382,53 @@ def _passivity_cost(repeats: int) -> dict:
     return out
 
 
+def _kinematics_cost(repeats: int) -> dict:
+    """The delta's own share of a joint device's tick: the forward kinematics with the
+    Jacobian (:meth:`~kinematics.delta.DeltaLinkage.forward_jacobian`) and ``J^T f``, timed
+    alone over joint angles spread through the workspace: p50 and p99 (us), here and at the
+    reference machine."""
+    linkage = delta_preset(DELTA_LINKAGE)
+    c = linkage.centre_rad
+    angles = [(c[0] + 0.3 * math.sin(0.1 * k), c[1] + 0.3 * math.cos(0.13 * k),
+               c[2] - 0.2 * math.sin(0.07 * k)) for k in range(64)]
+    force = (1.5, -0.5, 2.0)
+    state = itertools.count()
+    fj = linkage.forward_jacobian
+
+    def one() -> None:
+        _, J = fj(angles[next(state) & 63])
+        transpose_times(J, force)
+
+    costs, cal = time_calls_calibrated(one, repeats, warmup=200)
+    out = percentiles_us(costs, (50, 99))
+    out["at_reference_us"] = percentiles_us(at_reference_us(costs, cal), (50, 99))
+    out["calibration_us"] = cal
+    out["linkage"] = DELTA_LINKAGE
+    return out
+
+
+def _delta_ticks(ticks: int) -> dict:
+    """``tick_us``'s ``delta`` row: the impedance tick through a joint device's kinematics
+    (:class:`bench.delta_rig.KinematicWire`) side by side with the plain one, each tick set
+    against its block's calibration."""
+    cals: list[float] = []
+    rows = _interleaved_costs("impedance", ticks, ("control", "control"), calibrations=cals,
+                              linkages=(delta_preset(DELTA_LINKAGE), None))
+    delta, plain = rows
+    out = percentiles_us(delta, (50, 99))
+    out["at_reference_us"] = percentiles_us(at_reference_us(delta, np.asarray(cals)), (50, 99))
+    out["plain"] = percentiles_us(plain, (50, 99))
+    out["plain_at_reference_us"] = percentiles_us(at_reference_us(plain, np.asarray(cals)),
+                                                  (50, 99))
+    out["p50_difference_us"] = out["p50"] - out["plain"]["p50"]
+    out["calibration_us"] = float(np.median(cals))
+    out["linkage"] = DELTA_LINKAGE
+    out["setup"] = ("impedance, passivity control, the joystick double's wire as today plus "
+                    "forward kinematics, Jacobian and J^T in the tick (bench.delta_rig."
+                    "KinematicWire); beside the same rig without them")
+    return out
+
+
 def _adversarial_ticks(ticks: int) -> dict:
     """Tick cost (us) against the boundary of each crafted scan that builds (impedance, the
     hand pushing into it): p99 and max per scan, and the worst max."""
@@ -403,6 +470,8 @@ def tick_us_benchmark(quick: bool) -> dict:
         runs = {mode: _lockstep_runs(mode, ticks) for mode in ("admittance", "impedance")}
         out["passivity"] = _passivity_cost(ticks)
         pair = _interleaved_costs("impedance", ticks, ("control", "off"))
+        out["delta"] = _delta_ticks(ticks)
+        out["kinematics"] = _kinematics_cost(ticks)
         out["adversarial"] = _adversarial_ticks(max(100, ticks // 10))
     for mode, (costs, cals) in runs.items():
         out[mode] = percentiles_us(costs, (50, 99))
@@ -410,6 +479,8 @@ def tick_us_benchmark(quick: bool) -> dict:
         out["at_reference_us"][mode] = percentiles_us(scaled, (50, 99))
         ok = ok and out["at_reference_us"][mode]["p99"] <= TARGETS["tick_p99_us"]
         cals_all += cals
+    out["at_reference_us"]["delta"] = out["delta"]["at_reference_us"]
+    ok = ok and out["delta"]["at_reference_us"]["p99"] <= TARGETS["tick_p99_us"]
     ok = ok and out["passivity"]["meets_target"]
     side = {name: percentiles_us(row, (50, 99)) for name, row in zip(("control", "off"), pair,
                                                                       strict=True)}
@@ -454,14 +525,18 @@ def tick_line(r: dict) -> str:
     ref = r["at_reference_us"]
     adv = r["adversarial"]
     po = r["passivity"]
+    d, kin = r["delta"], r["kinematics"]
     return (f"admittance p50 {a['p50']:.0f} p99 {a['p99']:.0f} us, impedance p50 "
-            f"{i['p50']:.0f} p99 {i['p99']:.0f} us (the passivity controller's own share p50 "
+            f"{i['p50']:.0f} p99 {i['p99']:.0f} us, through a delta p50 {d['p50']:.0f} p99 "
+            f"{d['p99']:.0f} us (its kinematics alone p50 {kin['p50']:.2f} us, "
+            f"{kin['at_reference_us']['p50']:.2f} us at reference; side by side "
+            f"{d['p50_difference_us']:+.1f} us p50) (the passivity controller's own share p50 "
             f"{po['p50']:.2f} us, {po['at_reference_us']['p50']:.2f} us at reference, target <= "
             f"{po['target_us']:g}; side by side, the tick's p50 "
             f"{po['tick_side_by_side']['control']['p50']:.1f} us with it, "
             f"{po['tick_side_by_side']['off']['p50']:.1f} us without); at the "
             f"reference machine p99 {ref['admittance']['p99']:.0f} / "
-            f"{ref['impedance']['p99']:.0f} us (target <= 100); "
+            f"{ref['impedance']['p99']:.0f} / {ref['delta']['p99']:.0f} us (target <= 100); "
             f"crafted scans: worst p99 {adv['worst_p99_us']:.0f} us, max {adv['max_us']:.0f} us; "
             f"the machine stalls over 1 ms {r['machine_stalls_per_s']['over_1000us']:.1f} "
             "times a second")

@@ -16,7 +16,7 @@ import numpy as np
 
 from ebsm.boundary import Boundary
 from ebsm.projection import FREE, PROJECTED, YIELDED, project_admissible, project_polytope_ball
-from ebsm.vec3 import ZERO, Vec3, clamp_norm, finite, scale, vec3
+from ebsm.vec3 import ZERO, Vec3, clamp_norm, scale, vec3
 
 DISCHARGE = "discharge"
 INVALID = "invalid_input"
@@ -145,7 +145,7 @@ def modulate_floats(x: Vec3, boundary: Boundary, hint: Sequence[int] = ()) -> Mo
     hot path of :func:`modulate`, with the same result."""
     status_override = None
     x0, x1, x2 = x
-    if not finite(x):
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
         x = ZERO
         x0 = x1 = x2 = 0.0
         status_override = INVALID

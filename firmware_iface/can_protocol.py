@@ -20,6 +20,7 @@ _FORCE = LAYOUTS["DEVICE_STATE_FORCE"]
 _CMD = LAYOUTS["MASTER_COMMAND"]
 _HB = LAYOUTS["DEVICE_HEARTBEAT"]
 _CMD_PACK = _CMD.codec.pack
+_POS_UNPACK, _FORCE_UNPACK = _POS.codec.unpack, _FORCE.codec.unpack
 
 STATE_POS_ID = _POS.base_id
 STATE_FORCE_ID = _FORCE.base_id
@@ -199,12 +200,12 @@ def decode(can_id: int, data: bytes, node_id: int) -> Message | None:
     base = can_id - node_id
     try:
         if base == STATE_POS_ID:
-            x, y, z, status, counter = _POS.codec.unpack(data)
+            x, y, z, status, counter = _POS_UNPACK(data)
             return StatePosition(
                 (x * POSITION_LSB_M, y * POSITION_LSB_M, z * POSITION_LSB_M), status, counter
             )
         if base == STATE_FORCE_ID:
-            x, y, z, buttons, counter = _FORCE.codec.unpack(data)
+            x, y, z, buttons, counter = _FORCE_UNPACK(data)
             return StateForce((x * FORCE_LSB_N, y * FORCE_LSB_N, z * FORCE_LSB_N), buttons, counter)
         if base == COMMAND_ID:
             mode, counter, x, y, z = _CMD.codec.unpack(data)

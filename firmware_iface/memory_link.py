@@ -53,11 +53,13 @@ def drain(queue: collections.deque[Frame]) -> list[Frame]:
     producer thread appends meanwhile stay for the next call). Counted first rather than
     popped until empty: the ``IndexError`` that ends the other way costs more than the frames
     of a tick."""
+    out: list[Frame] = []
     n = len(queue)
-    if n == 0:
-        return []
-    pop = queue.popleft
-    return [pop() for _ in range(n)]
+    if n:
+        pop, put = queue.popleft, out.append
+        for _ in range(n):
+            put(pop())
+    return out
 
 
 class MemoryLink(FrameLink):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import math
 import sys
 import threading
 import time
@@ -245,13 +246,6 @@ class HapticLoop:
             self._needs_reset = True
             return self._safe(now, LoopState.EXCEPTION)
 
-    def _device_fault(self, state: DeviceState | None) -> bool:
-        """True when the device cannot be trusted this tick: no fresh state, a fault it
-        reports, or its own watchdog idled the motors (forces must re-engage safely)."""
-        if state is None or not self.device.ok:
-            return True
-        return bool(state.status & _UNTRUSTED)
-
     # -- real-time section: the tick and everything it calls run at rate_hz on the loop's
     # thread; nothing here blocks, takes a lock or builds more than the tick's own tuples.
 
@@ -285,7 +279,9 @@ class HapticLoop:
                 return LoopState.ESTOP
             self._estop = self.release_pending = False
             self._needs_reset = True
-        if self._device_fault(state):
+        if state is None or not self.device.ok or state.status & _UNTRUSTED:
+            # the device cannot be trusted this tick: no fresh state, a fault it reports, or
+            # its own watchdog idled the motors (forces must re-engage safely)
             self.counters.device_fault_ticks += 1
             self._needs_reset = True
             return LoopState.DEVICE_FAULT
@@ -314,7 +310,8 @@ class HapticLoop:
         if rendered.penetration_m > c.max_penetration_m:
             c.max_penetration_m = rendered.penetration_m
         if mode is Mode.FORCE:
-            f = norm(command)
+            f0, f1, f2 = command
+            f = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
             if f > c.max_force_n:
                 c.max_force_n = f
 
