@@ -34,16 +34,18 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from bench.delta_rig import DeltaRig, delta_spec, handle_figures
 from bench.timing import FULL, QUICK, TINY, size
 from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan
-from firmware_iface.params import PRESETS, DeviceParams
+from firmware_iface.params import PRESETS, DeviceParams, DeviceSpec
 from haptic.limits import colgate_bound_npm, controlled_bound_npm
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
 from haptic.passivity import MEASURED_CONTROL_NPM, PassivityCounts
+from sim_device.delta_physics import DRIVES
 from sim_device.emulator import lockstep_rig
 
 PUSH_N = 2.0
@@ -76,6 +78,9 @@ class Trial:
     passivity: str
     stiffness_npm: float
     damping_nspm: float
+    linkage: str = ""
+    """A delta geometry (``bench.delta_rig.DeltaRig``, its own spec) instead of the joystick
+    double of ``preset``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +160,22 @@ class MeteredHand:
         return self.work_j + float(f @ (position_m - x))
 
 
+def _haptic(trial: Trial, mode: str) -> HapticParams:
+    """The master's ``[haptic]`` of a trial."""
+    return HapticParams(mode=mode, rate_hz=trial.rate_hz, k_s=K_S,
+                        stiffness=trial.stiffness_npm, damping=trial.damping_nspm,
+                        centering=0.0, engage_ramp_s=0.05, passivity=trial.passivity)
+
+
+def _rig(trial: Trial, hand: MeteredHand, mode: str = "impedance") -> _Rig | DeltaRig:
+    """The trial's rig: the joystick double, or the delta double of ``trial.linkage``."""
+    if not trial.linkage:
+        return _Rig(trial, hand, mode)
+    wall = flat_wall()
+    return DeltaRig(trial.linkage, _haptic(trial, mode), hand, wall,
+                    K_S * float(wall.bounds_mps[0]))
+
+
 class _Rig:
     """A trial's loop and joystick on one fake clock."""
 
@@ -165,11 +186,8 @@ class _Rig:
         self.joystick, self.device = lockstep_rig(f"zwidth-{next(_CHANNELS)}", device,
                                                   lambda: self.now[0], hand=hand)
         self.mailbox = BoundaryMailbox()
-        haptic = HapticParams(mode=mode, rate_hz=trial.rate_hz, k_s=K_S,
-                              stiffness=trial.stiffness_npm, damping=trial.damping_nspm,
-                              centering=0.0, engage_ramp_s=0.05, passivity=trial.passivity)
-        self.loop = HapticLoop(haptic, EbsmParams(), self.device, self.mailbox, dims=2,
-                               clock=lambda: self.now[0])
+        self.loop = HapticLoop(_haptic(trial, mode), EbsmParams(), self.device, self.mailbox,
+                               dims=2, clock=lambda: self.now[0])
         self.wall = flat_wall()
         self.wall_m = K_S * float(self.wall.bounds_mps[0])
         self.hand = hand
@@ -227,7 +245,7 @@ class _Press:
 
 def press_and_tap(trial: Trial) -> TapResult:
     """The press-and-tap trial (module docstring)."""
-    rig = _Rig(trial, MeteredHand(lambda *a: np.zeros(3)))
+    rig = _rig(trial, MeteredHand(lambda *a: np.zeros(3)))
     rig.hand.script = _Press(tap_n(trial.stiffness_npm, rig.mass))
     try:
         ticks = round(PRESS_END_S * trial.rate_hz)
@@ -290,7 +308,7 @@ class _Throw:
 
 def impact(trial: Trial) -> ImpactResult:
     """The impact trial (module docstring)."""
-    rig = _Rig(trial, MeteredHand(lambda *a: np.zeros(3)))
+    rig = _rig(trial, MeteredHand(lambda *a: np.zeros(3)))
     throw = _Throw(rig.wall_m)
     rig.hand.script = throw
     try:
@@ -338,18 +356,35 @@ def _stable(trial: Trial) -> tuple[bool, TapResult, ImpactResult]:
     return tap.stable and hit.stable, tap, hit
 
 
+def device_spec(preset: str, linkage: str, rate_hz: float) -> DeviceSpec:
+    """The spec Colgate's bound of a trial takes: the joystick preset's, or, for a delta, its
+    derived spec with the handle damping along the wall's normal at the wall as the physical
+    damping (the wall sees that one; the derived spec's own is the worst direction's at the
+    worst pose, which the master's observer is given)."""
+    if not linkage:
+        return PRESETS[preset]
+    spec, _ = delta_spec(linkage, rate_hz)
+    damping, _ = handle_figures(linkage, (K_S * float(flat_wall().bounds_mps[0]), 0.0, 0.0),
+                                (1.0, 0.0, 0.0))
+    return dataclasses.replace(spec, physical_damping_nspm=damping)
+
+
 def max_stable(preset: str, rate_hz: float, passivity: str, damping_nspm: float,
-               sweep: Iterable[float], bisections: int) -> dict:
+               sweep: Iterable[float], bisections: int, linkage: str = "") -> dict:
     """The largest stable K on ``sweep`` (factors of Colgate's B = 0 bound), refined by
     ``bisections`` log-bisections toward the first unstable one; what it measured there."""
-    spec = PRESETS[preset]
+    spec = device_spec(preset, linkage, rate_hz)
     bound = colgate_bound_npm(spec, 0.0, rate_hz)
     best: tuple[float, TapResult, ImpactResult] | None = None
     first_bad: float | None = None
     tried = 0
+
+    def trial(factor: float) -> Trial:
+        return Trial(preset, rate_hz, passivity, factor * bound, damping_nspm, linkage)
+
     for factor in sweep:
         tried += 1
-        ok, tap, hit = _stable(Trial(preset, rate_hz, passivity, factor * bound, damping_nspm))
+        ok, tap, hit = _stable(trial(factor))
         if not ok:
             first_bad = factor
             break
@@ -359,7 +394,7 @@ def max_stable(preset: str, rate_hz: float, passivity: str, damping_nspm: float,
         for _ in range(bisections):
             mid = math.sqrt(lo * hi)
             tried += 1
-            ok, tap, hit = _stable(Trial(preset, rate_hz, passivity, mid * bound, damping_nspm))
+            ok, tap, hit = _stable(trial(mid))
             if ok:
                 lo, best = mid, (mid, tap, hit)
             else:
@@ -414,6 +449,44 @@ def preset_bounds(rates: Iterable[float], bisections: int) -> dict:
     return out
 
 
+DELTA = "falcon-like"
+"""The delta double the Z-width is measured through (``sim_device.delta_physics``)."""
+
+
+def delta_zwidth(rates: Iterable[float], sweep: Iterable[float], bisections: int,
+                 linkage: str = DELTA) -> dict:
+    """The Z-width through the delta double ``linkage`` (``bench.delta_rig.DeltaRig``: the
+    god-object's force through ``J^T`` to the joints' torques, the double's encoder angles
+    through the forward kinematics back to the loop), controller off and on, B = 0, per
+    rate, beside Colgate's bound for the handle's damping along the wall's normal at the
+    wall: ``b_x = b_joint / |J^T e_x|^2`` (viscous joint friction seen at the handle with the
+    other directions free, ``kinematics.workspace.handle_damping_nspm``)."""
+    wall_m = K_S * float(flat_wall().bounds_mps[0])
+    damping, mass = handle_figures(linkage, (wall_m, 0.0, 0.0), (1.0, 0.0, 0.0))
+    spec, ws = delta_spec(linkage, 1000.0)
+    out: dict = {
+        "linkage": linkage, "handle_damping_nspm": damping, "handle_mass_kg": mass,
+        "observer_damping_nspm": spec.physical_damping_nspm,
+        "max_damping_nspm": spec.max_damping_nspm, "peak_force_n": spec.max_force_n,
+        "workspace_radius_m": ws.radius_m, "drive": dataclasses.asdict(DRIVES[linkage]),
+        "setup": "gravity and Coulomb friction off; the loop in 3-D (the wall along x the "
+                 "only stiffness); the master's observer given the derived spec's damping "
+                 "(the worst direction at the worst pose); Colgate's bound with the damping "
+                 "along the wall's normal at the wall"}
+    for rate in rates:
+        per: dict = {"colgate_npm": colgate_bound_npm(device_spec("", linkage, rate), 0.0,
+                                                      rate)}
+        for mode in ("off", "control"):
+            per[mode] = max_stable("", rate, mode, 0.0, sweep, bisections, linkage)
+        per["off_over_colgate"] = per["off"]["max_stable_x"]
+        per["control_over_colgate"] = per["control"]["max_stable_x"]
+        out[f"{rate:g}_hz"] = per
+    first = out[f"{next(iter(rates)):g}_hz"]
+    out["meets_target"] = bool(first["control_over_colgate"] >= 3.0
+                               and first["control"].get("transparency", 0.0) >= 0.9)
+    return out
+
+
 def zwidth_benchmark(quick: bool, preset: str = "touch") -> dict:
     """``zwidth``: per rate and passivity mode, the largest stable K for each B beside
     Colgate's bound, with the transparency there."""
@@ -439,11 +512,13 @@ def zwidth_benchmark(quick: bool, preset: str = "touch") -> dict:
         out[f"{rate:g}_hz"] = per_rate
     if presets:
         out["presets"] = preset_bounds(rates, bisections)
+    out["delta"] = delta_zwidth(rates, sweep, bisections)
     first = out[f"{rates[0]:g}_hz"]
     ctrl = first["control"][0]
     out["meets_target"] = bool(abs(first["off_over_colgate"] - 1.0) <= 0.1
                                and first["control_over_colgate"] >= 3.0
-                               and ctrl.get("transparency", 0.0) >= 0.9)
+                               and ctrl.get("transparency", 0.0) >= 0.9
+                               and out["delta"]["meets_target"])
     return out
 
 
@@ -457,6 +532,13 @@ def zwidth_line(r: dict) -> str:
                          f"control {per['control_over_colgate']:.2f}x of Colgate "
                          f"({per['colgate_npm']:.0f} N/m), transparency "
                          f"{c.get('transparency', 0.0):.3f}")
+    delta = r["delta"]
+    parts.append(f"through the {delta['linkage']} delta: " + ", ".join(
+        f"{key.replace('_hz', ' Hz')} off {per['off_over_colgate']:.2f}x, control "
+        f"{per['control_over_colgate']:.2f}x of Colgate ({per['colgate_npm']:.0f} N/m)"
+        for key, per in delta.items() if key.endswith("_hz"))
+        + f" (b_x {delta['handle_damping_nspm']:.2f} N s/m, m_x "
+          f"{delta['handle_mass_kg']:.3f} kg)")
     verdict = "met" if r["meets_target"] else "MISSED"
     line = f"{r['preset']}: " + "; ".join(parts) + f" -> {verdict}"
     presets = r.get("presets")

@@ -80,24 +80,29 @@ class DriveParams:
 
 
 DRIVES: dict[str, DriveParams] = {
-    "falcon-like": DriveParams(rotor_inertia_kgm2=6.0e-5, viscous_nmspr=0.0082,
-                               coulomb_nm=0.004, counts_per_turn=9881, torque_limit_nm=0.62),
+    "falcon-like": DriveParams(rotor_inertia_kgm2=6.0e-5, viscous_nmspr=0.00474,
+                               coulomb_nm=0.004, counts_per_turn=126484, torque_limit_nm=0.62),
     "omega-like": DriveParams(rotor_inertia_kgm2=2.5e-4, viscous_nmspr=0.0271,
                               coulomb_nm=0.008, counts_per_turn=65536, torque_limit_nm=1.37),
 }
-"""Drive estimates for the geometry presets (``kinematics.delta.PRESETS``).
+"""Drive estimates for the geometry presets (``kinematics.delta.PRESETS``), as a builder's
+motors on a motor controller would give them.
 
-*falcon-like*: the Falcon's capstan ratio is 7.72 (libnifalcon's arm drum of 110 mm on a
-14.25 mm motor shaft, ``FalconGeometry.h``) and its encoder wheel has 320 slots (the same
-file), read in quadrature: ``320 x 4 x 7.72 = 9881`` counts per arm turn. *Estimates*: the
-rotor (1e-6 kg m^2, a small DC motor, times ``7.72^2``), the viscous friction (chosen so that
-the handle damping at the centre is 2 N s/m in its weakest direction, SPEC §2's nominal figure
-for the Falcon), the Coulomb friction (0.07 N at the handle), and the torque limit (so that the
-derived peak force is about 8 N, SPEC §2's Falcon figure).
+*falcon-like*: the Falcon's capstan ratio, 7.72 (libnifalcon's arm drum of 110 mm on a
+14.25 mm motor shaft, ``FalconGeometry.h``), with the 14-bit magnetic encoder of the motor
+controller (16384 counts per motor turn, as the moteus r4's AS5047P): ``16384 x 7.72 =
+126484`` counts per arm turn, 3 um at the handle. (The Falcon's own encoder wheel has 320 slots,
+9881 counts per arm turn read in quadrature; with it the Z-width is quantisation-limited.)
+*Estimates*: the rotor (1e-6 kg m^2, a small motor, times ``7.72^2``), the viscous friction
+(chosen so that the handle damping along x at the centre is 2 N s/m, SPEC §2's nominal figure
+for the Falcon; 1.16 N s/m in the weakest direction there), the Coulomb friction (0.07 N at
+the handle), and the torque limit (so that the derived peak force is about 8 N, SPEC §2's
+Falcon figure).
 
 *omega-like*: every figure an estimate: the encoder so that one count moves the handle less
-than the omega.3's 0.01 mm resolution, the viscous friction for 3 N s/m at the centre (SPEC
-§2's nominal figure for the omega), the torque limit for a 12 N peak force (its datasheet)."""
+than the omega.3's 0.01 mm resolution, the viscous friction for 3 N s/m along x at the centre
+(SPEC §2's nominal figure for the omega; x is its weakest direction there), the torque limit
+for a 12 N peak force (its datasheet)."""
 
 
 class LinkagePhysics:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -226,8 +227,14 @@ def test_guard_structure_through_the_whole_system() -> None:
     assert isinstance(g["all_within_tolerance"], bool)
 
 
+@functools.cache
+def tiny_zwidth() -> dict:
+    """The tiny Z-width run, shared by the tests that read it (it takes seconds)."""
+    return strict_json(run_benchmarks(quick=True, only=["zwidth"], tiny=True))["zwidth"]
+
+
 def test_zwidth_finds_colgates_bound_off_and_more_with_the_controller() -> None:
-    r = strict_json(run_benchmarks(quick=True, only=["zwidth"], tiny=True))["zwidth"]
+    r = tiny_zwidth()
     per = r["1000_hz"]
     assert per["colgate_npm"] == pytest.approx(1000.0)
     off, control = per["off"][0], per["control"][0]
@@ -248,6 +255,31 @@ def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     side = po["tick_side_by_side"]
     assert side["control"]["p50"] > 0.0 and side["off"]["p50"] > 0.0
     assert side["p50_difference_us"] == side["control"]["p50"] - side["off"]["p50"]
+    delta, kin = r["delta"], r["kinematics"]
+    assert delta["linkage"] == kin["linkage"] == "omega-like"
+    assert delta["p50"] > 0.0 and delta["plain"]["p50"] > 0.0 and kin["p50"] > 0.0
+    assert r["at_reference_us"]["delta"] == delta["at_reference_us"]
+    assert delta["p50_difference_us"] == delta["p50"] - delta["plain"]["p50"]
+
+
+def test_zwidth_through_the_delta_double_finds_its_colgate_bound() -> None:
+    """Through the delta double (J^T to the joints, the encoders' forward kinematics back),
+    Colgate's bound for the handle's damping along the wall holds: stable below it, not above,
+    and the controller stable above it; the bound is ``2 b_x / T`` with ``b_x`` the joint
+    friction seen along x."""
+    r = tiny_zwidth()["delta"]
+    assert r["linkage"] == "falcon-like"
+    per = r["1000_hz"]
+    assert per["colgate_npm"] == pytest.approx(2000.0 * r["handle_damping_nspm"])
+    assert r["handle_damping_nspm"] == pytest.approx(2.0, rel=0.01)
+    assert r["observer_damping_nspm"] < r["handle_damping_nspm"]
+    off, control = per["off"], per["control"]
+    assert off["max_stable_x"] == pytest.approx(math.sqrt(0.5))
+    assert off["unstable_from_x"] == pytest.approx(math.sqrt(2.0))
+    assert control["max_stable_x"] == pytest.approx(math.sqrt(2.0))
+    assert control["unstable_from_x"] is None and control["transparency"] >= 0.9
+    assert control["pc_acted_ticks"] > 0 and off["pc_acted_ticks"] == 0
+    assert 0.05 < r["handle_mass_kg"] < 0.2
 
 
 def test_fleet_selection_script_cycles_and_a_lone_vehicle_is_let_go_and_taken_again() -> None:
