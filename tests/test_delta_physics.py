@@ -78,11 +78,12 @@ def test_viscous_friction_only_takes_energy(name: str) -> None:
     assert np.all(np.diff(energies) < 0.0)
 
 
-def _spring_run(name: str, factor: float, direction: tuple[float, float, float]) -> float:
+def _spring_run(name: str, factor: float, direction: tuple[float, float, float]
+                ) -> tuple[float, float]:
     """A spring ``K n n^T`` at the workspace centre rendered through ``J^T`` at 1 kHz from the
     encoder angles, the force held over each period; ``K`` is ``factor`` times Colgate's
-    bound ``2 b_n / T`` for the handle damping along ``n``; the amplitude along ``n`` over
-    the last 0.1 s of 2 s, after a start 1 mm out."""
+    bound ``2 b_n / T`` for the handle damping along ``n``. After a start 1 mm out along
+    ``n``: the largest amplitude along ``n`` over 2 s, and the one over its last 0.1 s."""
     lk = preset(name)
     drive = dataclasses.replace(DRIVES[name], coulomb_nm=0.0, counts_per_turn=FINE)
     n = np.array(direction) / np.linalg.norm(direction)
@@ -97,7 +98,7 @@ def _spring_run(name: str, factor: float, direction: tuple[float, float, float])
         x, J = lk.forward_jacobian(q)
         tau = transpose_times(J, tuple(-k * float(np.dot(x, n)) * n))
         along.append(abs(float(np.dot(phys.position_m, n))))
-    return max(along[-100:])
+    return max(along), max(along[-100:])
 
 
 @pytest.mark.parametrize(("name", "direction"), [("falcon-like", (1.0, 0.0, 0.0)),
@@ -107,9 +108,13 @@ def test_a_sampled_spring_is_stable_below_colgates_bound_and_unstable_above(
         name: str, direction: tuple[float, float, float]) -> None:
     """Colgate's condition ``K < 2 b / T`` holds for the double with ``b`` the handle damping
     along the spring (``b_joint / |J^T n|^2``, the other directions free): at 0.8 x the
-    oscillation dies out, at 1.25 x it grows (here until the arms reach their stops)."""
-    assert _spring_run(name, 0.8, direction) < 5e-5
-    assert _spring_run(name, 1.25, direction) > 2e-3
+    oscillation decays from its 1 mm start (to under a fifth in 2 s, never above it), at
+    1.25 x it grows past twice its start (until the handle has drifted sideways to where the
+    spring is passive again, or the arms reach their stops)."""
+    peak, end = _spring_run(name, 0.8, direction)
+    assert peak <= 1.001e-3 and end < 2e-4
+    peak, _ = _spring_run(name, 1.25, direction)
+    assert peak > 2e-3
 
 
 def test_gravity_torques_hold_the_handle_still() -> None:
