@@ -225,7 +225,7 @@ class LinkagePhysics:
         J_mid = self.linkage.jacobian(mid_q)
         drive = tuple(t + f for t, f in zip(tau, transpose_times(J_mid, f_hand), strict=True))
         q1, qd1 = self._exact(h, q, qd, mid_q, mid_qd, drive, J_mid)
-        self._settle(qd, qd1)
+        self._settle(q, qd, q1, qd1)
         self._stops(q1, qd1)
         self.q_rad = (float(q1[0]), float(q1[1]), float(q1[2]))
         self.qdot_radps = (float(qd1[0]), float(qd1[1]), float(qd1[2]))
@@ -272,13 +272,15 @@ class LinkagePhysics:
                 out[i] = u[i] - math.copysign(tc, qd[i])
         return out
 
-    def _settle(self, qd0: Vec3, qd1: np.ndarray) -> None:
-        """Keep a joint that friction holds still, and stop one that friction would
+    def _settle(self, q0: Vec3, qd0: Vec3, q1: np.ndarray, qd1: np.ndarray) -> None:
+        """Keep a joint that friction holds where it was, and stop one that friction would
         otherwise reverse within the substep."""
         if self.drive.coulomb_nm <= 0.0:
             return
         for i in range(3):
             reversed_ = qd0[i] != 0.0 and qd0[i] * qd1[i] < 0.0 and not self._stuck[i]
+            if self._holding[i]:
+                q1[i] = q0[i]
             self._stuck[i] = self._holding[i] or reversed_
             if self._stuck[i]:
                 qd1[i] = 0.0
