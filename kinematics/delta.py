@@ -129,20 +129,20 @@ FALCON_LIKE = DeltaGeometry(
 faces the pilot, the handle toward him: ``axis = "-x"``, arm 1 on top).
 
 Sources: the link lengths and radii are libnifalcon's ``include/falcon/core/FalconGeometry.h``
-(BSD; taken from the kinematic diagram of R. E. Stamper's thesis, "A Three Degree of Freedom
-Parallel Manipulator with Only Translational Degrees of Freedom", U. Maryland 1997, p. 30, as
-libnifalcon's Falcon kinematics use them): the arm ``a = 60 mm``, the parallelogram ``b =
-102.5 mm``, the leg base's radial offset ``r = 37.2 mm`` (our ``R``) and the effector's ``c =
-14 mm`` (our ``r``); the Falcon's own figure (Novint: a 4 x 4 x 4 inch workspace, over 2 lb of
-force) is what the derived workspace and peak force are compared with (Martin and Hillier 2009,
-"Characterisation of the Novint Falcon haptic device for application as a robot manipulator",
-measured the same device). An idealisation, hence *-like*: the Falcon's legs are also offset
-out of their planes (libnifalcon's ``s = -27.3 mm`` at the base, ``f = -25 mm`` at the
-effector, which nearly cancel: 2.3 mm) and tilted 15 degrees from the desk plane, both
-dropped here. *Estimates* (no published figure): the joint limits (chosen so that the arms
-stop short of both singularities), the workspace centre (the height that maximises the derived
-workspace sphere, ``kinematics.workspace.best_centre_m``), and the masses (a 60 g grip and
-platform, 20 g arms, 10 g forearms).
+(BSD), which takes them from the kinematic diagram (p. 30) of R. E. Stamper's 1997 PhD thesis
+on a translational parallel manipulator (University of Maryland; libnifalcon's
+``PhD_97-4.pdf``): the arm ``a = 60 mm``, the parallelogram ``b = 102.5 mm``, the leg base's
+radial offset ``r = 37.2 mm`` (our ``R``) and the effector's ``c = 14 mm`` (our ``r``). The
+Falcon's own figures (Novint's: a 4 x 4 x 4 inch workspace, over 2 lb of force; as commonly
+quoted, no stored copy checked) are what the derived workspace and peak force are compared
+with; Martin and Hillier 2009, "Characterisation of the Novint Falcon haptic device for
+application as a robot manipulator", characterise the same device. An idealisation, hence
+*-like*: the Falcon's legs are also offset out of their planes (libnifalcon's ``s = -27.3 mm``
+at the base, ``f = -25 mm`` at the effector, which nearly cancel: 2.3 mm) and tilted 15
+degrees from the desk plane, both dropped here. *Estimates* (no published figure): the joint
+limits (chosen so that the arms stop short of both singularities), the workspace centre (the
+height that maximises the derived workspace sphere, ``kinematics.workspace.best_centre_m``),
+and the masses (a 60 g grip and platform, 20 g arms, 10 g forearms).
 """
 
 OMEGA_LIKE = DeltaGeometry(
@@ -153,10 +153,11 @@ OMEGA_LIKE = DeltaGeometry(
 """Clavel's delta sized as Force Dimension's omega.3: base on the desk, the handle above it
 (``axis = "+z"``). Force Dimension publishes the omega.3's workspace (a cylinder of 160 mm
 diameter and 110 mm height), its force (12 N continuous) and its resolution (< 0.01 mm), not
-its link lengths: *every dimension here is an estimate*, scaled so that the derived workspace
-sphere is about the omega's (SPEC §2 uses 0.075 m for it; the inscribed sphere of the
-datasheet's cylinder is 0.055 m), with the Falcon-like preset's proportions (forearm 1.75 x
-the arm, base radius 0.66 x the arm). Masses and joint limits are estimates too."""
+its link lengths (those figures as we know the product page; no stored copy was checked):
+*every dimension here is an estimate*, the falcon-like geometry scaled by 1.48 so that the
+derived workspace sphere is SPEC §2's 0.075 m for the omega (the inscribed sphere of the
+datasheet's cylinder would be 0.055 m), its centre again the height that maximises it.
+Masses and joint limits are estimates too."""
 
 PRESETS: dict[str, DeltaGeometry] = {"falcon-like": FALCON_LIKE, "omega-like": OMEGA_LIKE}
 """The delta geometry presets (``[device] linkage`` geometry)."""
