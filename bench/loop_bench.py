@@ -409,23 +409,26 @@ def _kinematics_cost(repeats: int) -> dict:
 
 def _delta_ticks(ticks: int) -> dict:
     """``tick_us``'s ``delta`` row: the impedance tick through a joint device's kinematics
-    (:class:`bench.delta_rig.KinematicWire`) side by side with the plain one, each tick set
-    against its block's calibration."""
+    (:class:`bench.delta_rig.KinematicWire`), measured as the impedance row is (one rig, each
+    tick set against its block's calibration), and the kinematics' share: the p50 of the
+    same rig side by side with the plain one, tick by tick."""
+    linkage = delta_preset(DELTA_LINKAGE)
     cals: list[float] = []
-    rows = _interleaved_costs("impedance", ticks, ("control", "control"), calibrations=cals,
-                              linkages=(delta_preset(DELTA_LINKAGE), None))
-    delta, plain = rows
-    out = percentiles_us(delta, (50, 99))
-    out["at_reference_us"] = percentiles_us(at_reference_us(delta, np.asarray(cals)), (50, 99))
-    out["plain"] = percentiles_us(plain, (50, 99))
-    out["plain_at_reference_us"] = percentiles_us(at_reference_us(plain, np.asarray(cals)),
-                                                  (50, 99))
-    out["p50_difference_us"] = out["p50"] - out["plain"]["p50"]
+    alone = _interleaved_costs("impedance", ticks, ("control",), calibrations=cals,
+                               linkages=(linkage,))[0]
+    out = percentiles_us(alone, (50, 99))
+    out["at_reference_us"] = percentiles_us(at_reference_us(alone, np.asarray(cals)), (50, 99))
     out["calibration_us"] = float(np.median(cals))
+    delta, plain = _interleaved_costs("impedance", ticks, ("control", "control"),
+                                      linkages=(linkage, None))
+    side = {"delta": percentiles_us(delta, (50, 99)), "plain": percentiles_us(plain, (50, 99))}
+    side["p50_difference_us"] = side["delta"]["p50"] - side["plain"]["p50"]
+    out["side_by_side"] = side
     out["linkage"] = DELTA_LINKAGE
     out["setup"] = ("impedance, passivity control, the joystick double's wire as today plus "
                     "forward kinematics, Jacobian and J^T in the tick (bench.delta_rig."
-                    "KinematicWire); beside the same rig without them")
+                    "KinematicWire); side_by_side: the same rig and one without them, stepped "
+                    "in turn tick by tick")
     return out
 
 
@@ -530,7 +533,8 @@ def tick_line(r: dict) -> str:
             f"{i['p50']:.0f} p99 {i['p99']:.0f} us, through a delta p50 {d['p50']:.0f} p99 "
             f"{d['p99']:.0f} us (its kinematics alone p50 {kin['p50']:.2f} us, "
             f"{kin['at_reference_us']['p50']:.2f} us at reference; side by side "
-            f"{d['p50_difference_us']:+.1f} us p50) (the passivity controller's own share p50 "
+            f"{d['side_by_side']['p50_difference_us']:+.1f} us p50) (the passivity "
+            f"controller's own share p50 "
             f"{po['p50']:.2f} us, {po['at_reference_us']['p50']:.2f} us at reference, target <= "
             f"{po['target_us']:g}; side by side, the tick's p50 "
             f"{po['tick_side_by_side']['control']['p50']:.1f} us with it, "

@@ -257,9 +257,10 @@ def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     assert side["p50_difference_us"] == side["control"]["p50"] - side["off"]["p50"]
     delta, kin = r["delta"], r["kinematics"]
     assert delta["linkage"] == kin["linkage"] == "omega-like"
-    assert delta["p50"] > 0.0 and delta["plain"]["p50"] > 0.0 and kin["p50"] > 0.0
+    assert delta["p50"] > 0.0 and kin["p50"] > 0.0
     assert r["at_reference_us"]["delta"] == delta["at_reference_us"]
-    assert delta["p50_difference_us"] == delta["p50"] - delta["plain"]["p50"]
+    side = delta["side_by_side"]
+    assert side["p50_difference_us"] == side["delta"]["p50"] - side["plain"]["p50"]
 
 
 def test_zwidth_through_the_delta_double_finds_its_colgate_bound() -> None:
