@@ -262,10 +262,8 @@ class GodObjectRenderer(Renderer):
             depth = 0.0
         if self.dims == 2:
             f2 = -stiffness * x2
-        u0, u1, u2 = vel[0] - prev_vel[0], vel[1] - prev_vel[1], vel[2] - prev_vel[2]
-        follow = ((stiffness + self._centering) * math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-                  + damping * math.sqrt(u0 * u0 + u1 * u1 + u2 * u2))
-        command, gain, target = self._command(f0, f1, f2, follow)
+        command, gain, target = self._command(f0, f1, f2, (m0, m1, m2), vel, prev_vel,
+                                              stiffness + self._centering, damping)
         obs = self.passivity
         if obs is not None:  # books the last interval against the continuous force, damps
             command = obs.step((m0, m1, m2), target, contact, command, gain > 0.0,
@@ -274,11 +272,13 @@ class GodObjectRenderer(Renderer):
         return Rendered(mode, command, setpoint, v_ref, handle_m, proxy, command, depth, gain,
                         mod)
 
-    def _command(self, f0: float, f1: float, f2: float, follow: float
-                 ) -> tuple[Vec3, float, Vec3]:
+    def _command(self, f0: float, f1: float, f2: float, moved: Vec3, vel: Vec3,
+                 prev_vel: Vec3, spring: float, damping: float) -> tuple[Vec3, float, Vec3]:
         """The force ``(f0, f1, f2)`` clamped to the limit, the engage gain on it (the
         target, clamped again), and the force sent: the last one slewed toward the target by
-        at most ``force_slew dt + follow``, clamped; (sent, gain, target)."""
+        at most ``force_slew dt`` plus what the handle's own motion explains (``spring
+        |moved| + damping |vel - prev_vel|``, only worked out when the step is larger than
+        the first term), clamped; (sent, gain, target)."""
         limit = self.limit_n
         n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if n > limit:
@@ -293,11 +293,15 @@ class GodObjectRenderer(Renderer):
             t0, t1, t2 = t0 * r, t1 * r, t2 * r
         g0, g1, g2 = self.force
         e0, e1, e2 = t0 - g0, t1 - g1, t2 - g2
-        step = self._slew_step + follow
         n = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        if n > step:
-            r = step / n
-            e0, e1, e2 = e0 * r, e1 * r, e2 * r
+        if n > self._slew_step:
+            m0, m1, m2 = moved
+            u0, u1, u2 = vel[0] - prev_vel[0], vel[1] - prev_vel[1], vel[2] - prev_vel[2]
+            step = self._slew_step + (spring * math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+                                      + damping * math.sqrt(u0 * u0 + u1 * u1 + u2 * u2))
+            if n > step:
+                r = step / n
+                e0, e1, e2 = e0 * r, e1 * r, e2 * r
         g0, g1, g2 = g0 + e0, g1 + e1, g2 + e2
         n = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
         if n > limit:
