@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import math
 import sys
 import threading
 import time
@@ -188,6 +189,7 @@ class HapticLoop:
         self.last: Rendered | None = None
         self.setpoint: Setpoint | None = None
         self.stats = TickStats(1.0 / haptic.rate_hz)
+        self._dt_s = 1.0 / haptic.rate_hz
         self.tunables = Tunables(haptic, ebsm, device.spec)
         """The live tunables: their ramps and the one path that validates a change."""
         self._estop = False
@@ -266,13 +268,6 @@ class HapticLoop:
             self._needs_reset = True
             return self._safe(now, LoopState.EXCEPTION)
 
-    def _device_fault(self, state: DeviceState | None) -> bool:
-        """True when the device cannot be trusted this tick: no fresh state, a fault it
-        reports, or its own watchdog idled the motors (forces must re-engage safely)."""
-        if state is None or not self.device.ok:
-            return True
-        return bool(state.status & _UNTRUSTED)
-
     # -- real-time section: the tick and everything it calls run at rate_hz on the loop's
     # thread; nothing here blocks, takes a lock or builds more than the tick's own tuples.
 
@@ -281,7 +276,7 @@ class HapticLoop:
         tick, take the boundary, render and write the command."""
         self.counters.ticks += 1
         state = self.device.poll(now)
-        self.tunables.step(1.0 / self.haptic.rate_hz)
+        self.tunables.step(self._dt_s)
         stopped = self._stopped(state)
         if stopped is not None or state is None:
             return self._safe(now, stopped or LoopState.DEVICE_FAULT)
@@ -306,7 +301,9 @@ class HapticLoop:
                 return LoopState.ESTOP
             self._estop = self.release_pending = False
             self._needs_reset = True
-        if self._device_fault(state):
+        if state is None or not self.device.ok or state.status & _UNTRUSTED:
+            # the device cannot be trusted this tick: no fresh state, a fault it reports, or
+            # its own watchdog idled the motors (forces must re-engage safely)
             self.counters.device_fault_ticks += 1
             self._needs_reset = True
             return LoopState.DEVICE_FAULT
@@ -334,12 +331,17 @@ class HapticLoop:
 
     def _write(self, rendered: Rendered) -> None:
         """Send the tick's command to the device and keep what it rendered."""
-        self.device.send(rendered.mode, rendered.command)
+        mode, command = rendered.mode, rendered.command
+        self.device.send(mode, command)
         self.last = rendered
         c = self.counters
-        c.max_penetration_m = max(c.max_penetration_m, rendered.penetration_m)
-        if rendered.mode is Mode.FORCE:
-            c.max_force_n = max(c.max_force_n, norm(rendered.command))
+        if rendered.penetration_m > c.max_penetration_m:
+            c.max_penetration_m = rendered.penetration_m
+        if mode is Mode.FORCE:
+            f0, f1, f2 = command
+            f = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+            if f > c.max_force_n:
+                c.max_force_n = f
 
     def _centred(self, state: DeviceState) -> bool:
         """True when the handle is within ``RELEASE_CENTRE_FRACTION`` of full deflection
