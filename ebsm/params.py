@@ -14,6 +14,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 Check = Callable[[Any], str | None]
+JOINTS = 3
+"""Joints of a device built from parts (``"joints"`` values have one number per joint)."""
 
 
 def param(
@@ -27,9 +29,9 @@ def param(
 
     ``kind`` is the value's type for the config: inferred from the default (``"float"``,
     ``"int"``, ``"str"``, ``"bool"``) or given: ``"vector"`` (``dims`` numbers), ``"rows"``
-    (rows of a time and ``dims`` numbers), ``"strings"``, ``"endpoints"`` (a comma-separated
-    string or a list of strings, read as the comma-separated string), ``"table"`` (passed
-    through).
+    (rows of a time and ``dims`` numbers), ``"joints"`` (``JOINTS`` numbers, one per joint of a
+    device, whatever ``dims`` is), ``"strings"``, ``"endpoints"`` (a comma-separated string or
+    a list of strings, read as the comma-separated string), ``"table"`` (passed through).
     """
     if kind is None:
         kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(default), "table")
@@ -121,6 +123,16 @@ def _vector(value: Any, dims: int, choices: tuple | None) -> list[float]:
     return [float(v) for v in value]
 
 
+def _joints(value: Any, dims: int, choices: tuple | None) -> list[float]:
+    if not isinstance(value, list) or not all(_is_number(v) for v in value):
+        raise ValueError(f"must be a list of {JOINTS} numbers (one per joint), got {value!r}")
+    if len(value) != JOINTS:
+        raise ValueError(f"must have {JOINTS} numbers (one per joint), got {len(value)}")
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"must be finite, got {value!r}")
+    return [float(v) for v in value]
+
+
 def _row(i: int, row: Any, dims: int, previous_t: float | None) -> list[float]:
     """Row ``i`` of a ``rows`` value: ``[t, dims components]``, finite, times not
     decreasing from ``previous_t`` and never negative."""
@@ -155,7 +167,7 @@ def _table(value: Any, dims: int, choices: tuple | None) -> dict:
 
 _COERCE: dict[str, Callable[[Any, int, tuple | None], Any]] = {
     "float": _float, "int": _int, "bool": _bool, "str": _str, "endpoints": _endpoints,
-    "vector": _vector, "rows": _rows, "table": _table,
+    "vector": _vector, "rows": _rows, "table": _table, "joints": _joints,
 }
 
 

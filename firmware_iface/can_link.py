@@ -35,7 +35,11 @@ full. What python-can's interfaces do with that, and what this module does about
     link keeps reading while the port has bytes waiting.
 
 Frames of the wrong length are passed up (the :class:`Device` counts them bad); error frames,
-remote frames and extended ids are not part of the protocol: dropped and counted here.
+remote frames and extended ids are not part of the protocol: dropped and counted here. An error
+frame saying the controller went bus-off (SocketCAN's ``CAN_ERR_BUSOFF``) is also counted in
+``bus_off``. A payload that is :data:`~firmware_iface.device.REMOTE` goes out as a remote (RTR)
+frame of 8 bytes (ODrive's Get_ requests). :meth:`CanLink.write_many` on slcan writes the
+batch's lines in one write and one drain (a real adapter drains for each ``send``).
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ import serial
 from can.exceptions import error_check
 from can.interfaces.slcan import slcanBus
 
-from firmware_iface.device import FrameLink, LinkLost
+from firmware_iface.device import FrameLink, LinkLost, RemoteRequest
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +64,9 @@ MAX_FRAMES_PER_READ = 256
 MAX_SLCAN_LINE = 256
 """Bytes; the longest slcan line (a CAN FD frame) is under 150. Longer without a terminator is
 garbage: dropped, counted as one bad frame."""
+CAN_ERR_BUSOFF = 0x40
+"""SocketCAN's error class bit of a bus-off error frame (linux/can/error.h)."""
+REMOTE_DLC = 8
 _FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
 _GONE_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EIO, errno.EBADF,
                           errno.EPIPE, errno.ENOENT, errno.ESHUTDOWN, errno.ENOTCONN})
@@ -104,6 +111,21 @@ def _is_garbled(exc: BaseException) -> bool:
 def _writable(fd: int) -> bool:
     """True when ``fd`` can take more bytes now (zero-timeout poll)."""
     return bool(select.select([], [fd], [], 0.0)[1])
+
+
+def _message(can_id: int, data: bytes) -> can.Message:
+    """The python-can message of a standard-id frame (a remote one for :data:`REMOTE`)."""
+    if isinstance(data, RemoteRequest):
+        return can.Message(arbitration_id=can_id, is_extended_id=False, is_remote_frame=True,
+                           dlc=REMOTE_DLC)
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def _slcan_line(can_id: int, data: bytes) -> bytes:
+    """The Lawicel line python-can's slcan ``send`` writes for a standard-id frame."""
+    if isinstance(data, RemoteRequest):
+        return f"r{can_id:03X}{REMOTE_DLC}\r".encode()
+    return f"t{can_id:03X}{len(data)}{data.hex().upper()}\r".encode()
 
 
 class BulkSlcanBus(slcanBus):
@@ -165,6 +187,8 @@ class CanLink(FrameLink):
         self.send_timeout_s = send_timeout_s
         self.max_frames_per_read = max_frames_per_read
         self.bad_frames = 0
+        self.bus_off = 0
+        """Bus-off error frames seen (the controller left the bus)."""
         self.bus: can.BusABC | None = None
         self._fd: int | None = None
 
@@ -220,6 +244,8 @@ class CanLink(FrameLink):
                 break
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 self.bad_frames += 1
+                if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.bus_off += 1
                 continue
             frames.append((msg.arbitration_id, bytes(msg.data)))
         return frames
@@ -232,14 +258,35 @@ class CanLink(FrameLink):
         try:
             if self._fd is not None and not _writable(self._fd):
                 return False
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
-                     timeout=self.send_timeout_s)
+            bus.send(_message(can_id, data), timeout=self.send_timeout_s)
         except Exception as exc:
             if send_failure_is_fatal(exc):
                 raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
             log.debug("frame 0x%03X dropped: %s", can_id, exc)
             return False
         return True
+
+    def write_many(self, frames: list[tuple[int, bytes]]) -> int:
+        """Send several frames in order without waiting; on slcan in one write and one drain
+        (all or none: a port that is not writable drops the batch)."""
+        bus = self.bus
+        if not isinstance(bus, slcanBus):
+            return super().write_many(frames)
+        try:
+            if self._fd is not None and not _writable(self._fd):
+                return 0
+            port = bus.serialPortOrig
+            if port.write_timeout != self.send_timeout_s:
+                port.write_timeout = self.send_timeout_s
+            with error_check("Could not write to serial device"):
+                port.write(b"".join(_slcan_line(i, d) for i, d in frames))
+                port.flush()
+        except Exception as exc:
+            if send_failure_is_fatal(exc):
+                raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
+            log.debug("%d frames dropped: %s", len(frames), exc)
+            return 0
+        return len(frames)
 
     def _bytes_waiting(self, bus: can.BusABC) -> bool:
         """True when a serial adapter (slcan) still has bytes in its port after a None."""

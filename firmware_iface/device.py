@@ -33,10 +33,22 @@ from firmware_iface.can_protocol import (
 )
 from firmware_iface.params import DeviceSpec
 
+Frame = tuple[int, bytes]
 SERIOUS_FAULTS = Fault.STUCK_SENSOR | Fault.OVER_TEMPERATURE
 """Heartbeat flags counted as faults; the watchdog trip is counted by the master's own
 watchdog, and force, workspace and bad-frame flags are informational."""
 _SERIOUS = int(SERIOUS_FAULTS)  # a plain int: enum flag arithmetic costs microseconds a tick
+
+
+class RemoteRequest(bytes):
+    """The payload of a remote (RTR) frame: empty bytes that say "send me this id" (ODrive's
+    Get_ messages answer one). A link that cannot send remote frames drops it."""
+
+    __slots__ = ()
+
+
+REMOTE = RemoteRequest()
+"""The one remote-request payload (compare with ``is``)."""
 
 
 class LinkLost(Exception):  # noqa: N818 (public name, used by every transport)
@@ -63,6 +75,14 @@ class FrameLink(ABC):
     @abstractmethod
     def write(self, can_id: int, data: bytes) -> bool:
         """Send one frame without waiting; False when it had to be dropped."""
+
+    def write_many(self, frames: list[tuple[int, bytes]]) -> int:
+        """Send several frames without waiting, in order; how many went out (the first
+        dropped one ends the batch: the rest would arrive out of order)."""
+        for n, (can_id, data) in enumerate(frames):
+            if not self.write(can_id, data):
+                return n
+        return len(frames)
 
 
 class DeviceState(NamedTuple):
@@ -211,25 +231,33 @@ class Device:
         return self.state
 
     def send(self, mode: Mode, values: tuple[float, float, float]) -> bool:
-        """Send one command (counter assigned here); False when it could not go out."""
+        """Send one command (its frames from :meth:`_command_frames`); False when it could not
+        go out whole."""
         link = self._link
         if link is None:
             self.health.commands_dropped += 1
             return False
-        can_id, data = encode_command(mode, values, self._cmd_counter, self.node_id)
-        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        frames = self._command_frames(mode, values)
         try:
-            sent = link.write(can_id, data)
+            sent = link.write(*frames[0]) if len(frames) == 1 else link.write_many(frames)
         except LinkLost:
             self._lose_link()
-            sent = False
-        if sent:
+            sent = 0
+        if sent == len(frames):
             self.health.commands_sent += 1
-            if self._on_frame is not None:
-                self._on_frame(can_id, data, False)
         else:
             self.health.commands_dropped += 1
-        return sent
+        if self._on_frame is not None:
+            for can_id, data in frames[: int(sent)]:
+                self._on_frame(can_id, data, False)
+        return sent == len(frames)
+
+    def _command_frames(self, mode: Mode, values: tuple[float, float, float]) -> list[Frame]:
+        """The frames of one command: our protocol's one MASTER_COMMAND (counter assigned
+        here)."""
+        frame = encode_command(mode, values, self._cmd_counter, self.node_id)
+        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        return [frame]
 
     def _handle(self, can_id: int, data: bytes, now: float) -> None:
         try:

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
-from ebsm.params import at_least, at_most, non_negative, param, positive
+from ebsm.params import ParamError, at_least, at_most, non_negative, param, positive
 
 KINDS = ("admittance", "impedance", "dual")
+PROTOCOLS = ("ours", "odrive", "moteus")
+LINKAGES = ("direct", "delta")
+DELTA_PRESETS = ("falcon-like", "omega-like")
+ODRIVE_FIRMWARES = ("0.6", "0.5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,11 +88,87 @@ class DeviceParams:
     )
     max_damping: float = param(0.0, "N s/m, override the preset (0 = preset)", non_negative)
     physical_damping: float = param(0.0, "N s/m, override the preset (0 = preset)", non_negative)
+    protocol: str = param(
+        "ours",
+        'what the joystick speaks: "ours" (docs/wire.md) | "odrive" (three ODrive axes, '
+        'CANSimple) | "moteus" (three moteus controllers, CAN-FD); with "odrive" or "moteus" '
+        "the spec keys left at 0 are derived from the joints and the linkage (haptic config "
+        "check shows them)",
+        choices=PROTOCOLS,
+    )
+    linkage: str = param(
+        "direct",
+        'joints to handle: "direct" (one joint per axis, x = direct_radius q) | "delta" '
+        "(a parallel delta, geometry from delta_geometry)",
+        choices=LINKAGES,
+    )
+    delta_geometry: str = param("falcon-like", "delta preset: " + " | ".join(DELTA_PRESETS),
+                                choices=DELTA_PRESETS)
+    direct_radius: float = param(
+        0.015, "m per rad of joint: the capstan radius of a direct linkage", positive)
+    joint_limit: float = param(
+        5.0, "rad, each joint's travel either side of its calibrated zero (direct)", positive)
+    joint_ids: list = param([0, 1, 2], "CAN node id of each joint's controller", kind="joints")
+    joint_signs: list = param(
+        [1, 1, 1], "direction of each motor: +1, or -1 when a positive motor turn is a negative "
+        "joint turn", kind="joints")
+    gear_ratio: float = param(1.0, "motor turns per joint turn", positive)
+    torque_constant: float = param(
+        0.083, "N m/A of each motor (ODrive's 8.27 / KV)", positive)
+    motor_torque_limit: float = param(
+        0.18, "N m at the motor shaft: the torque each motor may give", positive)
+    velocity_limit: float = param(20.0, "motor turns/s, the controllers' velocity limit",
+                                  positive)
+    encoder_cpr: int = param(16384, "encoder counts per motor turn", at_least(1))
+    joint_damping: float = param(
+        0.001125, "N m s/rad at each joint: its viscous friction (measure yours; the derived "
+        "physical damping and the simulated joints use it)", non_negative)
+    rotor_inertia: float = param(
+        1.0e-5, "kg m^2 of each rotor at the motor (the simulated joints, the derived damping)",
+        positive)
+    calibration: str = param(
+        "", "the joint offsets file (JSON {\"offsets_rad\": [3 numbers]}); empty: zero offsets")
+    joint_rearm_s: float = param(
+        0.5, "s, interval between attempts to re-arm a joint that is idle or in error",
+        positive)
+    odrive_firmware: str = param('0.6', 'the ODrive firmware: "0.6" (0.6.x) | "0.5" (0.5.x)',
+                                 choices=ODRIVE_FIRMWARES)
+    odrive_heartbeat_ms: float = param(
+        8.0, "ms, the axes' heartbeat period (ODrive's heartbeat_msg_rate_ms / "
+        "heartbeat_rate_ms): a motor error is seen within it", positive)
+    odrive_encoder_ms: float = param(
+        1.0, "ms, the axes' cyclic Get_Encoder_Estimates period (encoder_msg_rate_ms / "
+        "encoder_rate_ms; one loop tick); 0 = ask by RTR every tick", non_negative)
+    odrive_torque_ms: float = param(
+        50.0, "ms, the axes' cyclic torque report (0.6 Get_Torques, 0.5 Get_Iq); 0 = none",
+        non_negative)
+    odrive_pos_gain: float = param(20.0, "(turns/s)/turn, the axes' position gain (admittance)",
+                                   positive)
+    odrive_vel_gain: float = param(0.05, "N m/(turns/s), the axes' velocity gain (admittance)",
+                                   positive)
+
+    def __post_init__(self) -> None:
+        ids = self.joint_ids
+        if any(float(i) != int(i) or i < 0 for i in ids) or len(set(ids)) != len(ids):
+            raise ParamError("joint_ids", f"must be distinct whole numbers >= 0, got {ids}")
+        if any(s not in (1.0, -1.0) for s in self.joint_signs):
+            raise ParamError("joint_signs", f"must each be 1 or -1, got {self.joint_signs}")
+
+    @property
+    def joint_protocol(self) -> bool:
+        """True when the device is joint controllers and a linkage (not our protocol)."""
+        return self.protocol != "ours"
 
     @property
     def spec(self) -> DeviceSpec:
-        """The device spec: the preset with the overrides applied."""
-        base = PRESETS[self.preset]
+        """The device spec: the preset, or for joint controllers the one derived from them
+        and the linkage, with the overrides applied."""
+        if self.joint_protocol:
+            from firmware_iface.joint_config import derived_spec
+
+            base = derived_spec(self)
+        else:
+            base = PRESETS[self.preset]
         return DeviceSpec(
             kind=self.kind or base.kind,
             workspace_radius_m=self.workspace_radius or base.workspace_radius_m,

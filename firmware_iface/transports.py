@@ -113,9 +113,17 @@ def device_from_params(
     link_factory: Callable[[], FrameLink] | None = None,
 ) -> Device:
     """The (unopened) device of a ``[device]`` config: node id, watchdog (ms), reconnection
-    interval (s), spec, and a recording when ``record`` is set; ``link_factory`` replaces the
-    transport's (how ``sim_device`` plugs its firmware in)."""
+    interval (s), spec, and a recording when ``record`` is set; joint controllers and a linkage
+    (a :class:`~firmware_iface.joint_device.JointDevice`) with ``protocol`` other than ours;
+    ``link_factory`` replaces the transport's (how ``sim_device`` plugs its firmware in)."""
     factory = link_factory if link_factory is not None else _default_link_factory(params, clock)
+    if params.joint_protocol:
+        if params.record:
+            raise ValueError(f'[device] record is not supported with protocol = '
+                             f'"{params.protocol}" yet (our protocol only)')
+        from firmware_iface.joint_config import joint_device_from_params
+
+        return joint_device_from_params(params, factory, clock)
     watchdog_s = params.master_watchdog_ms / 1000.0
     if params.record:
         return RecordingDevice(factory, params.spec, params.record, node_id=params.node_id,

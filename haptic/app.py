@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 
 from firmware_iface.lines import LineWriter
+from firmware_iface.params import DeviceParams
 from haptic.config import Config
 from haptic.devices import SIM_MASTER_WATCHDOG_MS
 from haptic.link.router import loopback_bytes, router_process
@@ -78,6 +79,19 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         return summary
 
 
+def simulated_link(cfg: Config, port: str) -> DeviceParams:
+    """``[device]`` reaching the simulated joystick of ``haptic sim`` at ``port``: our serial
+    protocol, or python-can's slcan at the configured bitrate for joint controllers; the
+    master watchdog at least ``SIM_MASTER_WATCHDOG_MS`` (the two processes share a machine)."""
+    watchdog = max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS)
+    if cfg.device.joint_protocol:
+        return dataclasses.replace(cfg.device_params, transport="can", interface="slcan",
+                                   channel=port, can_options={"sleep_after_open": 0},
+                                   master_watchdog_ms=watchdog)
+    return dataclasses.replace(cfg.device_params, transport="serial", url=port, baud=1_000_000,
+                               master_watchdog_ms=watchdog)
+
+
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
             record: str | None = None, serve_console: bool = False, vehicle: str = "sim",
             sitl: str | None = None, fleet: int | None = None,
@@ -96,8 +110,10 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
     vehicle_s = None if duration is None else duration + VEHICLE_GRACE_S
+    joints = cfg.device.joint_protocol
     with contextlib.ExitStack() as stack:
-        port, steer = stack.enter_context(joystick_process(files, link_path, steer=serve_console))
+        port, steer = stack.enter_context(joystick_process(
+            files, link_path, steer=serve_console, transport="slcan" if joints else "serial"))
         if fleet is None:
             finish = stack.enter_context(
                 simulated_vehicle(files, vehicle, endpoint, vehicle_s, sitl))
@@ -120,10 +136,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
                     "loopback_bytes": after - before, "over_s": over_s,
                     "loopback_bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
                 return {"vehicles": finish_fleet(), "router": traffic} | master
-        device = dataclasses.replace(
-            cfg.device_params, transport="serial", url=port, baud=1_000_000,
-            master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
-        )
+        device = simulated_link(cfg, port)
         return run_master(dataclasses.replace(cfg, device=device, link=link), duration, live,
                           connect=endpoint, record=record, serve_console=serve_console,
                           steer=steer, finish=with_vehicle, script=script, live_view=live_view)

@@ -83,8 +83,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_or_defaults(path: str | None) -> Config:
-    return load(path) if path else defaults()
+def _load_or_defaults(paths: list[str] | None) -> Config:
+    return load_all(list(paths)) if paths else defaults()
 
 
 def checked(cfg: Config) -> Config:
@@ -516,7 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("device", help="monitor the configured joystick, or emulate one")
     d.add_argument("action", choices=("monitor", "emulate"))
-    d.add_argument("--config", help="config TOML file (default: the defaults)")
+    d.add_argument("--config", action="append",
+                   help="config TOML file (repeatable; default: the defaults)")
     d.add_argument("--seconds", type=float, help="monitor: stop after this long")
     d.add_argument("--json", action="store_true", help="monitor: print the stats as JSON")
     d.add_argument("--transport", choices=("serial", "slcan"), default="serial",

@@ -91,10 +91,10 @@ class Config:
 
     @property
     def device_params(self) -> DeviceParams:
-        """``[device]`` as used: a simulated joystick is a dual one (either rendering mode,
-        switchable from the console) unless ``[device] kind`` says otherwise."""
+        """``[device]`` as used: a simulated joystick of our protocol is a dual one (either
+        rendering mode, switchable from the console) unless ``[device] kind`` says otherwise."""
         d = self.device
-        if d.transport == "sim" and not d.kind:
+        if d.transport == "sim" and not d.kind and not d.joint_protocol:
             return dataclasses.replace(d, kind="dual")
         return d
 

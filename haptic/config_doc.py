@@ -24,6 +24,7 @@ _KIND_NAMES = {
     "bool": "true or false",
     "str": "string",
     "vector": "list of `dims` numbers",
+    "joints": "list of 3 numbers, one per joint",
     "rows": "list of rows [t, then `dims` numbers], t not decreasing",
     "strings": "list of strings",
     "endpoints": "string of comma-separated endpoints, or a list of strings",

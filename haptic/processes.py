@@ -95,12 +95,13 @@ def console_fds() -> tuple[int, int]:
 
 
 @contextlib.contextmanager
-def joystick_process(files: list[str], link_path: str,
-                     steer: bool = False) -> Iterator[tuple[str, LineWriter | None]]:
-    """``haptic device emulate`` (serial protocol on a pseudo-terminal) as a child process with
-    the scenario's scripted hand, or with ``steer`` a hand steered through the yielded writer
-    (its stdin); yields the port's path and that writer, always ends and reaps the process."""
-    args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", "serial",
+def joystick_process(files: list[str], link_path: str, steer: bool = False,
+                     transport: str = "serial") -> Iterator[tuple[str, LineWriter | None]]:
+    """``haptic device emulate`` (``transport``: our serial protocol, or an slcan adapter on
+    the simulated CAN bus, on a pseudo-terminal) as a child process with the scenario's
+    scripted hand, or with ``steer`` a hand steered through the yielded writer (its stdin);
+    yields the port's path and that writer, always ends and reaps the process."""
+    args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", transport,
             "--link", link_path, *(["--steer"] if steer else [])]
     for f in files:
         args += ["--config", f]

@@ -1,7 +1,9 @@
 """Running the simulated joystick: lockstep, in a thread on a virtual bus, or as its own process
 behind a pseudo-terminal (``haptic device emulate``).
 
-:class:`FirmwareHost` couples a :class:`~sim_device.joystick.JoystickFirmware` to an
+:class:`FirmwareHost` couples a firmware (:func:`make_firmware`: our joystick's
+:class:`~sim_device.joystick.JoystickFirmware` or the ODrive axes of
+:mod:`sim_device.odrive_double`) to an
 :class:`~sim_device.endpoints.Endpoint` and plays the disconnect fault; :class:`LockstepJoystick`
 is one on a python-can virtual bus that a test steps by hand (deterministic);
 :class:`VirtualJoystick` runs one in a thread in real time; :func:`run_emulator` serves the
@@ -10,9 +12,11 @@ serial protocol or an slcan adapter on a pty, printing the port's path on its fi
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from typing import Protocol
 
 from firmware_iface.device import Device
 from firmware_iface.lines import LineReader
@@ -25,6 +29,7 @@ from firmware_iface.realtime import (
     realtime_permitted,
     run_fixed_rate,
 )
+from firmware_iface.transports import device_from_params
 from sim_device.endpoints import (
     Endpoint,
     MemoryEndpoint,
@@ -41,6 +46,40 @@ from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
 TRANSPORTS = ("serial", "slcan")
 DEFAULT_SPIN_S = 0.0002
+Frame = tuple[int, bytes]
+
+
+class Firmware(Protocol):
+    """A simulated device's firmware on its own clock: our joystick's, or the ODrive axes'."""
+
+    @property
+    def time_s(self) -> float:
+        """s since boot."""
+        ...
+
+    def step(self, dt_s: float, rx_frames: Iterable[Frame] = ()) -> list[Frame]:
+        """Advance ``dt_s`` with the frames received; the frames to send."""
+        ...
+
+    def note_bad_frames(self, count: int = 1) -> None:
+        """Count frames the transport rejected."""
+        ...
+
+
+def make_firmware(device: DeviceParams | None = None, joystick: JoystickParams | None = None,
+                  hand: HandModel | None = None,
+                  faults: FaultParams | None = None) -> Firmware:
+    """The simulated firmware of ``[device] protocol``: our joystick, or three ODrive axes over
+    the joint mechanics (``sim_device.odrive_double``); ValueError for one not simulated."""
+    device = device or DeviceParams()
+    if device.protocol == "odrive":
+        from sim_device.odrive_double import ODriveDouble
+
+        return ODriveDouble(device, joystick, hand, faults)
+    if device.protocol != "ours":
+        raise ValueError(f'[device] protocol = "{device.protocol}" has no simulated device in '
+                         "this build")
+    return JoystickFirmware(device, joystick, hand, faults)
 
 
 class FirmwareHost:
@@ -48,7 +87,7 @@ class FirmwareHost:
     firmware and puts its frames out, and closes / reopens the endpoint on the disconnect
     fault."""
 
-    def __init__(self, firmware: JoystickFirmware, endpoint: Endpoint,
+    def __init__(self, firmware: Firmware, endpoint: Endpoint,
                  faults: FaultParams | None = None) -> None:
         self.firmware = firmware
         self.endpoint = endpoint
@@ -112,7 +151,7 @@ class LockstepJoystick(FirmwareHost):
         joystick: JoystickParams | None = None,
         wire: str = "memory",
     ) -> None:
-        firmware = JoystickFirmware(device, joystick, hand, faults)
+        firmware = make_firmware(device, joystick, hand, faults)
         if wire not in WIRES:
             raise ValueError(f"wire must be one of {', '.join(WIRES)}, got {wire!r}")
         endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"
@@ -128,8 +167,8 @@ def lockstep_rig(channel: str, device: DeviceParams, clock: Callable[[], float],
     deterministic rig of the loop's tests and benchmarks (4 ms master watchdog)."""
     joystick = LockstepJoystick(channel, device, faults, hand)
     joystick.open()
-    master = Device(lambda: MemoryLink(channel), device.spec, device.node_id,
-                    master_watchdog_s=0.004, clock=clock)
+    master = device_from_params(dataclasses.replace(device, master_watchdog_ms=4.0, record=""),
+                                clock, lambda: MemoryLink(channel))
     master.open()
     return joystick, master
 
@@ -238,6 +277,9 @@ def run_emulator(
     """
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+    if device.joint_protocol and transport != "slcan":
+        raise ValueError(f'the simulated {device.protocol} joints speak CAN: serve them with '
+                         "--transport slcan")
     faults = faults or FaultParams()
     stop = stop_event or threading.Event()
     idle = None
@@ -252,7 +294,7 @@ def run_emulator(
         SerialPtyEndpoint(port, faults) if transport == "serial"
         else SlcanPtyEndpoint(port, faults, device.bitrate)
     )
-    host = FirmwareHost(JoystickFirmware(device, joystick, hand, faults), endpoint, faults)
+    host = FirmwareHost(make_firmware(device, joystick, hand, faults), endpoint, faults)
     try:
         with stopped_by_signals(stop.set):
             host.open()

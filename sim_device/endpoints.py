@@ -3,6 +3,9 @@
 - :class:`MemoryEndpoint`: an in-process memory wire (no copies): the simulated joystick in
   the master's own process, the loop's tests and benchmarks.
 - :class:`VirtualCanEndpoint`: a python-can ``virtual`` bus in this process.
+
+A remote (RTR) frame reaches the firmware with :data:`~firmware_iface.device.REMOTE` as its
+payload (the ODrive double answers it).
 - :class:`PtyPort`: a pseudo-terminal in raw mode behind a stable symlink; on a simulated
   disconnect the master side closes (the reader gets EIO) and the symlink goes away, and on
   reconnect a new pty is made and the symlink re-pointed atomically.
@@ -30,6 +33,7 @@ from pathlib import Path
 import can
 
 from firmware_iface import memory_link
+from firmware_iface.device import REMOTE
 from firmware_iface.serial_protocol import MAX_BUFFER, Deframer, encode_frame
 from sim_device.faults import WireFaults, flip_bit, garble_slcan_line, truncate_frame
 from sim_device.params import FaultParams
@@ -132,7 +136,9 @@ class VirtualCanEndpoint(_ChannelEndpoint):
             return []
         frames = []
         while (msg := bus.recv(0.0)) is not None:
-            if not msg.is_remote_frame and not msg.is_error_frame:
+            if msg.is_remote_frame:
+                frames.append((msg.arbitration_id, REMOTE))
+            elif not msg.is_error_frame:
                 frames.append((msg.arbitration_id, bytes(msg.data)))
         return self.rx_faults.apply(now_s, frames)
 
@@ -427,8 +433,8 @@ class SlcanPtyEndpoint(_PtyEndpoint):
             frame = parse_slcan_line(line)
             if frame is None:
                 self._bad += 1
-            elif frame[1] is not None:
-                frames.append((frame[0], frame[1]))
+            else:
+                frames.append((frame[0], REMOTE if frame[1] is None else frame[1]))
         return frames
 
     def _command(self, line: bytes) -> bytes:

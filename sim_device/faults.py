@@ -99,6 +99,22 @@ class FaultSchedule:
         """True once the sensor readings have frozen."""
         return 0.0 <= self.params.stuck_sensor_at <= t_s + _EPS_S
 
+    def motor_error(self, t_s: float) -> bool:
+        """True once the motor error is due (it latches in the axis until cleared)."""
+        return 0.0 <= self.params.motor_error_at <= t_s + _EPS_S
+
+    def encoder_failed(self, t_s: float) -> bool:
+        """True while the encoder is failed."""
+        return _window(self.params.encoder_error_at, self.params.encoder_error_s, t_s)
+
+    def heartbeat_stopped(self, t_s: float) -> bool:
+        """True while the heartbeats stay away."""
+        return _window(self.params.heartbeat_stop_at, self.params.heartbeat_stop_s, t_s)
+
+    def bus_off(self, t_s: float) -> bool:
+        """True while the bus is off."""
+        return _window(self.params.bus_off_at, self.params.bus_off_s, t_s)
+
 
 def flip_bit(wire: bytes, rng: np.random.Generator) -> bytes:
     """A serial frame (COBS bytes and their 0x00 delimiter) with one bit flipped before the

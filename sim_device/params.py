@@ -130,6 +130,21 @@ class FaultParams:
         -1.0, "s, the sensor readings freeze from this time on (< 0 never)"
     )
     seed: int = param(0, "seed of the drop and corrupt draws", at_least(0))
+    motor_error_at: float = param(
+        -1.0, "s, the simulated ODrive axis 0 reports a motor error (DRV fault) at this time and "
+        "disarms; Clear_Errors clears it (< 0 never)")
+    encoder_error_at: float = param(
+        -1.0, "s, the simulated ODrive axis 1's encoder fails at this time (< 0 never)")
+    encoder_error_s: float = param(
+        0.3, "s, how long the encoder stays failed (Clear_Errors clears the error after)",
+        non_negative)
+    heartbeat_stop_at: float = param(
+        -1.0, "s, the simulated ODrive axis 2 stops sending heartbeats (< 0 never)")
+    heartbeat_stop_s: float = param(0.3, "s, how long its heartbeats stay away", non_negative)
+    bus_off_at: float = param(
+        -1.0, "s, the simulated ODrives' CAN bus goes bus-off at this time: nothing passes "
+        "either way (< 0 never)")
+    bus_off_s: float = param(0.3, "s, how long the bus stays off", non_negative)
 
 
 @dataclasses.dataclass(frozen=True)

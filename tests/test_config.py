@@ -39,6 +39,7 @@ WRONG_TYPE: dict[str, list[Any]] = {
     "str": [1, True, ["a"]],
     "bool": ["yes", 1],
     "vector": ["x", 1.0, [1.0, "a"]],
+    "joints": ["x", 1.0, [1.0, "a", 2.0], [1.0, 2.0]],
     "rows": ["x", [], [1.0, 2.0], [[0.0, "a", 1.0]]],
     "strings": [1, "a", [1]],
     "endpoints": [1, True, [1], ["tcp/127.0.0.1:7447", 2], {"a": "b"}],
