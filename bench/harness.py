@@ -25,6 +25,7 @@ from bench import (
     device_bench,
     fleet_bench,
     guard_bench,
+    joint_bench,
     link_bench,
     loop_bench,
     micro,
@@ -119,6 +120,7 @@ register("boundary_us", micro.boundary_us, _boundary_line)
 register("projection_us", micro.projection_us, _projection_line, needs=("quadprog",))
 register("safety", safety.safety, _safety_line)
 register("can", device_bench.can_benchmark, device_bench.can_line)
+register("device", joint_bench.device_benchmark, joint_bench.device_line)
 register("tick_us", loop_bench.tick_us_benchmark, loop_bench.tick_line)
 register("loop", loop_bench.loop_benchmark, loop_bench.loop_line)
 register("link", link_bench.link_benchmark, link_bench.link_line)

@@ -26,13 +26,14 @@ full. What python-can's interfaces do with that, and what this module does about
     adapter, about 2 ms per frame on a real 115200-baud UART.
   * python-can 4.6 reads the port a byte at a time (a read and a select per byte, about 0.8
     of a core at the joystick's 2000 frames/s on the development machine); the link uses
-    :class:`BulkSlcanBus`, the same bus reading what is waiting in one call (0.15 of a core).
-  * python-can's parser raises ``ValueError`` on a garbled line (bad hex, short line): counted
-    in ``bad_frames``, and reading goes on. A non-UTF-8 byte raises ``CanOperationError``; the
-    bulk reader has already taken that line off its buffer, so the next line reads normally
-    (python-can's own reader keeps the byte, and the link then clears its buffer).
-  * acknowledgements (``\\r``, ``z\\r``) make ``recv`` return None with more frames waiting: the
-    link keeps reading while the port has bytes waiting.
+    :class:`BulkSlcanBus`, the same bus reading what is waiting in one call (0.15 of a core),
+    and takes standard data frames off its buffer itself (:meth:`BulkSlcanBus.standard_frames`:
+    no ``can.Message`` per frame; three ODrive axes send 3400 frames/s).
+  * a garbled line (bad hex, a short line, a non-ASCII byte) is counted in ``bad_frames``
+    and reading goes on at the next line; acknowledgements (``\\r``, ``z\\r``) are skipped.
+    (Other serial interfaces of python-can go through ``recv``: its parser raises
+    ``ValueError`` or ``CanOperationError`` on a garbled line, counted the same way, the
+    parser's buffer cleared.)
 
 Frames of the wrong length are passed up (the :class:`Device` counts them bad); error frames,
 remote frames and extended ids are not part of the protocol: dropped and counted here. An error
@@ -149,6 +150,47 @@ class BulkSlcanBus(slcanBus):
                 elif deadline.expired():
                     return None
 
+    def standard_frames(self, limit: int) -> tuple[list[tuple[int, bytes]], int]:
+        """Up to ``limit`` standard data frames waiting (``tIIIL<hex>`` lines), parsed here,
+        and how many lines were rejected: garbled ones, and the frames a :class:`CanLink`
+        does not carry (remote, extended, FD); acknowledgements are skipped. Raises what the
+        port raises."""
+        frames: list[tuple[int, bytes]] = []
+        rejected = 0
+        while self._queue.qsize() and len(frames) < limit:  # lines kept by a command reply
+            rejected += self._take_line(self._queue.get_nowait().encode(), frames)
+        port = self.serialPortOrig
+        waiting = port.in_waiting
+        if waiting:
+            self._buffer.extend(port.read(waiting))
+        buf = self._buffer
+        while len(frames) < limit:
+            ends = [i for i in (buf.find(self._OK), buf.find(self._ERROR)) if i >= 0]
+            if not ends:
+                if len(buf) > MAX_SLCAN_LINE:
+                    buf.clear()
+                    rejected += 1
+                break
+            end = min(ends)
+            raw = bytes(buf[:end])
+            del buf[: end + 1]
+            rejected += self._take_line(raw, frames)
+        return frames, rejected
+
+    @staticmethod
+    def _take_line(raw: bytes, frames: list[tuple[int, bytes]]) -> int:
+        """Append the frame of one slcan line (without its terminator) to ``frames``; 1 when
+        the line is rejected, else 0."""
+        kind = raw[:1]
+        if kind == b"t":
+            try:
+                n = int(raw[4:5])
+                frames.append((int(raw[1:4], 16), bytes.fromhex(raw[5 : 5 + 2 * n].decode())))
+            except ValueError:
+                return 1
+            return 0
+        return 1 if kind and kind in b"TxrRdDbB" else 0
+
     def _next_line(self) -> str | None:
         """The first complete line taken off the buffer; raises ``ValueError`` for an overlong
         one (dropped) and ``UnicodeDecodeError`` for a non-UTF-8 one (also taken off)."""
@@ -228,7 +270,14 @@ class CanLink(FrameLink):
         bus = self.bus
         if bus is None:
             raise LinkLost(f"{self.interface} {self.channel} is not open")
-        frames: list[tuple[int, bytes]] = []
+        if isinstance(bus, BulkSlcanBus):
+            try:
+                frames, rejected = bus.standard_frames(self.max_frames_per_read)
+            except Exception as exc:
+                raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc
+            self.bad_frames += rejected
+            return frames
+        frames = []
         for _ in range(self.max_frames_per_read):
             try:
                 msg = bus.recv(timeout=0.0)

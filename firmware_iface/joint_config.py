@@ -196,4 +196,5 @@ def joint_device_from_params(
                        linkage_from_params(params), joint_map_from_params(params),
                        params.motor_torque_limit,
                        master_watchdog_s=params.master_watchdog_ms / 1000.0,
-                       reconnect_s=params.reconnect_s, clock=clock, on_frame=on_frame)
+                       reconnect_s=params.reconnect_s, clock=clock, on_frame=on_frame,
+                       bitrate=params.bitrate)

@@ -60,7 +60,8 @@ class JointHealth(DeviceHealth):
 
 class JointDevice(Device):
     """A device of ``bus``'s joints through ``linkage`` (``joint_map`` between motor and
-    joint), with an optional force sensor; ``motor_torque_limit_nm`` caps each motor."""
+    joint), with an optional force sensor; ``motor_torque_limit_nm`` caps each motor;
+    ``bitrate`` (bit/s) is the bus's, for the monitor."""
 
     def __init__(
         self,
@@ -75,8 +76,11 @@ class JointDevice(Device):
         reconnect_s: float = 0.2,
         clock: Callable[[], float] = time.monotonic,
         on_frame: Callable[[int, bytes, bool], None] | None = None,
+        bitrate: int | None = None,
     ) -> None:
         super().__init__(link_factory, spec, 0, master_watchdog_s, reconnect_s, clock, on_frame)
+        self.bitrate = bitrate
+        """bit/s of the CAN bus (for the monitor's load; None when unknown)."""
         self.health: JointHealth = JointHealth()
         self.bus = bus
         self.linkage = linkage
@@ -222,7 +226,7 @@ class JointDevice(Device):
 
     def _capped(self, torque_nm: np.ndarray) -> np.ndarray:
         """``torque_nm`` scaled down together so that no motor passes its limit."""
-        peak = float(np.max(np.abs(torque_nm)))
+        peak = max(abs(float(t)) for t in torque_nm)
         limit = self.motor_torque_limit_nm
         return torque_nm * (limit / peak) if peak > limit else torque_nm
 

@@ -29,7 +29,9 @@ What differs between the two firmwares, as far as this master uses them:
   of 0.001), Set_Input_Torque (0x0E, Nm), Set_Limits (0x0F), Get_Iq (0x14), Set_Pos_Gain
   (0x1A), Set_Vel_Gains (0x1B), the axis states and the control and input modes.
 
-Any Get_ message can also be asked for by a remote (RTR) frame with its id.
+Any Get_ message can also be asked for by a remote (RTR) frame with its id. Estop (0x02) is in
+0.6's header; the 0.5 firmware has it too (``can_simple.hpp``) but its DBC does not, and this
+master does not send it.
 """
 
 from __future__ import annotations
@@ -210,11 +212,11 @@ _COMMON = (
             ("Bus_Voltage", "Bus_Current")),
     _layout("Set_Pos_Gain", Cmd.SET_POS_GAIN, "<f4x", ("Pos_Gain",)),
     _layout("Set_Vel_Gains", Cmd.SET_VEL_GAINS, "<ff", ("Vel_Gain", "Vel_Integrator_Gain")),
-    _layout("Estop", Cmd.ESTOP, "<", ()),
 )
 LAYOUTS: dict[str, dict[int, Layout]] = {
     "0.6": {lay.cmd: lay for lay in (
         *_COMMON,
+        _layout("Estop", Cmd.ESTOP, "<", ()),
         _layout("Heartbeat", Cmd.HEARTBEAT, "<IBBBx",
                 ("Axis_Error", "Axis_State", "Procedure_Result", "Trajectory_Done_Flag")),
         _layout("Get_Error", Cmd.GET_ERROR, "<II", ("Active_Errors", "Disarm_Reason")),

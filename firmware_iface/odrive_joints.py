@@ -28,6 +28,9 @@ from firmware_iface.joints import Frame, JointBus, JointFaults, JointMode, Joint
 from firmware_iface.odrive import AxisState, Cmd, ControlMode, InputMode
 
 TWO_PI = 2.0 * math.pi
+HEARTBEAT_TIMEOUT_MIN_S = 0.015
+"""A heartbeat is lost after three periods, never sooner than this (a USB adapter and a busy
+host batch frames by a few ms)."""
 _ENC, _HB, _TORQUES, _IQ = (int(Cmd.GET_ENCODER_ESTIMATES), int(Cmd.HEARTBEAT),
                             int(Cmd.GET_TORQUES), int(Cmd.GET_IQ))
 _CONTROL = {JointMode.TORQUE: ControlMode.TORQUE_CONTROL,
@@ -65,7 +68,7 @@ class ODriveBus(JointBus):
         self.current_limit_a = torque_limit_nm / torque_constant_nm_per_a
         self.velocity_limit = velocity_limit_turns_s
         self.pos_gain, self.vel_gain = pos_gain, vel_gain
-        self.heartbeat_timeout_s = max(4.0 * heartbeat_s, 0.02)
+        self.heartbeat_timeout_s = max(3.0 * heartbeat_s, HEARTBEAT_TIMEOUT_MIN_S)
         self.encoder_cyclic = encoder_cyclic
         self.rearm_s = rearm_s
         self._watchdog_bit = odrive.WATCHDOG_ERROR[firmware]
@@ -75,7 +78,7 @@ class ODriveBus(JointBus):
         self.readings = JointReadings(self.count)
         self.faults = JointFaults()
         self.counts = {"heartbeats": 0, "estimates": 0, "arms": 0, "errors": 0,
-                       "heartbeat_losses": 0}
+                       "axis_watchdog_trips": 0, "heartbeat_losses": 0}
         self._init_axes()
 
     def _received_cmds(self) -> tuple[int, ...]:
@@ -137,7 +140,10 @@ class ODriveBus(JointBus):
         f = self.faults
         if hb.faulted and (before is None or not before.faulted):
             self.counts["errors"] += 1
-        f.watchdog = f.watchdog | bit if hb.axis_error & self._watchdog_bit else f.watchdog & ~bit
+        tripped = bool(hb.axis_error & self._watchdog_bit)
+        if tripped and not f.watchdog & bit:
+            self.counts["axis_watchdog_trips"] += 1
+        f.watchdog = f.watchdog | bit if tripped else f.watchdog & ~bit
         armed = hb.axis_state == AxisState.CLOSED_LOOP_CONTROL and not hb.faulted
         f.armed = f.armed | bit if armed else f.armed & ~bit
         self._refresh_faults()
@@ -186,6 +192,8 @@ class ODriveBus(JointBus):
     def _clearing(self, now_s: float) -> list[Frame]:
         """Clear_Errors for each axis reporting an error, every ``rearm_s``."""
         frames: list[Frame] = []
+        if not self.faults.faulted & ~self._lost:
+            return frames
         for i, hb in enumerate(self.heartbeats):
             if hb is not None and hb.faulted and now_s - self._clear_s[i] >= self.rearm_s:
                 self._clear_s[i] = now_s

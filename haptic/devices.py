@@ -14,6 +14,8 @@ from collections.abc import Callable, Iterator
 from firmware_iface import memory_link
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
+from firmware_iface.joint_config import bus_budget, can_frame_bits
+from firmware_iface.joint_device import JointDevice
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.realtime import run_fixed_rate
 from firmware_iface.transports import device_from_params
@@ -99,31 +101,58 @@ def monitor(cfg: Config, seconds: float | None, live: bool,
         elapsed = time.monotonic() - start
         if live:
             print(file=sys.stderr)
-        return monitor_report(device, elapsed)
+        return monitor_report(device, elapsed, cfg)
 
 
 def status_line(device: Device, elapsed_s: float) -> str:
-    """One line: connection, rate, counters, the handle."""
+    """One line: connection, rate, counters, the handle; for joints also each joint's angle
+    and state, the bus's load and the first fault."""
     h = device.health
     s = device.state
     pos = "-" if s is None else " ".join(f"{v * 1000:+7.2f}" for v in s.position_m)
     force = "-" if s is None else " ".join(f"{v:+6.2f}" for v in s.force_n)
     state = "ok" if device.ok else ("STALE" if h.connected else "DISCONNECTED")
     rate = h.states / elapsed_s if elapsed_s > 0 else 0.0
-    return (f"{state:12s} {rate:7.1f} Hz  ok {h.frames_ok} bad {h.frames_bad} lost {h.lost} "
+    line = (f"{state:12s} {rate:7.1f} Hz  ok {h.frames_ok} bad {h.frames_bad} lost {h.lost} "
             f"faults {h.faults} reconnects {h.reconnects}  pos mm [{pos}]  force N [{force}]")
+    if isinstance(device, JointDevice):
+        joints = " ".join(f"{q:+6.3f}{'*' if device.health.joints_armed >> i & 1 else ' '}"
+                          for i, q in enumerate(device.joint_rad))
+        bus = bus_measured(device, elapsed_s)
+        line += (f"  joints rad [{joints}]  bus {bus['load']:.0%}"
+                 f"{'  ' + h.fault_reason if h.fault_reason else ''}")
+    return line
 
 
-def monitor_report(device: Device, elapsed_s: float) -> dict:
+def bus_measured(device: JointDevice, elapsed_s: float) -> dict:
+    """The frames a joint device's bus carried (received and sent) per second, and the load
+    they make at worst-case bit stuffing of the configured bitrate."""
+    h = device.health
+    per_s = (h.frames_ok + h.frames_bad + h.frames_sent) / elapsed_s if elapsed_s > 0 else 0.0
+    bitrate = getattr(device, "bitrate", None) or 1_000_000
+    return {"frames_per_s": per_s, "load": per_s * can_frame_bits(8) / bitrate,
+            "bitrate": bitrate}
+
+
+def monitor_report(device: Device, elapsed_s: float, cfg: Config | None = None) -> dict:
     """``haptic device monitor --json``: rate_hz, frames_ok, frames_bad, faults, reconnects,
-    last_state, and the other counters."""
+    last_state, and the other counters; for joints also ``joints`` (each joint's controller),
+    ``joint_rad``, ``bus`` (measured frames/s and load, the budget's load at the loop rate)
+    and ``sensor``."""
     h = device.health
     s = device.state
     last = None if s is None else {
         "position_m": list(s.position_m), "force_n": list(s.force_n), "buttons": s.buttons,
         "status": s.status, "counter": s.counter,
     }
-    return {
+    extra: dict = {}
+    if isinstance(device, JointDevice):
+        extra = device.report() | {"health": h.as_dict()}
+        extra["bus"] = bus_measured(device, elapsed_s)
+        if cfg is not None:
+            budget = bus_budget(cfg.device_params, cfg.haptic.rate_hz)
+            extra["bus"] |= {"budget_load": budget.load, "max_rate_hz": budget.max_rate_hz}
+    return extra | {
         "rate_hz": h.states / elapsed_s if elapsed_s > 0 else 0.0,
         "frames_ok": h.frames_ok,
         "frames_bad": h.frames_bad,
