@@ -109,7 +109,7 @@ def _flying(rows: list) -> bool:
     return state is LoopState.OK and speed > 0.1
 
 
-def _first(rows: list, start_s: float, ticks: int, what: str, cond) -> int:  # noqa: ANN001
+def _first(rows: list, start_s: float, ticks: int, what: str, cond) -> int:
     """The tick (from ``start_s``) at which ``cond(row)`` first holds; fails beyond ``ticks``."""
     for k, row in enumerate(r for r in rows if r[0] > start_s - 1e-9):
         if cond(row):

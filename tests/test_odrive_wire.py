@@ -35,7 +35,7 @@ _CHANNELS = itertools.count()
 F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 
 
-def _vendor_message(firmware: str, node: int, name: str):  # noqa: ANN202 (cantools Message)
+def _vendor_message(firmware: str, node: int, name: str):
     return database(firmware).get_message_by_name(f"Axis{node}_{name}")
 
 
