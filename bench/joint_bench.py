@@ -32,6 +32,7 @@ import numpy as np
 from bench.timing import FULL, QUICK, TINY, percentiles_us, quiet_gc, size, time_calls_ns
 from firmware_iface.can_link import CanLink
 from firmware_iface.can_protocol import Mode
+from firmware_iface.device import Device
 from firmware_iface.joint_config import bus_budget, linkage_from_params
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
@@ -77,6 +78,7 @@ def _lockstep_tick_us(protocol: str, wire: str, ticks: int) -> dict:
                 device.poll(clock[0])
                 device.send(Mode.FORCE if device.ok else Mode.IDLE, FORCE_N)
                 samples[k] = perf() - t0
+        ok = device.ok
     finally:
         device.close()
         joystick.close()
@@ -86,7 +88,7 @@ def _lockstep_tick_us(protocol: str, wire: str, ticks: int) -> dict:
     mean_s = float(np.mean(samples)) / 1e9
     return percentiles_us(samples, (50, 99)) | {
         "frames_per_tick": per_tick, "frames_per_s_capacity": per_tick / mean_s,
-        "ok_at_end": device.ok, "frames_bad": h.frames_bad}
+        "ok_at_end": ok, "frames_bad": h.frames_bad}
 
 
 @contextlib.contextmanager
@@ -133,7 +135,7 @@ def _slcan_realtime(seconds: float) -> dict:
                 device.close()
 
 
-def _paced(device, seconds: float) -> dict:
+def _paced(device: Device, seconds: float) -> dict:
     """Poll and command ``device`` at 1 kHz for ``seconds``: tick cost and frames/s."""
     period = 1.0 / RATE_HZ
     samples: list[int] = []

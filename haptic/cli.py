@@ -12,7 +12,7 @@ from pathlib import Path
 
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
-from haptic.limits import check_limits, device_warnings
+from haptic.limits import check_limits, derived_summary, device_errors, device_warnings
 from haptic.live.view import DEFAULT_LISTEN
 from haptic.output import CsvWriter
 from haptic.vehicle import MAX_FLEET, VEHICLES
@@ -90,11 +90,16 @@ def _load_or_defaults(paths: list[str] | None) -> Config:
 def checked(cfg: Config) -> Config:
     """The config if the device can render it (errors refuse it, warnings go to stderr):
     ``config check`` and every command that runs a config pass through here."""
-    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
+    try:
+        spec = cfg.device_params.spec
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
+    report = check_limits(cfg.haptic, cfg.ebsm, spec)
     for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
         print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
-    if report.errors:
-        raise UserError(f"{cfg.source}: {report.errors[0]}")
+    errors = (*report.errors, *device_errors(cfg.device, cfg.haptic.rate_hz))
+    if errors:
+        raise UserError(f"{cfg.source}: {errors[0]}")
     return cfg
 
 
@@ -105,6 +110,9 @@ def _cmd_config(args: argparse.Namespace) -> int:
     if not args.file:
         raise UserError("haptic config check: give the file to check")
     cfg = checked(load(args.file))
+    derived = derived_summary(cfg.device_params, cfg.haptic.rate_hz)
+    if derived:
+        print(f"{cfg.source}: {derived}")
     print(f"{cfg.source}: ok")
     return 0
 

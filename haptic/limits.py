@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ebsm.params import EbsmParams
+from firmware_iface.joint_config import bus_budget, bus_problem
 from firmware_iface.params import PRESETS, DeviceParams, DeviceSpec
 from firmware_iface.transports import can_bus_load, serial_budget_warning
 from haptic.params import HapticParams
@@ -98,17 +99,46 @@ def force_limit_n(haptic: HapticParams, spec: DeviceSpec) -> float:
     return min(haptic.max_force, spec.max_force_n) if haptic.max_force > 0 else spec.max_force_n
 
 
+def device_errors(params: DeviceParams, rate_hz: float) -> list[str]:
+    """What refuses the device's link at the loop rate: a CAN bus that cannot carry the
+    joints' frames (SPEC §11)."""
+    error, _ = bus_problem(params, rate_hz)
+    return [error] if error else []
+
+
 def device_warnings(params: DeviceParams, rate_hz: float) -> list[str]:
-    """What the link to the device cannot carry at the loop rate (SPEC §7 budget)."""
+    """What the link to the device carries badly at the loop rate (SPEC §7, §11 budgets)."""
     out = []
     serial = serial_budget_warning(params, rate_hz)
     if serial:
         out.append(serial)
-    if params.transport == "can":
+    _, joints = bus_problem(params, rate_hz)
+    if joints:
+        out.append(joints)
+    if params.transport == "can" and not params.joint_protocol:
         load = can_bus_load(rate_hz, params.bitrate)
         if load > 0.8:
             out.append(f"[device] bitrate = {params.bitrate} puts a {rate_hz:g} Hz loop at "
                        f"{load:.0%} of the CAN bus; use 1 Mbit/s or lower [haptic] rate_hz")
+    return out
+
+
+def derived_summary(params: DeviceParams, rate_hz: float) -> str | None:
+    """What ``haptic config check`` derived for a device of joints and a linkage: the spec
+    (workspace, peak force, rated stiffness and damping) and the bus budget; None for our
+    protocol."""
+    if not params.joint_protocol:
+        return None
+    s = params.spec
+    out = (f"[device] {params.protocol} joints, {params.linkage} linkage: workspace radius "
+           f"{s.workspace_radius_m * 1000:.1f} mm, peak force {s.max_force_n:.3g} N in every "
+           f"direction everywhere in it, rated stiffness {s.max_stiffness_npm:.0f} N/m and "
+           f"damping {s.max_damping_nspm:.3g} N s/m at 1 kHz, physical damping "
+           f"{s.physical_damping_nspm:.3g} N s/m")
+    if params.protocol == "odrive":
+        b = bus_budget(params, rate_hz)
+        out += (f"; CAN bus {b.load:.0%} of {params.bitrate} bit/s at {rate_hz:g} Hz (worst-case "
+                f"stuffing; it carries up to {b.max_rate_hz:.0f} Hz)")
     return out
 
 

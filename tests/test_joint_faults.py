@@ -16,7 +16,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -109,7 +109,8 @@ def _flying(rows: list) -> bool:
     return state is LoopState.OK and speed > 0.1
 
 
-def _first(rows: list, start_s: float, ticks: int, what: str, cond) -> int:
+def _first(rows: list, start_s: float, ticks: int, what: str,
+           cond: Callable[[tuple], bool]) -> int:
     """The tick (from ``start_s``) at which ``cond(row)`` first holds; fails beyond ``ticks``."""
     for k, row in enumerate(r for r in rows if r[0] > start_s - 1e-9):
         if cond(row):

@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 import pytest
+from cantools.database.can import Message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from odrive_vendor import NODES, database, dbc_05, enum_06, hpp_06_layouts
@@ -35,7 +36,7 @@ _CHANNELS = itertools.count()
 F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 
 
-def _vendor_message(firmware: str, node: int, name: str):
+def _vendor_message(firmware: str, node: int, name: str) -> Message:
     return database(firmware).get_message_by_name(f"Axis{node}_{name}")
 
 

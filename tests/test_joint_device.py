@@ -1,0 +1,251 @@
+"""The joint device (issue 28): forces to motor torques by J^T through gear and directions,
+positions to motor angles by the inverse kinematics, the state by the forward kinematics, the
+calibration offsets, RTR polling, the derived spec, the bus budget and ``haptic config check``,
+and the device benchmark's structure."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.harness import run_benchmarks
+from firmware_iface import odrive
+from firmware_iface.can_protocol import Mode
+from firmware_iface.joint_config import bus_budget, bus_problem, can_frame_bits
+from firmware_iface.joints import JointMap, load_offsets
+from firmware_iface.linkage import DirectLinkage, peak_force_n, physical_damping_nspm
+from firmware_iface.odrive import Cmd
+from firmware_iface.params import DeviceParams
+from haptic.cli import main
+from sim_device.emulator import lockstep_rig
+from sim_device.hand import TargetHand
+
+_CHANNELS = itertools.count()
+DT = 1e-3
+
+
+class Run:
+    """A joint device and the ODrive double in lockstep; the frames the master sends."""
+
+    def __init__(self, params: DeviceParams, hand: TargetHand | None = None) -> None:
+        self.now = [0.0]
+        self.double, self.device = lockstep_rig(f"joint-{next(_CHANNELS)}", params,
+                                                lambda: self.now[0], hand=hand)
+        self.sent: list[tuple[int, bytes]] = []
+        self.device._on_frame = lambda i, d, rx: None if rx else self.sent.append((i, d))
+
+    def ticks(self, n: int, mode: Mode, values: tuple[float, float, float]) -> None:
+        for _ in range(n):
+            self.double.tick(DT)
+            self.now[0] += DT
+            self.device.poll(self.now[0])
+            self.device.send(mode if self.device.ok else Mode.IDLE, values)
+
+    def last(self, node: int, cmd: int) -> tuple:
+        data = next(d for i, d in reversed(self.sent) if i == odrive.frame_id(node, cmd))
+        return odrive.decode("0.6", cmd, data)
+
+    def close(self) -> None:
+        self.device.close()
+        self.double.close()
+
+
+def test_joint_map_round_trips_angles_and_torques() -> None:
+    m = JointMap(np.array([1.0, -1.0, 1.0]), 4.0, np.array([0.1, -0.2, 0.0]))
+    motor = np.array([1.0, 2.0, -3.0])
+    assert m.motor_rad(m.joint_rad(motor)) == pytest.approx(motor)
+    assert m.joint_rad(motor) == pytest.approx([0.25 - 0.1, -0.5 + 0.2, -0.75])
+    tau = np.array([0.4, 0.8, -1.2])
+    assert m.joint_torque(m.motor_torque(tau)) == pytest.approx(tau)
+    assert m.motor_torque(tau) == pytest.approx([0.1, -0.2, -0.3])  # gear 4, joint 1 reversed
+
+
+def test_a_force_is_the_motor_torques_of_j_transpose_through_gear_and_directions() -> None:
+    params = DeviceParams(protocol="odrive", gear_ratio=2.0, joint_signs=[1, -1, 1],
+                          direct_radius=0.02, motor_torque_limit=1.0)
+    run = Run(params)
+    try:
+        run.ticks(50, Mode.FORCE, (1.0, 2.0, -0.5))
+        got = [run.last(n, Cmd.SET_INPUT_TORQUE)[0] for n in (0, 1, 2)]
+        # tau_joint = r f = (0.02, 0.04, -0.01) N m; motor = sign tau / gear
+        assert got == pytest.approx([0.01, -0.02, -0.005], rel=1e-6)
+        assert all(a.armed for a in run.double.firmware.axes)
+    finally:
+        run.close()
+
+
+def test_a_force_beyond_a_motors_limit_is_scaled_down_keeping_its_direction() -> None:
+    params = DeviceParams(protocol="odrive", motor_torque_limit=0.06)
+    run = Run(params)
+    try:
+        run.ticks(50, Mode.FORCE, (8.0, 2.0, 0.0))  # 0.12 and 0.03 N m: twice the limit
+        got = [run.last(n, Cmd.SET_INPUT_TORQUE)[0] for n in (0, 1, 2)]
+        assert got == pytest.approx([0.06, 0.015, 0.0], rel=1e-6)
+    finally:
+        run.close()
+
+
+def test_the_state_is_the_forward_kinematics_of_the_encoders_with_the_offsets(
+        tmp_path: Path) -> None:
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps({"offsets_rad": [0.5, 0.0, -0.25]}))
+    params = DeviceParams(protocol="odrive", calibration=str(cal), joint_signs=[1, 1, -1])
+    run = Run(params)
+    try:
+        run.double.firmware.physics.q_rad = np.array([0.5, 1.0, -0.25])  # joint angles
+        run.ticks(3, Mode.IDLE, (0.0, 0.0, 0.0))
+        x = run.device.state.position_m
+        # q_measured = q - offset = (0, 1, 0): x = 15 mm per rad along y only
+        assert x == pytest.approx((0.0, 0.015, 0.0), abs=0.015 * 2 * math.pi / 16384)
+    finally:
+        run.close()
+
+
+def test_a_position_command_goes_through_the_inverse_kinematics_and_the_axes_hold_it() -> None:
+    run = Run(DeviceParams(protocol="odrive"))
+    try:
+        target = (0.02, -0.01, 0.005)
+        run.ticks(400, Mode.POSITION, target)
+        turns = [run.last(n, Cmd.SET_INPUT_POS)[0] for n in (0, 1, 2)]
+        assert turns == pytest.approx([x / 0.015 / (2 * math.pi) for x in target], rel=1e-5)
+        modes = [run.double.firmware.axes[i].control_mode for i in range(3)]
+        assert modes == [odrive.ControlMode.POSITION_CONTROL] * 3
+        assert run.device.state.position_m == pytest.approx(target, abs=2e-4)
+    finally:
+        run.close()
+
+
+def test_encoders_asked_by_rtr_every_tick_give_the_state() -> None:
+    hand = TargetHand([[0.0, 0.01, 0.0, 0.0]])
+    run = Run(DeviceParams(protocol="odrive", odrive_encoder_ms=0.0), hand)
+    try:
+        run.ticks(300, Mode.FORCE, (0.0, 0.0, 0.0))
+        assert run.device.ok and run.device.health.states >= 290
+        assert run.device.state.position_m[0] == pytest.approx(0.01, abs=1e-3)
+        assert run.double.firmware.frames_sent > 0
+    finally:
+        run.close()
+
+
+def test_idle_disarms_the_axes_and_close_leaves_them_idle() -> None:
+    run = Run(DeviceParams(protocol="odrive"))
+    try:
+        run.ticks(30, Mode.FORCE, (0.0, 0.0, 0.0))
+        assert run.double.firmware.engaged
+        run.ticks(5, Mode.IDLE, (0.0, 0.0, 0.0))
+        assert not any(a.armed for a in run.double.firmware.axes)
+        run.ticks(30, Mode.FORCE, (0.0, 0.0, 0.0))
+        assert run.double.firmware.engaged
+    finally:
+        run.device.close()
+        run.double.tick(DT)
+        assert not any(a.armed for a in run.double.firmware.axes)
+        run.double.close()
+
+
+def test_the_offsets_file_is_checked() -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        load_offsets("/nonexistent/cal.json")
+
+
+@pytest.mark.parametrize("text", ["{", '{"offsets": [1, 2, 3]}', '{"offsets_rad": [1, 2]}',
+                                  '{"offsets_rad": "x"}', '{"offsets_rad": [1, 2, NaN]}'])
+def test_a_bad_offsets_file_is_one_line(text: str, tmp_path: Path) -> None:
+    p = tmp_path / "cal.json"
+    p.write_text(text)
+    with pytest.raises(ValueError) as info:
+        load_offsets(str(p))
+    assert "\n" not in str(info.value) and "[device] calibration" in str(info.value)
+
+
+def test_the_derived_spec_comes_from_the_torque_limits_and_the_jacobian() -> None:
+    linkage = DirectLinkage(np.array([0.01, 0.02, 0.015]), 4.0)
+    assert linkage.workspace_radius_m == pytest.approx(0.04)  # the shortest axis
+    assert peak_force_n(linkage, np.full(3, 0.2)) == pytest.approx(0.2 / 0.02)
+    assert physical_damping_nspm(linkage, np.full(3, 0.001)) == pytest.approx(0.001 / 0.02**2)
+    spec = DeviceParams(protocol="odrive", gear_ratio=3.0).spec
+    assert spec.kind == "impedance"
+    assert spec.max_force_n == pytest.approx(3 * 0.18 / 0.015)
+    assert spec.workspace_radius_m == pytest.approx(0.075)
+    assert spec.max_stiffness_npm == pytest.approx(2 * 5.0 * 1000.0)
+    assert DeviceParams(protocol="odrive", max_force=5.0).spec.max_force_n == 5.0
+
+
+def test_a_can_frame_is_135_bits_at_worst_and_the_budget_adds_up() -> None:
+    assert can_frame_bits(8) == 135 and can_frame_bits(0, remote=True) == 55
+    b = bus_budget(DeviceParams(protocol="odrive"), 1000.0)
+    assert b.frames_per_s == {"command": 3000.0, "encoder": 3000.0, "rtr": 0.0,
+                              "heartbeat": 375.0, "torque": 60.0}
+    assert b.bits_per_s == pytest.approx(6435 * 135)
+    assert b.max_rate_hz == pytest.approx((1e6 - 435 * 135) / (6 * 135))
+
+
+@pytest.mark.parametrize(("bitrate", "rate", "fits"), [
+    (1_000_000, 1000.0, True), (500_000, 1000.0, False), (500_000, 500.0, True),
+    (250_000, 500.0, False), (250_000, 200.0, True)])
+def test_the_bus_budget_refuses_what_the_bus_cannot_carry(bitrate: int, rate: float,
+                                                          fits: bool) -> None:
+    p = DeviceParams(protocol="odrive", bitrate=bitrate, odrive_encoder_ms=1000.0 / rate)
+    error, _ = bus_problem(p, rate)
+    assert (error is None) == fits
+    if not fits:
+        fit = math.floor(bus_budget(p, rate).max_rate_hz)
+        assert f"lower [haptic] rate_hz to {fit} Hz" in error
+        assert bus_problem(dataclass_replace(p, odrive_encoder_ms=1000.0 / fit), fit)[0] is None
+
+
+def dataclass_replace(p: DeviceParams, **kw: object) -> DeviceParams:
+    import dataclasses
+
+    return dataclasses.replace(p, **kw)
+
+
+def _check(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    rc = main(["config", "check", str(f)])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def test_config_check_shows_what_it_derived_and_refuses_a_bus_that_cannot_carry_the_loop(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = '[haptic]\nmode = "impedance"\n[device]\nprotocol = "odrive"\n'
+    rc, out = _check(tmp_path, base, capsys)
+    assert rc == 0 and "workspace radius 75.0 mm" in out and "peak force 12 N" in out
+    assert "87% of 1000000 bit/s at 1000 Hz" in out
+    rc, out = _check(tmp_path, base + "bitrate = 250000\n", capsys)
+    assert rc == 2 and "the bus cannot carry them; lower [haptic] rate_hz to 236 Hz" in out
+    rc, out = _check(tmp_path, base.replace('"impedance"\n', '"impedance"\nk_s = 0.2\n'), capsys)
+    assert rc == 2 and "k_s v_max fits the 0.075 m workspace" in out
+    rc, out = _check(tmp_path, base + 'linkage = "delta"\n', capsys)
+    assert rc == 2 and "delta kinematics" in out and "\n" not in out.strip()
+    rc, out = _check(tmp_path, base + "joint_signs = [1, 2, 1]\n", capsys)
+    assert rc == 2 and "joint_signs must each be 1 or -1" in out
+
+
+def test_the_example_device_configs_check(capsys: pytest.CaptureFixture[str]) -> None:
+    root = Path(__file__).resolve().parents[1] / "examples" / "devices"
+    files = sorted(root.glob("*.toml"))
+    assert files
+    for f in files:
+        assert main(["config", "check", str(f)]) == 0, capsys.readouterr().err
+
+
+def test_the_device_benchmark_times_each_stack_and_tables_the_bus() -> None:
+    r = json.loads(json.dumps(run_benchmarks(quick=True, only=["device"], tiny=True)["device"],
+                              allow_nan=False))
+    assert set(r["stacks"]) == {"ours/memory", "ours/virtual", "odrive/memory",
+                                "odrive/virtual"}
+    for name, s in r["stacks"].items():
+        assert s["ok_at_end"] and s["frames_bad"] == 0, name
+        assert s["frames_per_tick"] >= (2.0 if name.startswith("ours") else 6.0), name
+    assert r["slcan"]["frames_bad"] == 0 and r["slcan"]["rx_frames_per_s"] > 0
+    loads = {(b["bitrate"], b["rate_hz"], b["encoder"]): b["load"] for b in r["bus"]}
+    assert loads[(1_000_000, 1000.0, "cyclic")] == pytest.approx(6435 * 135 / 1e6)
+    assert loads[(500_000, 1000.0, "cyclic")] > 1.0
