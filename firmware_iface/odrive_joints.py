@@ -75,6 +75,8 @@ class ODriveBus(JointBus):
         self._ids = {odrive.frame_id(n, cmd): (i, cmd) for i, n in enumerate(node_ids)
                      for cmd in self._received_cmds()}
         self._polls = [(odrive.frame_id(n, _ENC), REMOTE) for n in node_ids]
+        self._error_cmds = ((int(Cmd.GET_ERROR),) if firmware == "0.6" else (
+            int(Cmd.GET_ERROR), int(Cmd.GET_ENCODER_ERROR), int(Cmd.GET_CONTROLLER_ERROR)))
         self.readings = JointReadings(self.count)
         self.faults = JointFaults()
         self.counts = {"heartbeats": 0, "estimates": 0, "arms": 0, "errors": 0,
@@ -90,7 +92,8 @@ class ODriveBus(JointBus):
     def _init_axes(self) -> None:
         n = self.count
         self.heartbeats: list[odrive.Heartbeat | None] = [None] * n
-        self.error_words: list[tuple[int, int]] = [(0, 0)] * n
+        self.error_words: list[dict[str, tuple[int, int]]] = [{} for _ in range(n)]
+        """Per axis, the error messages' words by message name, as last answered."""
         self._hb_s = [-math.inf] * n
         self._arm_s = [-math.inf] * n
         self._clear_s = [-math.inf] * n
@@ -127,7 +130,8 @@ class ODriveBus(JointBus):
             if self.firmware == "0.5":
                 self.readings.torque_nm[axis] = odrive.float_pair(data)[1] * self.torque_constant
         else:
-            self.error_words[axis] = odrive.error_words(self.firmware, cmd, data)
+            self.error_words[axis][odrive.layout(self.firmware, cmd).name] = odrive.error_words(
+                self.firmware, cmd, data)
         return False
 
     def _heartbeat(self, axis: int, hb: odrive.Heartbeat, now_s: float) -> None:
@@ -190,14 +194,17 @@ class ODriveBus(JointBus):
         return frames
 
     def _clearing(self, now_s: float) -> list[Frame]:
-        """Clear_Errors for each axis reporting an error, every ``rearm_s``."""
+        """For each axis reporting an error, every ``rearm_s``: its error words asked by RTR
+        (answered before the clear, for the monitor), then Clear_Errors."""
         frames: list[Frame] = []
         if not self.faults.faulted & ~self._lost:
             return frames
         for i, hb in enumerate(self.heartbeats):
             if hb is not None and hb.faulted and now_s - self._clear_s[i] >= self.rearm_s:
                 self._clear_s[i] = now_s
-                frames.append(self.clear_errors(self.node_ids[i]))
+                node = self.node_ids[i]
+                frames += [(odrive.frame_id(node, cmd), REMOTE) for cmd in self._error_cmds]
+                frames.append(self.clear_errors(node))
         return frames
 
     def _arming(self, now_s: float, mode: JointMode) -> list[Frame]:
@@ -277,7 +284,8 @@ class ODriveBus(JointBus):
                 "state": None if hb is None else state_name(hb.axis_state),
                 "axis_error": None if hb is None else f"0x{hb.axis_error:08X}",
                 "error": "" if hb is None or not hb.faulted else describe(self.firmware, hb),
-                "error_words": [f"0x{w:08X}" for w in self.error_words[i]],
+                "error_words": {name: [f"0x{w:X}" for w in words]
+                                for name, words in self.error_words[i].items()},
                 "armed": bool(self.faults.armed >> i & 1),
                 "position_turns": float(r.position_rad[i] / TWO_PI),
                 "velocity_turns_s": float(r.velocity_radps[i] / TWO_PI),

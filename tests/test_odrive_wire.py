@@ -197,8 +197,8 @@ def test_every_master_frame_decodes_with_the_vendors_definition_to_what_was_mean
         node, _ = odrive.split_id(can_id)
         assert node in nodes
         if data is REMOTE:
-            assert msg.name.endswith("Get_Encoder_Estimates")
-            seen.setdefault("RTR", []).append({})
+            assert "_Get_" in msg.name
+            seen.setdefault("RTR " + msg.name.split("_", 1)[1], []).append({})
             continue
         assert len(data) == msg.length, msg.name
         seen.setdefault(msg.name.split("_", 1)[1], []).append(
@@ -221,8 +221,10 @@ def test_every_master_frame_decodes_with_the_vendors_definition_to_what_was_mean
     pos = {round(m["Input_Pos"], 4) for m in seen["Set_Input_Pos"]}
     assert {round(0.01 / 0.015 / (2 * math.pi), 4), 0.0,
             -round(0.01 / 0.015 / (2 * math.pi), 4)} <= pos
-    assert len(seen["Clear_Errors"]) >= 1  # after the motor error
-    assert ("RTR" in seen) == (device.odrive_encoder_ms == 0)
+    assert len(seen["Clear_Errors"]) >= 1  # after the motor error, its words asked first
+    assert "RTR Get_Error" in seen if fw == "0.6" else {
+        "RTR Get_Motor_Error", "RTR Get_Encoder_Error", "RTR Get_Controller_Error"} <= set(seen)
+    assert ("RTR Get_Encoder_Estimates" in seen) == (device.odrive_encoder_ms == 0)
 
 
 def test_every_frame_the_double_sends_is_one_the_vendors_definition_encodes(
@@ -246,6 +248,10 @@ def test_every_frame_the_double_sends_is_one_the_vendors_definition_encodes(
     assert errors[-1]["Axis_Error"] == 0  # cleared, and the axes were re-armed after it
     if fw == "0.5":
         assert any(e["Motor_Error_Flag"] for e in errors)
+    words = [db.get_message_by_frame_id(i).decode(d, decode_choices=False)
+             for i, d in answered if odrive.split_id(i) == (1, Cmd.GET_ERROR)]
+    key = "Active_Errors" if fw == "0.6" else "Motor_Error"
+    assert any(w[key] for w in words)  # the RTR answered before the clear, with the error
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
