@@ -28,7 +28,7 @@ import numpy as np
 
 from firmware_iface.device import FrameLink
 from firmware_iface.joint_device import JointDevice
-from firmware_iface.joints import JointBus, JointMap, load_offsets
+from firmware_iface.joints import ForceSensor, JointBus, JointMap, load_offsets
 from firmware_iface.linkage import (
     DirectLinkage,
     Linkage,
@@ -190,11 +190,18 @@ def joint_device_from_params(
     link_factory: Callable[[], FrameLink],
     clock: Callable[[], float] = time.monotonic,
     on_frame: Callable[[int, bytes, bool], None] | None = None,
+    sensor: ForceSensor | None = None,
 ) -> JointDevice:
-    """The (unopened) joint device of ``params`` on links from ``link_factory``."""
-    return JointDevice(link_factory, params.spec, bus_from_params(params),
+    """The (unopened) joint device of ``params`` on links from ``link_factory``, with a force
+    sensor when given: then a dual device (its force-controlled motors render impedance, the
+    sensor and the position-controlled axes admittance) unless ``[device] kind`` says
+    otherwise."""
+    spec = params.spec
+    if sensor is not None and not params.kind:
+        spec = dataclasses.replace(spec, kind="dual")
+    return JointDevice(link_factory, spec, bus_from_params(params),
                        linkage_from_params(params), joint_map_from_params(params),
-                       params.motor_torque_limit,
+                       params.motor_torque_limit, sensor,
                        master_watchdog_s=params.master_watchdog_ms / 1000.0,
                        reconnect_s=params.reconnect_s, clock=clock, on_frame=on_frame,
                        bitrate=params.bitrate)

@@ -138,9 +138,12 @@ def _cmd_device(args: argparse.Namespace) -> int:
 
     script = None if args.steer else scripted_hand(cfg)
     hand = None if script is None else GrabsWhenEngaged(script)
-    run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator, hand=hand,
-                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick,
-                 steer_fd=sys.stdin.fileno() if args.steer else None)
+    try:
+        run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator,
+                     hand=hand, rate_hz=cfg.haptic.rate_hz, link_path=args.link,
+                     joystick=cfg.joystick, steer_fd=sys.stdin.fileno() if args.steer else None)
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
     return 0
 
 

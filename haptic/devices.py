@@ -55,8 +55,11 @@ def open_device(
         if hand is None:
             script = scripted_hand(cfg)
             hand = None if script is None else GrabsWhenEngaged(script)
-        joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
-                                   cfg.joystick)
+        try:
+            joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
+                                       cfg.joystick)
+        except ValueError as exc:
+            raise UserError(f"{cfg.source}: {exc}") from None
         params = dataclasses.replace(
             params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS))
     try:

@@ -15,14 +15,20 @@ import pytest
 
 from bench.harness import run_benchmarks
 from firmware_iface import odrive
-from firmware_iface.can_protocol import Mode
-from firmware_iface.joint_config import bus_budget, bus_problem, can_frame_bits
-from firmware_iface.joints import JointMap, load_offsets
+from firmware_iface.can_protocol import Mode, Status
+from firmware_iface.joint_config import (
+    bus_budget,
+    bus_problem,
+    can_frame_bits,
+    joint_device_from_params,
+)
+from firmware_iface.joints import ForceSensor, JointMap, load_offsets
 from firmware_iface.linkage import DirectLinkage, peak_force_n, physical_damping_nspm
+from firmware_iface.memory_link import MemoryLink
 from firmware_iface.odrive import Cmd
 from firmware_iface.params import DeviceParams
 from haptic.cli import main
-from sim_device.emulator import lockstep_rig
+from sim_device.emulator import LockstepJoystick, lockstep_rig
 from sim_device.hand import TargetHand
 
 _CHANNELS = itertools.count()
@@ -146,6 +152,68 @@ def test_idle_disarms_the_axes_and_close_leaves_them_idle() -> None:
         run.double.tick(DT)
         assert not any(a.armed for a in run.double.firmware.axes)
         run.double.close()
+
+
+class ScriptedSensor(ForceSensor):
+    """A force sensor double of the interface a real one (Net F/T) implements: a new reading
+    each poll, healthy until ``fail_after`` polls."""
+
+    def __init__(self, force_n: tuple[float, float, float], fail_after: int) -> None:
+        self._force = force_n
+        self.fail_after = fail_after
+        self.polls = 0
+        self.opened = self.closed = False
+
+    def open(self) -> None:
+        self.opened = True
+
+    def close(self) -> None:
+        self.closed = True
+
+    def poll(self, now_s: float) -> bool:
+        self.polls += 1
+        return True
+
+    @property
+    def force_n(self) -> tuple[float, float, float]:
+        return self._force
+
+    @property
+    def ok(self) -> bool:
+        return self.polls <= self.fail_after
+
+    def report(self) -> dict:
+        return {"polls": self.polls}
+
+
+def test_a_force_sensor_plugs_in_its_force_its_faults_and_the_dual_kind() -> None:
+    channel = f"sensor-{next(_CHANNELS)}"
+    params = DeviceParams(protocol="odrive")
+    now = [0.0]
+    double = LockstepJoystick(channel, params)
+    sensor = ScriptedSensor((1.5, -0.5, 0.25), fail_after=100)
+    device = joint_device_from_params(params, lambda: MemoryLink(channel), lambda: now[0],
+                                      sensor=sensor)
+    assert device.spec.kind == "dual"
+    double.open()
+    device.open()
+    try:
+        oks = []
+        for _ in range(150):
+            double.tick(DT)
+            now[0] += DT
+            state = device.poll(now[0])
+            device.send(Mode.POSITION if device.ok else Mode.IDLE, (0.0, 0.0, 0.0))
+            oks.append(device.ok)
+        assert sensor.opened and oks[50] and not oks[-1]
+        assert state.force_n == (1.5, -0.5, 0.25)
+        assert state.status & Status.ADMITTANCE and state.status & Status.FAULT
+        assert device.health.fault_reason == "force sensor fault"
+        assert device.report()["sensor"] == {"polls": 150}
+    finally:
+        device.close()
+        double.close()
+    assert sensor.closed
 
 
 def test_the_offsets_file_is_checked() -> None:

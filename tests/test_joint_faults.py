@@ -256,7 +256,8 @@ def _drive(device: JointDevice, seconds: float, force: tuple = (0.5, 0.0, 0.0)) 
 
 
 @pytestmark_linux
-@pytest.mark.parametrize("fault", ["motor_error_at=0.8", "bus_off_at=0.8"])
+@pytest.mark.parametrize("fault", ["motor_error_at=0.8", "bus_off_at=0.8",
+                                   "disconnect_at=0.8"])
 def test_across_processes_a_fault_is_seen_and_recovers_over_slcan(
         fault: str, tmp_path: Path) -> None:
     cfg = _config(tmp_path, master_watchdog_ms=25.0)
