@@ -12,7 +12,7 @@ from pathlib import Path
 
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
-from haptic.limits import check_limits, device_warnings
+from haptic.limits import check_limits, derived_summary, device_errors, device_warnings
 from haptic.live.view import DEFAULT_LISTEN
 from haptic.output import CsvWriter
 from haptic.vehicle import MAX_FLEET, VEHICLES
@@ -83,18 +83,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_or_defaults(path: str | None) -> Config:
-    return load(path) if path else defaults()
+def _load_or_defaults(paths: list[str] | None) -> Config:
+    return load_all(list(paths)) if paths else defaults()
 
 
 def checked(cfg: Config) -> Config:
     """The config if the device can render it (errors refuse it, warnings go to stderr):
     ``config check`` and every command that runs a config pass through here."""
-    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
+    try:
+        spec = cfg.device_params.spec
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
+    report = check_limits(cfg.haptic, cfg.ebsm, spec)
     for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
         print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
-    if report.errors:
-        raise UserError(f"{cfg.source}: {report.errors[0]}")
+    errors = (*report.errors, *device_errors(cfg.device, cfg.haptic.rate_hz))
+    if errors:
+        raise UserError(f"{cfg.source}: {errors[0]}")
     return cfg
 
 
@@ -105,6 +110,9 @@ def _cmd_config(args: argparse.Namespace) -> int:
     if not args.file:
         raise UserError("haptic config check: give the file to check")
     cfg = checked(load(args.file))
+    derived = derived_summary(cfg.device_params, cfg.haptic.rate_hz)
+    if derived:
+        print(f"{cfg.source}: {derived}")
     print(f"{cfg.source}: ok")
     return 0
 
@@ -128,9 +136,12 @@ def _cmd_device(args: argparse.Namespace) -> int:
     from haptic.devices import scripted_pilot
 
     hand = None if args.steer else scripted_pilot(cfg)
-    run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator, hand=hand,
-                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick,
-                 steer_fd=sys.stdin.fileno() if args.steer else None)
+    try:
+        run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator,
+                     hand=hand, rate_hz=cfg.haptic.rate_hz, link_path=args.link,
+                     joystick=cfg.joystick, steer_fd=sys.stdin.fileno() if args.steer else None)
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
     return 0
 
 
@@ -514,7 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("device", help="monitor the configured joystick, or emulate one")
     d.add_argument("action", choices=("monitor", "emulate"))
-    d.add_argument("--config", help="config TOML file (default: the defaults)")
+    d.add_argument("--config", action="append",
+                   help="config TOML file (repeatable; default: the defaults)")
     d.add_argument("--seconds", type=float, help="monitor: stop after this long")
     d.add_argument("--json", action="store_true", help="monitor: print the stats as JSON")
     d.add_argument("--transport", choices=("serial", "slcan"), default="serial",
