@@ -33,7 +33,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
@@ -140,6 +140,36 @@ def reply_fault(mode: int) -> JointFault:
     return JointFault(0)
 
 
+class Snapshot(NamedTuple):
+    """The joints' latest replies and what their faults depend on (``received_s`` clock)."""
+
+    states: tuple[JointState | None, ...]
+    last_rx: tuple[float | None, ...]
+    driving_since: tuple[float | None, ...]
+    enabled: bool
+    connected: bool
+
+
+def judged(snap: Snapshot, now: float, stale_s: float
+           ) -> tuple[tuple[JointState | None, ...], JointFault]:
+    """Each joint's state with its fault at ``now``, and their union: the reply's mode (FAULT,
+    TIMEOUT), no reply for ``stale_s`` or no bus (SILENT), and a motor that is off while it
+    should drive, not enabled or still STOPPED ``stale_s`` after the first drive (DISABLED)."""
+    union = JointFault(0)
+    out: list[JointState | None] = []
+    for state, last, since in zip(snap.states, snap.last_rx, snap.driving_since, strict=True):
+        fault = reply_fault(state.mode) if state is not None else JointFault(0)
+        if last is None or now - last > stale_s or not snap.connected:
+            fault |= JointFault.SILENT
+        off = state is None or state.mode == _STOPPED_MODE
+        if not snap.enabled or (off and (since is None or now - since > stale_s)):
+            fault |= JointFault.DISABLED
+        out.append(state._replace(fault=fault) if state is not None and fault != state.fault
+                   else state)
+        union |= fault
+    return tuple(out), union
+
+
 class MoteusJoints(JointControllers):
     """N moteus controllers on one CAN-FD bus, ``bus_factory`` making a fresh python-can bus
     (``fd=True``); ``clock`` (s, monotonic) stamps what ``poll`` is not told."""
@@ -199,6 +229,13 @@ class MoteusJoints(JointControllers):
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def fileno(self) -> int:
+        """The bus's descriptor for ``select`` (-1 without a bus or one that has none)."""
+        try:
+            return self._bus.fileno() if self._bus is not None else -1
+        except (AttributeError, NotImplementedError):
+            return -1
+
     # -- commands ------------------------------------------------------------------------
 
     def enable(self) -> None:
@@ -231,6 +268,10 @@ class MoteusJoints(JointControllers):
             kd_scale=1.0, maximum_torque=p.max_torque_nm, watchdog_timeout=p.watchdog_timeout_s,
             query=True)) for c, q in zip(self._controllers, positions_rad, strict=True)]
         return self._drive(frames)
+
+    def query(self) -> int:
+        """Ask every controller for its state without commanding it; the frames sent."""
+        return self._send_all(self._query_frames)
 
     def _drive(self, frames: list[can.Message]) -> int:
         if not self._enabled:
@@ -303,22 +344,14 @@ class MoteusJoints(JointControllers):
         self._states[joint] = joint_state(values, now, reply_fault(int(values[_MODE])))
 
     def _judge(self, now: float) -> None:
-        """Each joint's fault at ``now``: its reply's mode, silence, or a motor that is off."""
-        stale = self.params.stale_s
-        union = JointFault(0)
-        for j, state in enumerate(self._states):
-            last = self._last_rx[j]
-            fault = reply_fault(state.mode) if state is not None else JointFault(0)
-            if last is None or now - last > stale or self._bus is None:
-                fault |= JointFault.SILENT
-            since = self._driving_since[j]
-            off = state is None or state.mode == _STOPPED_MODE
-            if not self._enabled or (off and (since is None or now - since > stale)):
-                fault |= JointFault.DISABLED
-            if state is not None and fault != state.fault:
-                self._states[j] = state._replace(fault=fault)
-            union |= fault
-        self._fault = union
+        """Each joint's fault at ``now`` (see :func:`judged`)."""
+        states, self._fault = judged(self.snapshot(), now, self.params.stale_s)
+        self._states = list(states)
+
+    def snapshot(self) -> Snapshot:
+        """What the joints' faults are judged from, as one immutable value."""
+        return Snapshot(tuple(self._states), tuple(self._last_rx), tuple(self._driving_since),
+                        self._enabled, self._bus is not None)
 
     @property
     def fault(self) -> JointFault:

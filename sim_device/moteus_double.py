@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import select
 import struct
 import threading
 from collections.abc import Callable, Iterable
@@ -353,12 +354,23 @@ class MoteusDouble:
     def step(self, dt_s: float) -> None:
         """Answer the frames that arrived, run each controller's timeout, then the mechanics
         for ``dt_s`` under the torques of their modes."""
-        now = self.time_s
-        for _ in range(1024):
+        self.answer()
+        self.advance(dt_s)
+
+    def answer(self) -> int:
+        """Answer every frame waiting on the bus, at the present simulated time; how many."""
+        answered = 0
+        while answered < 1024:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
                 break
-            self._frame(msg, now)
+            self._frame(msg, self.time_s)
+            answered += 1
+        return answered
+
+    def advance(self, dt_s: float) -> None:
+        """Run the timeouts, then the mechanics for ``dt_s`` (s) under the motors' torques."""
+        now = self.time_s
         for c in self.controllers:
             c.supervise(now)
         self.torques_nm = np.array([c.motor_torque() for c in self.controllers])
@@ -399,4 +411,26 @@ class MoteusDouble:
         counters = PaceCounters()
         dt = 1.0 / rate_hz
         run_paced(lambda _t: self.step(dt), dt, duration_s, stop, clock, 0.05, counters)
+        return counters
+
+    def run_reactive(self, rate_hz: float, stop: threading.Event, clock: Callable[[], float]
+                     ) -> PaceCounters:
+        """Answer each frame as soon as it arrives (a bus with ``fileno``), the mechanics
+        stepped at ``rate_hz`` of wall-clock time between (as firmware answers from its CAN
+        interrupt, not at its control rate)."""
+        counters = PaceCounters()
+        dt = 1.0 / rate_hz
+        fd = self.bus.fileno()
+        due = clock() + dt
+        while not stop.is_set():
+            wait = max(0.0, due - clock())
+            if select.select([fd], [], [], min(wait, 0.05))[0]:
+                self.answer()
+            while clock() >= due:
+                self.advance(dt)
+                counters.steps += 1
+                due += dt
+                if clock() - due > 0.05:
+                    due = clock() + dt
+                    counters.reanchors += 1
         return counters

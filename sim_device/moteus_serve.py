@@ -29,6 +29,8 @@ def _arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rate", type=float, default=1000.0, help="control steps per second")
     parser.add_argument("--timeout", type=float, default=0.1, help="servo.default_timeout_s")
     parser.add_argument("--duration", type=float, default=None, help="s of simulated time")
+    parser.add_argument("--reactive", action="store_true",
+                        help="answer each frame when it arrives (the bus needs a fileno)")
     args = parser.parse_args(argv)
     try:
         args.ids = [int(i) for i in args.ids.split(",")]
@@ -53,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"ready {args.interface} {args.channel}", flush=True)
         with stopped_by_signals(stop.set):
-            counters = double.run(args.rate, stop, time.monotonic, args.duration)
+            if args.reactive:
+                counters = double.run_reactive(args.rate, stop, time.monotonic)
+            else:
+                counters = double.run(args.rate, stop, time.monotonic, args.duration)
     finally:
         bus.shutdown()
     summary = {"time_s": double.time_s, "frames": double.health.frames,
