@@ -6,8 +6,12 @@ The wire is the library's: each frame's payload is what ``moteus.Controller(id).
 (:func:`arbitration_id`), its padding is the ``PythonCan`` transport's (NOP bytes 0x50 up to the
 next FD length), and each reply is decoded by ``moteus.protocol.parse_reply``. Only the
 transport is ours: one python-can bus with ``fd=True``, sent to without waiting and drained with
-``recv(timeout=0)`` in the caller's tick, because the library's asyncio ``Transport.cycle``
-awaits every reply before it returns (``bench/moteus_transport.py`` measures both).
+``recv(timeout=0)``. The library's asyncio ``Transport.cycle`` awaits every reply before it
+returns, so a tick using it blocks for the round trip, and back to back it made 1660 cycles of
+three controllers a second (p99 1.9 ms) where a 1 kHz schedule needs every one under 1 ms
+(``bench/moteus_transport.py``). Building and parsing with the library still costs a tick too
+much (tens of microseconds a frame), so the loop runs these joints behind
+:class:`~firmware_iface.joint_thread.ThreadedJoints`, the bus in a thread of its own.
 
 **Torque.** A torque set point is a position-mode command with ``kp_scale = kd_scale = 0``,
 position NaN and the torque as ``feedforward_torque``, not a current-mode command: position mode
