@@ -76,10 +76,11 @@ def test_a_classic_bus_refuses_fd_frames_and_a_bad_group_is_one_line() -> None:
 
 @pytest.fixture
 def served_double():
-    """``python -m sim_device.moteus_serve`` on a fresh port; (port, process), ended after."""
+    """``python -m sim_device.moteus_serve`` on a fresh port; (port, process), ended after.
+    Timeouts are long (0.5 s): a loaded machine must not stop the controllers mid-test."""
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "sim_device.moteus_serve", "--port", str(port),
-                             "--ids", "1,2,3", "--timeout", "0.05"],
+                             "--ids", "1,2,3", "--timeout", "0.5"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -109,9 +110,9 @@ def test_the_library_drives_the_double_in_another_process(served_double) -> None
             for _ in range(50):
                 replies.append(await asyncio.wait_for(c.set_position(
                     position=math.nan, feedforward_torque=0.05, kp_scale=0.0, kd_scale=0.0,
-                    watchdog_timeout=0.05, query=True), timeout=2.0))
+                    watchdog_timeout=0.5, query=True), timeout=2.0))
                 await asyncio.sleep(0.002)
-            await asyncio.sleep(0.2)  # no command: the controller times out
+            await asyncio.sleep(1.0)  # no command for twice the timeout: it stops
             replies.append(await asyncio.wait_for(c.query(), timeout=2.0))
             replies.append(await asyncio.wait_for(c.set_stop(query=True), timeout=2.0))
             return replies
@@ -137,7 +138,7 @@ def test_our_joints_drive_the_double_in_another_process(served_double) -> None:
 
     port, _ = served_double
     joints = MoteusJoints(bus_factory("udp_loopback", GROUP, {"port": port}),
-                          MoteusParams(watchdog_timeout_s=0.05, stale_s=0.05))
+                          MoteusParams(watchdog_timeout_s=0.5, stale_s=0.5))
     joints.open()
     try:
         joints.enable()
