@@ -133,6 +133,14 @@ def _joints(value: Any, dims: int, choices: tuple | None) -> list[float]:
     return [float(v) for v in value]
 
 
+def _xyz(value: Any, dims: int, choices: tuple | None) -> list[float]:
+    if not isinstance(value, list) or not all(_is_number(v) for v in value) or len(value) != 3:
+        raise ValueError(f"must be a list of 3 numbers (x, y, z), got {value!r}")
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"must be finite, got {value!r}")
+    return [float(v) for v in value]
+
+
 def _row(i: int, row: Any, dims: int, previous_t: float | None) -> list[float]:
     """Row ``i`` of a ``rows`` value: ``[t, dims components]``, finite, times not
     decreasing from ``previous_t`` and never negative."""
@@ -168,6 +176,7 @@ def _table(value: Any, dims: int, choices: tuple | None) -> dict:
 _COERCE: dict[str, Callable[[Any, int, tuple | None], Any]] = {
     "float": _float, "int": _int, "bool": _bool, "str": _str, "endpoints": _endpoints,
     "vector": _vector, "rows": _rows, "table": _table, "joints": _joints,
+    "xyz": _xyz,
 }
 
 

@@ -36,7 +36,8 @@ full. What python-can's interfaces do with that, and what this module does about
     parser's buffer cleared.)
 
 Frames of the wrong length are passed up (the :class:`Device` counts them bad); error frames,
-remote frames and extended ids are not part of the protocol: dropped and counted here. An error
+remote frames and extended ids are not part of the protocol: dropped and counted here (a link
+opened with ``fd=True``, for moteus, carries CAN-FD frames with extended ids). An error
 frame saying the controller went bus-off (SocketCAN's ``CAN_ERR_BUSOFF``) is also counted in
 ``bus_off``. A payload that is :data:`~firmware_iface.device.REMOTE` goes out as a remote (RTR)
 frame of 8 bytes (ODrive's Get_ requests). :meth:`CanLink.write_many` on slcan writes the
@@ -120,6 +121,13 @@ def _message(can_id: int, data: bytes) -> can.Message:
         return can.Message(arbitration_id=can_id, is_extended_id=False, is_remote_frame=True,
                            dlc=REMOTE_DLC)
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def _fd_message(can_id: int, data: bytes) -> can.Message:
+    """The python-can message of a CAN-FD frame with bit-rate switching (an extended id above
+    0x7FF), as moteus's own transport sends one."""
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=can_id > 0x7FF,
+                       is_fd=True, bitrate_switch=True)
 
 
 def _slcan_line(can_id: int, data: bytes) -> bytes:
@@ -219,8 +227,12 @@ class CanLink(FrameLink):
         options: Mapping[str, Any] | None = None,
         send_timeout_s: float = 0.0,
         max_frames_per_read: int = MAX_FRAMES_PER_READ,
+        fd: bool = False,
     ) -> None:
         self.interface = interface
+        self.fd = fd
+        """CAN-FD (moteus): frames go out as FD with bit-rate switching, extended ids above
+        0x7FF, and FD and extended frames are taken in; classic standard frames otherwise."""
         self.channel = channel
         self.bitrate = bitrate
         self.options = dict(options or {})
@@ -240,6 +252,12 @@ class CanLink(FrameLink):
         kwargs = dict(self.options)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
+        if self.fd:
+            if self.interface == "slcan":
+                raise can.CanInterfaceNotImplementedError(
+                    "slcan carries no CAN-FD frames: moteus needs an FD adapter (socketcan, "
+                    "pcan, ...) or udp_loopback between processes")
+            kwargs.setdefault("fd", True)
         if self.interface == "slcan":
             bus: can.BusABC = BulkSlcanBus(self.channel, **kwargs)
         else:
@@ -291,7 +309,8 @@ class CanLink(FrameLink):
                 if self._bytes_waiting(bus):
                     continue
                 break
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if msg.is_error_frame or msg.is_remote_frame or (msg.is_extended_id
+                                                              and not self.fd):
                 self.bad_frames += 1
                 if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
                     self.bus_off += 1
@@ -307,7 +326,8 @@ class CanLink(FrameLink):
         try:
             if self._fd is not None and not _writable(self._fd):
                 return False
-            bus.send(_message(can_id, data), timeout=self.send_timeout_s)
+            msg = _fd_message(can_id, data) if self.fd else _message(can_id, data)
+            bus.send(msg, timeout=self.send_timeout_s)
         except Exception as exc:
             if send_failure_is_fatal(exc):
                 raise LinkLost(f"{self.interface} {self.channel}: {exc}") from exc

@@ -1,13 +1,16 @@
 """The joint layer under a :class:`~firmware_iface.joint_device.JointDevice` (SPEC §11): what
 a joint protocol (ODrive, moteus) and a force sensor (ATI Net F/T) provide, so that either plugs
-in without the loop or the device changing.
+in without the loop or the device changing. This is the one interface of both:
 
 - A :class:`JointBus` is N joint controllers of one protocol on one frame link. It turns the
   frames that arrived into :class:`JointReadings` (motor-side angles, velocities and torques,
   with when each was heard), and joint commands into frames. It never does I/O itself: the
   device reads and writes the link, so the link's non-blocking rules and reconnection stay the
-  device's.
-- A :class:`ForceSensor` owns its own transport (UDP for Net F/T) and is polled once a tick.
+  device's, and a protocol's cost in the tick is only its frames' packing and parsing (which
+  is why the moteus bus packs the library's frames from templates: ``moteus_joints``).
+- A :class:`ForceSensor` owns its own transport (UDP for Net F/T) and is polled once a tick,
+  never blocking; its newest :class:`ForceReading` carries a :class:`SensorFault` that the
+  device turns into forces off and a zero set point.
 
 Units are the motor's: rad, rad/s and N m at the motor shaft; the device applies the gear,
 directions and calibration offsets (:class:`JointMap`) and the linkage.
@@ -20,7 +23,6 @@ import json
 import math
 import pathlib
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -91,6 +93,12 @@ class JointBus(ABC):
         """The frames that command each joint's angle (rad at the motor) with a feed-forward
         torque (N m)."""
 
+    def idle_frames(self) -> list[Frame]:
+        """The frames of a tick with the forces off (after :meth:`service` disarmed the joints):
+        a zero torque by default; a protocol whose controllers answer only when asked (moteus)
+        asks for their state here."""
+        return self.torque_frames(np.zeros(self.count))
+
     @abstractmethod
     def service(self, now_s: float, mode: JointMode) -> list[Frame]:
         """Frames that put and keep the joints in ``mode``, sent before the tick's command:
@@ -116,34 +124,60 @@ class JointBus(ABC):
         self.faults = JointFaults()
 
 
+class SensorFault(enum.IntFlag):
+    """Why a force reading cannot be trusted now (0: it can)."""
+
+    SILENT = 1
+    """No reading for longer than the sensor's silence limit."""
+    STATUS = 2
+    """The sensor reports an error in its status word."""
+    SATURATED = 4
+    """A reading at or beyond the sensor's calibrated range."""
+
+
+class ForceReading(NamedTuple):
+    """A sensor's newest reading in the handle frame: force (N), torque (N m, about the
+    handle's origin), the fault holding at the last poll, the sensor's raw status word, its
+    sample counter and when the reading arrived (``received_s``, the caller's clock)."""
+
+    force_n: tuple[float, float, float]
+    torque_nm: tuple[float, float, float]
+    fault: SensorFault
+    status: int
+    sequence: int
+    received_s: float
+
+
 class ForceSensor(ABC):
-    """A force sensor at the handle (polled once a tick, never blocking)."""
+    """A force/torque sensor at the handle, polled once a tick without blocking (``open`` and
+    ``close`` may block)."""
 
     @abstractmethod
     def open(self) -> None:
-        """Start streaming."""
+        """Reach the sensor and start its stream; raises ValueError or OSError when it
+        cannot."""
 
     @abstractmethod
     def close(self) -> None:
-        """Stop streaming; safe twice."""
+        """Stop the stream and let go of the sensor; safe to call twice."""
 
     @abstractmethod
-    def poll(self, now_s: float) -> bool:
-        """Take what arrived; True when a new reading did."""
+    def bias(self) -> None:
+        """Take the present load as zero (the handle at rest, nobody touching it)."""
+
+    @abstractmethod
+    def poll(self, now_s: float) -> ForceReading | None:
+        """Drain what arrived and judge the sensor at ``now_s``; the newest reading (None
+        before the first)."""
 
     @property
     @abstractmethod
-    def force_n(self) -> tuple[float, float, float]:
-        """The newest force on the handle (N, device frame)."""
-
-    @property
-    @abstractmethod
-    def ok(self) -> bool:
-        """True when the readings are fresh, unsaturated and the sensor reports no error."""
+    def fault(self) -> SensorFault:
+        """The fault at the last :meth:`poll` (0: the reading can be used)."""
 
     @abstractmethod
     def report(self) -> dict:
-        """Rate (Hz), counters and state for ``haptic device monitor`` (JSON-ready)."""
+        """Rate, counters and state for ``haptic device monitor`` (JSON-ready)."""
 
 
 class JointMap:
@@ -194,74 +228,3 @@ def load_offsets(path: str, count: int = 3) -> np.ndarray:
         raise ValueError(f"[device] calibration: {path} offsets_rad must be {count} finite "
                          f"numbers, got {offsets!r}")
     return arr
-
-# -- part C's joint-controller interface (merged as is; unified in the next commits) --
-
-
-class JointFault(enum.IntFlag):
-    """Why a joint cannot render force now (0: it can)."""
-
-    CONTROLLER = 1
-    """The controller reports a fault of its own (moteus mode FAULT, an ODrive axis error)."""
-    TIMEOUT = 2
-    """The controller's own command watchdog stopped it (moteus TIMEOUT, ODrive watchdog)."""
-    SILENT = 4
-    """No reply from the controller for longer than the interface's ``stale_s``."""
-    DISABLED = 8
-    """The motor is off while the interface was asked to drive it (stopped, never enabled)."""
-
-
-class JointState(NamedTuple):
-    """One joint's latest reply: angle (rad), velocity (rad/s) and torque (N m) at the joint,
-    the vendor's mode and fault codes as sent (``mode``, ``vendor_fault``), what they mean to us
-    (``fault``), and when the reply arrived (``received_s``, the caller's monotonic clock)."""
-
-    position_rad: float
-    velocity_rad_s: float
-    torque_nm: float
-    mode: int
-    vendor_fault: int
-    fault: JointFault
-    received_s: float
-
-
-class JointControllers(ABC):
-    """N joint controllers, never blocking the caller (``open`` and ``close`` may)."""
-
-    joints: int
-
-    @abstractmethod
-    def open(self) -> None:
-        """Open the bus; raises when it cannot be opened."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Stop every joint and close the bus; safe to call twice."""
-
-    @abstractmethod
-    def enable(self) -> None:
-        """Clear the controllers' latched stops and faults and let the next command drive them
-        (moteus: a stop command, which also leaves TIMEOUT and FAULT)."""
-
-    @abstractmethod
-    def stop(self) -> None:
-        """Motors off now (every joint), until ``enable``."""
-
-    @abstractmethod
-    def command_torques(self, torques_nm: Sequence[float]) -> int:
-        """Send each joint its torque (N m at the joint); the number of frames sent."""
-
-    @abstractmethod
-    def command_positions(self, positions_rad: Sequence[float]) -> int:
-        """Send each joint its angle (rad) for the controller's own position loop; the number
-        of frames sent."""
-
-    @abstractmethod
-    def poll(self, now_s: float) -> tuple[JointState | None, ...]:
-        """Drain the replies that have arrived and judge silence at ``now_s`` (s, the clock of
-        ``received_s``); each joint's latest state, None before its first reply."""
-
-    @property
-    @abstractmethod
-    def fault(self) -> JointFault:
-        """The union of the joints' faults at the last ``poll`` (0: every joint can render)."""

@@ -1,5 +1,6 @@
-"""The ATI Net F/T force/torque sensor over RDT (Raw Data Transfer, UDP port 49152), and the
-force-sensor interface the joint device reads (SPEC §11).
+"""The ATI Net F/T force/torque sensor over RDT (Raw Data Transfer, UDP port 49152), a
+:class:`~firmware_iface.joints.ForceSensor` the joint device reads (SPEC §11, ``[device]
+force_sensor = "netft"`` and the ``netft_*`` keys).
 
 **The wire** (ATI, *Net F/T Installation and Operation Manual*, document 9620-05-NET FT, section
 "UDP Interface Using RDT"; the same layout in ATI's own Java demo ``NetFTRDTPacket.java`` and
@@ -22,29 +23,27 @@ word is kept whole (``ForceReading.status``) for the user to look up in the manu
 manual's bit table was not available to us, so no other bit is decoded here.
 
 **Faults** (:class:`SensorFault`, the joint device's forces off and zero set point): no record
-for ``silence_s`` (the stream is also restarted every ``restart_s`` while silent), a nonzero
-status, or a reading at or beyond the sensor's calibrated range (saturation). Each clears by
-itself once the condition does.
+for ``netft_silence_ms`` (the stream is also restarted every ``netft_restart_s`` while silent),
+a nonzero status, or a reading at or beyond the sensor's calibrated range (saturation). Each
+clears by itself once the condition does.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import enum
-import math
 import socket
 import struct
 import time
 import urllib.request
 import xml.etree.ElementTree as ET
-from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
-from ebsm.params import non_negative, param, positive
+from firmware_iface.joints import ForceReading, ForceSensor, SensorFault
+from firmware_iface.params import DeviceParams
 
 RDT_PORT = 49152
 RDT_HEADER = 0x1234
@@ -191,102 +190,10 @@ class SensorMount:
         return force, self.rotation @ wrench_s[3:] + np.cross(self.offset_m, force)
 
 
-class SensorFault(enum.IntFlag):
-    """Why a force reading cannot be trusted now (0: it can)."""
-
-    SILENT = 1
-    """No record for longer than ``silence_s``."""
-    STATUS = 2
-    """The box reports a nonzero status word (bit 31: its error summary)."""
-    SATURATED = 4
-    """A reading at or beyond the sensor's calibrated range."""
-
-
-class ForceReading(NamedTuple):
-    """The newest reading in the handle frame: force (N), torque (N m), the fault holding at
-    the last poll, the raw status word, the box's sample counter and when it arrived
-    (``received_s``, the caller's monotonic clock)."""
-
-    force_n: tuple[float, float, float]
-    torque_nm: tuple[float, float, float]
-    fault: SensorFault
-    status: int
-    ft_sequence: int
-    received_s: float
-
-
-class ForceSensor(ABC):
-    """A force/torque sensor read without blocking (``open`` and ``close`` may block)."""
-
-    @abstractmethod
-    def open(self) -> None:
-        """Reach the sensor and start its stream; raises when it cannot."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Stop the stream and let go of the sensor; safe to call twice."""
-
-    @abstractmethod
-    def bias(self) -> None:
-        """Take the present load as zero (the handle at rest, nobody touching it)."""
-
-    @abstractmethod
-    def poll(self, now_s: float) -> ForceReading | None:
-        """Drain what has arrived and judge the sensor at ``now_s``; the newest reading (None
-        before the first)."""
-
-    @property
-    @abstractmethod
-    def fault(self) -> SensorFault:
-        """The fault at the last ``poll`` (0: the reading can be used)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class NetFtParams:
-    """An ATI Net F/T box (``[device.netft]``)."""
-
-    address: str = param("192.168.1.1", "the Net F/T box's IP address")
-    port: int = param(RDT_PORT, "its RDT port (UDP)")
-    http_port: int = param(80, "its web server's port, for netftapi2.xml")
-    calibration: str = param(
-        "config", 'where counts per unit come from: "config" (the two keys below, counts per N '
-        'and per N m) | "box" (cfgcpf and cfgcpt of the box\'s netftapi2.xml, read at open)',
-        choices=("config", "box"))
-    counts_per_force: float = param(1000000.0, "counts per N (the box's cfgcpf)", positive)
-    counts_per_torque: float = param(1000000.0, "counts per N m (the box's cfgcpt)", positive)
-    rotation_rpy_deg: list = param([0.0, 0.0, 0.0], "deg: the sensor frame's roll, pitch, yaw "
-                                   "in the handle frame (z-y-x)", kind="vector")
-    offset_m: list = param([0.0, 0.0, 0.0], "m: the sensor's origin in the handle frame",
-                           kind="vector")
-    force_range_n: list = param([0.0, 0.0, 0.0], "N: the calibrated range of Fx, Fy, Fz "
-                                "(0: not checked); a reading at it is saturated", kind="vector")
-    torque_range_nm: list = param([0.0, 0.0, 0.0], "N m: the calibrated range of Tx, Ty, Tz "
-                                  "(0: not checked)", kind="vector")
-    silence_s: float = param(0.005, "s without a record before the sensor counts as silent",
-                             positive)
-    restart_s: float = param(0.5, "s between start requests while the sensor is silent",
-                             positive)
-    bias_on_open: bool = param(True, "take the load at open as zero (software bias)")
-    http_timeout_s: float = param(2.0, "s to wait for netftapi2.xml at open", non_negative)
-
-    def __post_init__(self) -> None:
-        for key in ("rotation_rpy_deg", "offset_m", "force_range_n", "torque_range_nm"):
-            value = getattr(self, key)
-            if (not isinstance(value, list | tuple) or len(value) != 3
-                    or not all(isinstance(v, int | float) and math.isfinite(v) for v in value)):
-                raise ValueError(f"[device.netft] {key} must be 3 finite numbers, got {value!r}")
-        for key in ("force_range_n", "torque_range_nm"):
-            if any(v < 0 for v in getattr(self, key)):
-                raise ValueError(f"[device.netft] {key} must be >= 0, got {getattr(self, key)}")
-        for key in ("port", "http_port"):
-            if not 0 < getattr(self, key) < 65536:
-                raise ValueError(f"[device.netft] {key} must be 1..65535, got "
-                                 f"{getattr(self, key)}")
-
-    def mount(self) -> SensorMount:
-        """The sensor's pose on the handle."""
-        return SensorMount(rotation_from_rpy_deg(self.rotation_rpy_deg),
-                           np.asarray(self.offset_m, dtype=float))
+def sensor_mount(params: DeviceParams) -> SensorMount:
+    """The sensor's pose on the handle (``[device] netft_rotation_rpy_deg``, ``netft_offset``)."""
+    return SensorMount(rotation_from_rpy_deg(params.netft_rotation_rpy_deg),
+                       np.asarray(params.netft_offset, dtype=float))
 
 
 @dataclasses.dataclass
@@ -305,16 +212,22 @@ class NetFtHealth:
 
 
 class NetFtSensor(ForceSensor):
-    """An ATI Net F/T over RDT: real-time streaming at the box's RDT rate (up to 7 kHz), drained
-    by :meth:`poll` without waiting, the newest record kept and turned to the handle frame."""
+    """An ATI Net F/T over RDT (``[device] netft_*``): real-time streaming at the box's RDT rate
+    (up to 7 kHz), drained by :meth:`poll` without waiting, the newest record kept and turned to
+    the handle frame."""
 
-    def __init__(self, params: NetFtParams | None = None,
+    def __init__(self, params: DeviceParams | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        self.params = params or NetFtParams()
+        self.params = params or DeviceParams(force_sensor="netft")
+        p = self.params
+        self.silence_s = p.netft_silence_ms / 1000.0
         self.health = NetFtHealth()
         self.calibration: Calibration | None = None
+        self.rate_hz = 0.0
+        """Records per second over the last second (``haptic device monitor``)."""
         self._clock = clock
-        self._mount = self.params.mount()
+        self._mount = sensor_mount(p)
+        self._window = (0.0, 0)
         self._sock: socket.socket | None = None
         self._scale = np.ones(6)
         self._range_counts = np.full(6, np.inf)
@@ -329,24 +242,27 @@ class NetFtSensor(ForceSensor):
         """Read the scaling (from config or the box), open the socket, start streaming, and
         bias when configured to; raises ValueError or OSError when it cannot."""
         p = self.params
-        if p.calibration == "box":
-            self.calibration = fetch_calibration(p.address, p.http_port, p.http_timeout_s)
+        if p.netft_calibration == "box":
+            self.calibration = fetch_calibration(p.netft_address, p.netft_http_port,
+                                                 p.netft_http_timeout_s)
         else:
-            self.calibration = Calibration(p.counts_per_force, p.counts_per_torque)
+            self.calibration = Calibration(p.netft_counts_per_force, p.netft_counts_per_torque)
         self._scale = self.calibration.si_per_count()
-        ranges = np.array([*p.force_range_n, *p.torque_range_nm], dtype=float)
+        ranges = np.array([*p.netft_force_range, *p.netft_torque_range], dtype=float)
         self._range_counts = np.where(ranges > 0, ranges / self._scale, np.inf)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            sock.connect((p.address, p.port))
+            sock.connect((p.netft_address, p.netft_port))
             sock.setblocking(False)
         except OSError:
             sock.close()
             raise
         self._sock = sock
-        self._start(self._clock())
-        if p.bias_on_open:
+        now = self._clock()
+        self._start(now)
+        self._window = (now, self.health.records)
+        if p.netft_bias_on_open:
             self.bias()
 
     def close(self) -> None:
@@ -388,11 +304,15 @@ class NetFtSensor(ForceSensor):
         """Drain the socket, keep the newest record, and judge the sensor at ``now_s``."""
         now = self._clock() if now_s is None else now_s
         fresh = self._drain(now)
-        silent = self._last_rx is None or now - self._last_rx > self.params.silence_s
+        silent = self._last_rx is None or now - self._last_rx > self.silence_s
         if silent and not self._fault & SensorFault.SILENT:
             self.health.silences += 1
-        if silent and now - self._last_start > self.params.restart_s:
+        if silent and now - self._last_start > self.params.netft_restart_s:
             self._start(now)
+        since, records = self._window
+        if now - since >= 1.0:
+            self.rate_hz = (self.health.records - records) / (now - since)
+            self._window = (now, self.health.records)
         fault = SensorFault.SILENT if silent else SensorFault(0)
         if fresh and self._newest is not None:
             self._reading = self._read(self._newest, now, fault)
@@ -455,3 +375,14 @@ class NetFtSensor(ForceSensor):
     def fault(self) -> SensorFault:
         """The fault at the last :meth:`poll`."""
         return self._fault
+
+    def report(self) -> dict:
+        """The stream's rate, counters, fault and newest reading (``haptic device monitor``)."""
+        reading = self._reading
+        return {"sensor": "netft", "address": f"{self.params.netft_address}:"
+                f"{self.params.netft_port}", "rate_hz": self.rate_hz,
+                "fault": self._fault.name or "", "fault_bits": int(self._fault),
+                "force_n": None if reading is None else list(reading.force_n),
+                "torque_nm": None if reading is None else list(reading.torque_nm),
+                "status": None if reading is None else f"0x{reading.status:08X}",
+                **dataclasses.asdict(self.health)}

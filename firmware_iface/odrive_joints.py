@@ -12,8 +12,15 @@ IDLE) is armed at once and then every ``rearm_s`` until it is: the torque mode a
 torque, then CLOSED_LOOP_CONTROL; a mode change of the loop (torque or position) is sent to
 armed axes once. An IDLE command disarms the axes (Set_Axis_State IDLE: forces off). An axis
 reporting an error gets Clear_Errors every ``rearm_s`` in any mode (what no longer holds then
-clears, and the loop engages again). A heartbeat older than ``heartbeat_timeout_s`` is a fault
-of that axis (a silent controller).
+clears, and the loop engages again).
+
+**A lost heartbeat** is a fault of that axis: none for ``HEARTBEAT_TIMEOUT_PERIODS`` of its
+periods (7.5 ms at the default 5 ms, so a heartbeat that stops is a fault within 10 ms). Judged on
+the host's clock alone, a USB adapter or a busy host that delivers the bus's frames in batches
+would fake such a loss; so while the axis's encoder estimates come cyclically, the heartbeat is
+lost only when that axis has also sent as many estimates as the timeout spans since its last
+heartbeat (its own clock: a batch delays both alike). An axis silent altogether is caught by
+the master watchdog on its encoder estimates, and the heartbeat's timeout then follows.
 """
 
 from __future__ import annotations
@@ -28,9 +35,8 @@ from firmware_iface.joints import Frame, JointBus, JointFaults, JointMode, Joint
 from firmware_iface.odrive import AxisState, Cmd, ControlMode, InputMode
 
 TWO_PI = 2.0 * math.pi
-HEARTBEAT_TIMEOUT_MIN_S = 0.015
-"""A heartbeat is lost after three periods, never sooner than this (a USB adapter and a busy
-host batch frames by a few ms)."""
+HEARTBEAT_TIMEOUT_PERIODS = 1.5
+"""A heartbeat is lost after this many of its periods (module docstring)."""
 _ENC, _HB, _TORQUES, _IQ = (int(Cmd.GET_ENCODER_ESTIMATES), int(Cmd.HEARTBEAT),
                             int(Cmd.GET_TORQUES), int(Cmd.GET_IQ))
 _CONTROL = {JointMode.TORQUE: ControlMode.TORQUE_CONTROL,
@@ -51,7 +57,7 @@ class ODriveBus(JointBus):
         pos_gain: float = 20.0,
         vel_gain: float = 0.05,
         heartbeat_s: float = 0.005,
-        encoder_cyclic: bool = True,
+        encoder_s: float = 0.001,
         rearm_s: float = 0.5,
     ) -> None:
         if firmware not in odrive.FIRMWARES:
@@ -68,8 +74,10 @@ class ODriveBus(JointBus):
         self.current_limit_a = torque_limit_nm / torque_constant_nm_per_a
         self.velocity_limit = velocity_limit_turns_s
         self.pos_gain, self.vel_gain = pos_gain, vel_gain
-        self.heartbeat_timeout_s = max(3.0 * heartbeat_s, HEARTBEAT_TIMEOUT_MIN_S)
-        self.encoder_cyclic = encoder_cyclic
+        self.heartbeat_timeout_s = HEARTBEAT_TIMEOUT_PERIODS * heartbeat_s
+        self.encoder_cyclic = encoder_s > 0.0
+        self._estimates_per_timeout = (math.floor(self.heartbeat_timeout_s / encoder_s)
+                                       if encoder_s > 0.0 else 0)
         self.rearm_s = rearm_s
         self._watchdog_bit = odrive.WATCHDOG_ERROR[firmware]
         self._ids = {odrive.frame_id(n, cmd): (i, cmd) for i, n in enumerate(node_ids)
@@ -95,6 +103,8 @@ class ODriveBus(JointBus):
         self.error_words: list[dict[str, tuple[int, int]]] = [{} for _ in range(n)]
         """Per axis, the error messages' words by message name, as last answered."""
         self._hb_s = [-math.inf] * n
+        self._since_hb = [0] * n
+        """Per axis, its encoder estimates since its last heartbeat (its own clock)."""
         self._arm_s = [-math.inf] * n
         self._clear_s = [-math.inf] * n
         self._mode_sent: list[JointMode | None] = [None] * n
@@ -120,6 +130,7 @@ class ODriveBus(JointBus):
             r.position_rad[axis] = pos * TWO_PI
             r.velocity_radps[axis] = vel * TWO_PI
             r.heard_s[axis] = now_s
+            self._since_hb[axis] += 1
             self.counts["estimates"] += 1
             return True
         if cmd == _HB:
@@ -140,6 +151,7 @@ class ODriveBus(JointBus):
         before = self.heartbeats[axis]
         self.heartbeats[axis] = hb
         self._hb_s[axis] = now_s
+        self._since_hb[axis] = 0
         self._lost &= ~bit
         f = self.faults
         if hb.faulted and (before is None or not before.faulted):
@@ -229,8 +241,11 @@ class ODriveBus(JointBus):
 
     def _check_heartbeats(self, now_s: float) -> None:
         lost = 0
+        need = self._estimates_per_timeout
         for i in range(self.count):
-            if now_s - self._hb_s[i] > self.heartbeat_timeout_s:
+            if (now_s - self._hb_s[i] > self.heartbeat_timeout_s
+                    and (self._since_hb[i] >= need or self._lost >> i & 1
+                         or now_s - self.readings.heard_s[i] > self.heartbeat_timeout_s)):
                 lost |= 1 << i
         if lost != self._lost:
             heard = sum(1 << i for i in range(self.count) if self._hb_s[i] > -math.inf)

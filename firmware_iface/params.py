@@ -11,6 +11,8 @@ PROTOCOLS = ("ours", "odrive", "moteus")
 LINKAGES = ("direct", "delta")
 DELTA_PRESETS = ("falcon-like", "omega-like")
 ODRIVE_FIRMWARES = ("0.6", "0.5")
+FORCE_SENSORS = ("", "netft")
+NETFT_CALIBRATIONS = ("config", "box")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,12 +104,24 @@ class DeviceParams:
         "(a parallel delta, geometry from delta_geometry)",
         choices=LINKAGES,
     )
-    delta_geometry: str = param("falcon-like", "delta preset: " + " | ".join(DELTA_PRESETS),
-                                choices=DELTA_PRESETS)
+    delta_geometry: str = param(
+        "falcon-like", "delta geometry preset (kinematics.delta.PRESETS, sources there): "
+        + " | ".join(DELTA_PRESETS), choices=DELTA_PRESETS)
+    delta_overrides: dict = param(
+        {}, "explicit delta geometry: fields of kinematics.delta.DeltaGeometry replacing the "
+        "preset's (base_radius_m, platform_radius_m, arm_m, forearm_m, joint_limits_rad as three "
+        "[low, high], centre_m, axis, arm0_deg, platform_mass_kg, arm_mass_kg, arm_com_m, "
+        "arm_inertia_kgm2, forearm_mass_kg), e.g. {arm_m = 0.065}", kind="table")
+    gravity_compensation: bool = param(
+        False, "add the joint torques that hold the linkage's masses against gravity to every "
+        "command (the linkage's masses; the derived peak force is what is left)")
     direct_radius: float = param(
         0.015, "m per rad of joint: the capstan radius of a direct linkage", positive)
     joint_limit: float = param(
         5.0, "rad, each joint's travel either side of its calibrated zero (direct)", positive)
+    direct_moving_mass: float = param(
+        0.15, "kg, what moves with all three axes of a direct linkage (handle and stages)",
+        non_negative)
     joint_ids: list = param([0, 1, 2], "CAN node id of each joint's controller", kind="joints")
     joint_signs: list = param(
         [1, 1, 1], "direction of each motor: +1, or -1 when a positive motor turn is a negative "
@@ -126,6 +140,8 @@ class DeviceParams:
     rotor_inertia: float = param(
         1.0e-5, "kg m^2 of each rotor at the motor (the simulated joints, the derived damping)",
         positive)
+    joint_friction: float = param(
+        0.0, "N m at each joint: its Coulomb friction (the simulated joints)", non_negative)
     calibration: str = param(
         "", "the joint offsets file (JSON {\"offsets_rad\": [3 numbers]}); empty: zero offsets")
     joint_rearm_s: float = param(
@@ -134,8 +150,9 @@ class DeviceParams:
     odrive_firmware: str = param('0.6', 'the ODrive firmware: "0.6" (0.6.x) | "0.5" (0.5.x)',
                                  choices=ODRIVE_FIRMWARES)
     odrive_heartbeat_ms: float = param(
-        8.0, "ms, the axes' heartbeat period (ODrive's heartbeat_msg_rate_ms / "
-        "heartbeat_rate_ms): a motor error is seen within it", positive)
+        5.0, "ms, the axes' heartbeat period (ODrive's heartbeat_msg_rate_ms / "
+        "heartbeat_rate_ms): a motor error is seen within it, a lost heartbeat within 1.5 "
+        "periods", positive)
     odrive_encoder_ms: float = param(
         1.0, "ms, the axes' cyclic Get_Encoder_Estimates period (encoder_msg_rate_ms / "
         "encoder_rate_ms; one loop tick); 0 = ask by RTR every tick", non_negative)
@@ -146,6 +163,55 @@ class DeviceParams:
                                    positive)
     odrive_vel_gain: float = param(0.05, "N m/(turns/s), the axes' velocity gain (admittance)",
                                    positive)
+    moteus_source_id: int = param(
+        0, "our CAN source id on the moteus bus (replies are addressed to it; not a joint's id)",
+        at_least(0), at_most(126))
+    moteus_can_prefix: int = param(
+        0, "the controllers' can_prefix (13 bits of the extended CAN id)", at_least(0),
+        at_most(8191))
+    moteus_stale_ms: float = param(
+        5.0, "ms without a reply before a moteus controller counts as silent", positive)
+    moteus_data_bitrate: int = param(
+        5000000, "bit/s of the CAN-FD data phase (moteus's default 5 Mbit/s; [device] bitrate is "
+        "the arbitration phase's, 1 Mbit/s)", at_least(1000000), at_most(8000000))
+    moteus_kp: float = param(
+        4.0, "N m per revolution: the controllers' servo.pid_position.kp (set with moteus_tool; "
+        "the admittance's position mode and the simulated controllers use it)", positive)
+    moteus_kd: float = param(
+        0.2, "N m per rev/s: the controllers' servo.pid_position.kd", non_negative)
+    force_sensor: str = param(
+        "", 'the force/torque sensor at the handle: "" (none) | "netft" (ATI Net F/T over RDT); '
+        "with one the device can render admittance (its joints in position mode)",
+        choices=FORCE_SENSORS)
+    netft_address: str = param("192.168.1.1", "the Net F/T box's IP address")
+    netft_port: int = param(49152, "its RDT port (UDP)", at_least(1), at_most(65535))
+    netft_http_port: int = param(80, "its web server's port (netftapi2.xml)", at_least(1),
+                                 at_most(65535))
+    netft_calibration: str = param(
+        "config", 'where counts per unit come from: "config" (netft_counts_per_force and '
+        '_per_torque) | "box" (cfgcpf, cfgcpt and the units of the box\'s netftapi2.xml, read '
+        "when the device opens)", choices=NETFT_CALIBRATIONS)
+    netft_counts_per_force: float = param(
+        1000000.0, "counts per N (the box's cfgcpf in its configuration's force unit)", positive)
+    netft_counts_per_torque: float = param(
+        1000000.0, "counts per N m (the box's cfgcpt)", positive)
+    netft_rotation_rpy_deg: list = param(
+        [0.0, 0.0, 0.0], "deg: the sensor frame's roll, pitch and yaw in the handle frame "
+        "(z-y-x)", kind="xyz")
+    netft_offset: list = param([0.0, 0.0, 0.0], "m: the sensor's origin in the handle frame",
+                               kind="xyz")
+    netft_force_range: list = param(
+        [0.0, 0.0, 0.0], "N: the calibrated range of Fx, Fy, Fz (0: not checked); a reading at "
+        "it is saturated", kind="xyz")
+    netft_torque_range: list = param(
+        [0.0, 0.0, 0.0], "N m: the calibrated range of Tx, Ty, Tz (0: not checked)", kind="xyz")
+    netft_silence_ms: float = param(
+        5.0, "ms without a record before the sensor counts as silent", positive)
+    netft_restart_s: float = param(
+        0.5, "s between start requests while the sensor is silent", positive)
+    netft_bias_on_open: bool = param(True, "take the load when the device opens as zero")
+    netft_http_timeout_s: float = param(
+        2.0, "s to wait for netftapi2.xml when the device opens", positive)
 
     def __post_init__(self) -> None:
         ids = self.joint_ids
@@ -153,6 +219,22 @@ class DeviceParams:
             raise ParamError("joint_ids", f"must be distinct whole numbers >= 0, got {ids}")
         if any(s not in (1.0, -1.0) for s in self.joint_signs):
             raise ParamError("joint_signs", f"must each be 1 or -1, got {self.joint_signs}")
+        if self.protocol == "moteus" and not all(1 <= i <= 126 for i in ids):
+            raise ParamError("joint_ids", f"must be moteus CAN ids 1-126 with protocol = "
+                             f'"moteus", got {[int(i) for i in ids]}')
+        if self.protocol == "moteus" and self.moteus_source_id in {int(i) for i in ids}:
+            raise ParamError("moteus_source_id", f"must be no joint's id ({ids}), got "
+                             f"{self.moteus_source_id}")
+        if any(v < 0 for v in (*self.netft_force_range, *self.netft_torque_range)):
+            raise ParamError("netft_force_range", "and netft_torque_range must be >= 0, got "
+                             f"{self.netft_force_range} and {self.netft_torque_range}")
+        if self.linkage == "delta" or self.delta_overrides:
+            from firmware_iface.joint_config import delta_geometry
+
+            try:
+                delta_geometry(self.delta_geometry, self.delta_overrides)
+            except (TypeError, ValueError) as exc:
+                raise ParamError("delta_overrides", str(exc)) from None
 
     @property
     def joint_protocol(self) -> bool:

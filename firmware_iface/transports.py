@@ -45,7 +45,8 @@ def link_factory(params: DeviceParams,
             raise ValueError(f"[device] bitrate {bitrate} is not an slcan bitrate (one of "
                              f"{', '.join(str(b) for b in sorted(SLCAN_BITRATES))})")
         options = dict(params.can_options)
-        return lambda: CanLink(interface, channel, bitrate, options)
+        fd = params.protocol == "moteus"
+        return lambda: CanLink(interface, channel, bitrate, options, fd=fd)
     if transport == "serial":
         if not params.url:
             raise ValueError('[device] transport = "serial" needs url (a port or pyserial URL)')

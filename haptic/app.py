@@ -25,7 +25,13 @@ from haptic.link.router import loopback_bytes, router_process
 from haptic.processes import console_fds, free_tcp_port, joystick_process
 from haptic.reload import ConfigWatcher
 from haptic.session import MasterSession, Selection
-from haptic.vehicle import fleet_names, signals_stop, simulated_fleet, simulated_vehicle
+from haptic.vehicle import (
+    fleet_names,
+    free_udp_port,
+    signals_stop,
+    simulated_fleet,
+    simulated_vehicle,
+)
 
 VEHICLE_GRACE_S = 30.0
 """The simulated vehicle outlives the master's planned duration by this much at most."""
@@ -79,17 +85,40 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         return summary
 
 
-def simulated_link(cfg: Config, port: str) -> DeviceParams:
+def simulated_link(cfg: Config, port: str, netft_port: int | None = None) -> DeviceParams:
     """``[device]`` reaching the simulated joystick of ``haptic sim`` at ``port``: our serial
-    protocol, or python-can's slcan at the configured bitrate for joint controllers; the
-    master watchdog at least ``SIM_MASTER_WATCHDOG_MS`` (the two processes share a machine)."""
+    protocol, python-can's slcan at the configured bitrate for ODrive axes, the CAN-FD bus
+    between processes (``udp_loopback`` at GROUP:PORT) for moteus controllers, the Net F/T box
+    on 127.0.0.1 at ``netft_port``; the master watchdog, and the silence of a moteus controller
+    or the sensor, at least ``SIM_MASTER_WATCHDOG_MS`` (the processes share a machine)."""
     watchdog = max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS)
-    if cfg.device.joint_protocol:
-        return dataclasses.replace(cfg.device_params, transport="can", interface="slcan",
+    device = dataclasses.replace(  # silence judged as the watchdog is, across processes
+        cfg.device_params, moteus_stale_ms=max(cfg.device.moteus_stale_ms, watchdog),
+        netft_silence_ms=max(cfg.device.netft_silence_ms, watchdog))
+    if netft_port is not None:
+        device = dataclasses.replace(device, netft_address="127.0.0.1", netft_port=netft_port)
+    if device.protocol == "moteus":
+        group, _, udp_port = port.rpartition(":")
+        return dataclasses.replace(device, transport="can", interface="udp_loopback",
+                                   channel=group, can_options={"port": int(udp_port)},
+                                   master_watchdog_ms=watchdog)
+    if device.joint_protocol:
+        return dataclasses.replace(device, transport="can", interface="slcan",
                                    channel=port, can_options={"sleep_after_open": 0},
                                    master_watchdog_ms=watchdog)
-    return dataclasses.replace(cfg.device_params, transport="serial", url=port, baud=1_000_000,
+    return dataclasses.replace(device, transport="serial", url=port, baud=1_000_000,
                                master_watchdog_ms=watchdog)
+
+
+def _joystick_where(cfg: Config) -> tuple[str, str, int | None]:
+    """The transport ``haptic sim`` serves its simulated joystick on, where (a pty's symlink,
+    or a free GROUP:PORT for the CAN-FD bus) and the Net F/T box's port (None without one)."""
+    from sim_device.emulator import DEFAULT_TRANSPORTS, UDP_GROUP
+
+    transport = DEFAULT_TRANSPORTS[cfg.device.protocol]
+    where = (f"{UDP_GROUP}:{free_udp_port()}" if transport == "udp"
+             else os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick"))
+    return transport, where, free_udp_port() if cfg.device.force_sensor else None
 
 
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
@@ -108,12 +137,11 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     times (``--select``); ``live_view`` is where the live view listens ("" none)."""
     duration = duration_s if serve_console or duration_s is not None else cfg.scenario.duration
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
+    transport, link_path, netft_port = _joystick_where(cfg)
     vehicle_s = None if duration is None else duration + VEHICLE_GRACE_S
-    joints = cfg.device.joint_protocol
     with contextlib.ExitStack() as stack:
         port, steer = stack.enter_context(joystick_process(
-            files, link_path, steer=serve_console, transport="slcan" if joints else "serial"))
+            files, link_path, steer=serve_console, transport=transport, netft_port=netft_port))
         if fleet is None:
             finish = stack.enter_context(
                 simulated_vehicle(files, vehicle, endpoint, vehicle_s, sitl))
@@ -136,7 +164,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
                     "loopback_bytes": after - before, "over_s": over_s,
                     "loopback_bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
                 return {"vehicles": finish_fleet(), "router": traffic} | master
-        device = simulated_link(cfg, port)
+        device = simulated_link(cfg, port, netft_port)
         return run_master(dataclasses.replace(cfg, device=device, link=link), duration, live,
                           connect=endpoint, record=record, serve_console=serve_console,
                           steer=steer, finish=with_vehicle, script=script, live_view=live_view)

@@ -126,7 +126,14 @@ def _cmd_device(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(report))
         return 0
-    from sim_device.emulator import run_emulator
+    if args.action == "calibrate":
+        from haptic.calibrate import calibrate_device
+
+        result = calibrate_device(cfg, live=not args.json)
+        if args.json:
+            print(json.dumps(result))
+        return 0 if result["ok"] else 1
+    from sim_device.emulator import DEFAULT_TRANSPORTS, run_emulator
     from sim_device.faults import FaultError, parse_fault_args
 
     try:
@@ -137,9 +144,12 @@ def _cmd_device(args: argparse.Namespace) -> int:
 
     hand = None if args.steer else scripted_pilot(cfg)
     try:
-        run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator,
-                     hand=hand, rate_hz=cfg.haptic.rate_hz, link_path=args.link,
-                     joystick=cfg.joystick, steer_fd=sys.stdin.fileno() if args.steer else None)
+        run_emulator(cfg.device_params,
+                     args.transport or DEFAULT_TRANSPORTS[cfg.device.protocol], faults,
+                     operator=cfg.operator, hand=hand, rate_hz=cfg.haptic.rate_hz,
+                     link_path=args.link, joystick=cfg.joystick,
+                     steer_fd=sys.stdin.fileno() if args.steer else None,
+                     netft_port=args.netft_port)
     except ValueError as exc:
         raise UserError(f"{cfg.source}: {exc}") from None
     return 0
@@ -523,18 +533,26 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--only", action="append", help="run only this benchmark (repeatable)")
     b.set_defaults(func=_cmd_bench)
 
-    d = sub.add_parser("device", help="monitor the configured joystick, or emulate one")
-    d.add_argument("action", choices=("monitor", "emulate"))
+    d = sub.add_parser("device", help="monitor or calibrate the configured joystick, or "
+                       "emulate one")
+    d.add_argument("action", choices=("monitor", "calibrate", "emulate"))
     d.add_argument("--config", action="append",
                    help="config TOML file (repeatable; default: the defaults)")
     d.add_argument("--seconds", type=float, help="monitor: stop after this long")
-    d.add_argument("--json", action="store_true", help="monitor: print the stats as JSON")
-    d.add_argument("--transport", choices=("serial", "slcan"), default="serial",
-                   help="emulate: the protocol served on the pseudo-terminal")
+    d.add_argument("--json", action="store_true",
+                   help="monitor, calibrate: print the result as JSON")
+    d.add_argument("--transport", choices=("serial", "slcan", "udp"), default=None,
+                   help="emulate: our serial protocol or an slcan adapter on a pseudo-terminal, "
+                   "or a CAN-FD bus between processes (udp_loopback); default: serial for our "
+                   "protocol, slcan for ODrive axes, udp for moteus controllers")
+    d.add_argument("--netft-port", type=int, default=None,
+                   help="emulate: the simulated Net F/T box's UDP port on 127.0.0.1 (default "
+                   "[device] netft_port)")
     d.add_argument("--fault", action="append", metavar="K=V",
                    help="emulate: inject a fault (drop, corrupt, delay_ms, stall_at, stall_s, "
                    "disconnect_at, reconnect_after, stuck_sensor_at); repeatable")
-    d.add_argument("--link", help="emulate: keep the port reachable at this path")
+    d.add_argument("--link", help="emulate: keep the port reachable at this path (udp: the "
+                   "bus's GROUP:PORT)")
     d.add_argument("--steer", action="store_true", help="emulate: the hand pulls toward the "
                    "targets read from stdin, one 'x y z' (m) or 'off' a line (the console's "
                    "keys), instead of the scenario's script")

@@ -25,6 +25,7 @@ _KIND_NAMES = {
     "str": "string",
     "vector": "list of `dims` numbers",
     "joints": "list of 3 numbers, one per joint",
+    "xyz": "list of 3 numbers (x, y, z)",
     "rows": "list of rows [t, then `dims` numbers], t not decreasing",
     "strings": "list of strings",
     "endpoints": "string of comma-separated endpoints, or a list of strings",

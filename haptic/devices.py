@@ -22,7 +22,7 @@ from firmware_iface.transports import device_from_params
 from haptic.config import Config
 from haptic.errors import UserError
 from haptic.limits import device_warnings
-from sim_device.emulator import VirtualJoystick
+from sim_device.emulator import VirtualJoystick, master_params
 from sim_device.hand import ScriptedPilot, hand_from_operator
 from sim_device.joystick import HandModel
 
@@ -70,8 +70,9 @@ def open_device(
                                        cfg.joystick)
         except ValueError as exc:
             raise UserError(f"{cfg.source}: {exc}") from None
-        params = dataclasses.replace(
-            params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS))
+        params = master_params(dataclasses.replace(
+            params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS)),
+            joystick.firmware)
     try:
         device = device_from_params(
             params, clock, (lambda: MemoryLink(channel)) if joystick is not None else None)

@@ -96,13 +96,17 @@ def console_fds() -> tuple[int, int]:
 
 @contextlib.contextmanager
 def joystick_process(files: list[str], link_path: str, steer: bool = False,
-                     transport: str = "serial") -> Iterator[tuple[str, LineWriter | None]]:
+                     transport: str = "serial", netft_port: int | None = None
+                     ) -> Iterator[tuple[str, LineWriter | None]]:
     """``haptic device emulate`` (``transport``: our serial protocol, or an slcan adapter on
-    the simulated CAN bus, on a pseudo-terminal) as a child process with the scenario's
-    scripted hand, or with ``steer`` a hand steered through the yielded writer (its stdin);
-    yields the port's path and that writer, always ends and reaps the process."""
+    the simulated CAN bus, on a pseudo-terminal; or a CAN-FD bus between processes, ``udp``,
+    at ``link_path`` = GROUP:PORT) as a child process with the scenario's scripted hand, or
+    with ``steer`` a hand steered through the yielded writer (its stdin), its Net F/T box (if
+    the config has one) at ``netft_port``; yields where the master connects and that writer,
+    always ends and reaps the process."""
     args = [sys.executable, "-m", "haptic.cli", "device", "emulate", "--transport", transport,
-            "--link", link_path, *(["--steer"] if steer else [])]
+            "--link", link_path, *(["--steer"] if steer else []),
+            *(["--netft-port", str(netft_port)] if netft_port is not None else [])]
     for f in files:
         args += ["--config", f]
     proc = subprocess.Popen(args, stdin=subprocess.PIPE if steer else subprocess.DEVNULL,

@@ -195,7 +195,23 @@ def handle_mass_kg(J: Mat3, joint_inertia_kgm2: Vec3, moving_mass_kg: float,
     Jm = np.asarray(J)
     M = np.diag(np.asarray(joint_inertia_kgm2, dtype=float)) + moving_mass_kg * Jm.T @ Jm
     jt = Jm.T @ np.asarray(direction, dtype=float)
-    return 1.0 / float(jt @ np.linalg.solve(M, jt))
+    try:
+        return 1.0 / float(jt @ np.linalg.solve(M, jt))
+    except np.linalg.LinAlgError:  # nothing moves with mass: a massless handle
+        return 0.0
+
+
+def lightest_mass_kg(J: Mat3, joint_inertia_kgm2: Vec3, moving_mass_kg: float) -> float:
+    """kg, the lightest mass felt at the handle at a pose with Jacobian ``J``, in any
+    direction: the smallest eigenvalue of ``(J M^-1 J^T)^-1``, ``M = diag(I) + m J^T J``
+    (:func:`handle_mass_kg` in its worst direction)."""
+    Jm = np.asarray(J)
+    M = np.diag(np.asarray(joint_inertia_kgm2, dtype=float)) + moving_mass_kg * Jm.T @ Jm
+    try:
+        mobility = Jm @ np.linalg.solve(M, Jm.T)
+    except np.linalg.LinAlgError:  # nothing moves with mass: a massless handle
+        return 0.0
+    return 1.0 / float(np.linalg.eigvalsh(0.5 * (mobility + mobility.T))[-1])
 
 
 def rated_stiffness_npm(linkage: Linkage, joint_damping_nmspr: float, rate_hz: float,
@@ -225,6 +241,9 @@ class Workspace:
     """The handle damping in the worst direction at the centre."""
     centre_mass_kg: tuple[float, float, float]
     """The mass felt at the centre along x, y and z."""
+    lightest_mass_kg: float
+    """The lightest mass felt anywhere inside it, in any direction (kg): the smallest
+    eigenvalue of the handle's mass matrix ``(J M^-1 J^T)^-1`` over the sampled poses."""
 
 
 def derive(linkage: Linkage, torque_limits_nm: Vec3, joint_damping_nmspr: float,
@@ -249,8 +268,11 @@ def derive(linkage: Linkage, torque_limits_nm: Vec3, joint_damping_nmspr: float,
                                           strict=True))
     masses = tuple(handle_mass_kg(J0, inertia, linkage.moving_mass_kg, e)  # type: ignore[arg-type]
                    for e in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
+    lightest = min(lightest_mass_kg(J, inertia, linkage.moving_mass_kg)  # type: ignore[arg-type]
+                   for _, J in poses)
     return Workspace(radius, max(conds), peak, damping, 2.0 * damping * rate_hz,
-                     handle_damping_nspm(J0, joint_damping_nmspr), masses)  # type: ignore[arg-type]
+                     handle_damping_nspm(J0, joint_damping_nmspr), masses,  # type: ignore[arg-type]
+                     lightest)
 
 
 def best_centre_m(make: type | object, lo_m: float, hi_m: float, steps: int = 12,
@@ -290,5 +312,5 @@ def _check_torques(torque_limits_nm: Sequence[float]) -> None:
 
 __all__ = ["GRAVITY_MPS2", "LIMIT_MARGIN_RAD", "MAX_CONDITION", "Workspace", "ball_points",
            "best_centre_m", "condition", "derive", "fibonacci_directions", "force_capacity_n",
-           "handle_damping_nspm", "handle_mass_kg", "peak_force_n", "pose",
+           "handle_damping_nspm", "handle_mass_kg", "lightest_mass_kg", "peak_force_n", "pose",
            "rated_stiffness_npm", "workspace_radius_m"]

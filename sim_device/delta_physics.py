@@ -43,6 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ebsm.vec3 import Vec3
+from firmware_iface.params import DeviceParams
 from kinematics.delta import preset as delta_preset
 from kinematics.linkage import GRAVITY_MPS2, Linkage, times, transpose_times
 from sim_device.joystick import HandModel, zoh_coefficients
@@ -304,3 +305,22 @@ def delta_double(name: str, hand: HandModel | None = None, **kwargs: object) -> 
     if name not in DRIVES:
         raise ValueError(f"delta double preset must be one of {', '.join(DRIVES)}, got {name!r}")
     return LinkagePhysics(delta_preset(name), DRIVES[name], hand, **kwargs)  # type: ignore[arg-type]
+
+
+def physics_from_params(device: DeviceParams, hand: HandModel | None = None,
+                        max_substep_s: float = 2.5e-4,
+                        gravity_mps2: float = GRAVITY_MPS2) -> LinkagePhysics:
+    """The physics double of a ``[device]`` of joint controllers: its linkage
+    (``firmware_iface.joint_config.linkage_from_params``) driven by its motors as the joints
+    see them through the gear (``rotor_inertia``, ``joint_damping``, ``joint_friction``,
+    ``encoder_cpr``, ``motor_torque_limit``), under ``gravity_mps2`` (the linkage's masses), at
+    rest at the workspace centre."""
+    from firmware_iface.joint_config import linkage_from_params
+
+    gear = device.gear_ratio
+    drive = DriveParams(rotor_inertia_kgm2=device.rotor_inertia * gear * gear,
+                        viscous_nmspr=device.joint_damping, coulomb_nm=device.joint_friction,
+                        counts_per_turn=max(1, round(device.encoder_cpr * gear)),
+                        torque_limit_nm=device.motor_torque_limit * gear)
+    return LinkagePhysics(linkage_from_params(device), drive, hand, gravity_mps2,
+                          max_substep_s=max_substep_s)

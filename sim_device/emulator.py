@@ -1,13 +1,15 @@
 """Running the simulated joystick: lockstep, in a thread on a virtual bus, or as its own process
-behind a pseudo-terminal (``haptic device emulate``).
+behind a pseudo-terminal or a CAN-FD bus (``haptic device emulate``).
 
 :class:`FirmwareHost` couples a firmware (:func:`make_firmware`: our joystick's
-:class:`~sim_device.joystick.JoystickFirmware` or the ODrive axes of
-:mod:`sim_device.odrive_double`) to an
+:class:`~sim_device.joystick.JoystickFirmware`, the ODrive axes of
+:mod:`sim_device.odrive_double` or the moteus controllers of :mod:`sim_device.moteus_double`,
+with a Net F/T box when configured) to an
 :class:`~sim_device.endpoints.Endpoint` and plays the disconnect fault; :class:`LockstepJoystick`
 is one on a python-can virtual bus that a test steps by hand (deterministic);
 :class:`VirtualJoystick` runs one in a thread in real time; :func:`run_emulator` serves the
-serial protocol or an slcan adapter on a pty, printing the port's path on its first line.
+serial protocol or an slcan adapter on a pty, or a CAN-FD bus between processes, printing where
+the master connects on its first line.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from sim_device.endpoints import (
     PtyPort,
     SerialPtyEndpoint,
     SlcanPtyEndpoint,
+    UdpLoopbackEndpoint,
     VirtualCanEndpoint,
 )
 from sim_device.faults import FaultSchedule
@@ -44,7 +47,11 @@ from sim_device.joystick import HandModel, JoystickFirmware
 from sim_device.pacing import stopped_by_signals
 from sim_device.params import FaultParams, JoystickParams, OperatorParams
 
-TRANSPORTS = ("serial", "slcan")
+TRANSPORTS = ("serial", "slcan", "udp")
+DEFAULT_TRANSPORTS = {"ours": "serial", "odrive": "slcan", "moteus": "udp"}
+"""The transport ``haptic device emulate`` serves each protocol on unless told."""
+UDP_GROUP = "239.74.163.2"
+"""The multicast group of ``--transport udp`` when ``--link`` names none."""
 DEFAULT_SPIN_S = 0.0002
 Frame = tuple[int, bytes]
 
@@ -67,19 +74,40 @@ class Firmware(Protocol):
 
 
 def make_firmware(device: DeviceParams | None = None, joystick: JoystickParams | None = None,
-                  hand: HandModel | None = None,
-                  faults: FaultParams | None = None) -> Firmware:
-    """The simulated firmware of ``[device] protocol``: our joystick, or three ODrive axes over
-    the joint mechanics (``sim_device.odrive_double``); ValueError for one not simulated."""
+                  hand: HandModel | None = None, faults: FaultParams | None = None,
+                  netft_port: int | None = None) -> Firmware:
+    """The simulated firmware of ``[device] protocol``: our joystick, or three ODrive axes or
+    three moteus controllers over the linkage's physics double (``sim_device.odrive_double``,
+    ``sim_device.moteus_double``), with the Net F/T box of ``[device] force_sensor`` on
+    127.0.0.1 at ``netft_port`` (default the config's ``netft_port``; 0: a free port)."""
     device = device or DeviceParams()
     if device.protocol == "odrive":
         from sim_device.odrive_double import ODriveDouble
 
-        return ODriveDouble(device, joystick, hand, faults)
-    if device.protocol != "ours":
-        raise ValueError(f'[device] protocol = "{device.protocol}" has no simulated device in '
-                         "this build")
+        return ODriveDouble(device, joystick, hand, faults, netft_port=netft_port)
+    if device.protocol == "moteus":
+        from sim_device.moteus_double import MoteusDouble
+
+        return MoteusDouble(device, joystick, hand, faults, netft_port=netft_port)
+    if device.force_sensor:
+        raise ValueError('[device] force_sensor needs joint controllers (protocol = "odrive" or '
+                         '"moteus"): our joystick has its own force sensor')
     return JoystickFirmware(device, joystick, hand, faults)
+
+
+def sensor_port(firmware: Firmware) -> int | None:
+    """The UDP port of the simulated Net F/T box ``firmware`` serves (None without one)."""
+    box = getattr(getattr(firmware, "physics", None), "box", None)
+    return None if box is None else int(box.address[1])
+
+
+def master_params(device: DeviceParams, firmware: Firmware) -> DeviceParams:
+    """``device`` as the master reaches ``firmware`` in this process: its force sensor at the
+    simulated box on 127.0.0.1."""
+    port = sensor_port(firmware)
+    if port is None:
+        return device
+    return dataclasses.replace(device, netft_address="127.0.0.1", netft_port=port)
 
 
 class FirmwareHost:
@@ -104,8 +132,11 @@ class FirmwareHost:
         self.endpoint.open()
 
     def close(self) -> None:
-        """Take the endpoint down."""
+        """Take the endpoint down (and what the firmware serves beside it)."""
         self.endpoint.close()
+        close = getattr(self.firmware, "close", None)
+        if close is not None:
+            close()
 
     def tick(self, dt_s: float) -> None:
         """One firmware tick of ``dt_s`` (s)."""
@@ -151,7 +182,7 @@ class LockstepJoystick(FirmwareHost):
         joystick: JoystickParams | None = None,
         wire: str = "memory",
     ) -> None:
-        firmware = make_firmware(device, joystick, hand, faults)
+        firmware = make_firmware(device, joystick, hand, faults, netft_port=0)
         if wire not in WIRES:
             raise ValueError(f"wire must be one of {', '.join(WIRES)}, got {wire!r}")
         endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"
@@ -167,8 +198,9 @@ def lockstep_rig(channel: str, device: DeviceParams, clock: Callable[[], float],
     deterministic rig of the loop's tests and benchmarks (4 ms master watchdog)."""
     joystick = LockstepJoystick(channel, device, faults, hand)
     joystick.open()
-    master = device_from_params(dataclasses.replace(device, master_watchdog_ms=4.0, record=""),
-                                clock, lambda: MemoryLink(channel))
+    params = master_params(dataclasses.replace(device, master_watchdog_ms=4.0, record=""),
+                           joystick.firmware)
+    master = device_from_params(params, clock, lambda: MemoryLink(channel))
     master.open()
     return joystick, master
 
@@ -263,23 +295,24 @@ def run_emulator(
     joystick: JoystickParams | None = None,
     spin_s: float = DEFAULT_SPIN_S,
     steer_fd: int | None = None,
+    netft_port: int | None = None,
 ) -> TickStats:
-    """Serve the simulated joystick on a new pty until SIGINT/SIGTERM or ``stop_event``.
+    """Serve the simulated joystick until SIGINT/SIGTERM or ``stop_event``.
 
-    ``transport`` is ``"serial"`` (the serial protocol) or ``"slcan"`` (an slcan adapter on a
-    CAN bus at ``device.bitrate``). The first line printed is the port's path (a symlink that
-    survives simulated disconnects: ``link_path`` or one in a temporary directory). The hand is
-    ``hand``, else the one of ``operator`` (``v_ref`` rows scaled by ``k_s``, m per m/s).
-    With ``steer_fd`` the hand is a :class:`~sim_device.hand.SteeredHand` taking its targets
-    from the lines read there (non-blocking, in the loop's slack: the console's keys); its
-    end of file (the master gone) ends the emulator.
-    Returns the loop's timing.
+    ``transport`` is ``"serial"`` (the serial protocol on a new pty), ``"slcan"`` (an slcan
+    adapter on a CAN bus at ``device.bitrate``, on a new pty: ODrive axes) or ``"udp"`` (a
+    CAN-FD bus between processes, ``udp_loopback``: moteus controllers). The first line printed
+    is where the master connects: the port's path (a symlink that survives simulated
+    disconnects: ``link_path`` or one in a temporary directory), or for ``udp`` the bus's
+    ``GROUP:PORT`` (``link_path``, default ``UDP_GROUP`` on the udp_loopback default port).
+    With ``[device] force_sensor = "netft"`` a Net F/T box also streams on 127.0.0.1 at
+    ``netft_port`` (default the config's ``netft_port``). The hand is ``hand``, else the one of
+    ``operator`` (``v_ref`` rows scaled by ``k_s``, m per m/s). With ``steer_fd`` the hand is a
+    :class:`~sim_device.hand.SteeredHand` taking its targets from the lines read there
+    (non-blocking, in the loop's slack: the console's keys); its end of file (the master gone)
+    ends the emulator. Returns the loop's timing.
     """
-    if transport not in TRANSPORTS:
-        raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
-    if device.joint_protocol and transport != "slcan":
-        raise ValueError(f'the simulated {device.protocol} joints speak CAN: serve them with '
-                         "--transport slcan")
+    _check_transport(device, transport)
     faults = faults or FaultParams()
     stop = stop_event or threading.Event()
     idle = None
@@ -289,16 +322,13 @@ def run_emulator(
         hand, idle = steered, _steering(steered, steer_reader, stop)
     elif hand is None and operator is not None:
         hand = hand_from_operator(operator, k_s)
-    port = PtyPort(link_path)
-    endpoint: Endpoint = (
-        SerialPtyEndpoint(port, faults) if transport == "serial"
-        else SlcanPtyEndpoint(port, faults, device.bitrate)
-    )
-    host = FirmwareHost(make_firmware(device, joystick, hand, faults), endpoint, faults)
+    endpoint, port = _endpoint(device, transport, faults, link_path)
+    host = FirmwareHost(make_firmware(device, joystick, hand, faults, netft_port), endpoint,
+                        faults)
     try:
         with stopped_by_signals(stop.set):
             host.open()
-            print_fn(port.path)
+            print_fn(endpoint.path)
             sys.stdout.flush()
             prioritised = realtime_permitted(EMULATOR_PRIORITY)
             with realtime(EMULATOR_PRIORITY if prioritised else 0, -1):
@@ -308,9 +338,40 @@ def run_emulator(
                 return realtime_loop(host.tick, rate_hz, stop, 0.0 if prioritised else spin_s,
                                      idle=idle)
     finally:
-        port.cleanup()
+        host.close()
+        if port is not None:
+            port.cleanup()
         if steer_reader is not None:
             steer_reader.release()
+
+
+def _check_transport(device: DeviceParams, transport: str) -> None:
+    """ValueError in one line when ``transport`` cannot carry ``device``'s protocol."""
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+    wanted = {"ours": ("serial", "slcan"), "odrive": ("slcan",), "moteus": ("udp",)}
+    if transport not in wanted[device.protocol]:
+        names = " or ".join(f"--transport {t}" for t in wanted[device.protocol])
+        raise ValueError(f'the simulated {device.protocol} device cannot be served over '
+                         f'{transport}: serve it with {names}')
+
+
+def _endpoint(device: DeviceParams, transport: str, faults: FaultParams,
+              link_path: str | None) -> tuple[Endpoint, PtyPort | None]:
+    """The endpoint of ``transport`` (and its pty, for the serial ones)."""
+    if transport == "udp":
+        from firmware_iface.udp_loopback_bus import DEFAULT_PORT
+
+        group, _, port_text = (link_path or f"{UDP_GROUP}:{DEFAULT_PORT}").rpartition(":")
+        try:
+            udp_port = int(port_text)
+        except ValueError:
+            raise ValueError(f"--link for udp must be GROUP:PORT, got {link_path!r}") from None
+        return UdpLoopbackEndpoint(group or UDP_GROUP, udp_port, faults), None
+    port = PtyPort(link_path)
+    if transport == "serial":
+        return SerialPtyEndpoint(port, faults), port
+    return SlcanPtyEndpoint(port, faults, device.bitrate), port
 
 
 def _hand_gains(operator: OperatorParams | None) -> tuple[float, float]:

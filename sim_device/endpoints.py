@@ -2,7 +2,9 @@
 
 - :class:`MemoryEndpoint`: an in-process memory wire (no copies): the simulated joystick in
   the master's own process, the loop's tests and benchmarks.
-- :class:`VirtualCanEndpoint`: a python-can ``virtual`` bus in this process.
+- :class:`VirtualCanEndpoint`: a python-can ``virtual`` bus in this process;
+  :class:`UdpLoopbackEndpoint`: a CAN-FD bus between processes of this host (moteus across
+  processes: slcan carries no FD frames).
 
 A remote (RTR) frame reaches the firmware with :data:`~firmware_iface.device.REMOTE` as its
 payload (the ODrive double answers it).
@@ -107,12 +109,17 @@ class _ChannelEndpoint(Endpoint):
         self.rx_faults.clear()
 
 
-class VirtualCanEndpoint(_ChannelEndpoint):
-    """The firmware on a python-can ``virtual`` bus ``channel`` (in this process); a corrupted
-    frame arrives truncated."""
+class CanBusEndpoint(_ChannelEndpoint):
+    """The firmware on a python-can bus (``interface``, ``channel``, ``options`` for
+    ``can.Bus``); a corrupted frame arrives truncated. Frames with an id above 0x7FF go out
+    extended and those longer than 8 bytes as CAN-FD with bit-rate switching (moteus)."""
 
-    def __init__(self, channel: str, faults: FaultParams | None = None) -> None:
+    interface = "virtual"
+
+    def __init__(self, channel: str, faults: FaultParams | None = None,
+                 options: dict | None = None) -> None:
         super().__init__(channel, faults)
+        self.options = dict(options or {})
         self._bus: can.BusABC | None = None
 
     @property
@@ -121,8 +128,8 @@ class VirtualCanEndpoint(_ChannelEndpoint):
 
     def open(self) -> None:
         if self._bus is None:
-            self._bus = can.Bus(interface="virtual", channel=self.channel,
-                                receive_own_messages=False)
+            self._bus = can.Bus(interface=self.interface, channel=self.channel,
+                                receive_own_messages=False, **self.options)
 
     def close(self) -> None:
         bus, self._bus = self._bus, None
@@ -147,7 +154,27 @@ class VirtualCanEndpoint(_ChannelEndpoint):
         if bus is None:
             return
         for can_id, data in self.tx_faults.apply(now_s, frames):
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            fd = len(data) > 8
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=can_id > 0x7FF,
+                                 is_fd=fd, bitrate_switch=fd))
+
+
+class VirtualCanEndpoint(CanBusEndpoint):
+    """The firmware on a python-can ``virtual`` bus ``channel`` (in this process; CAN-FD frames
+    too)."""
+
+    interface = "virtual"
+
+
+class UdpLoopbackEndpoint(CanBusEndpoint):
+    """The firmware on a CAN-FD bus between processes of this host (``udp_loopback``,
+    ``firmware_iface.udp_loopback_bus``): multicast group ``channel``, UDP ``port``."""
+
+    interface = "udp_loopback"
+
+    def __init__(self, channel: str, port: int, faults: FaultParams | None = None) -> None:
+        super().__init__(channel, faults, {"port": port, "fd": True})
+        self.path = f"{channel}:{port}"
 
 
 class MemoryEndpoint(_ChannelEndpoint):

@@ -1,5 +1,5 @@
 """Simulated moteus controllers on a CAN-FD bus, answering the register protocol as the firmware
-does (SPEC §11), over a :class:`~sim_device.joint_physics.JointPhysics`.
+does (SPEC §11), over the linkage's physics double (``sim_device.joint_double``).
 
 The protocol, written from mjbots' reference (``docs/reference.md``, "A.1 Subframes" and "A.2b
 Registers", in mjbots/moteus) and independent of the ``moteus`` Python library, which the
@@ -22,22 +22,30 @@ double's tests use as the client:
   elapsing without a further command enters TIMEOUT, motor off (``servo.timeout_mode = 0``);
   FAULT and TIMEOUT ignore every command but a stop, which clears them. CURRENT mode (q and d
   current, torque ``= kt q``) has no timeout, as in the firmware.
+
+:class:`MoteusDouble` is the controllers of ``[device] joint_ids`` over the linkage, stepped like
+:class:`~sim_device.joystick.JoystickFirmware` (``step(dt_s, rx)`` returns the frames to send),
+so :class:`~sim_device.emulator.FirmwareHost` runs it on any endpoint that carries CAN-FD (the
+memory wire, python-can's virtual bus, ``udp_loopback`` between processes). Faults from
+``[faults]``: a motor driver fault (code 33) on the first controller, an encoder fault (code
+35, while it lasts) on the second, the third silent (``heartbeat_stop``: moteus has no
+heartbeat, a controller that stops answering is its loss), nothing in or out (bus-off, stall).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import select
 import struct
-import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 
-import can
 import numpy as np
 
-from sim_device.joint_physics import JointPhysics, RotorPhysics
-from sim_device.pacing import PaceCounters, run_paced
+from firmware_iface.params import DeviceParams
+from sim_device.faults import FaultSchedule
+from sim_device.joint_double import JointMechanics
+from sim_device.joystick import HandModel
+from sim_device.params import FaultParams, JoystickParams
 
 TWO_PI = 2.0 * math.pi
 INT8, INT16, INT32, F32 = 0, 1, 2, 3
@@ -49,6 +57,8 @@ FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 READ_ERROR = 0x31
 NOP = 0x50
 UNKNOWN_REGISTER = 1
+MOTOR_DRIVER_FAULT, ENCODER_FAULT = 33, 35
+Frame = tuple[int, bytes]
 
 Scale = tuple[float, float, float]
 POSITION_SCALE: Scale = (0.01, 0.0001, 0.00001)
@@ -331,106 +341,130 @@ class DoubleHealth:
     foreign_frames: int = 0
 
 
-class MoteusDouble:
-    """Controllers with ``ids`` on ``bus`` above ``physics`` (default: rotors at rest), stepped
-    on their own clock (``time_s``) by :meth:`step` or paced in real time by :meth:`run`."""
+def controller_params(device: DeviceParams) -> ControllerParams:
+    """The simulated controllers' configuration from ``[device]``: ``moteus_kp`` and
+    ``moteus_kd`` (``servo.pid_position``), the torque limit, the torque constant and the
+    command timeout (``servo.default_timeout_s`` = ``watchdog_ms``)."""
+    return ControllerParams(kp_nm_per_rev=device.moteus_kp, kd_nm_s_per_rev=device.moteus_kd,
+                            max_torque_nm=device.motor_torque_limit,
+                            torque_constant_nm_per_a=device.torque_constant,
+                            default_timeout_s=device.watchdog_ms / 1000.0)
 
-    def __init__(self, bus: can.BusABC, ids: Iterable[int] = (1, 2, 3),
-                 physics: JointPhysics | None = None, params: ControllerParams | None = None,
-                 can_prefix: int = 0) -> None:
-        self.bus = bus
-        self.controllers = [MoteusController(i, params) for i in ids]
-        self._by_id = {c.can_id: c for c in self.controllers}
-        self.physics = physics or RotorPhysics.uniform(len(self.controllers))
-        self.can_prefix = can_prefix
+
+class MoteusDouble:
+    """The moteus controllers of ``[device] joint_ids`` (prefix ``moteus_can_prefix``) over the
+    linkage's physics with the hand, on their own clock (``time_s``); ``params`` overrides
+    their configuration (:func:`controller_params`)."""
+
+    def __init__(self, device: DeviceParams | None = None,
+                 joystick: JoystickParams | None = None, hand: HandModel | None = None,
+                 faults: FaultParams | None = None, params: ControllerParams | None = None,
+                 encoder_origin: str = "absolute", netft_port: int | None = None) -> None:
+        self.device = device or DeviceParams(protocol="moteus", joint_ids=[1, 2, 3])
+        d = self.device
+        config = params or controller_params(d)
+        self.controllers = [MoteusController(int(i), config) for i in d.joint_ids]
+        self._by_id = {c.can_id: j for j, c in enumerate(self.controllers)}
+        self.can_prefix = d.moteus_can_prefix
+        sim = joystick or JoystickParams()
+        self.physics = JointMechanics(d, hand, sim.max_substep, encoder_origin,
+                                      netft_port=netft_port, gravity_mps2=sim.gravity)
+        """The linkage's physics behind the controllers' motors (``sim_device.joint_double``)."""
+        self.schedule = FaultSchedule(faults or FaultParams())
         self.health = DoubleHealth()
         self.muted: set[int] = set()
         """Indices of controllers that answer nothing (a cut wire, a dead board)."""
-        self.time_s = 0.0
+        self._silenced: set[int] = set()
+        self.bad_frames = 0
         self.torques_nm = np.zeros(len(self.controllers))
-        q, v = self.physics.state()
-        self._sense(q, v)
+        self._clock_ns = 0
+        self._motor_faulted = False
+        self._sense()
 
-    def step(self, dt_s: float) -> None:
-        """Answer the frames that arrived, run each controller's timeout, then the mechanics
-        for ``dt_s`` under the torques of their modes."""
-        self.answer()
-        self.advance(dt_s)
+    @property
+    def time_s(self) -> float:
+        """s since boot (whole nanoseconds)."""
+        return self._clock_ns / 1e9
 
-    def answer(self) -> int:
-        """Answer every frame waiting on the bus, at the present simulated time; how many."""
-        answered = 0
-        while answered < 1024:
-            msg = self.bus.recv(timeout=0.0)
-            if msg is None:
-                break
-            self._frame(msg, self.time_s)
-            answered += 1
-        return answered
+    @property
+    def engaged(self) -> bool:
+        """True when every controller is in POSITION mode (driving its motor)."""
+        return all(c.mode == POSITION for c in self.controllers)
 
-    def advance(self, dt_s: float) -> None:
-        """Run the timeouts, then the mechanics for ``dt_s`` (s) under the motors' torques."""
-        now = self.time_s
+    def note_bad_frames(self, count: int = 1) -> None:
+        """Frames the transport rejected before decoding."""
+        self.bad_frames += max(0, count)
+
+    def close(self) -> None:
+        """Close what the double serves beside the bus (the Net F/T box)."""
+        self.physics.close()
+
+    def step(self, dt_s: float, rx_frames: Iterable[Frame] = ()) -> list[Frame]:
+        """Answer the frames received (at the present time), run the injected faults and each
+        controller's timeout, then the mechanics for ``dt_s`` under the motors' torques; the
+        replies to send."""
+        t = self.time_s
+        s = self.schedule
+        off = s.bus_off(t) or s.stalled(t)
+        replies: list[Frame] = []
+        if not off:
+            for can_id, data in rx_frames:
+                reply = self._frame(can_id, data, t)
+                if reply is not None:
+                    replies.append(reply)
+        self._inject(t)
         for c in self.controllers:
-            c.supervise(now)
+            c.supervise(t)
+        self.physics.motors(self.engaged, t)
+        self.physics.step(dt_s, self._torques)
+        self._clock_ns += round(dt_s * 1e9)
+        self._sense()
+        self.physics.serve_sensor(self.time_s)
+        return [] if off else replies
+
+    def _inject(self, t: float) -> None:
+        """The faults of ``[faults]`` due at ``t`` (module docstring)."""
+        s = self.schedule
+        if s.motor_error(t) and not self._motor_faulted:
+            self._motor_faulted = True
+            self.controllers[0].inject_fault(MOTOR_DRIVER_FAULT)
+        if len(self.controllers) > 1 and s.encoder_failed(t):
+            enc = self.controllers[1]
+            if enc.mode != FAULT:
+                enc.inject_fault(ENCODER_FAULT)
+        self._silenced = {2} if len(self.controllers) > 2 and s.heartbeat_stopped(t) else set()
+
+    def _torques(self, motor_rad: np.ndarray, motor_radps: np.ndarray) -> np.ndarray:
+        """Each controller's motor torque (N m) at these motor angles and velocities."""
+        for c, q, w in zip(self.controllers, motor_rad, motor_radps, strict=True):
+            c.position_rev, c.velocity_rev_s = float(q) / TWO_PI, float(w) / TWO_PI
         self.torques_nm = np.array([c.motor_torque() for c in self.controllers])
-        q, v = self.physics.step(dt_s, self.torques_nm)
-        self._sense(q, v)
-        self.time_s = now + dt_s
+        return self.torques_nm
 
-    def _sense(self, q: np.ndarray, v: np.ndarray) -> None:
+    def _sense(self) -> None:
+        q, v = self.physics.motor_rad, self.physics.motor_radps
+        tau = self.physics.motor_torque_nm
         for j, c in enumerate(self.controllers):
-            c.sense(float(q[j]), float(v[j]), float(self.torques_nm[j]))
+            c.sense(float(q[j]), float(v[j]), float(tau[j]))
 
-    def _frame(self, msg: can.Message, now: float) -> None:
-        can_id = msg.arbitration_id
-        target = self._by_id.get(can_id & 0x7F)
-        if target is None or (can_id >> 16) & 0x1FFF != self.can_prefix or not msg.is_fd:
+    def _frame(self, can_id: int, data: bytes, now: float) -> Frame | None:
+        """The reply to one frame (None: not for us, no reply asked, or muted)."""
+        j = self._by_id.get(can_id & 0x7F)
+        if j is None or (can_id >> 16) & 0x1FFF != self.can_prefix:
             self.health.foreign_frames += 1
-            return
+            return None
         self.health.frames += 1
-        index = self.controllers.index(target)
-        if index in self.muted:
-            return
+        if j in self.muted or j in self._silenced:
+            return None
+        target = self.controllers[j]
         try:
-            reads = target.receive(bytes(msg.data), now)
+            reads = target.receive(bytes(data), now)
         except MultiplexError:
             self.health.bad_frames += 1
-            return
-        if can_id & REPLY_REQUIRED and reads:
-            source = (can_id >> 8) & 0x7F
-            reply_id = (self.can_prefix << 16) | (target.can_id << 8) | source
-            self.bus.send(can.Message(arbitration_id=reply_id, is_extended_id=reply_id > 0x7FF,
-                                      is_fd=True, bitrate_switch=True,
-                                      data=padded(target.reply(reads))))
-            self.health.replies += 1
-
-    def run(self, rate_hz: float, stop: threading.Event, clock: Callable[[], float],
-            duration_s: float | None = None) -> PaceCounters:
-        """Step at ``rate_hz`` in real time until ``stop`` (or ``duration_s`` simulated)."""
-        counters = PaceCounters()
-        dt = 1.0 / rate_hz
-        run_paced(lambda _t: self.step(dt), dt, duration_s, stop, clock, 0.05, counters)
-        return counters
-
-    def run_reactive(self, rate_hz: float, stop: threading.Event, clock: Callable[[], float]
-                     ) -> PaceCounters:
-        """Answer each frame as soon as it arrives (a bus with ``fileno``), the mechanics
-        stepped at ``rate_hz`` of wall-clock time between (as firmware answers from its CAN
-        interrupt, not at its control rate)."""
-        counters = PaceCounters()
-        dt = 1.0 / rate_hz
-        fd = self.bus.fileno()
-        due = clock() + dt
-        while not stop.is_set():
-            wait = max(0.0, due - clock())
-            if select.select([fd], [], [], min(wait, 0.05))[0]:
-                self.answer()
-            while clock() >= due:
-                self.advance(dt)
-                counters.steps += 1
-                due += dt
-                if clock() - due > 0.05:
-                    due = clock() + dt
-                    counters.reanchors += 1
-        return counters
+            return None
+        if not (can_id & REPLY_REQUIRED and reads):
+            return None
+        source = (can_id >> 8) & 0x7F
+        self.health.replies += 1
+        return ((self.can_prefix << 16) | (target.can_id << 8) | source,
+                padded(target.reply(reads)))

@@ -18,9 +18,10 @@ Each :class:`AxisDouble` answers on its node id with ODrive's wire (``firmware_i
 - **cyclic messages**: the heartbeat, Get_Encoder_Estimates and the torque report (0.6
   Get_Torques, 0.5 Get_Iq) at the configured periods; any Get_ message by RTR.
 
-:class:`ODriveDouble` is the axes over the joint mechanics (``sim_device.joint_physics``) with
-the hand, stepped like :class:`~sim_device.joystick.JoystickFirmware` (``step(dt_s, rx)``
-returns the frames to send), so :class:`~sim_device.emulator.FirmwareHost` runs either.
+:class:`ODriveDouble` is the axes over the linkage's physics double with the hand
+(``sim_device.joint_double``: the delta's or the direct linkage's), stepped like
+:class:`~sim_device.joystick.JoystickFirmware` (``step(dt_s, rx)`` returns the frames to send),
+so :class:`~sim_device.emulator.FirmwareHost` runs either.
 """
 
 from __future__ import annotations
@@ -32,12 +33,10 @@ import numpy as np
 
 from firmware_iface import odrive
 from firmware_iface.device import RemoteRequest
-from firmware_iface.joint_config import linkage_from_params
 from firmware_iface.odrive import AxisError05, AxisState, Cmd, ControlMode, Error06, InputMode
 from firmware_iface.params import DeviceParams
 from sim_device.faults import FaultSchedule
-from sim_device.hand import ScriptedPilot
-from sim_device.joint_physics import RotorJoints
+from sim_device.joint_double import JointMechanics
 from sim_device.joystick import HandModel
 from sim_device.params import FaultParams, JoystickParams
 
@@ -263,6 +262,8 @@ class ODriveDouble:
         joystick: JoystickParams | None = None,
         hand: HandModel | None = None,
         faults: FaultParams | None = None,
+        encoder_origin: str = "absolute",
+        netft_port: int | None = None,
     ) -> None:
         self.device = device or DeviceParams(protocol="odrive")
         self.params = joystick or JoystickParams()
@@ -270,10 +271,10 @@ class ODriveDouble:
         self.axes = [AxisDouble(int(n), firmware, self.device) for n in self.device.joint_ids]
         self._by_node = {a.node_id: a for a in self.axes}
         self.hand = hand
-        d = self.device
-        self.physics = RotorJoints(linkage_from_params(d), d.rotor_inertia, d.gear_ratio,
-                                   np.asarray(d.joint_signs), d.joint_damping, self.params.mass,
-                                   hand, self.params.max_substep)
+        self.physics = JointMechanics(self.device, hand, self.params.max_substep,
+                                      encoder_origin, netft_port=netft_port,
+                                      gravity_mps2=self.params.gravity)
+        """The linkage's physics behind the axes' motors (``sim_device.joint_double``)."""
         self.schedule = FaultSchedule(faults or FaultParams())
         self.bad_frames = 0
         self.frames_sent = 0
@@ -297,6 +298,10 @@ class ODriveDouble:
         """The true handle position (m)."""
         return self.physics.position_m
 
+    def close(self) -> None:
+        """Close what the double serves beside the bus (the Net F/T box)."""
+        self.physics.close()
+
     def note_bad_frames(self, count: int = 1) -> None:
         """Frames the transport rejected before decoding."""
         self.bad_frames += max(0, count)
@@ -316,10 +321,11 @@ class ODriveDouble:
         self._inject(t)
         for axis in self.axes:
             axis.supervise(t)
-        self._grab(t)
-        self.physics.step(dt_s, t, self._torques)
+        self.physics.motors(self.engaged, t)
+        self.physics.step(dt_s, self._torques)
         self._sample()
         self._clock_ns += round(dt_s * 1e9)
+        self.physics.serve_sensor(self.time_s)
         if off:
             return []
         quiet = self.schedule.heartbeat_stopped(self.time_s)
@@ -348,11 +354,6 @@ class ODriveDouble:
             if failed and not enc.encoder_failed:
                 enc.fail("encoder")
             enc.encoder_failed = failed
-
-    def _grab(self, t: float) -> None:
-        hand = self.hand
-        if isinstance(hand, ScriptedPilot):
-            hand.motors(self.engaged, t)
 
     def _torques(self, motor_rad: np.ndarray, motor_radps: np.ndarray) -> np.ndarray:
         """Each axis's motor torque (N m) at these motor angles and velocities."""

@@ -131,19 +131,21 @@ class FaultParams:
     )
     seed: int = param(0, "seed of the drop and corrupt draws", at_least(0))
     motor_error_at: float = param(
-        -1.0, "s, the simulated ODrive axis 0 reports a motor error (DRV fault) at this time and "
-        "disarms; Clear_Errors clears it (< 0 never)")
+        -1.0, "s, the simulated joint 0 reports a motor error (ODrive DRV fault, moteus fault "
+        "33) at this time and disarms; Clear_Errors (a stop) clears it (< 0 never)")
     encoder_error_at: float = param(
-        -1.0, "s, the simulated ODrive axis 1's encoder fails at this time (< 0 never)")
+        -1.0, "s, the simulated joint 1's encoder fails at this time (moteus: fault 35) (< 0 "
+        "never)")
     encoder_error_s: float = param(
         0.3, "s, how long the encoder stays failed (Clear_Errors clears the error after)",
         non_negative)
     heartbeat_stop_at: float = param(
-        -1.0, "s, the simulated ODrive axis 2 stops sending heartbeats (< 0 never)")
+        -1.0, "s, the simulated ODrive axis 2 stops sending heartbeats (moteus: controller 2 "
+        "stops answering) (< 0 never)")
     heartbeat_stop_s: float = param(0.3, "s, how long its heartbeats stay away", non_negative)
     bus_off_at: float = param(
-        -1.0, "s, the simulated ODrives' CAN bus goes bus-off at this time: nothing passes "
-        "either way (< 0 never)")
+        -1.0, "s, the simulated joint controllers' CAN bus goes bus-off at this time: nothing "
+        "passes either way (< 0 never)")
     bus_off_s: float = param(0.3, "s, how long the bus stays off", non_negative)
 
 
@@ -169,3 +171,9 @@ class JoystickParams:
     max_substep: float = param(
         0.0005, "s, longest integration substep of the handle mechanics", positive
     )
+    gravity: float = param(
+        0.0, "m/s^2, gravity on the links of a simulated joint device (ODrive, moteus: "
+        "sim_device.delta_physics); 0 stands for a counterbalanced linkage. The scripted pilot "
+        "holds no weight: with gravity the handle falls while the motors are off, and the safe "
+        "engage then waits for a pilot who brings it back (set [device] gravity_compensation)",
+        non_negative)

@@ -48,6 +48,7 @@ WRONG_TYPE: dict[str, list[Any]] = {
     "bool": ["yes", 1],
     "vector": ["x", 1.0, [1.0, "a"]],
     "joints": ["x", 1.0, [1.0, "a", 2.0], [1.0, 2.0]],
+    "xyz": ["x", 1.0, [1.0, "a", 2.0], [1.0, 2.0]],
     "rows": ["x", [], [1.0, 2.0], [[0.0, "a", 1.0]]],
     "strings": [1, "a", [1]],
     "endpoints": [1, True, [1], ["tcp/127.0.0.1:7447", 2], {"a": "b"}],
@@ -319,6 +320,8 @@ def test_out_of_range_choice_is_refused(section: str | None, f: dataclasses.Fiel
         doc = _doc(section, f.name, choice)
         if (section, f.name) == ("onboard", "sensor") and choice:
             doc["onboard"]["autopilot"] = choice  # a sensor adapter comes with its autopilot's
+        if (section, f.name, choice) == ("device", "protocol", "moteus"):
+            doc["device"]["joint_ids"] = [1, 2, 3]  # moteus ids are 1-126
         cfg = parse(doc)
         assert getattr(_section_of(cfg, section), f.name) == choice
 

@@ -22,12 +22,19 @@ from firmware_iface.joint_config import (
     can_frame_bits,
     joint_device_from_params,
 )
-from firmware_iface.joints import ForceSensor, JointMap, load_offsets
-from firmware_iface.linkage import DirectLinkage, peak_force_n, physical_damping_nspm
+from firmware_iface.joints import (
+    ForceReading,
+    ForceSensor,
+    JointMap,
+    SensorFault,
+    load_offsets,
+)
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.odrive import Cmd
 from firmware_iface.params import DeviceParams
 from haptic.cli import main
+from kinematics.direct import DirectGeometry, DirectLinkage
+from kinematics.workspace import derive
 from sim_device.emulator import LockstepJoystick, lockstep_rig
 from sim_device.hand import TargetHand
 
@@ -103,11 +110,13 @@ def test_the_state_is_the_forward_kinematics_of_the_encoders_with_the_offsets(
     params = DeviceParams(protocol="odrive", calibration=str(cal), joint_signs=[1, 1, -1])
     run = Run(params)
     try:
-        run.double.firmware.physics.q_rad = np.array([0.5, 1.0, -0.25])  # joint angles
+        run.double.firmware.physics.q_rad = (0.5, 1.0, -0.25)  # joint angles
         run.ticks(3, Mode.IDLE, (0.0, 0.0, 0.0))
         x = run.device.state.position_m
-        # q_measured = q - offset = (0, 1, 0): x = 15 mm per rad along y only
-        assert x == pytest.approx((0.0, 0.015, 0.0), abs=0.015 * 2 * math.pi / 16384)
+        # q_measured = q - offset = (0, 1, 0): x = 15 mm per rad along y only (z sags under
+        # gravity by tens of micrometres in the 3 ms)
+        assert x[:2] == pytest.approx((0.0, 0.015), abs=0.015 * 2 * math.pi / 16384)
+        assert x[2] == pytest.approx(0.0, abs=1e-4)
     finally:
         run.close()
 
@@ -156,13 +165,14 @@ def test_idle_disarms_the_axes_and_close_leaves_them_idle() -> None:
 
 class ScriptedSensor(ForceSensor):
     """A force sensor double of the interface a real one (Net F/T) implements: a new reading
-    each poll, healthy until ``fail_after`` polls."""
+    each poll, healthy until ``fail_after`` polls, then silent."""
 
     def __init__(self, force_n: tuple[float, float, float], fail_after: int) -> None:
         self._force = force_n
         self.fail_after = fail_after
         self.polls = 0
         self.opened = self.closed = False
+        self._reading: ForceReading | None = None
 
     def open(self) -> None:
         self.opened = True
@@ -170,17 +180,19 @@ class ScriptedSensor(ForceSensor):
     def close(self) -> None:
         self.closed = True
 
-    def poll(self, now_s: float) -> bool:
+    def bias(self) -> None:
+        pass
+
+    def poll(self, now_s: float) -> ForceReading | None:
         self.polls += 1
-        return True
+        if self.polls <= self.fail_after:
+            self._reading = ForceReading(self._force, (0.0, 0.0, 0.0), SensorFault(0), 0,
+                                         self.polls, now_s)
+        return self._reading
 
     @property
-    def force_n(self) -> tuple[float, float, float]:
-        return self._force
-
-    @property
-    def ok(self) -> bool:
-        return self.polls <= self.fail_after
+    def fault(self) -> SensorFault:
+        return SensorFault(0) if self.polls <= self.fail_after else SensorFault.SILENT
 
     def report(self) -> dict:
         return {"polls": self.polls}
@@ -208,7 +220,7 @@ def test_a_force_sensor_plugs_in_its_force_its_faults_and_the_dual_kind() -> Non
         assert sensor.opened and oks[50] and not oks[-1]
         assert state.force_n == (1.5, -0.5, 0.25)
         assert state.status & Status.ADMITTANCE and state.status & Status.FAULT
-        assert device.health.fault_reason == "force sensor fault"
+        assert device.health.fault_reason == "force sensor: <SensorFault.SILENT: 1>"
         assert device.report()["sensor"] == {"polls": 150}
     finally:
         device.close()
@@ -232,14 +244,18 @@ def test_a_bad_offsets_file_is_one_line(text: str, tmp_path: Path) -> None:
 
 
 def test_the_derived_spec_comes_from_the_torque_limits_and_the_jacobian() -> None:
-    linkage = DirectLinkage(np.array([0.01, 0.02, 0.015]), 4.0)
-    assert linkage.workspace_radius_m == pytest.approx(0.04)  # the shortest axis
-    assert peak_force_n(linkage, np.full(3, 0.2)) == pytest.approx(0.2 / 0.02)
-    assert physical_damping_nspm(linkage, np.full(3, 0.001)) == pytest.approx(0.001 / 0.02**2)
+    linkage = DirectLinkage(DirectGeometry((0.01, 0.02, 0.015), ((-4.0, 4.0),) * 3,
+                                           centre_rad=(0.0, 0.0, 0.0)))
+    w = derive(linkage, (0.2, 0.2, 0.2), 0.001)
+    assert w.radius_m == pytest.approx(0.01 * (4.0 - 0.02), abs=1e-5)  # the shortest axis
+    assert w.peak_force_n == pytest.approx(0.2 / 0.02)
+    assert w.physical_damping_nspm == pytest.approx(0.001 / 0.02**2)
     spec = DeviceParams(protocol="odrive", gear_ratio=3.0).spec
     assert spec.kind == "impedance"
     assert spec.max_force_n == pytest.approx(3 * 0.18 / 0.015)
-    assert spec.workspace_radius_m == pytest.approx(0.075)
+    assert spec.workspace_radius_m == pytest.approx(0.015 * (5.0 - 0.02), abs=1e-5)
+    # the joint damping seen through the gear: b / r^2 (the default 0.001125 N m s/rad)
+    assert spec.physical_damping_nspm == pytest.approx(0.001125 / 0.015**2)
     assert spec.max_stiffness_npm == pytest.approx(2 * 5.0 * 1000.0)
     assert DeviceParams(protocol="odrive", max_force=5.0).spec.max_force_n == 5.0
 
@@ -248,14 +264,14 @@ def test_a_can_frame_is_135_bits_at_worst_and_the_budget_adds_up() -> None:
     assert can_frame_bits(8) == 135 and can_frame_bits(0, remote=True) == 55
     b = bus_budget(DeviceParams(protocol="odrive"), 1000.0)
     assert b.frames_per_s == {"command": 3000.0, "encoder": 3000.0, "rtr": 0.0,
-                              "heartbeat": 375.0, "torque": 60.0}
-    assert b.bits_per_s == pytest.approx(6435 * 135)
-    assert b.max_rate_hz == pytest.approx((1e6 - 435 * 135) / (6 * 135))
+                              "heartbeat": 600.0, "torque": 60.0}
+    assert b.bits_per_s == pytest.approx(6660 * 135)
+    assert b.max_rate_hz == pytest.approx((1e6 - 660 * 135) / (6 * 135))
 
 
 @pytest.mark.parametrize(("bitrate", "rate", "fits"), [
     (1_000_000, 1000.0, True), (500_000, 1000.0, False), (500_000, 500.0, True),
-    (250_000, 500.0, False), (250_000, 200.0, True)])
+    (250_000, 500.0, False), (250_000, 180.0, True)])
 def test_the_bus_budget_refuses_what_the_bus_cannot_carry(bitrate: int, rate: float,
                                                           fits: bool) -> None:
     p = DeviceParams(protocol="odrive", bitrate=bitrate, odrive_encoder_ms=1000.0 / rate)
@@ -285,14 +301,12 @@ def test_config_check_shows_what_it_derived_and_refuses_a_bus_that_cannot_carry_
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     base = '[haptic]\nmode = "impedance"\n[device]\nprotocol = "odrive"\n'
     rc, out = _check(tmp_path, base, capsys)
-    assert rc == 0 and "workspace radius 75.0 mm" in out and "peak force 12 N" in out
-    assert "87% of 1000000 bit/s at 1000 Hz" in out
+    assert rc == 0 and "workspace radius 74.7 mm" in out and "peak force 12 N" in out
+    assert "90% of 1000000 bit/s at 1000 Hz" in out
     rc, out = _check(tmp_path, base + "bitrate = 250000\n", capsys)
-    assert rc == 2 and "the bus cannot carry them; lower [haptic] rate_hz to 236 Hz" in out
+    assert rc == 2 and "the bus cannot carry them; lower [haptic] rate_hz to 198 Hz" in out
     rc, out = _check(tmp_path, base.replace('"impedance"\n', '"impedance"\nk_s = 0.2\n'), capsys)
-    assert rc == 2 and "k_s v_max fits the 0.075 m workspace" in out
-    rc, out = _check(tmp_path, base + 'linkage = "delta"\n', capsys)
-    assert rc == 2 and "delta kinematics" in out and "\n" not in out.strip()
+    assert rc == 2 and "k_s v_max fits the 0.0746953 m workspace" in out
     rc, out = _check(tmp_path, base + "joint_signs = [1, 2, 1]\n", capsys)
     assert rc == 2 and "joint_signs must each be 1 or -1" in out
 

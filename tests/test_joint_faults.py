@@ -162,16 +162,17 @@ def test_a_fault_ends_in_forces_off_and_a_zero_set_point_within_10_ms_and_recove
         assert r.device.health.faults >= 1
 
 
-def test_a_lost_heartbeat_alone_is_a_fault_within_its_timeout_and_recovers() -> None:
-    """Only the third axis's heartbeats stop (its estimates flow on): a heartbeat cannot be
-    missed sooner than its timeout, three periods (24 ms at the default 8 ms)."""
-    with rig(FaultParams(heartbeat_stop_at=FAULT_AT_S, heartbeat_stop_s=0.2)) as r:
+@pytest.mark.parametrize("firmware", ["0.6", "0.5"])
+def test_a_lost_heartbeat_alone_ends_in_forces_off_within_10_ms_and_recovers(
+        firmware: str) -> None:
+    """Only the third axis's heartbeats stop (its estimates flow on): lost after 1.5 of its 5 ms
+    periods, counted on its own estimates as well as the clock, so within 10 ms."""
+    with rig(FaultParams(heartbeat_stop_at=FAULT_AT_S, heartbeat_stop_s=0.2), firmware) as r:
         assert _flying(r.run(FAULT_AT_S - 0.01))
         rows = r.run(0.3)
-        timeout_ticks = round(r.device.bus.heartbeat_timeout_s / DT) + 1
-        k = _safe_within(rows, FAULT_AT_S, timeout_ticks + WITHIN_TICKS)
-        assert k >= round(r.device.bus.heartbeat_timeout_s / DT) - 8  # not before its time
-        assert "heartbeat lost" in r.device.health.fault_reason or r.device.ok
+        k = _safe_within(rows, FAULT_AT_S, WITHIN_TICKS)
+        assert k >= round(r.device.bus.heartbeat_timeout_s / DT) - 5  # not before its time
+        assert r.device.bus.counts["heartbeat_losses"] == 1
         _recovers(r)
         assert r.device.bus.counts["heartbeat_losses"] == 1
 
@@ -275,8 +276,12 @@ def test_across_processes_a_fault_is_seen_and_recovers_over_slcan(
             while not (any(oks) and not all(oks[oks.index(True):]) and oks[-1]):
                 assert time.monotonic() < deadline, device.health
                 oks += _drive(device, 0.1)
+            deadline = time.monotonic() + 5.0
+            while device.health.joints_armed != 7:  # ok again; the next commands arm the axes
+                assert time.monotonic() < deadline, device.health
+                _drive(device, 0.05)
             h = device.health
-            assert h.faults >= 1 and h.joints_armed == 7 and h.frames_bad == 0
+            assert h.faults >= 1 and h.frames_bad == 0
         finally:
             device.close()
         assert stop_cleanly(proc) < 1.0
@@ -299,5 +304,5 @@ def test_device_monitor_json_shows_the_joints(tmp_path: Path,
     assert [a["node_id"] for a in joints["axes"]] == [0, 1, 2]
     assert all(a["state"] == "IDLE" for a in joints["axes"])  # the monitor commands IDLE
     assert report["last_state"]["position_m"] == [0.0, 0.0, 0.0]
-    assert report["bus"]["budget_load"] == pytest.approx(0.87, abs=0.01)  # 1 kHz at 1 Mbit/s
+    assert report["bus"]["budget_load"] == pytest.approx(0.90, abs=0.01)  # 1 kHz at 1 Mbit/s
     assert report["bus"]["frames_per_s"] > 0 and report["health"]["frames_bad"] == 0

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_iface.joints import SensorFault
 from firmware_iface.netft import (
     SET_SOFTWARE_BIAS,
     START_BUFFERED,
@@ -22,11 +23,9 @@ from firmware_iface.netft import (
     STATUS_ERROR,
     STOP_STREAMING,
     Calibration,
-    NetFtParams,
     NetFtSensor,
     RdtError,
     RdtRecord,
-    SensorFault,
     SensorMount,
     calibration_from_xml,
     parse_records,
@@ -34,9 +33,23 @@ from firmware_iface.netft import (
     rotation_from_rpy_deg,
     sequence_gap,
 )
+from firmware_iface.params import DeviceParams
+from haptic.config import ConfigError, parse
 from sim_device.netft_double import BoxParams, NetFtBox
 
 DT = 0.001
+_KEYS = {"address": "netft_address", "port": "netft_port", "http_port": "netft_http_port",
+         "calibration": "netft_calibration", "bias_on_open": "netft_bias_on_open",
+         "force_range_n": "netft_force_range", "torque_range_nm": "netft_torque_range",
+         "rotation_rpy_deg": "netft_rotation_rpy_deg", "offset_m": "netft_offset",
+         "http_timeout_s": "netft_http_timeout_s"}
+
+
+def netft(silence_s: float = 0.005, **keys: object) -> DeviceParams:
+    """``[device]`` with a Net F/T and its ``netft_*`` keys (given by their short names)."""
+    return DeviceParams(force_sensor="netft", netft_silence_ms=silence_s * 1000.0,
+                        **{_KEYS[k]: v for k, v in keys.items()})
+
 
 # -- the wire, byte for byte -----------------------------------------------------------------
 
@@ -150,7 +163,7 @@ class Rig:
         self.t = 0.0
         self.wrench = np.zeros(6)
         self.box = NetFtBox(load or (lambda _t: self.wrench), box)
-        self.sensor = NetFtSensor(NetFtParams(address="127.0.0.1", port=self.box.address[1],
+        self.sensor = NetFtSensor(netft(address="127.0.0.1", port=self.box.address[1],
                                               http_port=self.box.http_port, **params),
                                   clock=lambda: self.t)
 
@@ -242,7 +255,7 @@ def test_an_unreachable_xml_is_one_line() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nobody listens here
-    sensor = NetFtSensor(NetFtParams(address="127.0.0.1", http_port=port, calibration="box",
+    sensor = NetFtSensor(netft(address="127.0.0.1", http_port=port, calibration="box",
                                      http_timeout_s=1.0))
     with pytest.raises(ValueError, match=r"cannot read http://127\.0\.0\.1") as info:
         sensor.open()
@@ -253,7 +266,7 @@ def test_loss_and_reordering_are_counted_and_old_records_dropped() -> None:
     box = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     box.bind(("127.0.0.1", 0))
     t = [0.0]
-    sensor = NetFtSensor(NetFtParams(address="127.0.0.1", port=box.getsockname()[1],
+    sensor = NetFtSensor(netft(address="127.0.0.1", port=box.getsockname()[1],
                                      bias_on_open=False), clock=lambda: t[0])
     sensor.open()
     try:
@@ -330,7 +343,7 @@ def test_close_stops_the_stream(rig: Rig) -> None:
 
 def test_the_box_streams_in_real_time_at_its_rdt_rate() -> None:
     box = NetFtBox(lambda t: np.array([math.sin(t), 0, 0, 0, 0, 0]))
-    sensor = NetFtSensor(NetFtParams(address="127.0.0.1", port=box.address[1],
+    sensor = NetFtSensor(netft(address="127.0.0.1", port=box.address[1],
                                      bias_on_open=False, silence_s=0.5))
     box.start()
     sensor.open()
@@ -347,13 +360,15 @@ def test_the_box_streams_in_real_time_at_its_rdt_rate() -> None:
         box.close()
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"offset_m": [0.0, 0.1]}, "offset_m must be 3 finite numbers"),
-    ({"rotation_rpy_deg": [0.0, math.nan, 0.0]}, "rotation_rpy_deg must be 3 finite"),
-    ({"force_range_n": [-1.0, 0.0, 0.0]}, "force_range_n must be >= 0"),
-    ({"port": 0}, "port must be 1..65535"),
+@pytest.mark.parametrize(("keys", "message"), [
+    ({"netft_offset": [0.0, 0.1]}, "[device] netft_offset must be a list of 3 numbers"),
+    ({"netft_rotation_rpy_deg": [0.0, math.nan, 0.0]}, "netft_rotation_rpy_deg must be finite"),
+    ({"netft_force_range": [-1.0, 0.0, 0.0]}, "netft_torque_range must be >= 0"),
+    ({"netft_port": 0}, "[device] netft_port must be >= 1"),
+    ({"force_sensor": "ati"}, "[device] force_sensor must be one of"),
 ])
-def test_bad_netft_params_are_one_line(kwargs: dict, message: str) -> None:
-    with pytest.raises(ValueError, match=message) as info:
-        NetFtParams(**kwargs)
-    assert str(info.value).startswith("[device.netft]") and "\n" not in str(info.value)
+def test_bad_netft_keys_are_one_line(keys: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse({"device": {"protocol": "odrive", "force_sensor": "netft", **keys}}, "c.toml")
+    assert message in str(info.value) and "\n" not in str(info.value)
+    assert str(info.value).startswith("c.toml: [device]")

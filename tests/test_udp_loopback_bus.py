@@ -1,15 +1,13 @@
 """The CAN-FD bus between processes (``interface="udp_loopback"``), and the moteus double served
-in a process of its own, answering the official library's own asyncio transport across it."""
+in a process of its own (``haptic device emulate --transport udp``), answering the official
+library's own asyncio transport and our joint device across it."""
 
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import signal
 import socket
-import subprocess
-import sys
 import time
 
 import can
@@ -75,32 +73,26 @@ def test_a_classic_bus_refuses_fd_frames_and_a_bad_group_is_one_line() -> None:
 
 
 @pytest.fixture
-def served_double():
-    """``python -m sim_device.moteus_serve`` on a fresh port; (port, process), ended after.
-    Timeouts are long (0.5 s): a loaded machine must not stop the controllers mid-test."""
+def served_double(tmp_path):
+    """``haptic device emulate --transport udp`` with three moteus controllers on a fresh port;
+    (port, process, config), ended after. Timeouts are long (0.5 s): a loaded machine must not
+    stop the controllers mid-test."""
+    from test_emulator import emulator
+
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sim_device.moteus_serve", "--port", str(port),
-                             "--ids", "1,2,3", "--timeout", "0.5"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("ready udp_loopback"), proc.stderr.read()
-        yield port, proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    config = tmp_path / "moteus.toml"
+    config.write_text('[device]\nprotocol = "moteus"\njoint_ids = [1, 2, 3]\nwatchdog_ms = 500.0\n'
+                      "moteus_stale_ms = 500.0\nmaster_watchdog_ms = 500.0\n")
+    with emulator("--config", str(config), "--link", f"{GROUP}:{port}") as (proc, where):
+        assert where == f"{GROUP}:{port}", proc.stderr.read()
+        yield port, proc, config
 
 
 def test_the_library_drives_the_double_in_another_process(served_double) -> None:
     moteus = pytest.importorskip("moteus")
     from moteus.protocol import Mode, Register
 
-    port, proc = served_double
+    port, proc, _ = served_double
 
     async def session() -> list:
         transport = moteus.PythonCan(interface="udp_loopback", channel=GROUP, port=port)
@@ -109,7 +101,7 @@ def test_the_library_drives_the_double_in_another_process(served_double) -> None
             replies = []
             for _ in range(50):
                 replies.append(await asyncio.wait_for(c.set_position(
-                    position=math.nan, feedforward_torque=0.05, kp_scale=0.0, kd_scale=0.0,
+                    position=math.nan, feedforward_torque=0.002, kp_scale=0.0, kd_scale=0.0,
                     watchdog_timeout=0.5, query=True), timeout=2.0))
                 await asyncio.sleep(0.002)
             await asyncio.sleep(1.0)  # no command for twice the timeout: it stops
@@ -121,36 +113,36 @@ def test_the_library_drives_the_double_in_another_process(served_double) -> None
 
     replies = asyncio.run(session())
     assert all(r.values[Register.MODE] == Mode.POSITION for r in replies[1:50])
-    assert replies[49].values[Register.TORQUE] == pytest.approx(0.05, abs=1e-6)
+    assert replies[49].values[Register.TORQUE] == pytest.approx(0.002, abs=1e-6)
     assert replies[49].values[Register.VELOCITY] > 0
     assert replies[50].values[Register.MODE] == Mode.TIMEOUT
     assert replies[51].values[Register.MODE] == Mode.STOPPED
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=10)
-    summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["timeouts"] == 1 and summary["replies"] >= 52
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0
 
 
 def test_our_joints_drive_the_double_in_another_process(served_double) -> None:
     pytest.importorskip("moteus")
-    from firmware_iface.joints import JointFault
-    from firmware_iface.moteus_joints import MoteusJoints, MoteusParams, bus_factory
+    from firmware_iface.can_protocol import Mode as DeviceMode
+    from firmware_iface.params import DeviceParams
+    from firmware_iface.transports import device_from_params
 
-    port, _ = served_double
-    joints = MoteusJoints(bus_factory("udp_loopback", GROUP, {"port": port}),
-                          MoteusParams(watchdog_timeout_s=0.5, stale_s=0.5))
-    joints.open()
+    port, _, _ = served_double
+    params = DeviceParams(protocol="moteus", joint_ids=[1, 2, 3], transport="can",
+                          interface="udp_loopback", channel=GROUP, can_options={"port": port},
+                          watchdog_ms=500.0, moteus_stale_ms=500.0, master_watchdog_ms=500.0)
+    device = device_from_params(params)
+    device.open()
     try:
-        joints.enable()
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:
-            joints.command_torques([0.02, 0.0, -0.02])
-            states = joints.poll()
-            if joints.fault == JointFault(0) and states[0].velocity_rad_s > 1.0:
+            state = device.poll()
+            device.send(DeviceMode.FORCE if device.ok else DeviceMode.IDLE, (2.0, 0.0, -2.0))
+            if device.ok and state is not None and state.position_m[0] > 0.002:
                 break
             time.sleep(0.001)
-        assert joints.fault == JointFault(0)
-        assert states[0].velocity_rad_s > 1.0 and states[2].velocity_rad_s < -1.0
-        assert states[0].torque_nm == pytest.approx(0.02, abs=1e-6)
+        assert device.ok and device.health.joints_armed == 7, device.health
+        assert state.position_m[0] > 0.002 and state.position_m[2] < -0.002
+        assert device.health.frames_bad == 0
     finally:
-        joints.close()
+        device.close()
