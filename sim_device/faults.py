@@ -115,6 +115,18 @@ class FaultSchedule:
         """True while the bus is off."""
         return _window(self.params.bus_off_at, self.params.bus_off_s, t_s)
 
+    def sensor_stalled(self, t_s: float) -> bool:
+        """True while the force sensor sends nothing."""
+        return _window(self.params.sensor_stall_at, self.params.sensor_stall_s, t_s)
+
+    def sensor_status(self, t_s: float) -> bool:
+        """True while the force sensor reports an error in its status word."""
+        return _window(self.params.sensor_status_at, self.params.sensor_status_s, t_s)
+
+    def sensor_saturated(self, t_s: float) -> bool:
+        """True while the load on the force sensor is beyond its range."""
+        return _window(self.params.sensor_saturate_at, self.params.sensor_saturate_s, t_s)
+
 
 def flip_bit(wire: bytes, rng: np.random.Generator) -> bytes:
     """A serial frame (COBS bytes and their 0x00 delimiter) with one bit flipped before the

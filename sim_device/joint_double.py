@@ -14,7 +14,9 @@ moteus runs its loops at several kHz), held over the substep (zero-order hold).
 
 With ``[device] force_sensor = "netft"`` a :class:`~sim_device.netft_double.NetFtBox` on
 127.0.0.1 streams the hand's force on the handle as the sensor mounted per ``netft_rotation_
-rpy_deg`` and ``netft_offset`` measures it (force and moment in the sensor's frame).
+rpy_deg`` and ``netft_offset`` measures it (force and moment in the sensor's frame), with
+the sensor faults of ``[faults]`` (``sensor_stall_at``, ``sensor_status_at``,
+``sensor_saturate_at``).
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ import numpy as np
 from firmware_iface.netft import sensor_mount
 from firmware_iface.params import DeviceParams
 from sim_device.delta_physics import LinkagePhysics, physics_from_params
+from sim_device.faults import FaultSchedule
 from sim_device.hand import ScriptedPilot
 from sim_device.joystick import HandModel
-from sim_device.netft_double import BoxParams, NetFtBox
+from sim_device.netft_double import STATUS_ERROR, BoxParams, NetFtBox
+from sim_device.params import FaultParams
 
 TorqueLaw = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """Motor torques (N m) from motor angles (rad) and velocities (rad/s): the controllers' laws."""
@@ -44,7 +48,8 @@ class JointMechanics:
     def __init__(self, device: DeviceParams, hand: HandModel | None = None,
                  max_substep_s: float = 5e-4, encoder_origin: str = "absolute",
                  q0_rad: tuple[float, float, float] | None = None,
-                 netft_port: int | None = None, gravity_mps2: float = 0.0) -> None:
+                 netft_port: int | None = None, gravity_mps2: float = 0.0,
+                 faults: FaultParams | None = None) -> None:
         if encoder_origin not in ENCODER_ORIGINS:
             raise ValueError(f"encoder origin must be one of {', '.join(ENCODER_ORIGINS)}, got "
                              f"{encoder_origin!r}")
@@ -62,6 +67,7 @@ class JointMechanics:
         self.motor_torque_nm = np.zeros(3)
         """Each motor's torque over the last substep (N m, within its limit)."""
         self._limit = device.motor_torque_limit
+        self.schedule = FaultSchedule(faults or FaultParams())
         self.box: NetFtBox | None = None
         if device.force_sensor == "netft":
             self.box = self._box(device, device.netft_port if netft_port is None else netft_port)
@@ -76,9 +82,17 @@ class JointMechanics:
                            force_range_n=min(ranges) if ranges else 40.0,
                            torque_range_nm=min(torques) if torques else 2.0)
 
-        def load(_t_s: float) -> np.ndarray:
-            f = np.asarray(self.physics.hand_force_n)
-            return np.concatenate([rotation_t @ f, rotation_t @ np.cross(-offset, f)])
+        overload = 10.0 * max(params.force_range_n, params.torque_range_nm)
+
+        ox, oy, oz = (float(v) for v in offset)
+
+        def load(t_s: float) -> np.ndarray:
+            fx, fy, fz = self.physics.hand_force_n
+            if self.schedule.sensor_saturated(t_s):
+                fz += overload
+            moment = np.array([fy * oz - fz * oy, fz * ox - fx * oz, fx * oy - fy * ox])
+            f = np.array([fx, fy, fz])
+            return np.concatenate([rotation_t @ f, rotation_t @ moment])
 
         return NetFtBox(load, params, port=port)
 
@@ -136,8 +150,12 @@ class JointMechanics:
 
     def serve_sensor(self, t_s: float) -> None:
         """Let the Net F/T box answer and send what is due by ``t_s`` (the firmware's clock)."""
-        if self.box is not None:
-            self.box.serve(t_s)
+        box = self.box
+        if box is not None:
+            s = self.schedule
+            box.stalled = s.sensor_stalled(t_s)
+            box.status_word = STATUS_ERROR if s.sensor_status(t_s) else 0
+            box.serve(t_s)
 
     def close(self) -> None:
         """Close the Net F/T box (its sockets and web server)."""

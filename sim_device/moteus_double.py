@@ -368,7 +368,8 @@ class MoteusDouble:
         self.can_prefix = d.moteus_can_prefix
         sim = joystick or JoystickParams()
         self.physics = JointMechanics(d, hand, sim.max_substep, encoder_origin,
-                                      netft_port=netft_port, gravity_mps2=sim.gravity)
+                                      netft_port=netft_port, gravity_mps2=sim.gravity,
+                                      faults=faults)
         """The linkage's physics behind the controllers' motors (``sim_device.joint_double``)."""
         self.schedule = FaultSchedule(faults or FaultParams())
         self.health = DoubleHealth()

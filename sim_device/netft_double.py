@@ -12,7 +12,9 @@ at simulated time ``t_s``. A load beyond the calibrated range saturates: the cou
 range and the status word gets bit 31 (ATI's error summary) and ``SATURATION_BIT``.
 
 :meth:`NetFtBox.serve` answers requests and emits the records due by a simulated time (tests
-step it); :meth:`NetFtBox.start` paces it in real time in a thread of its own.
+step it), the load sampled once per call (the records of one call carry the same reading, as
+the caller's physics is one step further); :meth:`NetFtBox.start` paces it in real time in a
+thread of its own.
 """
 
 from __future__ import annotations
@@ -153,10 +155,12 @@ class NetFtBox:
         self._answer(t_s)
         sent = 0
         period = 1.0 / self.params.rdt_rate_hz
+        sample = None
         while self._client is not None and self._due <= t_s + 1e-12:
             self._ft_seq = (self._ft_seq + 1) & 0xFFFFFFFF
             if not self.stalled:
-                sent += self._send_record(self._due)
+                sample = sample or self.counts(t_s)
+                sent += self._send_record(sample)
             self._due += period
         return sent
 
@@ -187,8 +191,8 @@ class NetFtBox:
             else:
                 self.bad_requests += 1
 
-    def _send_record(self, t_s: float) -> int:
-        counts, saturated = self.counts(t_s)
+    def _send_record(self, sample: tuple[np.ndarray, bool]) -> int:
+        counts, saturated = sample
         status = self.status_word | ((STATUS_ERROR | SATURATION_BIT) if saturated else 0)
         self._rdt_seq = (self._rdt_seq + 1) & 0xFFFFFFFF
         record = RECORD.pack(self._rdt_seq, self._ft_seq, status,

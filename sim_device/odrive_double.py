@@ -273,7 +273,7 @@ class ODriveDouble:
         self.hand = hand
         self.physics = JointMechanics(self.device, hand, self.params.max_substep,
                                       encoder_origin, netft_port=netft_port,
-                                      gravity_mps2=self.params.gravity)
+                                      gravity_mps2=self.params.gravity, faults=faults)
         """The linkage's physics behind the axes' motors (``sim_device.joint_double``)."""
         self.schedule = FaultSchedule(faults or FaultParams())
         self.bad_frames = 0

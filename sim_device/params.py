@@ -147,6 +147,17 @@ class FaultParams:
         -1.0, "s, the simulated joint controllers' CAN bus goes bus-off at this time: nothing "
         "passes either way (< 0 never)")
     bus_off_s: float = param(0.3, "s, how long the bus stays off", non_negative)
+    sensor_stall_at: float = param(
+        -1.0, "s, the simulated Net F/T box stops sending records at this time (< 0 never)")
+    sensor_stall_s: float = param(0.3, "s, how long it stays silent", non_negative)
+    sensor_status_at: float = param(
+        -1.0, "s, the simulated Net F/T box reports an error in its status word (bit 31) at "
+        "this time (< 0 never)")
+    sensor_status_s: float = param(0.3, "s, how long the error stands", non_negative)
+    sensor_saturate_at: float = param(
+        -1.0, "s, a load beyond the simulated Net F/T's calibrated range from this time (a "
+        "knock on the handle; < 0 never)")
+    sensor_saturate_s: float = param(0.05, "s, how long the overload lasts", non_negative)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import itertools
 import json
 import math
+import select
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -32,12 +34,14 @@ from firmware_iface.joint_config import joint_device_from_params
 from firmware_iface.joint_device import JointDevice
 from firmware_iface.params import DeviceParams
 from haptic.cli import main
+from haptic.config import load
 from haptic.loop import BoundaryMailbox, HapticLoop, LoopState
 from haptic.params import HapticParams
 from sim_device.emulator import lockstep_rig
-from sim_device.hand import TargetHand
+from sim_device.hand import ScriptedPilot, TargetHand
 from sim_device.params import FaultParams
 
+ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3
 FAULT_AT_S = 1.0
 WITHIN_TICKS = 10
@@ -50,18 +54,22 @@ asks for no force) and pulls again."""
 
 
 class Rig:
-    """The loop in impedance on the joint device on the ODrive double, in lockstep."""
+    """The loop (impedance, or ``mode``) on the joint device of ``params`` (the ODrive double
+    of ``firmware`` by default) in lockstep."""
 
-    def __init__(self, faults: FaultParams, firmware: str = "0.6") -> None:
-        params = DeviceParams(protocol="odrive", odrive_firmware=firmware, joint_rearm_s=0.1)
+    def __init__(self, faults: FaultParams, firmware: str = "0.6",
+                 params: DeviceParams | None = None, mode: str = "impedance") -> None:
+        params = params or DeviceParams(protocol="odrive", odrive_firmware=firmware,
+                                        joint_rearm_s=0.1)
         self.now = [0.0]
+        hand = copy.deepcopy(HAND)  # in admittance the pilot lets the loop tare first
         self.double, self.device = lockstep_rig(
             f"jointfault-{next(_CHANNELS)}", params, lambda: self.now[0], faults,
-            copy.deepcopy(HAND))
+            ScriptedPilot(hand) if mode == "admittance" else hand)
         self.firmware = self.double.firmware
         self.mailbox = BoundaryMailbox()
         self.ebsm = EbsmParams()
-        self.loop = HapticLoop(HapticParams(mode="impedance", engage_ramp_s=0.05), self.ebsm,
+        self.loop = HapticLoop(HapticParams(mode=mode, engage_ramp_s=0.05), self.ebsm,
                                self.device, self.mailbox, dims=2, clock=lambda: self.now[0])
         self.sent = Mode.IDLE
         send = self.device.send
@@ -80,6 +88,7 @@ class Rig:
             self.now[0] += DT
             self.mailbox.publish(Boundary.free(self.ebsm), self.now[0])
             self.double.tick(DT)
+            self._sensor_records_arrive()
             if master:
                 sp = self.loop.tick(self.now[0])
                 speed = float(np.linalg.norm(sp.v_star))
@@ -90,14 +99,25 @@ class Rig:
             out.append((self.now[0], state, speed, torque, self.sent))
         return out
 
+    def _sensor_records_arrive(self) -> None:
+        """Wait for the records the simulated Net F/T box just sent over loopback UDP."""
+        box = getattr(self.firmware.physics, "box", None)
+        sensor = self.device.sensor
+        if box is not None and sensor is not None and box.records_sent != self._sent:
+            self._sent = box.records_sent
+            select.select([sensor.fileno()], [], [], 1.0)
+
+    _sent = 0
+
     def close(self) -> None:
         self.device.close()
         self.double.close()
 
 
 @contextlib.contextmanager
-def rig(faults: FaultParams, firmware: str = "0.6") -> Iterator[Rig]:
-    r = Rig(faults, firmware)
+def rig(faults: FaultParams, firmware: str = "0.6", params: DeviceParams | None = None,
+        mode: str = "impedance") -> Iterator[Rig]:
+    r = Rig(faults, firmware, params, mode)
     try:
         yield r
     finally:
@@ -131,10 +151,14 @@ def _safe_within(rows: list, start_s: float, ticks: int, torque_ticks: int | Non
 
 
 def _recovers(r: Rig, seconds: float = 3.0) -> None:
-    rows = r.run(seconds)
-    back = [k for k, row in enumerate(rows) if row[1] is LoopState.OK]
-    assert back, "never recovered"
-    assert _flying(rows), rows[-1]
+    """The loop flies again (rendering, a set point above 0.1 m/s) within ``seconds``."""
+    rows: list = []
+    while len(rows) * DT < seconds:
+        rows += r.run(0.1)
+        if _flying(rows):
+            return
+    assert any(row[1] is LoopState.OK for row in rows), "never recovered"
+    raise AssertionError(f"not flying again within {seconds} s: {rows[-1]}")
 
 
 WATCHDOG_TICKS = round(DeviceParams().watchdog_ms) + 2
@@ -175,6 +199,58 @@ def test_a_lost_heartbeat_alone_ends_in_forces_off_within_10_ms_and_recovers(
         assert r.device.bus.counts["heartbeat_losses"] == 1
         _recovers(r)
         assert r.device.bus.counts["heartbeat_losses"] == 1
+
+
+MOTEUS = DeviceParams(protocol="moteus", joint_ids=[1, 2, 3], joint_rearm_s=0.1)
+MOTEUS_FAULTS = {  # the fault, and the ticks until no motor gives torque
+    "motor error": (FaultParams(motor_error_at=FAULT_AT_S), WITHIN_TICKS),
+    "encoder error": (FaultParams(encoder_error_at=FAULT_AT_S, encoder_error_s=0.2),
+                      WITHIN_TICKS),
+    # moteus has no heartbeat: a controller that stops answering is its loss; it hears
+    # nothing either, so its own command timeout ends its torque ([device] watchdog_ms)
+    "lost controller": (FaultParams(heartbeat_stop_at=FAULT_AT_S, heartbeat_stop_s=0.2),
+                        WATCHDOG_TICKS),
+    "bus-off": (FaultParams(bus_off_at=FAULT_AT_S, bus_off_s=0.2), WATCHDOG_TICKS),
+    "silent controllers": (FaultParams(stall_at=FAULT_AT_S, stall_s=0.2), WATCHDOG_TICKS),
+}
+
+
+@pytest.mark.parametrize("fault", list(MOTEUS_FAULTS))
+def test_a_moteus_fault_ends_in_forces_off_and_a_zero_set_point_within_10_ms_and_recovers(
+        fault: str) -> None:
+    pytest.importorskip("moteus")
+    faults, torque_ticks = MOTEUS_FAULTS[fault]
+    with rig(faults, params=MOTEUS) as r:
+        before = r.run(FAULT_AT_S - 0.01)
+        assert _flying(before) and before[-1][3] > 0.0
+        rows = r.run(0.3)
+        _safe_within(rows, FAULT_AT_S, WITHIN_TICKS, torque_ticks)
+        _recovers(r)
+        assert r.device.health.faults >= 1
+
+
+NETFT = load(ROOT / "examples" / "devices" / "odrive-delta-netft.toml").device_params
+SENSOR_FAULTS = {
+    "sensor silence": FaultParams(sensor_stall_at=FAULT_AT_S, sensor_stall_s=0.2),
+    "sensor status error": FaultParams(sensor_status_at=FAULT_AT_S, sensor_status_s=0.2),
+    "sensor saturated": FaultParams(sensor_saturate_at=FAULT_AT_S, sensor_saturate_s=0.05),
+}
+
+
+@pytest.mark.parametrize("fault", list(SENSOR_FAULTS))
+def test_a_force_sensor_fault_in_admittance_ends_in_forces_off_within_10_ms_and_recovers(
+        fault: str) -> None:
+    """ODrive axes on the falcon-like delta with the Net F/T (the shipped example), the loop in
+    admittance commanding the arms' angles through the inverse kinematics."""
+    params = dataclasses.replace(NETFT, joint_rearm_s=0.1)
+    with rig(SENSOR_FAULTS[fault], params=params, mode="admittance") as r:
+        before = r.run(FAULT_AT_S - 0.01)
+        assert _flying(before) and before[-1][4] is Mode.POSITION
+        rows = r.run(0.3)
+        _safe_within(rows, FAULT_AT_S, WITHIN_TICKS)
+        assert "force sensor" in r.device.health.fault_reason or r.device.ok
+        _recovers(r)
+        assert r.device.health.faults >= 1 and r.device.sensor.health.records > 1000
 
 
 def test_the_double_idles_its_motors_when_our_commands_stop_and_the_loop_engages_again() -> None:

@@ -1,7 +1,14 @@
-"""``haptic sim`` with the ODrive double (issue 28): the scenario flown in impedance through
-three simulated ODrive axes on a direct linkage, served by ``haptic device emulate --transport
-slcan`` in its own process, comes to rest within 5 mm of where today's joystick double brings
-it."""
+"""``haptic sim`` with joystick doubles built from parts (issue 28): ``paper_static`` flown
+through the shipped example devices, each served by ``haptic device emulate`` in its own
+process (the ODrive axes over slcan, the moteus controllers over CAN-FD between processes, the
+Net F/T box on 127.0.0.1) over the falcon-like delta's physics double, comes to rest within
+5 mm of where today's joystick double brings it in the same mode.
+
+The scenario is cut to 8 s (the vehicle is at rest at d_sf from about 7 s). In admittance the
+joystick double's force sensor noise is off ([joystick] force_noise = 0): with it, the vehicle
+approaching the point obstacle head-on slides around it one way or the other (the boundary's
+tangent is free), so there is no figure to compare with; the Net F/T double has no noise.
+"""
 
 from __future__ import annotations
 
@@ -16,54 +23,51 @@ import pytest
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="pseudo-terminals as on Linux")
 
 ROOT = Path(__file__).resolve().parents[1]
-ODRIVE = ROOT / "examples" / "devices" / "odrive-direct.toml"
-SCENARIO = """
-name = "static approach"
-duration = 7.0
-dims = 2
-
-[ebsm]
-v_max = 0.5
-d_sf = 0.8
-
-[scanner]
-rate_hz = 100.0
-
-[vehicle]
-position = [1.5, 0.0]
-yaw_deg = 180.0
-
-[[world.obstacles]]
-kind = "point"
-position = [0.0, 0.0]
-
-[operator]
-v_ref = [[0.0, 0.5, 0.0]]
-"""
+DEVICES = ROOT / "examples" / "devices"
+SCENARIO = ROOT / "examples" / "scenarios" / "paper_static.toml"
+DURATION_S = 8.0
+JOYSTICK = {"impedance": '[haptic]\nmode = "impedance"\n',
+            "admittance": '[haptic]\nmode = "admittance"\n[joystick]\nforce_noise = 0.0\n'}
 
 
-def _sim(*configs: Path, scenario: Path) -> dict:
-    args = [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json"]
+def _sim(*configs: Path) -> dict:
+    args = [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json", "--duration",
+            str(DURATION_S)]
     for c in configs:
         args += ["--config", str(c)]
-    proc = subprocess.run([*args, "--scenario", str(scenario)], capture_output=True, text=True,
+    proc = subprocess.run([*args, "--scenario", str(SCENARIO)], capture_output=True, text=True,
                           timeout=180, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def test_haptic_sim_with_the_odrive_double_rests_within_5_mm_of_the_joystick_double(
-        tmp_path: Path) -> None:
-    scenario = tmp_path / "static.toml"
-    scenario.write_text(SCENARIO)
-    impedance = tmp_path / "impedance.toml"
-    impedance.write_text('[haptic]\nmode = "impedance"\n')
-    joystick = _sim(impedance, scenario=scenario)
-    odrive = _sim(ODRIVE, scenario=scenario)
-    for s in (joystick, odrive):
+@pytest.fixture(scope="module")
+def joystick(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
+    """Today's joystick double's run in each mode."""
+    out = {}
+    for mode, text in JOYSTICK.items():
+        config = tmp_path_factory.mktemp("joystick") / f"{mode}.toml"
+        config.write_text(text)
+        out[mode] = _sim(config)
+    return out
+
+
+@pytest.mark.parametrize(("example", "mode"), [
+    ("odrive-delta.toml", "impedance"),
+    ("moteus-delta.toml", "impedance"),
+    ("odrive-delta-netft.toml", "admittance"),
+])
+def test_haptic_sim_through_a_device_of_parts_rests_within_5_mm_of_the_joystick_double(
+        joystick: dict[str, dict], example: str, mode: str) -> None:
+    if example.startswith("moteus"):
+        pytest.importorskip("moteus")
+    parts = _sim(DEVICES / example)
+    base = joystick[mode]
+    for s in (base, parts):
         assert not s["collision"]
         assert math.hypot(*s["final_position"][:2]) == pytest.approx(0.8, abs=0.03)
-    assert odrive["haptic"]["max_force_n"] > 0.0  # the wall was rendered through the joints
-    assert odrive["device"]["frames_ok"] > 1000 and odrive["device"]["frames_bad"] == 0
-    gap = math.dist(odrive["final_position"][:2], joystick["final_position"][:2])
+    assert parts["device"]["frames_ok"] > 1000 * DURATION_S and parts["device"]["frames_bad"] == 0
+    if mode == "impedance":
+        assert parts["haptic"]["max_force_n"] > 0.0  # the wall was rendered through the joints
+    gap = math.dist(parts["final_position"][:2], base["final_position"][:2])
     assert gap < 0.005
