@@ -311,4 +311,6 @@ def joint_device_from_params(
                        gravity_mps2=GRAVITY_MPS2 if params.gravity_compensation else 0.0,
                        master_watchdog_s=params.master_watchdog_ms / 1000.0,
                        reconnect_s=params.reconnect_s, clock=clock, on_frame=on_frame,
-                       bitrate=params.bitrate)
+                       bitrate=params.bitrate,
+                       data_bitrate=params.moteus_data_bitrate
+                       if params.protocol == "moteus" else None)

@@ -71,8 +71,8 @@ class JointHealth(DeviceHealth):
 class JointDevice(Device):
     """A device of ``bus``'s joints through ``linkage`` (``joint_map`` between motor and
     joint), with an optional force sensor; ``motor_torque_limit_nm`` caps each motor;
-    ``gravity_mps2`` > 0 compensates the linkage's weight; ``bitrate`` (bit/s) is the bus's,
-    for the monitor."""
+    ``gravity_mps2`` > 0 compensates the linkage's weight; ``bitrate`` and ``data_bitrate``
+    (bit/s, CAN-FD's data phase) are the bus's, for the monitor."""
 
     def __init__(
         self,
@@ -89,10 +89,13 @@ class JointDevice(Device):
         clock: Callable[[], float] = time.monotonic,
         on_frame: Callable[[int, bytes, bool], None] | None = None,
         bitrate: int | None = None,
+        data_bitrate: int | None = None,
     ) -> None:
         super().__init__(link_factory, spec, 0, master_watchdog_s, reconnect_s, clock, on_frame)
         self.bitrate = bitrate
         """bit/s of the CAN bus (for the monitor's load; None when unknown)."""
+        self.data_bitrate = data_bitrate
+        """bit/s of a CAN-FD bus's data phase (moteus; None on classic CAN)."""
         self.health: JointHealth = JointHealth()
         self.bus = bus
         self.linkage = linkage

@@ -195,6 +195,11 @@ class JointMap:
         """Joint angles (rad) of motor angles (rad)."""
         return motor_rad * self._to_joint - self.offsets_rad
 
+    def uncalibrated_rad(self, motor_rad: np.ndarray) -> np.ndarray:
+        """Joint angles (rad) of motor angles before the calibration offsets (what ``haptic
+        device calibrate`` measures them from)."""
+        return motor_rad * self._to_joint
+
     def joint_velocity(self, motor_radps: np.ndarray) -> np.ndarray:
         """Joint velocities (rad/s) of motor velocities."""
         return motor_radps * self._to_joint

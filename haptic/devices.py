@@ -14,7 +14,13 @@ from collections.abc import Callable, Iterator
 from firmware_iface import memory_link
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
-from firmware_iface.joint_config import bus_budget, can_frame_bits
+from firmware_iface.joint_config import (
+    MOTEUS_COMMAND_BYTES,
+    MOTEUS_REPLY_BYTES,
+    bus_budget,
+    can_frame_bits,
+    fd_frame_s,
+)
 from firmware_iface.joint_device import JointDevice
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.realtime import run_fixed_rate
@@ -119,8 +125,9 @@ def monitor(cfg: Config, seconds: float | None, live: bool,
 
 
 def status_line(device: Device, elapsed_s: float) -> str:
-    """One line: connection, rate, counters, the handle; for joints also each joint's angle
-    and state, the bus's load and the first fault."""
+    """One line: connection, rate, counters, the handle (position and force, the Cartesian
+    state); for joints also each joint's angle and whether it is armed, the bus's load, the
+    sensor's rate and state, and the first fault."""
     h = device.health
     s = device.state
     pos = "-" if s is None else " ".join(f"{v * 1000:+7.2f}" for v in s.position_m)
@@ -133,19 +140,30 @@ def status_line(device: Device, elapsed_s: float) -> str:
         joints = " ".join(f"{q:+6.3f}{'*' if device.health.joints_armed >> i & 1 else ' '}"
                           for i, q in enumerate(device.joint_rad))
         bus = bus_measured(device, elapsed_s)
-        line += (f"  joints rad [{joints}]  bus {bus['load']:.0%}"
-                 f"{'  ' + h.fault_reason if h.fault_reason else ''}")
+        line += f"  joints rad [{joints}]  bus {bus['load']:.0%}"
+        if device.sensor is not None:
+            sensor = device.sensor.report()
+            line += f"  sensor {sensor['rate_hz']:.0f} Hz {sensor['fault'] or 'ok'}"
+        line += f"{'  ' + h.fault_reason if h.fault_reason else ''}"
     return line
 
 
 def bus_measured(device: JointDevice, elapsed_s: float) -> dict:
-    """The frames a joint device's bus carried (received and sent) per second, and the load
-    they make at worst-case bit stuffing of the configured bitrate."""
+    """The frames a joint device's bus carried (received and sent) per second, and the share
+    of the bus's time they took at worst-case bit stuffing: 8-byte classic frames at the
+    bitrate, or (CAN-FD, moteus) replies and commands of their sizes with the data phase at
+    the data bitrate."""
     h = device.health
-    per_s = (h.frames_ok + h.frames_bad + h.frames_sent) / elapsed_s if elapsed_s > 0 else 0.0
-    bitrate = getattr(device, "bitrate", None) or 1_000_000
-    return {"frames_per_s": per_s, "load": per_s * can_frame_bits(8) / bitrate,
-            "bitrate": bitrate}
+    rx, tx = h.frames_ok + h.frames_bad, h.frames_sent
+    bitrate = device.bitrate or 1_000_000
+    if device.data_bitrate:
+        busy = (rx * fd_frame_s(MOTEUS_REPLY_BYTES, bitrate, device.data_bitrate)
+                + tx * fd_frame_s(MOTEUS_COMMAND_BYTES, bitrate, device.data_bitrate))
+    else:
+        busy = (rx + tx) * can_frame_bits(8) / bitrate
+    per = 1.0 / elapsed_s if elapsed_s > 0 else 0.0
+    return {"frames_per_s": (rx + tx) * per, "load": busy * per, "bitrate": bitrate,
+            "data_bitrate": device.data_bitrate}
 
 
 def monitor_report(device: Device, elapsed_s: float, cfg: Config | None = None) -> dict:

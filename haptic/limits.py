@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ebsm.params import EbsmParams
-from firmware_iface.joint_config import bus_budget, bus_problem
+from firmware_iface.joint_config import bus_budget, bus_problem, linkage_from_params
 from firmware_iface.params import PRESETS, DeviceParams, DeviceSpec
 from firmware_iface.transports import can_bus_load, serial_budget_warning
 from haptic.params import HapticParams
@@ -130,15 +130,19 @@ def derived_summary(params: DeviceParams, rate_hz: float) -> str | None:
     if not params.joint_protocol:
         return None
     s = params.spec
-    out = (f"[device] {params.protocol} joints, {params.linkage} linkage: workspace radius "
+    linkage = linkage_from_params(params).name
+    out = (f"[device] {params.protocol} joints, {linkage} linkage: workspace radius "
            f"{s.workspace_radius_m * 1000:.1f} mm, peak force {s.max_force_n:.3g} N in every "
-           f"direction everywhere in it, rated stiffness {s.max_stiffness_npm:.0f} N/m and "
+           f"direction everywhere in it"
+           f"{' (less gravity compensation)' if params.gravity_compensation else ''}, rated "
+           f"stiffness {s.max_stiffness_npm:.0f} N/m and "
            f"damping {s.max_damping_nspm:.3g} N s/m at 1 kHz, physical damping "
            f"{s.physical_damping_nspm:.3g} N s/m")
-    if params.protocol == "odrive":
-        b = bus_budget(params, rate_hz)
-        out += (f"; CAN bus {b.load:.0%} of {params.bitrate} bit/s at {rate_hz:g} Hz (worst-case "
-                f"stuffing; it carries up to {b.max_rate_hz:.0f} Hz)")
+    b = bus_budget(params, rate_hz)
+    bus = ("CAN bus" if params.protocol == "odrive" else
+           f"CAN-FD bus (data phase at {params.moteus_data_bitrate} bit/s)")
+    out += (f"; {bus} {b.load:.0%} of {params.bitrate} bit/s at {rate_hz:g} Hz (worst-case "
+            f"stuffing; it carries up to {b.max_rate_hz:.0f} Hz)")
     return out
 
 

@@ -75,20 +75,22 @@ class Firmware(Protocol):
 
 def make_firmware(device: DeviceParams | None = None, joystick: JoystickParams | None = None,
                   hand: HandModel | None = None, faults: FaultParams | None = None,
-                  netft_port: int | None = None) -> Firmware:
+                  netft_port: int | None = None, encoder_origin: str = "absolute") -> Firmware:
     """The simulated firmware of ``[device] protocol``: our joystick, or three ODrive axes or
     three moteus controllers over the linkage's physics double (``sim_device.odrive_double``,
     ``sim_device.moteus_double``), with the Net F/T box of ``[device] force_sensor`` on
-    127.0.0.1 at ``netft_port`` (default the config's ``netft_port``; 0: a free port)."""
+    127.0.0.1 at ``netft_port`` (default the config's ``netft_port``; 0: a free port), their
+    encoders reading from ``encoder_origin`` (``sim_device.joint_double``)."""
     device = device or DeviceParams()
     if device.protocol == "odrive":
         from sim_device.odrive_double import ODriveDouble
 
-        return ODriveDouble(device, joystick, hand, faults, netft_port=netft_port)
+        return ODriveDouble(device, joystick, hand, faults, encoder_origin, netft_port)
     if device.protocol == "moteus":
         from sim_device.moteus_double import MoteusDouble
 
-        return MoteusDouble(device, joystick, hand, faults, netft_port=netft_port)
+        return MoteusDouble(device, joystick, hand, faults, encoder_origin=encoder_origin,
+                            netft_port=netft_port)
     if device.force_sensor:
         raise ValueError('[device] force_sensor needs joint controllers (protocol = "odrive" or '
                          '"moteus"): our joystick has its own force sensor')
@@ -181,8 +183,9 @@ class LockstepJoystick(FirmwareHost):
         hand: HandModel | None = None,
         joystick: JoystickParams | None = None,
         wire: str = "memory",
+        encoder_origin: str = "absolute",
     ) -> None:
-        firmware = make_firmware(device, joystick, hand, faults, netft_port=0)
+        firmware = make_firmware(device, joystick, hand, faults, 0, encoder_origin)
         if wire not in WIRES:
             raise ValueError(f"wire must be one of {', '.join(WIRES)}, got {wire!r}")
         endpoint: Endpoint = (MemoryEndpoint(channel, faults) if wire == "memory"

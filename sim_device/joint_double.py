@@ -61,6 +61,10 @@ class JointMechanics:
             self.physics.q_rad = tuple(float(q) for q in q0_rad)  # type: ignore[assignment]
         self.max_substep_s = max_substep_s
         self._to_motor = np.asarray(device.joint_signs, dtype=float) * device.gear_ratio
+        self.encoder_signs = np.ones(3)
+        """Per motor, +1 when its encoder counts with the motor's torque, -1 when against it
+        (an encoder mounted or configured the other way: what ``haptic device calibrate``'s
+        direction check catches)."""
         self.origin_rad = (np.asarray(self.physics.q_rad, dtype=float)
                            if encoder_origin == "power_up" else np.zeros(3))
         """The joint angles at which the motors' encoders read zero."""
@@ -108,12 +112,13 @@ class JointMechanics:
     @property
     def motor_rad(self) -> np.ndarray:
         """Each motor's angle (rad from its encoder's zero)."""
-        return (np.asarray(self.physics.q_rad) - self.origin_rad) * self._to_motor
+        return (np.asarray(self.physics.q_rad) - self.origin_rad) * self._to_motor \
+            * self.encoder_signs
 
     @property
     def motor_radps(self) -> np.ndarray:
         """Each motor's velocity (rad/s)."""
-        return np.asarray(self.physics.qdot_radps) * self._to_motor
+        return np.asarray(self.physics.qdot_radps) * self._to_motor * self.encoder_signs
 
     @property
     def position_m(self) -> np.ndarray:
