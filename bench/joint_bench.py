@@ -1,16 +1,27 @@
 """The device benchmark of joints and a linkage (issue 28, ``haptic bench --only device``).
 
 - ``stacks``: the master's cost of a tick (``poll`` + ``send``: decoding, the forward
-  kinematics, ``J^T f``, encoding, the link's I/O) through each stack, our protocol beside
-  three ODrive axes, on the in-process memory wire and python-can's virtual bus (the double
-  stepped in lockstep, untimed), and the frames per second that cost lets the stack carry;
-- ``slcan``: the same master at 1 kHz in real time against ``haptic device emulate
-  --transport slcan`` in its own process (python-can's slcan on a pseudo-terminal), at
-  SCHED_FIFO where permitted as ``haptic sim``'s loop: tick cost and the frames per second that
-  arrived;
-- ``kinematics_us``: the forward kinematics and ``J^T f`` alone;
-- ``bus``: the CAN load of three ODrive axes at 1 kHz and 500 Hz per bitrate (worst-case bit
-  stuffing, ``firmware_iface.joint_config.bus_budget``) and the fastest loop each carries.
+  kinematics and Jacobian, ``J^T f``, encoding, the link's I/O) through each stack, with the
+  double stepped in lockstep (untimed): our protocol, and the shipped example devices on the
+  falcon-like delta (``examples/devices``): three ODrive axes, three moteus controllers (their
+  frames from the library's templates, and, as ``library-frames``, built and parsed by the
+  library in the tick), the ODrive axes with the Net F/T (its 7 kHz stream over loopback UDP);
+  on the in-process memory wire and python-can's virtual bus; with the frames per second that
+  cost lets each carry;
+- ``realtime``: the same master at 1 kHz in real time against ``haptic device emulate`` in its
+  own process, the ODrive axes over python-can's slcan on a pseudo-terminal and the moteus
+  controllers over CAN-FD between processes (udp_loopback), at SCHED_FIFO where permitted as
+  ``haptic sim``'s loop: tick cost and the frames per second that arrived;
+- ``kinematics_us``: the forward kinematics with the Jacobian, and ``J^T f``, alone, of the
+  direct and the delta linkage;
+- ``bus``: the CAN load at 1 kHz and 500 Hz (worst-case bit stuffing,
+  ``firmware_iface.joint_config.bus_budget``) and the fastest loop each bus carries: three
+  ODrive axes per classic bitrate (cyclic encoder estimates or RTR), three moteus controllers
+  per CAN-FD arbitration and data bitrate.
+
+The moteus library's own asyncio transport (``moteus.PythonCan`` with ``Transport.cycle``) was
+measured in issue 28 part C and is not repeated here: it awaits every reply, 1661 cycles/s
+back to back and 488 of 3000 cycles over 1 ms paced at 1 kHz (``firmware_iface.moteus_joints``).
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
@@ -38,41 +50,70 @@ from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import DeviceParams
 from firmware_iface.realtime import realtime
 from firmware_iface.transports import device_from_params
-from sim_device.emulator import LockstepJoystick
+from haptic.config import load
+from kinematics.linkage import transpose_times
+from sim_device.emulator import LockstepJoystick, master_params
 from sim_device.hand import TargetHand
 
 TICKS = {TINY: 200, QUICK: 3000, FULL: 20000}
-SLCAN_S = {TINY: 0.5, QUICK: 2.0, FULL: 10.0}
+REALTIME_S = {TINY: 0.5, QUICK: 2.0, FULL: 10.0}
 RATE_HZ = 1000.0
 FORCE_N = (0.5, -0.3, 0.2)
 BITRATES = (1_000_000, 500_000, 250_000)
+FD_BITRATES = ((1_000_000, 5_000_000), (1_000_000, 2_000_000), (500_000, 2_000_000))
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "devices"
 _CHANNELS = itertools.count()
 
 
-def _params(protocol: str) -> DeviceParams:
-    return DeviceParams(protocol=protocol, kind="impedance" if protocol == "ours" else "",
-                        preset="omega")
+def example(name: str) -> DeviceParams:
+    """The ``[device]`` of a shipped example device (``examples/devices/<name>.toml``)."""
+    return load(EXAMPLES / f"{name}.toml").device_params
 
 
-def _lockstep_tick_us(protocol: str, wire: str, ticks: int) -> dict:
+def _stack(name: str) -> DeviceParams:
+    if name == "ours":
+        return DeviceParams(kind="impedance", preset="omega")
+    return example(name)
+
+
+def _master(params: DeviceParams, channel: str, wire: str, clock: list[float],
+            library_frames: bool = False) -> Device:
+    factory = ((lambda: MemoryLink(channel)) if wire == "memory"
+               else (lambda: CanLink("virtual", channel, params.bitrate,
+                                     fd=params.protocol == "moteus")))
+    device = device_from_params(dataclasses.replace(params, master_watchdog_ms=50.0,
+                                                    moteus_stale_ms=50.0),
+                                lambda: clock[0], factory)
+    if library_frames:
+        from firmware_iface.moteus_joints import MoteusBus
+
+        bus = device.bus  # type: ignore[attr-defined]
+        device.bus = MoteusBus(bus.ids, bus.source_id, bus.can_prefix,  # type: ignore[attr-defined]
+                               params.motor_torque_limit, params.watchdog_ms / 1000.0,
+                               bus.stale_s, bus.rearm_s, templates=False)
+    return device
+
+
+def _lockstep_tick_us(name: str, wire: str, ticks: int, library_frames: bool = False) -> dict:
     """Master tick cost (us) on ``wire`` with the double in lockstep, and frames per tick."""
     channel = f"bench-joint-{os.getpid()}-{next(_CHANNELS)}"
-    params = _params(protocol)
+    params = _stack(name)
     hand = TargetHand([[0.0, 0.01, 0.0, 0.0]])
     joystick = LockstepJoystick(channel, params, hand=hand, wire=wire)
     clock = [0.0]
-    factory = ((lambda: MemoryLink(channel)) if wire == "memory"
-               else (lambda: CanLink("virtual", channel, params.bitrate)))
-    device = device_from_params(dataclasses.replace(params, master_watchdog_ms=50.0),
-                                lambda: clock[0], factory)
+    device = _master(master_params(params, joystick.firmware), channel, wire, clock,
+                     library_frames)
     joystick.open()
     device.open()
+    sensor = getattr(device, "sensor", None)
     samples = np.empty(ticks, dtype=np.int64)
     perf = time.perf_counter_ns
     try:
         with quiet_gc():
             for k in range(ticks):
                 joystick.tick(1e-3)
+                if sensor is not None:  # the records just sent over loopback UDP
+                    select.select([sensor.fileno()], [], [], 0.5)
                 clock[0] += 1e-3
                 t0 = perf()
                 device.poll(clock[0])
@@ -86,23 +127,26 @@ def _lockstep_tick_us(protocol: str, wire: str, ticks: int) -> dict:
     frames = h.frames_ok + getattr(h, "frames_sent", h.commands_sent)
     per_tick = frames / ticks
     mean_s = float(np.mean(samples)) / 1e9
-    return percentiles_us(samples, (50, 99)) | {
+    out = percentiles_us(samples, (50, 99)) | {
         "frames_per_tick": per_tick, "frames_per_s_capacity": per_tick / mean_s,
         "ok_at_end": ok, "frames_bad": h.frames_bad}
+    if sensor is not None:
+        out["sensor_records_per_tick"] = sensor.health.records / ticks
+    return out
 
 
 @contextlib.contextmanager
-def _emulator(config: str, link: str) -> Iterator[str]:
-    """``haptic device emulate --transport slcan`` with ``config``; yields its port."""
+def _emulator(config: str, transport: str, link: str) -> Iterator[str]:
+    """``haptic device emulate`` of ``config`` on ``transport``; yields where it listens."""
     proc = subprocess.Popen([sys.executable, "-m", "haptic.cli", "device", "emulate",
-                             "--transport", "slcan", "--config", config, "--link", link],
+                             "--transport", transport, "--config", config, "--link", link],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 30.0)
-        path = proc.stdout.readline().strip() if ready else ""
-        if not path:
-            raise RuntimeError(f"the ODrive double did not start: {proc.stderr.read()[-300:]}")
-        yield path
+        where = proc.stdout.readline().strip() if ready else ""
+        if not where:
+            raise RuntimeError(f"the double did not start: {proc.stderr.read()[-300:]}")
+        yield where
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -114,17 +158,32 @@ def _emulator(config: str, link: str) -> Iterator[str]:
         proc.stderr.close()
 
 
-def _slcan_realtime(seconds: float) -> dict:
-    """The ODrive master at 1 kHz against the double in its own process over slcan."""
-    with tempfile.TemporaryDirectory(prefix="bench-odrive-") as tmp:
-        config = os.path.join(tmp, "odrive.toml")
-        with open(config, "w") as f:
-            f.write('[device]\nprotocol = "odrive"\n')
-        with _emulator(config, os.path.join(tmp, "tty")) as path:
-            params = DeviceParams(protocol="odrive", transport="can", interface="slcan",
-                                  channel=path, can_options={"sleep_after_open": 0},
-                                  master_watchdog_ms=25.0)
-            device = device_from_params(params)
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _realtime(name: str, seconds: float) -> dict:
+    """The master of example ``name`` at 1 kHz against its double in its own process."""
+    params = example(name)
+    moteus = params.protocol == "moteus"
+    with tempfile.TemporaryDirectory(prefix="bench-joints-") as tmp:
+        link = f"239.74.163.2:{_free_udp_port()}" if moteus else os.path.join(tmp, "tty")
+        with _emulator(str(EXAMPLES / f"{name}.toml"), "udp" if moteus else "slcan",
+                       link) as where:
+            if moteus:
+                group, _, port = where.rpartition(":")
+                reach = dict(interface="udp_loopback", channel=group,
+                             can_options={"port": int(port)})
+            else:
+                reach = dict(interface="slcan", channel=where,
+                             can_options={"sleep_after_open": 0})
+            device = device_from_params(dataclasses.replace(
+                params, transport="can", master_watchdog_ms=25.0, moteus_stale_ms=25.0,
+                **reach))
             device.open()
             try:
                 # as in haptic sim: the loop above the double's SCHED_FIFO where permitted
@@ -161,49 +220,75 @@ def _paced(device: Device, seconds: float) -> dict:
 
 
 def _kinematics_us(repeats: int) -> dict:
-    """Forward kinematics and ``J^T f`` of the configured linkage, us per call."""
-    linkage = linkage_from_params(DeviceParams(protocol="odrive"))
-    q = np.array([0.1, -0.2, 0.3])
-    f = np.array(FORCE_N)
-    return {"linkage": "direct",
-            "forward": percentiles_us(time_calls_ns(lambda: linkage.forward(q), repeats)),
-            "joint_torques": percentiles_us(
-                time_calls_ns(lambda: linkage.joint_torques(q, f), repeats))}
+    """Forward kinematics with the Jacobian, and ``J^T f``, us per call, of each linkage."""
+    out = {}
+    for name, params in (("direct", DeviceParams(protocol="odrive")),
+                         ("delta", example("odrive-delta"))):
+        linkage = linkage_from_params(params)
+        q = tuple(c + 0.1 for c in linkage.centre_rad)
+        J = linkage.forward_jacobian(q)[1]
+        out[name] = {
+            "forward_jacobian": percentiles_us(
+                time_calls_ns(lambda lk=linkage, q=q: lk.forward_jacobian(q), repeats)),
+            "transpose_times": percentiles_us(
+                time_calls_ns(lambda J=J: transpose_times(J, FORCE_N), repeats))}
+    return out
 
 
 def _bus_table() -> list[dict]:
-    """Load and fastest loop per bitrate, at 1 kHz and 500 Hz, cyclic encoders and by RTR."""
+    """Load and fastest loop per bus, at 1 kHz and 500 Hz."""
     rows = []
-    for bitrate in BITRATES:
-        for rate in (1000.0, 500.0):
+    for rate in (1000.0, 500.0):
+        for bitrate in BITRATES:
             for rtr in (False, True):
                 p = DeviceParams(protocol="odrive", bitrate=bitrate,
                                  odrive_encoder_ms=0.0 if rtr else 1000.0 / rate)
-                b = bus_budget(p, rate)
-                rows.append({"bitrate": bitrate, "rate_hz": rate,
-                             "encoder": "rtr" if rtr else "cyclic", "load": b.load,
-                             "frames_per_s": sum(b.frames_per_s.values()),
-                             "max_rate_hz": b.max_rate_hz})
+                rows.append(_row(p, rate, "rtr" if rtr else "cyclic"))
+        for bitrate, data in FD_BITRATES:
+            p = DeviceParams(protocol="moteus", joint_ids=[1, 2, 3], bitrate=bitrate,
+                             moteus_data_bitrate=data)
+            rows.append(_row(p, rate, "query"))
     return rows
 
 
+def _row(p: DeviceParams, rate: float, encoder: str) -> dict:
+    b = bus_budget(p, rate)
+    return {"protocol": p.protocol, "bitrate": p.bitrate,
+            "data_bitrate": p.moteus_data_bitrate if p.protocol == "moteus" else None,
+            "rate_hz": rate, "encoder": encoder, "load": b.load,
+            "frames_per_s": sum(b.frames_per_s.values()), "max_rate_hz": b.max_rate_hz}
+
+
 def device_benchmark(quick: bool) -> dict:
-    """``device``: tick cost through each stack, the slcan stack in real time, the
+    """``device``: tick cost through each stack, the cross-process stacks in real time, the
     kinematics, and the bus budget table."""
     n = size(quick)
-    stacks = {f"{protocol}/{wire}": _lockstep_tick_us(protocol, wire, TICKS[n])
-              for protocol in ("ours", "odrive") for wire in ("memory", "virtual")}
-    return {"stacks": stacks, "slcan": _slcan_realtime(SLCAN_S[n]),
-            "kinematics_us": _kinematics_us(TICKS[n]), "bus": _bus_table()}
+    ticks = TICKS[n]
+    stacks = {f"ours/{wire}": _lockstep_tick_us("ours", wire, ticks)
+              for wire in ("memory", "virtual")}
+    for name in ("odrive-delta", "moteus-delta"):
+        for wire in ("memory", "virtual"):
+            stacks[f"{name}/{wire}"] = _lockstep_tick_us(name, wire, ticks)
+    stacks["moteus-delta/memory/library-frames"] = _lockstep_tick_us(
+        "moteus-delta", "memory", ticks, library_frames=True)
+    stacks["odrive-delta-netft/memory"] = _lockstep_tick_us("odrive-delta-netft", "memory",
+                                                            ticks)
+    realtime_stacks = {"odrive-delta/slcan": _realtime("odrive-delta", REALTIME_S[n]),
+                       "moteus-delta/udp": _realtime("moteus-delta", REALTIME_S[n])}
+    return {"stacks": stacks, "realtime": realtime_stacks,
+            "kinematics_us": _kinematics_us(ticks), "bus": _bus_table(),
+            "load_average": os.getloadavg()}
 
 
 def device_line(r: dict) -> str:
     """One line for the human-readable report."""
-    s = r["stacks"]
     parts = [f"{name} {v['p50']:.0f}/{v['p99']:.0f} us ({v['frames_per_s_capacity']:.0f} "
-             f"frames/s)" for name, v in s.items()]
-    sl = r["slcan"]
-    bus = {(b["bitrate"], b["rate_hz"]): b["load"] for b in r["bus"] if b["encoder"] == "cyclic"}
-    return (f"tick p50/p99: {', '.join(parts)}; odrive/slcan at 1 kHz {sl['p50']:.0f}/"
-            f"{sl['p99']:.0f} us, {sl['rx_frames_per_s']:.0f} rx frames/s; bus at 1 Mbit/s "
-            f"{bus[(1_000_000, 1000.0)]:.0%} (1 kHz), {bus[(1_000_000, 500.0)]:.0%} (500 Hz)")
+             f"frames/s)" for name, v in r["stacks"].items()]
+    live = [f"{name} {v['p50']:.0f}/{v['p99']:.0f} us, {v['rx_frames_per_s']:.0f} rx frames/s"
+            for name, v in r["realtime"].items()]
+    bus = {(b["protocol"], b["bitrate"], b["rate_hz"]): b["load"] for b in r["bus"]
+           if b["encoder"] != "rtr" and b["data_bitrate"] in (None, 5_000_000)}
+    loads = ", ".join(f"{proto} {bus[(proto, 1_000_000, 1000.0)]:.0%}/"
+                      f"{bus[(proto, 1_000_000, 500.0)]:.0%}" for proto in ("odrive", "moteus"))
+    return (f"tick p50/p99: {', '.join(parts)}; at 1 kHz across processes: {', '.join(live)}; "
+            f"bus at 1 Mbit/s (1 kHz/500 Hz): {loads}")

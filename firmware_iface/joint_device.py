@@ -189,12 +189,11 @@ class JointDevice(Device):
         """The handle's state and Jacobian from the newest angle of every joint (none until
         each has one); angles the kinematics cannot place are a fault, the state kept."""
         r = self.bus.readings
-        oldest = float(r.heard_s.min())
+        oldest = min(r.heard_s.tolist())
         if oldest == -math.inf:
             return
         self._last_rx_s = oldest
-        a = self.joint_map.joint_rad(r.position_rad)
-        q = (float(a[0]), float(a[1]), float(a[2]))
+        q = self.joint_map.joint_angles(r.position_rad.tolist())
         try:
             x, J = self.linkage.forward_jacobian(q)
         except ValueError as exc:
@@ -290,18 +289,22 @@ class JointDevice(Device):
         compensation)."""
         return self.linkage.gravity_torques(q, self.gravity_mps2) if self.gravity_mps2 else _ZERO3
 
-    def _motor_torques(self, J: Mat3, force_n: Vec3) -> np.ndarray:
+    def _motor_torques(self, J: Mat3, force_n: Vec3) -> tuple[float, ...]:
         """The motor torques (N m) of ``J^T f`` plus gravity, the rendering's share scaled down
-        together so that no motor passes its limit."""
+        together so that no motor passes its limit (plain floats: the tick's hot path)."""
         m = self.joint_map
-        render = m.motor_torque(np.asarray(transpose_times(J, force_n)))
-        hold = m.motor_torque(np.asarray(self._gravity(self.joint_rad)))
-        room = np.maximum(self.motor_torque_limit_nm - np.abs(hold), 0.0)
-        need = np.abs(render)
-        over = need > room
-        if over.any():
-            render = render * float(np.min(room[over] / need[over]))
-        return render + hold
+        render = m.motor_torques(transpose_times(J, force_n))
+        if not self.gravity_mps2:
+            peak = max(abs(t) for t in render)
+            limit = self.motor_torque_limit_nm
+            return render if peak <= limit else tuple(t * (limit / peak) for t in render)
+        hold = m.motor_torques(self._gravity(self.joint_rad))
+        scale = 1.0
+        for t, h in zip(render, hold, strict=True):
+            room = max(self.motor_torque_limit_nm - abs(h), 0.0)
+            if abs(t) > room:
+                scale = min(scale, room / abs(t))
+        return tuple(t * scale + h for t, h in zip(render, hold, strict=True))
 
     def _motor_angles(self, x_m: Vec3) -> tuple[np.ndarray, np.ndarray]:
         """The motor angles (rad) that put the handle at ``x_m`` and the gravity torques there

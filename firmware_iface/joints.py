@@ -23,6 +23,7 @@ import json
 import math
 import pathlib
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -190,6 +191,16 @@ class JointMap:
         self.gear = float(gear)
         self.offsets_rad = np.asarray(offsets_rad, dtype=float)
         self._to_joint = self.signs / self.gear
+        self._k = tuple(float(k) for k in self._to_joint)
+        self._off = tuple(float(o) for o in self.offsets_rad)
+
+    def joint_angles(self, motor_rad: Sequence[float]) -> tuple[float, ...]:
+        """:meth:`joint_rad` on plain floats (the tick's hot path)."""
+        return tuple(m * k - o for m, k, o in zip(motor_rad, self._k, self._off, strict=True))
+
+    def motor_torques(self, joint_torque_nm: Sequence[float]) -> tuple[float, ...]:
+        """:meth:`motor_torque` on plain floats (the tick's hot path)."""
+        return tuple(t * k for t, k in zip(joint_torque_nm, self._k, strict=True))
 
     def joint_rad(self, motor_rad: np.ndarray) -> np.ndarray:
         """Joint angles (rad) of motor angles (rad)."""

@@ -106,6 +106,11 @@ def parsed_reply(data: bytes) -> tuple[int, float, float, float, int]:
     if len(data) >= _REPLY.size and all(data[i:i + 2] == h for i, h in _REPLY_HEADERS):
         mode, pos, vel, torque, _, _, fault = _REPLY.unpack_from(data)
         return mode, pos, vel, torque, fault
+    return library_reply(data)
+
+
+def library_reply(data: bytes) -> tuple[int, float, float, float, int]:
+    """:func:`parsed_reply` by ``moteus.protocol.parse_reply`` alone, whatever the layout."""
     try:
         values = parse_reply(bytes(data))
     except Exception as exc:
@@ -173,6 +178,10 @@ class Template:
             out += (_pack(v), part)
         return b"".join(out)
 
+    def unpack(self) -> None:
+        """Build every frame with the library from now on (no template)."""
+        self._parts = None
+
     @property
     def from_template(self) -> bool:
         """True when frames are packed from the template (not built by the library)."""
@@ -184,7 +193,7 @@ class MoteusBus(JointBus):
 
     def __init__(self, ids: Sequence[int], source_id: int = 0, can_prefix: int = 0,
                  max_torque_nm: float = 1.0, watchdog_s: float = 0.05, stale_s: float = 0.005,
-                 rearm_s: float = 0.5) -> None:
+                 rearm_s: float = 0.5, templates: bool = True) -> None:
         ids = [int(i) for i in ids]
         if len(set(ids)) != len(ids) or not all(1 <= i <= 126 for i in ids):
             raise ValueError(f"moteus ids must be distinct CAN ids 1-126, got {ids}")
@@ -203,6 +212,12 @@ class MoteusBus(JointBus):
         self.position_templates = [Template(c.make_position, {
             **common, "position": 0.0, "feedforward_torque": 0.0, "kp_scale": 1.0,
             "kd_scale": 1.0}, ("position", "feedforward_torque")) for c in self.controllers]
+        self.templates = templates
+        """False: every frame built and every reply parsed by the library in the tick (the
+        cost the templates avoid; ``haptic bench --only device`` times both)."""
+        if not templates:
+            for t in (*self.torque_templates, *self.position_templates):
+                t.unpack()
         self._stops = [library_frame(c.make_stop(query=True)) for c in self.controllers]
         self._queries = [library_frame(c.make_query()) for c in self.controllers]
         self._joint_of = {(can_prefix << 16) | (i << 8) | source_id: j for j, i in enumerate(ids)}
@@ -235,7 +250,8 @@ class MoteusBus(JointBus):
         j = self._joint_of.get(can_id)
         if j is None:
             return None
-        mode, pos, vel, torque, fault = parsed_reply(data)
+        mode, pos, vel, torque, fault = (parsed_reply(data) if self.templates
+                                         else library_reply(data))
         r = self.readings
         r.position_rad[j] = pos * TWO_PI
         r.velocity_radps[j] = vel * TWO_PI

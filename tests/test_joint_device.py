@@ -20,6 +20,7 @@ from firmware_iface.joint_config import (
     bus_budget,
     bus_problem,
     can_frame_bits,
+    fd_frame_s,
     joint_device_from_params,
 )
 from firmware_iface.joints import (
@@ -320,14 +321,34 @@ def test_the_example_device_configs_check(capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_the_device_benchmark_times_each_stack_and_tables_the_bus() -> None:
+    pytest.importorskip("moteus")
     r = json.loads(json.dumps(run_benchmarks(quick=True, only=["device"], tiny=True)["device"],
                               allow_nan=False))
-    assert set(r["stacks"]) == {"ours/memory", "ours/virtual", "odrive/memory",
-                                "odrive/virtual"}
+    assert set(r["stacks"]) == {
+        "ours/memory", "ours/virtual", "odrive-delta/memory", "odrive-delta/virtual",
+        "moteus-delta/memory", "moteus-delta/virtual", "moteus-delta/memory/library-frames",
+        "odrive-delta-netft/memory"}
     for name, s in r["stacks"].items():
         assert s["ok_at_end"] and s["frames_bad"] == 0, name
         assert s["frames_per_tick"] >= (2.0 if name.startswith("ours") else 6.0), name
-    assert r["slcan"]["frames_bad"] == 0 and r["slcan"]["rx_frames_per_s"] > 0
-    loads = {(b["bitrate"], b["rate_hz"], b["encoder"]): b["load"] for b in r["bus"]}
-    assert loads[(1_000_000, 1000.0, "cyclic")] == pytest.approx(6435 * 135 / 1e6)
-    assert loads[(500_000, 1000.0, "cyclic")] > 1.0
+    assert r["stacks"]["odrive-delta-netft/memory"]["sensor_records_per_tick"] > 6.0  # 7 kHz
+    for name, s in r["realtime"].items():
+        assert s["frames_bad"] == 0 and s["rx_frames_per_s"] > 0, name
+    loads = {(b["protocol"], b["bitrate"], b["rate_hz"], b["encoder"]): b for b in r["bus"]}
+    odrive = loads[("odrive", 1_000_000, 1000.0, "cyclic")]
+    assert odrive["load"] == pytest.approx(6660 * 135 / 1e6)
+    assert loads[("odrive", 500_000, 1000.0, "cyclic")]["load"] > 1.0
+    moteus = [b for b in r["bus"] if b["protocol"] == "moteus" and b["rate_hz"] == 1000.0
+              and b["data_bitrate"] == 5_000_000][0]
+    # three 48-byte commands and three 24-byte replies a tick, at 1 and 5 Mbit/s
+    assert moteus["load"] == pytest.approx(1000 * 3 * (fd_frame_s(48, 1e6, 5e6)
+                                                       + fd_frame_s(24, 1e6, 5e6)))
+    assert 0.5 < moteus["load"] < 1.0
+    assert r["kinematics_us"]["delta"]["forward_jacobian"]["p50"] > 0
+
+
+def test_a_can_fd_frame_takes_its_arbitration_and_data_phases() -> None:
+    """An 8-byte FD frame: 56 bits at the arbitration rate, 5 + 64 + 17 stuff + 4 + 17 + 6 + 1
+    at the data rate; at 1 Mbit/s both it is the classic frame's order of magnitude."""
+    assert fd_frame_s(8, 1e6, 1e6) == pytest.approx((56 + 114) / 1e6)
+    assert fd_frame_s(48, 1e6, 5e6) == pytest.approx(56 / 1e6 + 519 / 5e6)
