@@ -1,6 +1,7 @@
-"""The smallest stand-ins for a joint-space device (part B of issue 28 builds the real one, with
-the ODrive and moteus wires under it), so that the benchmarks can put a delta linkage under the
-haptic loop today.
+"""The smallest joint-space devices the benchmarks put a delta linkage under the haptic loop
+with, without a joint protocol's frames: they isolate what they measure. (The real joint device,
+with the ODrive and moteus wires under it, is ``firmware_iface.joint_device``;
+``haptic bench --only device`` times it.)
 
 Both present the loop's device interface (``poll``, ``send``, ``ok``, ``spec``, ``health``,
 ``state``, ``close``: what :class:`haptic.loop.HapticLoop` uses of
@@ -15,8 +16,9 @@ forward_jacobian` when polled, the rendered force to joint torques by ``J^T``
   (the inverse kinematics of it, outside the timed tick, standing in for the joint frames'
   payload). ``tick_us``'s ``delta`` row times the loop through it.
 - :class:`PhysicsPort` drives :class:`~sim_device.delta_physics.LinkagePhysics` directly (no
-  wire): the torques it computes are the ones the double holds over the next step. The
-  Z-width through the delta runs on it (:class:`DeltaRig`).
+  wire): the torques it computes are the ones the double holds over the next step, as a
+  motor controller holds its last torque command. The Z-width through the delta runs on it
+  (:class:`DeltaRig`): the device's own dynamic range, the wire's float32 payloads left out.
 """
 
 from __future__ import annotations

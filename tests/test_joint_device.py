@@ -338,8 +338,8 @@ def test_the_device_benchmark_times_each_stack_and_tables_the_bus() -> None:
     odrive = loads[("odrive", 1_000_000, 1000.0, "cyclic")]
     assert odrive["load"] == pytest.approx(6660 * 135 / 1e6)
     assert loads[("odrive", 500_000, 1000.0, "cyclic")]["load"] > 1.0
-    moteus = [b for b in r["bus"] if b["protocol"] == "moteus" and b["rate_hz"] == 1000.0
-              and b["data_bitrate"] == 5_000_000][0]
+    moteus = next(b for b in r["bus"] if b["protocol"] == "moteus" and b["rate_hz"] == 1000.0
+                  and b["data_bitrate"] == 5_000_000)
     # three 48-byte commands and three 24-byte replies a tick, at 1 and 5 Mbit/s
     assert moteus["load"] == pytest.approx(1000 * 3 * (fd_frame_s(48, 1e6, 5e6)
                                                        + fd_frame_s(24, 1e6, 5e6)))
