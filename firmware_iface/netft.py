@@ -57,6 +57,7 @@ STATUS_ERROR = 1 << 31
 """Bit 31 of the status word: ATI's error summary."""
 REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
+_SEQUENCE = struct.Struct(">I")
 MAX_DATAGRAMS_PER_POLL = 256
 MAX_DATAGRAM = 1500
 
@@ -234,7 +235,7 @@ class NetFtSensor(ForceSensor):
         self._last_seq: int | None = None
         self._last_rx: float | None = None
         self._last_start = 0.0
-        self._newest: RdtRecord | None = None
+        self._newest_raw: tuple[bytes, int] | None = None
         self._reading: ForceReading | None = None
         self._fault = SensorFault.SILENT
 
@@ -336,27 +337,38 @@ class NetFtSensor(ForceSensor):
             except OSError:  # ICMP port unreachable: nobody at the box's port (yet)
                 continue
             self.health.datagrams += 1
-            try:
-                records = parse_records(datagram)
-            except RdtError:
+            size = len(datagram)
+            if not size or size % RECORD.size:
                 self.health.bad_datagrams += 1
                 continue
-            for record in records:
-                fresh |= self._take(record)
+            for offset in range(0, size, RECORD.size):
+                fresh |= self._take(datagram, offset)
         if fresh:
             self._last_rx = now
         return fresh
 
-    def _take(self, record: RdtRecord) -> bool:
-        gap = sequence_gap(self._last_seq, record.rdt_sequence)
+    def _take(self, datagram: bytes, offset: int) -> bool:
+        """Count the record at ``offset`` by its sequence number and keep it when it is the
+        newest (only the newest is unpacked whole: at 7 kHz a tick sees seven)."""
+        seq = _SEQUENCE.unpack_from(datagram, offset)[0]
+        gap = sequence_gap(self._last_seq, seq)
         if gap <= 0:
             self.health.reordered += 1
             return False
         self.health.lost += gap - 1
         self.health.records += 1
-        self._last_seq = record.rdt_sequence
-        self._newest = record
+        self._last_seq = seq
+        self._newest_raw = (datagram, offset)
         return True
+
+    @property
+    def _newest(self) -> RdtRecord | None:
+        """The newest record taken, unpacked."""
+        raw = self._newest_raw
+        if raw is None:
+            return None
+        rdt, ft, status, *counts = RECORD.unpack_from(*raw)
+        return RdtRecord(rdt, ft, status, tuple(counts))
 
     def _read(self, record: RdtRecord, now: float, fault: SensorFault) -> ForceReading:
         """The record in the handle frame, with its status and saturation faults."""
