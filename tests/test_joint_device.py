@@ -312,6 +312,31 @@ def test_config_check_shows_what_it_derived_and_refuses_a_bus_that_cannot_carry_
     assert rc == 2 and "joint_signs must each be 1 or -1" in out
 
 
+def test_config_check_derives_the_delta_from_its_motors_and_refuses_what_does_not_fit(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    example = (Path(__file__).resolve().parents[1] / "examples" / "devices"
+               / "odrive-delta.toml").read_text()
+    rc, out = _check(tmp_path, example, capsys)
+    assert rc == 0 and "falcon-like linkage: workspace radius 50.7 mm" in out
+    assert "peak force 8.05 N" in out and "rated stiffness 1016 N/m" in out
+    rc, out = _check(tmp_path, example.replace('mode = "impedance"',
+                                               'mode = "impedance"\nk_s = 0.11'), capsys)
+    assert rc == 2 and "k_s v_max fits the 0.0506" in out
+    rc, out = _check(tmp_path, example.replace("gravity_compensation = false",
+                                               "gravity_compensation = true"), capsys)
+    assert rc == 0 and "peak force 7.3 N" in out and "(less gravity compensation)" in out
+    rc, out = _check(tmp_path, example + "delta_overrides = {arm_mm = 60}\n", capsys)
+    assert rc == 2 and "[device] delta_overrides arm_mm is not a delta geometry field" in out
+    rc, out = _check(tmp_path, example + "delta_overrides = {arm_m = -0.06}\n", capsys)
+    assert rc == 2 and "delta arm_m must be > 0" in out and out.strip().count("\n") == 0
+    longer = example + "delta_overrides = {arm_m = 0.07}\n"  # less damping at the handle
+    rc, out = _check(tmp_path, longer, capsys)
+    assert rc == 2 and "[haptic] stiffness must be <= 783.328 N/m" in out
+    rc, out = _check(tmp_path, longer.replace('mode = "impedance"',
+                                              'mode = "impedance"\nstiffness = 700.0'), capsys)
+    assert rc == 0 and "falcon-like (overridden) linkage" in out
+
+
 def test_the_example_device_configs_check(capsys: pytest.CaptureFixture[str]) -> None:
     root = Path(__file__).resolve().parents[1] / "examples" / "devices"
     files = sorted(root.glob("*.toml"))

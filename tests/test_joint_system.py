@@ -30,26 +30,36 @@ JOYSTICK = {"impedance": '[haptic]\nmode = "impedance"\n',
             "admittance": '[haptic]\nmode = "admittance"\n[joystick]\nforce_noise = 0.0\n'}
 
 
-def _sim(*configs: Path) -> dict:
+def _start(*configs: Path) -> subprocess.Popen:
     args = [sys.executable, "-m", "haptic.cli", "sim", "--headless", "--json", "--duration",
             str(DURATION_S)]
     for c in configs:
         args += ["--config", str(c)]
-    proc = subprocess.run([*args, "--scenario", str(SCENARIO)], capture_output=True, text=True,
-                          timeout=180, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return subprocess.Popen([*args, "--scenario", str(SCENARIO)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+
+def _summary(proc: subprocess.Popen) -> dict:
+    try:
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])
 
 
 @pytest.fixture(scope="module")
 def joystick(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
-    """Today's joystick double's run in each mode."""
-    out = {}
+    """Today's joystick double's run in each mode (the two side by side, to keep the suite's
+    time: the rest position is the boundary's, whatever the machine's load)."""
+    procs = {}
     for mode, text in JOYSTICK.items():
         config = tmp_path_factory.mktemp("joystick") / f"{mode}.toml"
         config.write_text(text)
-        out[mode] = _sim(config)
-    return out
+        procs[mode] = _start(config)
+    return {mode: _summary(proc) for mode, proc in procs.items()}
 
 
 @pytest.mark.parametrize(("example", "mode"), [
@@ -61,7 +71,7 @@ def test_haptic_sim_through_a_device_of_parts_rests_within_5_mm_of_the_joystick_
         joystick: dict[str, dict], example: str, mode: str) -> None:
     if example.startswith("moteus"):
         pytest.importorskip("moteus")
-    parts = _sim(DEVICES / example)
+    parts = _summary(_start(DEVICES / example))
     base = joystick[mode]
     for s in (base, parts):
         assert not s["collision"]
