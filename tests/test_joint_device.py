@@ -377,3 +377,40 @@ def test_a_can_fd_frame_takes_its_arbitration_and_data_phases() -> None:
     at the data rate; at 1 Mbit/s both it is the classic frame's order of magnitude."""
     assert fd_frame_s(8, 1e6, 1e6) == pytest.approx((56 + 114) / 1e6)
     assert fd_frame_s(48, 1e6, 5e6) == pytest.approx(56 / 1e6 + 519 / 5e6)
+
+
+@pytest.mark.parametrize("compensate", [True, False])
+def test_gravity_compensation_holds_the_delta_still_where_it_would_fall(compensate: bool) -> None:
+    """The falcon-like delta under gravity ([joystick] gravity) with the motors commanded no
+    force: with compensation the joints hold the links' weight (the handle stays within 0.5
+    mm), without it the handle falls."""
+    from haptic.config import load as load_config
+    from sim_device.params import JoystickParams
+
+    root = Path(__file__).resolve().parents[1]
+    params = dataclass_replace(load_config(root / "examples" / "devices" /
+                                             "odrive-delta.toml").device_params,
+                                 gravity_compensation=compensate, master_watchdog_ms=50.0)
+    channel = f"gravity-{next(_CHANNELS)}"
+    double = LockstepJoystick(channel, params, joystick=JoystickParams(gravity=9.80665))
+    now = [0.0]
+    device = joint_device_from_params(params, lambda: MemoryLink(channel), lambda: now[0])
+    double.open()
+    device.open()
+    try:
+        for _ in range(500):
+            double.tick(DT)
+            now[0] += DT
+            device.poll(now[0])
+            device.send(Mode.FORCE if device.ok else Mode.IDLE, (0.0, 0.0, 0.0))
+        drop = float(np.linalg.norm(double.firmware.physics.position_m))
+        assert device.ok and double.firmware.engaged
+        if compensate:
+            assert drop < 5e-4
+            assert device.state.position_m == pytest.approx(double.firmware.physics.position_m,
+                                                            abs=1e-4)
+        else:
+            assert drop > 0.01  # down to the arms' stops
+    finally:
+        device.close()
+        double.close()
