@@ -19,7 +19,6 @@ from typing import NamedTuple
 
 from firmware_iface.can_protocol import (
     PROTOCOL_VERSION,
-    Command,
     DecodeError,
     Fault,
     Heartbeat,
@@ -33,10 +32,22 @@ from firmware_iface.can_protocol import (
 )
 from firmware_iface.params import DeviceSpec
 
+Frame = tuple[int, bytes]
 SERIOUS_FAULTS = Fault.STUCK_SENSOR | Fault.OVER_TEMPERATURE
 """Heartbeat flags counted as faults; the watchdog trip is counted by the master's own
 watchdog, and force, workspace and bad-frame flags are informational."""
 _SERIOUS = int(SERIOUS_FAULTS)  # a plain int: enum flag arithmetic costs microseconds a tick
+
+
+class RemoteRequest(bytes):
+    """The payload of a remote (RTR) frame: empty bytes that say "send me this id" (ODrive's
+    Get_ messages answer one). A link that cannot send remote frames drops it."""
+
+    __slots__ = ()
+
+
+REMOTE = RemoteRequest()
+"""The one remote-request payload (compare with ``is``)."""
 
 
 class LinkLost(Exception):  # noqa: N818 (public name, used by every transport)
@@ -63,6 +74,14 @@ class FrameLink(ABC):
     @abstractmethod
     def write(self, can_id: int, data: bytes) -> bool:
         """Send one frame without waiting; False when it had to be dropped."""
+
+    def write_many(self, frames: list[tuple[int, bytes]]) -> int:
+        """Send several frames without waiting, in order; how many went out (the first
+        dropped one ends the batch: the rest would arrive out of order)."""
+        for n, (can_id, data) in enumerate(frames):
+            if not self.write(can_id, data):
+                return n
+        return len(frames)
 
 
 class DeviceState(NamedTuple):
@@ -211,64 +230,80 @@ class Device:
         return self.state
 
     def send(self, mode: Mode, values: tuple[float, float, float]) -> bool:
-        """Send one command (counter assigned here); False when it could not go out."""
+        """Send one command (its frames from :meth:`_command_frames`); False when it could not
+        go out whole."""
         link = self._link
         if link is None:
             self.health.commands_dropped += 1
             return False
-        can_id, data = encode_command(mode, values, self._cmd_counter, self.node_id)
-        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        frames = self._command_frames(mode, values)
         try:
-            sent = link.write(can_id, data)
+            sent = link.write(*frames[0]) if len(frames) == 1 else link.write_many(frames)
         except LinkLost:
             self._lose_link()
-            sent = False
-        if sent:
+            sent = 0
+        if sent == len(frames):
             self.health.commands_sent += 1
-            if self._on_frame is not None:
-                self._on_frame(can_id, data, False)
         else:
             self.health.commands_dropped += 1
-        return sent
+        if self._on_frame is not None:
+            for can_id, data in frames[: int(sent)]:
+                self._on_frame(can_id, data, False)
+        return sent == len(frames)
+
+    def _command_frames(self, mode: Mode, values: tuple[float, float, float]) -> list[Frame]:
+        """The frames of one command: our protocol's one MASTER_COMMAND (counter assigned
+        here)."""
+        frame = encode_command(mode, values, self._cmd_counter, self.node_id)
+        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        return [frame]
 
     def _handle(self, can_id: int, data: bytes, now: float) -> None:
+        """Count and keep one frame (the state frames first: they are every tick's)."""
         try:
             msg = decode(can_id, data, self.node_id)
         except DecodeError:
             self.health.frames_bad += 1
             return
-        if msg is None or isinstance(msg, Command):
-            return
-        self.health.frames_ok += 1
+        kind = type(msg)
+        if kind is not StatePosition and kind is not StateForce and kind is not Heartbeat:
+            return  # another node's frame, or a command (ours, echoed)
+        health = self.health
+        health.frames_ok += 1
         if self._on_frame is not None:
             self._on_frame(can_id, data, True)
-        if isinstance(msg, Heartbeat):
-            if msg.protocol_version != PROTOCOL_VERSION:
-                self.health.wrong_version += 1
-                if self.health.version_ok:
-                    self.health.faults += 1
-                self.health.version_ok = False
-                return
-            self.health.version_ok = True
-            if msg.fault_flags & ~self.health.fault_flags & SERIOUS_FAULTS:
-                self.health.faults += 1
-            self.health.fault_flags = msg.fault_flags
-            self.heartbeat = msg
+        if kind is Heartbeat:
+            self._heartbeat(msg)  # type: ignore[arg-type]
             return
         self._last_rx_s = now
-        if isinstance(msg, StatePosition):
-            gap = counter_gap(self._last_pos_counter, msg.counter)
+        if kind is StatePosition:
+            gap = counter_gap(self._last_pos_counter, msg.counter)  # type: ignore[union-attr]
             if gap > 0:
-                self.health.lost += gap
+                health.lost += gap
             elif gap < 0:
-                self.health.reordered += 1
+                health.reordered += 1
                 return
-            self._last_pos_counter = msg.counter
-            self._pos = msg
-            self.health.states += 1
+            self._last_pos_counter = msg.counter  # type: ignore[union-attr]
+            self._pos = msg  # type: ignore[assignment]
+            health.states += 1
         else:
-            self._force = msg
+            self._force = msg  # type: ignore[assignment]
         self._fresh = True
+
+    def _heartbeat(self, msg: Heartbeat) -> None:
+        """A heartbeat: the protocol version checked, the fault flags taken."""
+        health = self.health
+        if msg.protocol_version != PROTOCOL_VERSION:
+            health.wrong_version += 1
+            if health.version_ok:
+                health.faults += 1
+            health.version_ok = False
+            return
+        health.version_ok = True
+        if msg.fault_flags & ~health.fault_flags & SERIOUS_FAULTS:
+            health.faults += 1
+        health.fault_flags = msg.fault_flags
+        self.heartbeat = msg
 
     def _update_state(self, now: float) -> None:
         """The state made of the newest position and its force (same sample counter; else
@@ -277,16 +312,13 @@ class Device:
         if pos is None:
             return
         force = self._force
-        self.state = DeviceState(
-            pos.position_m,
-            force.force_n if force is not None and force.counter == pos.counter else (
-                self.state.force_n if self.state is not None else (0.0, 0.0, 0.0)
-            ),
-            force.buttons if force is not None else 0,
-            pos.status,
-            pos.counter,
-            now,
-        )
+        if force is not None and force.counter == pos.counter:
+            force_n = force.force_n
+        else:
+            force_n = self.state.force_n if self.state is not None else (0.0, 0.0, 0.0)
+        self.state = DeviceState(pos.position_m, force_n,
+                                 force.buttons if force is not None else 0, pos.status,
+                                 pos.counter, now)
 
     def _watchdog(self, now: float) -> None:
         stale = self._last_rx_s is None or now - self._last_rx_s > self.master_watchdog_s

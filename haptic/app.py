@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 
 from firmware_iface.lines import LineWriter
+from firmware_iface.params import DeviceParams
 from firmware_iface.zenoh_session import LinkParams
 from haptic.config import Config
 from haptic.devices import SIM_MASTER_WATCHDOG_MS
@@ -26,7 +27,13 @@ from haptic.link.router import loopback_bytes, router_process
 from haptic.processes import console_fds, free_tcp_port, joystick_process
 from haptic.reload import ConfigWatcher
 from haptic.session import MasterSession, Selection
-from haptic.vehicle import fleet_names, signals_stop, simulated_fleet, simulated_vehicle
+from haptic.vehicle import (
+    fleet_names,
+    free_udp_port,
+    signals_stop,
+    simulated_fleet,
+    simulated_vehicle,
+)
 from sim_device.netem import LinkSpec
 
 VEHICLE_GRACE_S = 30.0
@@ -81,6 +88,42 @@ def run_master(cfg: Config, duration_s: float | None, live: bool,
         return summary
 
 
+def simulated_link(cfg: Config, port: str, netft_port: int | None = None) -> DeviceParams:
+    """``[device]`` reaching the simulated joystick of ``haptic sim`` at ``port``: our serial
+    protocol, python-can's slcan at the configured bitrate for ODrive axes, the CAN-FD bus
+    between processes (``udp_loopback`` at GROUP:PORT) for moteus controllers, the Net F/T box
+    on 127.0.0.1 at ``netft_port``; the master watchdog, and the silence of a moteus controller
+    or the sensor, at least ``SIM_MASTER_WATCHDOG_MS`` (the processes share a machine)."""
+    watchdog = max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS)
+    device = dataclasses.replace(  # silence judged as the watchdog is, across processes
+        cfg.device_params, moteus_stale_ms=max(cfg.device.moteus_stale_ms, watchdog),
+        netft_silence_ms=max(cfg.device.netft_silence_ms, watchdog))
+    if netft_port is not None:
+        device = dataclasses.replace(device, netft_address="127.0.0.1", netft_port=netft_port)
+    if device.protocol == "moteus":
+        group, _, udp_port = port.rpartition(":")
+        return dataclasses.replace(device, transport="can", interface="udp_loopback",
+                                   channel=group, can_options={"port": int(udp_port)},
+                                   master_watchdog_ms=watchdog)
+    if device.joint_protocol:
+        return dataclasses.replace(device, transport="can", interface="slcan",
+                                   channel=port, can_options={"sleep_after_open": 0},
+                                   master_watchdog_ms=watchdog)
+    return dataclasses.replace(device, transport="serial", url=port, baud=1_000_000,
+                               master_watchdog_ms=watchdog)
+
+
+def _joystick_where(cfg: Config) -> tuple[str, str, int | None]:
+    """The transport ``haptic sim`` serves its simulated joystick on, where (a pty's symlink,
+    or a free GROUP:PORT for the CAN-FD bus) and the Net F/T box's port (None without one)."""
+    from sim_device.emulator import DEFAULT_TRANSPORTS, UDP_GROUP
+
+    transport = DEFAULT_TRANSPORTS[cfg.device.protocol]
+    where = (f"{UDP_GROUP}:{free_udp_port()}" if transport == "udp"
+             else os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick"))
+    return transport, where, free_udp_port() if cfg.device.force_sensor else None
+
+
 def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
             record: str | None = None, serve_console: bool = False, vehicle: str = "sim",
             sitl: str | None = None, fleet: int | None = None,
@@ -99,10 +142,11 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
     ``link`` the network emulator stands between the master and the vehicle (or the fleet's
     router: :mod:`haptic.emulated_link`), and the summary gets its counts (``emulator``)."""
     duration = duration_s if serve_console or duration_s is not None else cfg.scenario.duration
-    link_path = os.path.join(tempfile.mkdtemp(prefix="haptic-sim-"), "joystick")
+    transport, link_path, netft_port = _joystick_where(cfg)
     vehicle_s = None if duration is None else duration + VEHICLE_GRACE_S
     with contextlib.ExitStack() as stack:
-        port, steer = stack.enter_context(joystick_process(files, link_path, steer=serve_console))
+        port, steer = stack.enter_context(joystick_process(
+            files, link_path, steer=serve_console, transport=transport, netft_port=netft_port))
         ends = _link_ends(stack, cfg, files, link)
         if fleet is None:
             finish = stack.enter_context(
@@ -127,10 +171,7 @@ def run_sim(cfg: Config, files: list[str], duration_s: float | None, live: bool,
                     "loopback_bytes": after - before, "over_s": over_s,
                     "loopback_bytes_per_s_per_vehicle": (after - before) / over_s / fleet}
                 return {"vehicles": finish_fleet(), "router": traffic} | master
-        device = dataclasses.replace(
-            cfg.device_params, transport="serial", url=port, baud=1_000_000,
-            master_watchdog_ms=max(cfg.device.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS),
-        )
+        device = simulated_link(cfg, port, netft_port)
 
         def finished(master: dict) -> dict:
             out = with_vehicle(master)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 from haptic.config import Config, ConfigError, defaults, load, load_all, render_defaults
 from haptic.errors import UserError
-from haptic.limits import check_limits, device_warnings
+from haptic.limits import check_limits, derived_summary, device_errors, device_warnings
 from haptic.live.view import DEFAULT_LISTEN
 from haptic.output import CsvWriter
 from haptic.vehicle import MAX_FLEET, VEHICLES
@@ -100,18 +100,23 @@ def _cmd_doctor(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_or_defaults(path: str | None) -> Config:
-    return load(path) if path else defaults()
+def _load_or_defaults(paths: list[str] | None) -> Config:
+    return load_all(list(paths)) if paths else defaults()
 
 
 def checked(cfg: Config) -> Config:
     """The config if the device can render it (errors refuse it, warnings go to stderr):
     ``config check`` and every command that runs a config pass through here."""
-    report = check_limits(cfg.haptic, cfg.ebsm, cfg.device_params.spec)
+    try:
+        spec = cfg.device_params.spec
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
+    report = check_limits(cfg.haptic, cfg.ebsm, spec)
     for warning in (*report.warnings, *device_warnings(cfg.device, cfg.haptic.rate_hz)):
         print(f"haptic: warning: {cfg.source}: {warning}", file=sys.stderr)
-    if report.errors:
-        raise UserError(f"{cfg.source}: {report.errors[0]}")
+    errors = (*report.errors, *device_errors(cfg.device, cfg.haptic.rate_hz))
+    if errors:
+        raise UserError(f"{cfg.source}: {errors[0]}")
     return cfg
 
 
@@ -122,6 +127,9 @@ def _cmd_config(args: argparse.Namespace) -> int:
     if not args.file:
         raise UserError("haptic config check: give the file to check")
     cfg = checked(load(args.file))
+    derived = derived_summary(cfg.device_params, cfg.haptic.rate_hz)
+    if derived:
+        print(f"{cfg.source}: {derived}")
     print(f"{cfg.source}: ok")
     return 0
 
@@ -135,7 +143,14 @@ def _cmd_device(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(report))
         return 0
-    from sim_device.emulator import run_emulator
+    if args.action == "calibrate":
+        from haptic.calibrate import calibrate_device
+
+        result = calibrate_device(cfg, live=not args.json)
+        if args.json:
+            print(json.dumps(result))
+        return 0 if result["ok"] else 1
+    from sim_device.emulator import DEFAULT_TRANSPORTS, run_emulator
     from sim_device.faults import FaultError, parse_fault_args
 
     try:
@@ -145,9 +160,15 @@ def _cmd_device(args: argparse.Namespace) -> int:
     from haptic.devices import scripted_pilot
 
     hand = None if args.steer else scripted_pilot(cfg)
-    run_emulator(cfg.device_params, args.transport, faults, operator=cfg.operator, hand=hand,
-                 rate_hz=cfg.haptic.rate_hz, link_path=args.link, joystick=cfg.joystick,
-                 steer_fd=sys.stdin.fileno() if args.steer else None)
+    try:
+        run_emulator(cfg.device_params,
+                     args.transport or DEFAULT_TRANSPORTS[cfg.device.protocol], faults,
+                     operator=cfg.operator, hand=hand, rate_hz=cfg.haptic.rate_hz,
+                     link_path=args.link, joystick=cfg.joystick,
+                     steer_fd=sys.stdin.fileno() if args.steer else None,
+                     netft_port=args.netft_port)
+    except ValueError as exc:
+        raise UserError(f"{cfg.source}: {exc}") from None
     return 0
 
 
@@ -555,17 +576,26 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds of wake-up latency probe at each policy (default 5)")
     dr.set_defaults(func=_cmd_doctor)
 
-    d = sub.add_parser("device", help="monitor the configured joystick, or emulate one")
-    d.add_argument("action", choices=("monitor", "emulate"))
-    d.add_argument("--config", help="config TOML file (default: the defaults)")
+    d = sub.add_parser("device", help="monitor or calibrate the configured joystick, or "
+                       "emulate one")
+    d.add_argument("action", choices=("monitor", "calibrate", "emulate"))
+    d.add_argument("--config", action="append",
+                   help="config TOML file (repeatable; default: the defaults)")
     d.add_argument("--seconds", type=float, help="monitor: stop after this long")
-    d.add_argument("--json", action="store_true", help="monitor: print the stats as JSON")
-    d.add_argument("--transport", choices=("serial", "slcan"), default="serial",
-                   help="emulate: the protocol served on the pseudo-terminal")
+    d.add_argument("--json", action="store_true",
+                   help="monitor, calibrate: print the result as JSON")
+    d.add_argument("--transport", choices=("serial", "slcan", "udp"), default=None,
+                   help="emulate: our serial protocol or an slcan adapter on a pseudo-terminal, "
+                   "or a CAN-FD bus between processes (udp_loopback); default: serial for our "
+                   "protocol, slcan for ODrive axes, udp for moteus controllers")
+    d.add_argument("--netft-port", type=int, default=None,
+                   help="emulate: the simulated Net F/T box's UDP port on 127.0.0.1 (default "
+                   "[device] netft_port)")
     d.add_argument("--fault", action="append", metavar="K=V",
                    help="emulate: inject a fault (drop, corrupt, delay_ms, stall_at, stall_s, "
                    "disconnect_at, reconnect_after, stuck_sensor_at); repeatable")
-    d.add_argument("--link", help="emulate: keep the port reachable at this path")
+    d.add_argument("--link", help="emulate: keep the port reachable at this path (udp: the "
+                   "bus's GROUP:PORT)")
     d.add_argument("--steer", action="store_true", help="emulate: the hand pulls toward the "
                    "targets read from stdin, one 'x y z' (m) or 'off' a line (the console's "
                    "keys), instead of the scenario's script")

@@ -14,13 +14,21 @@ from collections.abc import Callable, Iterator
 from firmware_iface import memory_link
 from firmware_iface.can_protocol import Mode
 from firmware_iface.device import Device
+from firmware_iface.joint_config import (
+    MOTEUS_COMMAND_BYTES,
+    MOTEUS_REPLY_BYTES,
+    bus_budget,
+    can_frame_bits,
+    fd_frame_s,
+)
+from firmware_iface.joint_device import JointDevice
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.realtime import run_fixed_rate
 from firmware_iface.transports import device_from_params
 from haptic.config import Config
 from haptic.errors import UserError
 from haptic.limits import device_warnings
-from sim_device.emulator import VirtualJoystick
+from sim_device.emulator import VirtualJoystick, master_params
 from sim_device.hand import ScriptedPilot, hand_from_operator
 from sim_device.joystick import HandModel
 
@@ -63,10 +71,14 @@ def open_device(
         channel = f"haptic-sim-{os.getpid()}-{next(_SIM_CHANNELS)}"
         if hand is None:
             hand = scripted_pilot(cfg)
-        joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
-                                   cfg.joystick)
-        params = dataclasses.replace(
-            params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS))
+        try:
+            joystick = VirtualJoystick(channel, params, cfg.faults, hand, cfg.haptic.rate_hz,
+                                       cfg.joystick)
+        except ValueError as exc:
+            raise UserError(f"{cfg.source}: {exc}") from None
+        params = master_params(dataclasses.replace(
+            params, master_watchdog_ms=max(params.master_watchdog_ms, SIM_MASTER_WATCHDOG_MS)),
+            joystick.firmware)
     try:
         device = device_from_params(
             params, clock, (lambda: MemoryLink(channel)) if joystick is not None else None)
@@ -109,31 +121,70 @@ def monitor(cfg: Config, seconds: float | None, live: bool,
         elapsed = time.monotonic() - start
         if live:
             print(file=sys.stderr)
-        return monitor_report(device, elapsed)
+        return monitor_report(device, elapsed, cfg)
 
 
 def status_line(device: Device, elapsed_s: float) -> str:
-    """One line: connection, rate, counters, the handle."""
+    """One line: connection, rate, counters, the handle (position and force, the Cartesian
+    state); for joints also each joint's angle and whether it is armed, the bus's load, the
+    sensor's rate and state, and the first fault."""
     h = device.health
     s = device.state
     pos = "-" if s is None else " ".join(f"{v * 1000:+7.2f}" for v in s.position_m)
     force = "-" if s is None else " ".join(f"{v:+6.2f}" for v in s.force_n)
     state = "ok" if device.ok else ("STALE" if h.connected else "DISCONNECTED")
     rate = h.states / elapsed_s if elapsed_s > 0 else 0.0
-    return (f"{state:12s} {rate:7.1f} Hz  ok {h.frames_ok} bad {h.frames_bad} lost {h.lost} "
+    line = (f"{state:12s} {rate:7.1f} Hz  ok {h.frames_ok} bad {h.frames_bad} lost {h.lost} "
             f"faults {h.faults} reconnects {h.reconnects}  pos mm [{pos}]  force N [{force}]")
+    if isinstance(device, JointDevice):
+        joints = " ".join(f"{q:+6.3f}{'*' if device.health.joints_armed >> i & 1 else ' '}"
+                          for i, q in enumerate(device.joint_rad))
+        bus = bus_measured(device, elapsed_s)
+        line += f"  joints rad [{joints}]  bus {bus['load']:.0%}"
+        if device.sensor is not None:
+            sensor = device.sensor.report()
+            line += f"  sensor {sensor['rate_hz']:.0f} Hz {sensor['fault'] or 'ok'}"
+        line += f"{'  ' + h.fault_reason if h.fault_reason else ''}"
+    return line
 
 
-def monitor_report(device: Device, elapsed_s: float) -> dict:
+def bus_measured(device: JointDevice, elapsed_s: float) -> dict:
+    """The frames a joint device's bus carried (received and sent) per second, and the share
+    of the bus's time they took at worst-case bit stuffing: 8-byte classic frames at the
+    bitrate, or (CAN-FD, moteus) replies and commands of their sizes with the data phase at
+    the data bitrate."""
+    h = device.health
+    rx, tx = h.frames_ok + h.frames_bad, h.frames_sent
+    bitrate = device.bitrate or 1_000_000
+    if device.data_bitrate:
+        busy = (rx * fd_frame_s(MOTEUS_REPLY_BYTES, bitrate, device.data_bitrate)
+                + tx * fd_frame_s(MOTEUS_COMMAND_BYTES, bitrate, device.data_bitrate))
+    else:
+        busy = (rx + tx) * can_frame_bits(8) / bitrate
+    per = 1.0 / elapsed_s if elapsed_s > 0 else 0.0
+    return {"frames_per_s": (rx + tx) * per, "load": busy * per, "bitrate": bitrate,
+            "data_bitrate": device.data_bitrate}
+
+
+def monitor_report(device: Device, elapsed_s: float, cfg: Config | None = None) -> dict:
     """``haptic device monitor --json``: rate_hz, frames_ok, frames_bad, faults, reconnects,
-    last_state, and the other counters."""
+    last_state, and the other counters; for joints also ``joints`` (each joint's controller),
+    ``joint_rad``, ``bus`` (measured frames/s and load, the budget's load at the loop rate)
+    and ``sensor``."""
     h = device.health
     s = device.state
     last = None if s is None else {
         "position_m": list(s.position_m), "force_n": list(s.force_n), "buttons": s.buttons,
         "status": s.status, "counter": s.counter,
     }
-    return {
+    extra: dict = {}
+    if isinstance(device, JointDevice):
+        extra = device.report() | {"health": h.as_dict()}
+        extra["bus"] = bus_measured(device, elapsed_s)
+        if cfg is not None:
+            budget = bus_budget(cfg.device_params, cfg.haptic.rate_hz)
+            extra["bus"] |= {"budget_load": budget.load, "max_rate_hz": budget.max_rate_hz}
+    return extra | {
         "rate_hz": h.states / elapsed_s if elapsed_s > 0 else 0.0,
         "frames_ok": h.frames_ok,
         "frames_bad": h.frames_bad,

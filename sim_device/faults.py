@@ -99,6 +99,34 @@ class FaultSchedule:
         """True once the sensor readings have frozen."""
         return 0.0 <= self.params.stuck_sensor_at <= t_s + _EPS_S
 
+    def motor_error(self, t_s: float) -> bool:
+        """True once the motor error is due (it latches in the axis until cleared)."""
+        return 0.0 <= self.params.motor_error_at <= t_s + _EPS_S
+
+    def encoder_failed(self, t_s: float) -> bool:
+        """True while the encoder is failed."""
+        return _window(self.params.encoder_error_at, self.params.encoder_error_s, t_s)
+
+    def heartbeat_stopped(self, t_s: float) -> bool:
+        """True while the heartbeats stay away."""
+        return _window(self.params.heartbeat_stop_at, self.params.heartbeat_stop_s, t_s)
+
+    def bus_off(self, t_s: float) -> bool:
+        """True while the bus is off."""
+        return _window(self.params.bus_off_at, self.params.bus_off_s, t_s)
+
+    def sensor_stalled(self, t_s: float) -> bool:
+        """True while the force sensor sends nothing."""
+        return _window(self.params.sensor_stall_at, self.params.sensor_stall_s, t_s)
+
+    def sensor_status(self, t_s: float) -> bool:
+        """True while the force sensor reports an error in its status word."""
+        return _window(self.params.sensor_status_at, self.params.sensor_status_s, t_s)
+
+    def sensor_saturated(self, t_s: float) -> bool:
+        """True while the load on the force sensor is beyond its range."""
+        return _window(self.params.sensor_saturate_at, self.params.sensor_saturate_s, t_s)
+
 
 def flip_bit(wire: bytes, rng: np.random.Generator) -> bytes:
     """A serial frame (COBS bytes and their 0x00 delimiter) with one bit flipped before the

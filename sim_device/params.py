@@ -130,6 +130,34 @@ class FaultParams:
         -1.0, "s, the sensor readings freeze from this time on (< 0 never)"
     )
     seed: int = param(0, "seed of the drop and corrupt draws", at_least(0))
+    motor_error_at: float = param(
+        -1.0, "s, the simulated joint 0 reports a motor error (ODrive DRV fault, moteus fault "
+        "33) at this time and disarms; Clear_Errors (a stop) clears it (< 0 never)")
+    encoder_error_at: float = param(
+        -1.0, "s, the simulated joint 1's encoder fails at this time (moteus: fault 35) (< 0 "
+        "never)")
+    encoder_error_s: float = param(
+        0.3, "s, how long the encoder stays failed (Clear_Errors clears the error after)",
+        non_negative)
+    heartbeat_stop_at: float = param(
+        -1.0, "s, the simulated ODrive axis 2 stops sending heartbeats (moteus: controller 2 "
+        "stops answering) (< 0 never)")
+    heartbeat_stop_s: float = param(0.3, "s, how long its heartbeats stay away", non_negative)
+    bus_off_at: float = param(
+        -1.0, "s, the simulated joint controllers' CAN bus goes bus-off at this time: nothing "
+        "passes either way (< 0 never)")
+    bus_off_s: float = param(0.3, "s, how long the bus stays off", non_negative)
+    sensor_stall_at: float = param(
+        -1.0, "s, the simulated Net F/T box stops sending records at this time (< 0 never)")
+    sensor_stall_s: float = param(0.3, "s, how long it stays silent", non_negative)
+    sensor_status_at: float = param(
+        -1.0, "s, the simulated Net F/T box reports an error in its status word (bit 31) at "
+        "this time (< 0 never)")
+    sensor_status_s: float = param(0.3, "s, how long the error stands", non_negative)
+    sensor_saturate_at: float = param(
+        -1.0, "s, a load beyond the simulated Net F/T's calibrated range from this time (a "
+        "knock on the handle; < 0 never)")
+    sensor_saturate_s: float = param(0.05, "s, how long the overload lasts", non_negative)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,3 +182,9 @@ class JoystickParams:
     max_substep: float = param(
         0.0005, "s, longest integration substep of the handle mechanics", positive
     )
+    gravity: float = param(
+        0.0, "m/s^2, gravity on the links of a simulated joint device (ODrive, moteus: "
+        "sim_device.delta_physics); 0 stands for a counterbalanced linkage. The scripted pilot "
+        "holds no weight: with gravity the handle falls while the motors are off, and the safe "
+        "engage then waits for a pilot who brings it back (set [device] gravity_compensation)",
+        non_negative)
