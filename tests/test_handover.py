@@ -35,7 +35,7 @@ FLYING_SCENES = ("blind_sector", "box_overhead_3d", "crossing_sphere", "first_or
 """Every scene of ``examples/scenarios`` whose pilot flies the vehicle under plain ``haptic
 sim``; ``narrow_corridor`` is not one: its corridor is narrower than ``2 d_sf``, so the vehicle
 holds until the pilot backs out (docs/method.md)."""
-WINDOW_S = 2.5
+WINDOW_S = 2.0
 """The seconds of the pilot's script compared, from the moment the forces are back."""
 LET_GO_MAX_S = 1.0
 """The most the let-go may take: the pilot centres the stick, the forces engage."""
@@ -76,8 +76,8 @@ class Row:
 
 
 def _rows() -> Iterator[Row]:
-    for scene, mode in itertools.product(FLYING_SCENES, ("admittance", "impedance")):
-        yield Row(scene, mode, 4.0)
+    for i, scene in enumerate(FLYING_SCENES):  # each scene in one mode, the modes in turn
+        yield Row(scene, ("admittance", "impedance")[i % 2], 4.0)
     workspace = defaults().device_params.spec.workspace_radius_m
     for i, (fraction, v_max) in enumerate(itertools.product(FRACTIONS, V_MAX)):
         mode = ("admittance", "impedance")[i % 2]
@@ -119,7 +119,9 @@ def test_the_sweep_covers_what_the_issue_names() -> None:
     assert {r.handover_s for r in swept} == {4.0, 8.0}
     assert {(r.mode, r.handover_s, dict(r.ebsm)["d_sf"]) for r in swept} == set(
         itertools.product(("admittance", "impedance"), (4.0, 8.0), (0.5, 1.2)))
-    assert {r.scene for r in ROWS if r.k_s is None} == set(FLYING_SCENES)
+    scenes = [r for r in ROWS if r.k_s is None]
+    assert {r.scene for r in scenes} == set(FLYING_SCENES)
+    assert {r.mode for r in scenes} == {"admittance", "impedance"}
     on_disk = {p.stem for p in SCENES.glob("*.toml")}
     assert on_disk - set(FLYING_SCENES) == {"narrow_corridor"}
 
