@@ -27,9 +27,9 @@ def param(
 
     ``kind`` is the value's type for the config: inferred from the default (``"float"``,
     ``"int"``, ``"str"``, ``"bool"``) or given: ``"vector"`` (``dims`` numbers), ``"rows"``
-    (rows of a time and ``dims`` numbers), ``"strings"``, ``"endpoints"`` (a comma-separated
-    string or a list of strings, read as the comma-separated string), ``"table"`` (passed
-    through).
+    (rows of a time and ``dims`` numbers), ``"auto_float"`` (a number or ``"auto"``),
+    ``"strings"``, ``"endpoints"`` (a comma-separated string or a list of strings, read as the
+    comma-separated string), ``"table"`` (passed through).
     """
     if kind is None:
         kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(default), "table")
@@ -85,6 +85,15 @@ def _int(value: Any, dims: int, choices: tuple | None) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
         raise ValueError(f"must be an integer, got {value!r}")
     return value
+
+
+def _auto_float(value: Any, dims: int, choices: tuple | None) -> float | str:
+    """A number, or the string "auto" (a value the program finds itself)."""
+    if value == "auto":
+        return "auto"
+    if not _is_number(value) or not math.isfinite(value):
+        raise ValueError(f'must be a number or "auto", got {value!r}')
+    return float(value)
 
 
 def _bool(value: Any, dims: int, choices: tuple | None) -> bool:
@@ -155,6 +164,7 @@ def _table(value: Any, dims: int, choices: tuple | None) -> dict:
 
 _COERCE: dict[str, Callable[[Any, int, tuple | None], Any]] = {
     "float": _float, "int": _int, "bool": _bool, "str": _str, "endpoints": _endpoints,
+    "auto_float": _auto_float,
     "vector": _vector, "rows": _rows, "table": _table,
 }
 

@@ -79,16 +79,24 @@ def summarize(scan: Scan, summary_grid: ScanGrid) -> Scan:
 
 def predicted(scan: Scan, velocity_mps: np.ndarray, lead_s: float) -> Scan:
     """The scan as the vehicle will see it ``lead_s`` seconds on at its current body velocity
-    (m/s): each finite range shortened by the distance it closes toward its beam,
-    ``r - lead_s max(0, v . eta)``, never below 0 (a beam it moves away from keeps its range).
+    (m/s): :func:`shifted` by ``lead_s`` times the velocity.
 
     A vehicle that answers a velocity set point with a lag (a real autopilot's velocity loop)
     keeps closing for about that lag after the guard's Eq. (3) has asked it to slow; building
     the boundary from the predicted ranges starts the slowing that much sooner, and at rest
     (v = 0) the boundary is the scan's own."""
-    v = np.asarray(velocity_mps, dtype=float)
-    closing = np.maximum(scan.grid.bearings() @ v, 0.0)
+    return shifted(scan, lead_s * np.asarray(velocity_mps, dtype=float))
+
+
+def shifted(scan: Scan, displacement_m: np.ndarray) -> Scan:
+    """The scan as seen after the vehicle moves by ``displacement_m`` (body frame, m): each
+    finite range shortened by what the move closes toward its beam, ``r - max(0, d . eta)``,
+    never below 0 (a beam the move goes away from keeps its range, so the boundary is never
+    looser than the scan's own). Exact for the nearest return of a flat wall; for curved
+    surfaces it is the first-order change of each beam's range."""
+    d = np.asarray(displacement_m, dtype=float)
+    closing = np.maximum(scan.grid.bearings() @ d, 0.0)
     r = scan.ranges_m
     with np.errstate(invalid="ignore"):
-        shorter = np.where(np.isfinite(r), np.maximum(r - lead_s * closing, 0.0), r)
+        shorter = np.where(np.isfinite(r), np.maximum(r - closing, 0.0), r)
     return Scan(scan.grid, shorter, scan.range_min_m, scan.range_max_m)

@@ -20,6 +20,7 @@ from sim_device.world import KINDS, MOTION_KEYS, SHAPE_KEYS
 NONE = "(none)"
 _KIND_NAMES = {
     "float": "number",
+    "auto_float": 'number or `"auto"`',
     "int": "integer",
     "bool": "true or false",
     "str": "string",

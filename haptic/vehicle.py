@@ -235,10 +235,6 @@ def ros2_robot_process(files: list[str], listen: str) -> Iterator[subprocess.Pop
         interrupt_and_reap(proc, 5.0)
 
 
-SITL_RESPONSE_S = {"px4-sitl": 1.0, "ardupilot-sitl": 0.0}
-"""``[onboard] response_s`` for each firmware (measured: PX4's velocity loop lags enough to
-come 0.23 m inside d_sf without it, ArduCopter stays within 0.06 m; README, SITL)."""
-
 SITL_READY_TIMEOUT_S = 240.0
 """s a SITL firmware may take to boot, get its fix, arm and take off (about 40 s at
 ArduCopter's speedup 1; booted at 10 it is some 10 s, more on a slow, loaded machine)."""
@@ -384,8 +380,9 @@ def _sitl_vehicle(files: list[str], kind: str, endpoint: str, duration_s: float 
             tempfile.TemporaryDirectory(prefix=f"haptic-sim-{kind}-") as tmp:
         override = os.path.join(tmp, f"{kind}.toml")
         with open(override, "w", encoding="utf-8") as fh:
-            fh.write(f'[onboard]\nautopilot = "mavlink"\nsensor = "sim"\n'
-                     f"response_s = {SITL_RESPONSE_S[kind]}\n\n[mavlink]\n"
+            # [onboard] response_s is the default, "auto": the node identifies the firmware's
+            # velocity response itself (issue 29)
+            fh.write(f'[onboard]\nautopilot = "mavlink"\nsensor = "sim"\n\n[mavlink]\n'
                      f'url = "{url}"\ntake_control = true\nsetpoint_rate_hz = 50.0\n')
         with vehicle_process([*files, override], endpoint, duration_s, "vehicle") as node:
 

@@ -43,7 +43,9 @@ class AutopilotStatus:
     it is heard, its flight mode, armed (0, 1, ``ARMED_UNKNOWN``), whether that mode flies our
     set points (``offboard``), and what it knows of the vehicle: body velocity (FLU, m/s),
     world position (ENU, m), heading (ENU, rad, counterclockwise from east) and, for a
-    simulated vehicle, the true clearance (m). ``held``: why set points are withheld now (the
+    simulated vehicle, the true clearance (m); ``velocity_seq`` numbers the velocity readings (a
+new number: a new reading, -1 before the first), so that the node's response identification
+takes each once. ``held``: why set points are withheld now (the
     autopilot is on the ground, taking off or landing: that is its own), empty while they
     flow; ``missing``: the wanted messages that do not arrive (``ATTITUDE``, ``ranges``...);
     ``problems``: one line each for the pilot and the log, naming the fix."""
@@ -54,6 +56,7 @@ class AutopilotStatus:
     armed: int = ARMED_UNKNOWN
     offboard: bool = False
     velocity_body: tuple[float, float, float] | None = None
+    velocity_seq: int = -1
     position_world: tuple[float, float, float] | None = None
     yaw_world_rad: float | None = None
     clearance_m: float = math.nan

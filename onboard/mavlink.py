@@ -106,6 +106,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._yaw: float | None = None
         self._yaw_s = -math.inf
         self._velocity_ned: tuple[float, float, float] | None = None
+        self._velocity_seq = -1
         self._position_ned: tuple[float, float, float] | None = None
         self._position_s = -math.inf
         self._v_cmd = np.zeros(3)
@@ -242,6 +243,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._position_ned = (float(msg.x), float(msg.y), float(msg.z))
         self._position_s = now
         self._velocity_ned = (float(msg.vx), float(msg.vy), float(msg.vz))
+        self._velocity_seq += 1
 
     def _obstacle_distance(self, msg: Any, now: float) -> None:
         if not self.ranges_in:
@@ -454,7 +456,7 @@ class MavlinkVehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         return AutopilotStatus(
             kind=self._flavour or "none", alive=alive, mode=self._mode, armed=self._armed,
             offboard=alive and ml.offboard_mode(self._flavour, self._custom_mode),
-            velocity_body=velocity, position_world=position,
+            velocity_body=velocity, velocity_seq=self._velocity_seq, position_world=position,
             yaw_world_rad=None if yaw is None else ned_yaw(yaw), note=self._note,
             held=self._held(now) if alive else "autopilot not heard",
             missing=tuple(w.group for w in missing), problems=problems,

@@ -31,13 +31,14 @@ from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, predicted, summarize
+from ebsm.scan import Scan, predicted, shifted, summarize
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
-from onboard.adapters import Adapter, AutopilotAdapter, SensorAdapter
+from onboard.adapters import Adapter, AutopilotAdapter, AutopilotStatus, SensorAdapter
 from onboard.control import ControlArbiter
-from onboard.params import OnboardParams
+from onboard.params import AUTO, OnboardParams
+from onboard.response import ResponseEstimator, ResponseModel, changed
 
 ZERO3 = np.zeros(3)
 
@@ -96,6 +97,9 @@ class OnboardNode:
         self._scan_pub: Any = None
         self._problems: set[str] = set()
         self._state_pub: Any = None
+        self._response = ResponseEstimator(onboard.rate_hz)
+        self._response_said: ResponseModel | None = None
+        self._velocity_seq = -1
 
     @property
     def adapters(self) -> list[Adapter]:
@@ -168,10 +172,12 @@ class OnboardNode:
         """One guard step at ``now_s`` (the node's clock) after ``dt_s`` of (simulated) time."""
         for adapter in self.adapters:
             adapter.poll(now_s, dt_s)
+        status = self.autopilot.status()
+        self._observe(status, now_s)
         reading = self.sensor.reading()
         if reading is not None and reading.seq != self._reading_seq:
             self._reading_seq = reading.seq
-            self._new_scan(reading.scan, now_s)
+            self._new_scan(reading.scan, now_s, status, reading.age_s)
         fresh = reading is not None and reading.age_s < self.ebsm.scan_timeout
         v_in = self.control.setpoint(now_s)
         if v_in is None and self._had_setpoint:
@@ -180,6 +186,7 @@ class OnboardNode:
         hint = () if self._last is None else self._last.active
         result = guard(v_in, self._boundary if fresh else None, hint)
         self.autopilot.command(result.v_cmd, now_s)
+        self._response.command(now_s, result.v_cmd)
         self._last = result
         self.counters.guard[result.status] += 1
         if self._steps % self._state_every == 0:
@@ -187,9 +194,31 @@ class OnboardNode:
         self._steps += 1
         return result
 
-    def _new_scan(self, scan: Scan, now_s: float) -> None:
+    def response(self) -> ResponseModel:
+        """The autopilot's velocity response as the node knows it now (``onboard.response``):
+        identified once confident, else the conservative prior (``confident`` False)."""
+        return self._response.model()
+
+    def _observe(self, status: AutopilotStatus, now_s: float) -> None:
+        """Feed the response identification a new velocity reading while the autopilot flies
+        our set points (a gap restarts its window), and log the model when it settles and
+        whenever it changes."""
+        flying = status.alive and status.offboard and not status.held
+        if not flying or status.velocity_body is None:
+            self._response.pause()
+            return
+        if status.velocity_seq != self._velocity_seq:
+            self._velocity_seq = status.velocity_seq
+            self._response.velocity(now_s, np.asarray(status.velocity_body, dtype=float))
+        model = self._response.model()
+        if changed(self._response_said, model, 2.0 / self.params.rate_hz):
+            self._response_said = model
+            print(f"vehicle: {model.line()}", file=sys.stderr, flush=True)
+
+    def _new_scan(self, scan: Scan, now_s: float, status: AutopilotStatus,
+                  age_s: float) -> None:
         try:
-            self._boundary = build_boundary(self._ahead(scan), self.ebsm)
+            self._boundary = build_boundary(self._ahead(scan, now_s, status, age_s), self.ebsm)
         except Exception:
             self._boundary = None
             self.counters.boundary_failures += 1
@@ -201,12 +230,27 @@ class OnboardNode:
         self.counters.scans += 1
         self.autopilot.ranges_out(scan, now_s)
 
-    def _ahead(self, scan: Scan) -> Scan:
-        """The scan the guard builds its boundary from: the ranges predicted ``response_s``
-        ahead at the vehicle's velocity (``ebsm.scan.predicted``), when both are known."""
+    def _ahead(self, scan: Scan, now_s: float, status: AutopilotStatus, age_s: float) -> Scan:
+        """The scan the guard builds its boundary from (docs/method.md, "Lag").
+
+        ``response_s = "auto"``: the ranges from where the vehicle will come to rest if every
+        command from now on is zero (``ebsm.scan.shifted`` by the identified model's distance
+        in flight, plus what the vehicle flew since the scan was taken), so that it stops at
+        ``d_sf`` whatever its autopilot's lag. A number: the ranges predicted that far ahead
+        at the vehicle's velocity (``ebsm.scan.predicted``; 0: the scan itself)."""
         lead = self.params.response_s
-        velocity = self.autopilot.status().velocity_body if lead > 0.0 else None
-        return scan if velocity is None else predicted(scan, np.asarray(velocity), lead)
+        velocity = status.velocity_body
+        if lead == AUTO:
+            v = np.asarray(velocity if velocity is not None else self._last_command(), float)
+            return shifted(scan, self._response.in_flight_m(now_s, v) + v * max(age_s, 0.0))
+        if lead > 0.0 and velocity is not None:
+            return predicted(scan, np.asarray(velocity), lead)
+        return scan
+
+    def _last_command(self) -> np.ndarray:
+        """The velocity last commanded (m/s, body): the vehicle's best guess while the
+        autopilot reports none."""
+        return ZERO3.copy() if self._last is None else np.asarray(self._last.v_cmd, float)
 
     def _publish_state(self, result: GuardStep, now_s: float) -> None:
         status = self.autopilot.status()
@@ -301,6 +345,7 @@ class OnboardNode:
             "guard": {"steps": dict(c.guard), "rate_hz": self.stats.report().rate_hz,
                       "boundary_failures": c.boundary_failures},
             "autopilot": {"kind": status.kind, "mode": status.mode, "armed": status.armed,
-                          "alive": status.alive, "offboard": status.offboard}
+                          "alive": status.alive, "offboard": status.offboard,
+                          "response": self.response().summary()}
             | {k: v for a in self.adapters for k, v in a.stats().items()},
         }

@@ -7,6 +7,15 @@ import dataclasses
 from ebsm.params import at_least, at_most, param, positive
 
 ADAPTERS = ("sim", "mavlink", "ros2")
+AUTO = "auto"
+RESPONSE_MAX_S = 5.0
+
+
+def _response(value: float | str) -> str | None:
+    """Rule: "auto", or a number from 0 to 5 (s)."""
+    if value == AUTO or (isinstance(value, float) and 0.0 <= value <= RESPONSE_MAX_S):
+        return None
+    return f'must be "auto" or a number of seconds from 0 to {RESPONSE_MAX_S:g}, got {value!r}'
 
 
 def _url(value: str) -> str | None:
@@ -46,12 +55,14 @@ class OnboardParams:
         2.0, "s, control is released when its holder sends no set point for this long",
         positive,
     )
-    response_s: float = param(
-        0.0, "s, the autopilot's velocity response time: the guard builds its boundary from "
-        "the ranges predicted this far ahead at the vehicle's own velocity, so that a lagging "
-        "autopilot still stops at d_sf (SITL, d_sf 0.8, v_max 0.5: PX4 1.0 cut its overshoot "
-        "from up to 0.23 m to 0.02; ArduCopter needs none; 0 = off)",
-        at_least(0.0), at_most(5.0),
+    response_s: float | str = param(
+        AUTO, 'the autopilot\'s velocity response: "auto" (identified online from the set '
+        "points and the velocity the autopilot reports; until it is, a conservative prior): "
+        "the guard builds its boundary from where the vehicle would come to rest, so that a "
+        "lagging autopilot still stops at d_sf (docs/method.md, Lag); a number fixes it as "
+        "the old lead (s): the ranges predicted this far ahead at the vehicle's velocity; "
+        "0 = off",
+        _response, kind="auto_float",
     )
     sim_physics_hz: float = param(
         250.0, "Hz, physics substeps of the simulated vehicle (autopilot = sim)",

@@ -45,6 +45,7 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         self._seq = -1
         self._v_world = np.zeros(3)
         self._origin = np.asarray(vec3(sc.vehicle.origin), dtype=float)
+        self._polls = 0
 
     def poll(self, now_s: float, dt_s: float) -> None:
         """Advance the simulation by ``dt_s`` of simulated time. Of the scans due within it
@@ -53,6 +54,7 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         still count in the sequence, as a real sensor's overwritten scans would."""
         if dt_s <= 0.0:
             return
+        self._polls += 1
         n = max(1, math.ceil(dt_s * self.physics_hz - 1e-9))
         h = dt_s / n
         end_s = self.t_s + dt_s
@@ -93,6 +95,7 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
         return AutopilotStatus(
             kind="sim", alive=True, mode="SIM", armed=1, offboard=True,
             velocity_body=(float(v_body[0]), float(v_body[1]), float(v_body[2])),
+            velocity_seq=self._polls,
             position_world=(float(shared[0]), float(shared[1]), float(shared[2])),
             clearance_m=float(self.tracker.clearance_m),
         )

@@ -139,7 +139,7 @@ def scenario_vehicle(scenario: Scenario) -> Vehicle:
     pos, vel = np.zeros(3), np.zeros(3)
     pos[: sc.dims] = sc.vehicle.position[: sc.dims]
     vel[: sc.dims] = sc.vehicle.velocity[: sc.dims]
-    return Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau)
+    return Vehicle(pos, vel, sc.vehicle.tracking, sc.vehicle.tau, sc.vehicle.dead_time)
 
 
 Modulator = Callable[[np.ndarray, Boundary], Modulation]

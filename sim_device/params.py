@@ -57,6 +57,11 @@ class VehicleParams:
         choices=("perfect", "first_order"),
     )
     tau: float = param(0.1, "s, time constant of first_order tracking", positive)
+    dead_time: float = param(
+        0.0, "s, dead time of the velocity tracking (either kind): each set point is flown "
+        "this long after it is given (a delay line on the command at the physics rate)",
+        non_negative, at_most(5.0),
+    )
     origin: list = param(
         [0.0, 0.0],
         "m, where this vehicle's copy of the world sits in a frame shared with other vehicles "

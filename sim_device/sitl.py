@@ -890,9 +890,17 @@ class GroundStation:
         """The vehicle's true position (north, east, down; m) from :attr:`truth_origin`
         (after :meth:`request_truth`), from the simulator rather than the autopilot's
         estimate."""
-        lat0, lon0, alt0 = self.truth_origin or self.request_truth()
+        if self.truth_origin is None:
+            self.request_truth()
         self.catch_up()
-        lat, lon, alt = _truth_lla(self.wait_message(TRUTH_MESSAGES[self.kind], timeout_s))
+        return self.truth_ned_of(self.wait_message(TRUTH_MESSAGES[self.kind], timeout_s))
+
+    def truth_ned_of(self, msg: Any) -> tuple[float, float, float]:
+        """The true position (north, east, down; m from :attr:`truth_origin`) in a truth
+        message (:data:`TRUTH_MESSAGES`) already received."""
+        assert self.truth_origin is not None
+        lat0, lon0, alt0 = self.truth_origin
+        lat, lon, alt = _truth_lla(msg)
         north = math.radians(lat - lat0) * EARTH_RADIUS_M
         east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
         return north, east, alt0 - alt

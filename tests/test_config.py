@@ -35,6 +35,7 @@ ALL_FIELDS: list[tuple[str | None, dataclasses.Field]] = [
 # Values of the wrong type for each kind of key (ebsm.params.param).
 WRONG_TYPE: dict[str, list[Any]] = {
     "float": ["fast", True, [1.0]],
+    "auto_float": ["fast", True, [1.0], "Auto"],
     "int": [1.5, "3", True],
     "str": [1, True, ["a"]],
     "bool": ["yes", 1],
@@ -248,6 +249,7 @@ def test_the_spec_example_message() -> None:
 
 _CANDIDATES = {
     "float": [-1e9, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 5.0, 181.0, 361.0, 1e9],
+    "auto_float": ["auto", -1.0, 0.0, 0.5, 5.0, 6.0, 1e9],
     "int": [-5, -1, 0, 1, 2, 3, 4, 10**6],
     "str": ["", "two words", "a/*", "a//b", "nonsense-endpoint"],
     "endpoints": ["", "nonsense-endpoint", "tcp/127.0.0.1:7447, udp"],

@@ -14,9 +14,11 @@ from ``../shared/autopilots`` (or ``$HAPTIC_AUTOPILOTS``), skipped with the reas
 - ArduCopter's own proximity (``PRX1_TYPE = 10`` sees the inclusion fence) as the node's
   ranges (``sensor = "mavlink"``, stock stream rates: the node asks): it stops before the wall.
 
-Speeds are the autopilot's own estimate (what it holds on), the fence clearance the
-simulator's truth (ArduCopter SIM_STATE), read through the ground station's link. Every
-process is ended by the test. The overshoot past d_sf is printed for the README.
+Every flight uses the default ``[onboard] response_s = "auto"``: the node identifies the
+firmware's velocity response itself and stops within ``OVERSHOOT_M`` of d_sf. Speeds are the
+autopilot's own estimate (what it holds on), the fence clearance the simulator's truth
+(ArduCopter SIM_STATE), read through the ground station's link. Every process is ended by the
+test. The overshoot past d_sf is printed for the README.
 """
 
 from __future__ import annotations
@@ -35,12 +37,14 @@ from typing import Any
 import pytest
 from zenoh_util import endpoint, free_port
 
-from haptic.vehicle import SITL_RESPONSE_S, summary_of, vehicle_process
+from haptic.vehicle import summary_of, vehicle_process
 from sim_device import sitl
 
 REPO = Path(__file__).resolve().parents[1]
 D_SF, V_MAX = 0.8, 0.5
 WALL_AHEAD_M = 7.0
+OVERSHOOT_M = 0.05
+"""The most a flight may come inside d_sf with the default config (issue 29)."""
 """The scenario's wall is this far ahead of the vehicle's start."""
 
 SCENARIO = f"""
@@ -73,7 +77,6 @@ d_sf = {d_sf}
 [onboard]
 autopilot = "mavlink"
 sensor = "{sensor}"
-response_s = {response_s}
 
 [mavlink]
 url = "{url}"
@@ -118,7 +121,9 @@ def test_haptic_sim_flies_the_real_firmware_to_d_sf(kind: str) -> None:
     assert ap["streams"]["missing"] == [] and not ap["sitl"]["killed"]
     assert "stopped" not in s
     assert not s["collision"]
-    assert abs(s["min_distance"] - D_SF) <= 0.2, s["min_distance"]
+    # the default response_s = "auto": the node's own model of the firmware's lag
+    assert D_SF - OVERSHOOT_M <= s["min_distance"] <= D_SF + 0.2, s["min_distance"]
+    assert ap["response"]["confident"], ap["response"]
     print(f"\n{kind}: haptic sim min_distance {s['min_distance']:.3f} m "
           f"(overshoot past d_sf {D_SF - s['min_distance']:.3f} m), max speed "
           f"{s['max_speed']:.3f} m/s")
@@ -139,8 +144,7 @@ class Processes:
 
     def start_node(self, kind: str, url: str, sensor: str) -> subprocess.Popen:
         node_toml = self.tmp / "node.toml"
-        node_toml.write_text(NODE.format(v_max=V_MAX, d_sf=D_SF, sensor=sensor, url=url,
-                                         response_s=SITL_RESPONSE_S[f"{kind}-sitl"]))
+        node_toml.write_text(NODE.format(v_max=V_MAX, d_sf=D_SF, sensor=sensor, url=url))
         scenario = self.tmp / "scenario.toml"
         scenario.write_text(SCENARIO)
         files = [str(scenario), str(node_toml)] if sensor == "sim" else [str(node_toml)]
@@ -304,7 +308,8 @@ def test_the_node_flies_the_firmware_which_holds_without_the_master_and_takes_ov
         s = run.node_summary()
     assert not s["collision"]
     overshoot = D_SF - s["min_distance"]
-    assert abs(overshoot) <= 0.2, s["min_distance"]
+    assert -0.2 <= overshoot <= OVERSHOOT_M, s["min_distance"]
+    assert s["autopilot"]["response"]["confident"], s["autopilot"]["response"]
     if kind == "ardupilot":
         assert s["autopilot"]["mavlink"]["obstacle_distance sent"] > 0
     print(f"\n{kind}: held {held_s:.2f} s after the master stopped; with the node stopped it "
