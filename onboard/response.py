@@ -172,10 +172,10 @@ def simulated(t_cmd: np.ndarray, u_cmd: np.ndarray, s: np.ndarray, v0: float,
               model: AxisModel) -> np.ndarray:
     """The model's velocity at the times ``s`` (s, rising) for one axis's command (held from
     each of ``t_cmd``, values ``u_cmd`` (n,)), starting at ``v0`` at ``s[0]`` (and holding it
-    until the first command acts); exact for the model, since the delayed command is piecewise constant: ``v(s) = e^{-(s - s0)/tau} (v0 +
-    int_{s0}^{s} e^{(r - s0)/tau} u(r - L) dr / tau)``, by cumulative sums (windows longer
-    than ``EXP_SPAN`` time constants are cut into pieces that short, so ``e^x`` stays
-    finite)."""
+    until the first command acts). Exact for the model, since the delayed command is piecewise
+    constant: ``v(s) = e^{-(s - s0)/tau} (v0 + int_{s0}^{s} e^{(r - s0)/tau} u(r - L) dr /
+    tau)``, by cumulative sums (windows longer than ``EXP_SPAN`` time constants are cut into
+    pieces that short, so ``e^x`` stays finite)."""
     tau = model.tau_s
     pieces = max(1, math.ceil(float(s[-1] - s[0]) / (EXP_SPAN * tau)))
     if pieces > 1:
