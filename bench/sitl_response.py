@@ -1,14 +1,17 @@
 """A log of real firmware's velocity response (``python -m bench.sitl_response KIND OUT.csv``):
 SITL hovering, the onboard node's MAVLink adapter taking control and flying an excitation of
 steps and ramps along body x and y, each guard step's command and the velocity the autopilot
-reports written as CSV (``t_s, ux, uy, vx, vy, new``: node clock s, body FLU m/s, and 1 when
-that velocity is a new LOCAL_POSITION_NED). These logs are what ``onboard.response`` is fitted on in
-``tests/test_response.py`` and docs/method.md (the residuals of each model form).
+reports written as CSV (``t_s, ux, uy, vx, vy, new, x, y, yaw``: node clock s, body FLU m/s, 1
+when that velocity is a new LOCAL_POSITION_NED, the position it reports (world ENU, m) and the
+heading (ENU, rad)). These
+logs are what ``onboard.response`` is fitted on in ``tests/test_response.py`` and
+docs/method.md (the residuals of each model form).
 """
 
 from __future__ import annotations
 
 import csv
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -75,7 +78,9 @@ def record(kind: str, out: str, sitl_path: str | None = None) -> int:
             if t0 and v is not None:
                 new = float(st.velocity_seq != seq[0])
                 seq[0] = st.velocity_seq
-                rows.append((now - t0[0], u[0], u[1], v[0], v[1], new))
+                p = st.position_world or (math.nan, math.nan, math.nan)
+                yaw = math.nan if st.yaw_world_rad is None else st.yaw_world_rad
+                rows.append((now - t0[0], u[0], u[1], v[0], v[1], new, p[0], p[1], yaw))
 
         stop = time.monotonic() + 60.0 + total
         run_fixed_rate(step, RATE_HZ, lambda: time.monotonic() > stop or bool(
@@ -83,7 +88,7 @@ def record(kind: str, out: str, sitl_path: str | None = None) -> int:
         ap.close()
     with open(out, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["t_s", "ux", "uy", "vx", "vy", "new"])
+        w.writerow(["t_s", "ux", "uy", "vx", "vy", "new", "x", "y", "yaw"])
         w.writerows([[f"{x:.4f}" for x in r] for r in rows])
     return len(rows)
 

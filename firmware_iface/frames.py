@@ -68,6 +68,11 @@ def body_flu_to_enu(v_flu: Vec3, enu_yaw_rad: float) -> Vec3:
     return _rotate_z(v_flu, enu_yaw_rad)
 
 
+def enu_to_body_flu(v_enu: Vec3, enu_yaw_rad: float) -> Vec3:
+    """The inverse of :func:`body_flu_to_enu`."""
+    return _rotate_z(v_enu, -enu_yaw_rad)
+
+
 def clockwise_to_azimuth(angle_rad: float) -> float:
     """Our azimuth (counterclockwise from forward, FLU) of a clockwise angle from forward
     (FRD, as in ``OBSTACLE_DISTANCE`` with ``MAV_FRAME_BODY_FRD``); its own inverse."""

@@ -33,14 +33,20 @@ from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
 from ebsm.scan import Scan, predicted, shifted, summarize
 from firmware_iface import vehicle_messages as vm
+from firmware_iface.frames import body_flu_to_enu, enu_to_body_flu
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
 from onboard.adapters import Adapter, AutopilotAdapter, AutopilotStatus, SensorAdapter
 from onboard.control import ControlArbiter
 from onboard.params import AUTO, OnboardParams
-from onboard.response import ResponseEstimator, ResponseModel, changed
+from onboard.response import Drift, ResponseEstimator, ResponseModel, changed
 
 ZERO3 = np.zeros(3)
+
+
+def _rounded(value: float) -> float | None:
+    """``value`` to 4 decimals for a JSON summary (None when not a number)."""
+    return round(value, 4) if math.isfinite(value) else None
 
 
 @dataclasses.dataclass
@@ -98,6 +104,7 @@ class OnboardNode:
         self._problems: set[str] = set()
         self._state_pub: Any = None
         self._response = ResponseEstimator(onboard.rate_hz)
+        self._drift = Drift(onboard.rate_hz)
         self._response_said: ResponseModel | None = None
         self._velocity_seq = -1
 
@@ -206,10 +213,15 @@ class OnboardNode:
         flying = status.alive and status.offboard and not status.held
         if not flying or status.velocity_body is None:
             self._response.pause()
+            self._drift.clear()
             return
         if status.velocity_seq != self._velocity_seq:
             self._velocity_seq = status.velocity_seq
-            self._response.velocity(now_s, np.asarray(status.velocity_body, dtype=float))
+            v = np.asarray(status.velocity_body, dtype=float)
+            self._response.velocity(now_s, v)
+            if status.position_world is not None and status.yaw_world_rad is not None:
+                self._drift.reading(now_s, np.asarray(status.position_world, dtype=float),
+                                    np.array(body_flu_to_enu(tuple(v), status.yaw_world_rad)))
         model = self._response.model()
         if changed(self._response_said, model, 2.0 / self.params.rate_hz):
             self._response_said = model
@@ -241,16 +253,27 @@ class OnboardNode:
         lead = self.params.response_s
         velocity = status.velocity_body
         if lead == AUTO:
-            v = np.asarray(velocity if velocity is not None else self._last_command(), float)
-            return shifted(scan, self._response.in_flight_m(now_s, v) + v * max(age_s, 0.0))
+            v, drift = self._motion(now_s, status)
+            path = v if drift is None else v + drift
+            return shifted(scan, self._response.in_flight_m(now_s, v, drift)
+                           + path * max(age_s, 0.0))
         if lead > 0.0 and velocity is not None:
             return predicted(scan, np.asarray(velocity), lead)
         return scan
 
-    def _last_command(self) -> np.ndarray:
-        """The velocity last commanded (m/s, body): the vehicle's best guess while the
-        autopilot reports none."""
-        return ZERO3.copy() if self._last is None else np.asarray(self._last.v_cmd, float)
+    def _motion(self, now_s: float, status: AutopilotStatus) -> tuple[np.ndarray,
+                                                                       np.ndarray | None]:
+        """The body velocity (m/s) the prediction starts from (the reported one, else the
+        last command), and the drift of the reported position apart from it
+        (``onboard.response.Drift``, body frame; None when unknown)."""
+        if status.velocity_body is None:
+            last = ZERO3.copy() if self._last is None else np.asarray(self._last.v_cmd, float)
+            return last, None
+        drift = self._drift.velocity(now_s)
+        v = np.asarray(status.velocity_body, dtype=float)
+        if drift is None or status.yaw_world_rad is None:
+            return v, None
+        return v, np.array(enu_to_body_flu(tuple(drift), status.yaw_world_rad))
 
     def _publish_state(self, result: GuardStep, now_s: float) -> None:
         status = self.autopilot.status()
@@ -346,6 +369,7 @@ class OnboardNode:
                       "boundary_failures": c.boundary_failures},
             "autopilot": {"kind": status.kind, "mode": status.mode, "armed": status.armed,
                           "alive": status.alive, "offboard": status.offboard,
-                          "response": self.response().summary()}
+                          "response": self.response().summary()
+                          | {"drift_rms_mps": _rounded(self._drift.rms_mps)}}
             | {k: v for a in self.adapters for k, v in a.stats().items()},
         }

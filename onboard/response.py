@@ -38,8 +38,7 @@ DEAD_TIME_STEP_S = 0.02
 DEAD_TIMES_S = np.arange(0.0, DEAD_TIME_MAX_S + 0.5 * DEAD_TIME_STEP_S, DEAD_TIME_STEP_S)
 """The dead times tried (s)."""
 TAU_MIN_S, TAU_MAX_S = 0.005, 3.0
-EXP_SPAN = 200.0
-"""Time constants a cumulative exponential sum may span (``e^200`` is far from overflow)."""
+GAIN_MIN, GAIN_MAX = 0.5, 2.0
 WINDOW_S = 4.0
 """s of velocity samples in one identification window."""
 FIT_EVERY_S = 0.5
@@ -63,10 +62,13 @@ LOST_AFTER = 3
 
 @dataclasses.dataclass(frozen=True)
 class AxisModel:
-    """One axis: dead time and time constant (s)."""
+    """One axis: dead time and time constant (s), and the gain from the command to how the
+    reported position moves (1: it moves as commanded; PX4 SIH's estimate moved some 10 %
+    further than its own velocity said)."""
 
     dead_time_s: float
     tau_s: float
+    gain: float = 1.0
 
     @property
     def lag_s(self) -> float:
@@ -87,7 +89,7 @@ of the truth the prediction stays conservative (docs/method.md, Lag: the bound).
 
 
 def _margined(model: AxisModel) -> AxisModel:
-    return AxisModel(model.dead_time_s * MARGIN, model.tau_s * MARGIN)
+    return AxisModel(model.dead_time_s * MARGIN, model.tau_s * MARGIN, model.gain)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,14 +115,15 @@ class ResponseModel:
     def summary(self) -> dict[str, object]:
         """JSON-ready, as the node's summary carries it (``autopilot.response``)."""
         return {"dead_time_s": round(self.dead_time_s, 4), "tau_s": round(self.tau_s, 4),
-                "fit_error": round(self.fit_error, 4), "samples": self.samples,
+                "fit_error": round(self.fit_error, 4) if math.isfinite(self.fit_error) else None,
+                "samples": self.samples,
                 "confident": self.confident, "prior": self.prior,
-                "axes": [{"dead_time_s": round(a.dead_time_s, 4), "tau_s": round(a.tau_s, 4)}
-                         for a in self.axes]}
+                "axes": [{"dead_time_s": round(a.dead_time_s, 4), "tau_s": round(a.tau_s, 4),
+                          "gain": round(a.gain, 4)} for a in self.axes]}
 
     def line(self) -> str:
         """The node's log line for it."""
-        axes = ", ".join(f"{n} L {a.dead_time_s:.3f} s tau {a.tau_s:.3f} s"
+        axes = ", ".join(f"{n} L {a.dead_time_s:.3f} s tau {a.tau_s:.3f} s gain {a.gain:.2f}"
                          for n, a in zip("xy", self.axes, strict=False))
         if not self.confident:
             return (f"response: prior (dead time {self.dead_time_s:.2f} s, time constant "
@@ -173,72 +176,92 @@ def simulated(t_cmd: np.ndarray, u_cmd: np.ndarray, s: np.ndarray, v0: float,
     """The model's velocity at the times ``s`` (s, rising) for one axis's command (held from
     each of ``t_cmd``, values ``u_cmd`` (n,)), starting at ``v0`` at ``s[0]`` (and holding it
     until the first command acts). Exact for the model, since the delayed command is piecewise
-    constant: ``v(s) = e^{-(s - s0)/tau} (v0 + int_{s0}^{s} e^{(r - s0)/tau} u(r - L) dr /
-    tau)``, by cumulative sums (windows longer than ``EXP_SPAN`` time constants are cut into
-    pieces that short, so ``e^x`` stays finite)."""
+    constant: each command adds its step ``u (e^{-(s - b')^+/tau} - e^{-(s - b)^+/tau})``
+    over the interval ``[b, b')`` in which it acts (only decaying exponentials: no overflow
+    however long the window)."""
     tau = model.tau_s
-    pieces = max(1, math.ceil(float(s[-1] - s[0]) / (EXP_SPAN * tau)))
-    if pieces > 1:
-        out = np.empty_like(s)
-        bounds = np.linspace(float(s[0]), float(s[-1]), pieces + 1)
-        k0, v_start = 0, v0
-        for end in bounds[1:]:
-            k1 = int(np.searchsorted(s, end, side="right"))
-            part = simulated(t_cmd, u_cmd, s[k0:k1], v_start, model)
-            out[k0:k1] = part
-            k0, v_start = k1 - 1, float(part[-1])
-        return out
     b = t_cmd + model.dead_time_s  # when each command starts acting
     if b[0] > s[0]:  # before the first command acts, the vehicle holds its velocity
-        b, u_cmd = np.concatenate([[s[0]], b]), np.concatenate([[v0], u_cmd])
+        b, u_cmd = np.concatenate([[s[0]], b]), np.concatenate([[v0 / model.gain], u_cmd])
     first = max(int(np.searchsorted(b, s[0], side="right")) - 1, 0)
     last = max(int(np.searchsorted(b, s[-1], side="right")), first + 1)
     b, u = b[first:last].copy(), u_cmd[first:last]
     b[0] = s[0]
-    e_b = np.exp((b - s[0]) / tau)
-    knots = np.concatenate([[0.0], np.cumsum(u[:-1] * np.diff(e_b))])
-    k = np.clip(np.searchsorted(b, s, side="right") - 1, 0, len(b) - 1)
-    e_s = np.exp((s - s[0]) / tau)
-    return (v0 + knots[k] + u[k] * (e_s - e_b[k])) / e_s
+    ends = np.append(b[1:], np.inf)
+
+    def decay(since: np.ndarray) -> np.ndarray:
+        return np.exp(-np.maximum(since, 0.0) / tau)
+
+    steps = decay(s[:, None] - ends[None, :]) - decay(s[:, None] - b[None, :])
+    return v0 * decay(s - s[0]) + model.gain * (steps @ u)
+
+
+def _grid() -> np.ndarray:
+    return np.zeros(DEAD_TIMES_S.size)
 
 
 @dataclasses.dataclass
 class _AxisSums:
-    """One axis's running sums over the excited windows: for each dead time of the grid, the
-    centred ``sum x^2`` (shared), ``sum x y`` and ``sum y^2`` of ``y = tau x``."""
+    """One axis's running sums over the excited windows of the integrated model
+    ``y = gain c - tau v``, every term centred in its window (``y`` the distance moved, ``c``
+    the command's integral ``dead time`` earlier, ``v`` the velocity): ``sum c^2``,
+    ``sum c v``, ``sum c y`` for each dead time of the grid, and ``sum v^2``, ``sum v y``,
+    ``sum y^2``."""
 
-    xx: float = 0.0
-    xy: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(DEAD_TIMES_S.size))
-    yy: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(DEAD_TIMES_S.size))
+    cc: np.ndarray = dataclasses.field(default_factory=_grid)
+    cv: np.ndarray = dataclasses.field(default_factory=_grid)
+    cy: np.ndarray = dataclasses.field(default_factory=_grid)
+    vv: float = 0.0
+    vy: float = 0.0
+    yy: float = 0.0
     excited_s: float = 0.0
     samples: int = 0
     windows: int = 0
+    residual: float = 0.0
+    spread: float = 0.0
 
-    def add(self, xx: float, xy: np.ndarray, yy: np.ndarray) -> None:
-        self.xx = FORGET * self.xx + xx
-        self.xy = FORGET * self.xy + xy
-        self.yy = FORGET * self.yy + yy
+    def add(self, c: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+        """Fold in one window: ``c`` (grid, n), ``v`` and ``y`` (n), all centred."""
+        for name, value in (("cc", np.sum(c * c, 1)), ("cv", c @ v), ("cy", c @ y),
+                            ("vv", float(v @ v)), ("vy", float(v @ y)), ("yy", float(y @ y))):
+            setattr(self, name, FORGET * getattr(self, name) + value)
         self.windows += 1
 
+    def misfit(self, residual_ms: float, spread_ms: float) -> float:
+        """Fold in a window's mean square residual and spread; the window's own fit error."""
+        self.residual = FORGET * self.residual + residual_ms
+        self.spread = FORGET * self.spread + spread_ms
+        return math.sqrt(residual_ms / spread_ms)
+
+    @property
+    def fit_error(self) -> float:
+        """RMS residual over RMS spread of the recent excited windows (forgetting as the
+        sums): 0 the model is exact, 1 it explains nothing; NaN before a window."""
+        return math.sqrt(self.residual / self.spread) if self.spread > 0.0 else math.nan
+
     def estimate(self) -> AxisModel | None:
-        """The least-squares dead time (refined between grid points) and its time constant;
-        None while no dead time of the grid gives a positive one."""
-        if self.xx <= 0.0:
-            return None
-        tau = self.xy / self.xx
-        resid = np.where(tau > 0.0, self.yy - self.xy * tau, np.inf)
+        """The least-squares dead time (refined between grid points), with its gain and
+        time constant; None while no dead time of the grid gives a time constant and a gain
+        in their bounds."""
+        det = self.cc * self.vv - self.cv**2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gain = (self.vv * self.cy - self.cv * self.vy) / det
+            tau = (self.cv * self.cy - self.cc * self.vy) / det
+        ok = (det > 1e-12 * np.maximum(self.cc * self.vv, 1e-300)) & (tau > 0.0) & (
+            gain >= GAIN_MIN) & (gain <= GAIN_MAX)
+        resid = np.where(ok, self.yy - self.cy * gain + self.vy * tau, np.inf)
         k = int(np.argmin(resid))
         if not math.isfinite(resid[k]):
             return None
-        dead, t = float(DEAD_TIMES_S[k]), float(tau[k])
+        dead = float(DEAD_TIMES_S[k])
         if 0 < k < DEAD_TIMES_S.size - 1 and np.all(np.isfinite(resid[k - 1 : k + 2])):
             r0, r1, r2 = resid[k - 1 : k + 2]
             curve = r0 - 2.0 * r1 + r2
             if curve > 0.0:
-                shift = float(np.clip(0.5 * (r0 - r2) / curve, -0.5, 0.5))
-                dead += shift * DEAD_TIME_STEP_S
-                t = float(np.interp(dead, DEAD_TIMES_S, tau))
-        return AxisModel(dead, float(np.clip(t, TAU_MIN_S, TAU_MAX_S)))
+                dead += float(np.clip(0.5 * (r0 - r2) / curve, -0.5, 0.5)) * DEAD_TIME_STEP_S
+        t = float(np.interp(dead, DEAD_TIMES_S[ok], tau[ok]))
+        g = float(np.interp(dead, DEAD_TIMES_S[ok], gain[ok]))
+        return AxisModel(dead, float(np.clip(t, TAU_MIN_S, TAU_MAX_S)), g)
 
 
 class ResponseEstimator:
@@ -257,7 +280,6 @@ class ResponseEstimator:
         self._confident = [False] * AXES
         self._previous: list[AxisModel | None] = [None] * AXES
         self._misfits = [0] * AXES
-        self._fit_error = math.nan
         self._next_fit_s = -math.inf
         self._counted_to_s = -math.inf
         self.windows = 0
@@ -268,7 +290,7 @@ class ResponseEstimator:
         self._commands.append(t_s, np.asarray(u_body, dtype=float).reshape(3))
 
     def velocity(self, t_s: float, v_body: np.ndarray) -> None:
-        """A new velocity reading at ``t_s``; identifies when a window is due."""
+        """A new velocity reading at ``t_s`` (body, m/s); identifies when a window is due."""
         self._velocities.append(t_s, np.asarray(v_body, dtype=float)[:AXES])
         if t_s >= self._next_fit_s:
             self._next_fit_s = t_s + FIT_EVERY_S
@@ -281,23 +303,28 @@ class ResponseEstimator:
         self._commands.clear()
         self._velocities.clear()
 
-    def in_flight_m(self, t_s: float, v_body: np.ndarray) -> np.ndarray:
+    def in_flight_m(self, t_s: float, v_body: np.ndarray,
+                    drift_body: np.ndarray | None = None) -> np.ndarray:
         """The body-frame distance (m, 3) the vehicle will still travel after ``t_s`` if every
-        command from then on is zero: per axis ``int_{t-L}^{t} u + tau v`` under the model
-        flown, an identified one with its ``MARGIN`` (the vertical axis under the slower
-        horizontal one's)."""
+        command from then on is zero: per axis ``gain int_{t-L}^{t} u + tau v`` under the
+        model flown (an identified one with its ``MARGIN``; the vertical axis under the
+        slower horizontal one's), plus ``(L + tau) w`` for a drift ``w`` (m/s) of the
+        reported position apart from the reported velocity, which no command moves and which
+        goes on, at worst, for as long as the vehicle takes to answer."""
         model = self.model()
         axes = tuple(_margined(a) if c else a for a, c in zip(model.axes, self._confident,
                                                                strict=True))
         per_axis = (*axes, max(axes, key=lambda a: a.lag_s))
         dead = np.array([a.dead_time_s for a in per_axis])
         out = np.array([a.tau_s for a in per_axis]) * np.asarray(v_body, dtype=float).reshape(3)
+        if drift_body is not None:
+            out += np.array([a.lag_s for a in per_axis]) * np.asarray(drift_body, float)
         rows = self._commands.rows()
         if rows.shape[0]:
             t, u = rows[:, 0], rows[:, 1:]
-            now = command_integral(t, u, np.array([t_s]))[0]
-            before = np.diagonal(command_integral(t, u, t_s - dead))
-            out += now - before
+            queued = command_integral(t, u, np.array([t_s]))[0] - np.diagonal(
+                command_integral(t, u, t_s - dead))
+            out += np.array([a.gain for a in per_axis]) * queued
         return out
 
     def model(self) -> ResponseModel:
@@ -306,24 +333,31 @@ class ResponseEstimator:
                      for m, c in zip(self._identified, self._confident, strict=True))
         confident = any(self._confident)
         used = [a for a, c in zip(axes, self._confident, strict=True) if c] or list(axes)
-        samples = sum(s.samples for s, c in zip(self._sums, self._confident, strict=True)
-                      if c) if confident else sum(s.samples for s in self._sums)
+        counted = [s for s, c in zip(self._sums, self._confident, strict=True)
+                   if c or not confident]
+        errors = [s.fit_error for s in counted if math.isfinite(s.fit_error)]
         return ResponseModel(max(a.dead_time_s for a in used), max(a.tau_s for a in used),
-                             self._fit_error, samples, confident, axes)
+                             max(errors) if errors else math.nan,
+                             sum(s.samples for s in counted), confident, axes)
 
-    def _window(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The latest window: velocity times and values (horizontal), command times and
-        values; the velocities start ``DEAD_TIME_MAX_S`` after the first command held, so
-        every dead time of the grid has its command."""
+    def _window(self, t_s: float) -> tuple[np.ndarray, ...]:
+        """The latest window: reading times, velocities and distances moved since the first
+        (their integral; horizontal), command times and values; the readings start
+        ``DEAD_TIME_MAX_S`` after the first command held, so every dead time of the grid has
+        its command."""
         cmd = self._commands.rows()
-        vel = self._velocities.rows()
-        if cmd.shape[0] == 0:
-            return vel[:0, 0], vel[:0, 1:], cmd[:, 0], cmd[:, 1 : 1 + AXES]
-        vel = vel[vel[:, 0] > max(t_s - WINDOW_S, cmd[0, 0] + DEAD_TIME_MAX_S)]
-        return vel[:, 0], vel[:, 1:], cmd[:, 0], cmd[:, 1 : 1 + AXES]
+        rows = self._velocities.rows()
+        if cmd.shape[0]:
+            rows = rows[rows[:, 0] > max(t_s - WINDOW_S, cmd[0, 0] + DEAD_TIME_MAX_S)]
+        else:
+            rows = rows[:0]
+        s, v = rows[:, 0], rows[:, 1:]
+        moved = np.concatenate([np.zeros((1, AXES)), np.cumsum(
+            0.5 * (v[1:] + v[:-1]) * np.diff(s)[:, None], axis=0)])[: s.size]
+        return s, v, moved, cmd[:, 0], cmd[:, 1 : 1 + AXES]
 
     def _fit(self, t_s: float) -> None:
-        s, v, tc, uc = self._window(t_s)
+        s, v, moved, tc, uc = self._window(t_s)
         if s.size < MIN_WINDOW_SAMPLES or tc.size < 2:
             return
         self.fits += 1
@@ -333,31 +367,32 @@ class ResponseEstimator:
         if not np.any(excited):
             return
         self.windows += 1
-        x_int = np.concatenate([np.zeros((1, AXES)), np.cumsum(
-            0.5 * (v[1:] + v[:-1]) * np.diff(s)[:, None], axis=0)])
         c = command_integral(tc, uc, s[None, :] - DEAD_TIMES_S[:, None])  # (grid, n, axes)
-        y = c - x_int[None]
-        x = v - v.mean(axis=0)
-        y = y - y.mean(axis=1, keepdims=True)
+        c = c - c.mean(axis=1, keepdims=True)
+        vc = v - v.mean(axis=0)
+        y = moved - moved.mean(axis=0)
         fresh = s > self._counted_to_s
         new_s = float(s[-1] - max(s[0], self._counted_to_s)) if np.any(fresh) else 0.0
         self._counted_to_s = float(s[-1])
-        errors = []
         for a in np.flatnonzero(excited):
             sums = self._sums[a]
-            sums.add(float(x[:, a] @ x[:, a]), y[:, :, a] @ x[:, a], np.sum(y[:, :, a] ** 2, 1))
+            sums.add(c[:, :, a], vc[:, a], y[:, a])
             sums.excited_s += new_s
             sums.samples += int(np.count_nonzero(fresh))
-            errors.append(self._update_axis(int(a), s, v[:, a], tc, uc[:, a]))
-        self._fit_error = max(errors)
+            self._update_axis(int(a), s, v[:, a], tc, uc[:, a])
 
     def _update_axis(self, a: int, s: np.ndarray, v: np.ndarray, tc: np.ndarray,
-                     uc: np.ndarray) -> float:
-        """Re-estimate axis ``a`` after a new window; its fit error on that window."""
-        model = self._sums[a].estimate()
+                     uc: np.ndarray) -> None:
+        """Re-estimate axis ``a`` after a new window, and judge its confidence: enough excited
+        data, settled, the dead time inside the grid, and the recent windows explained
+        (``CONFIDENT_FIT_ERROR``); ``LOST_AFTER`` windows in a row explained far worse lose
+        it."""
+        sums = self._sums[a]
+        model = sums.estimate()
         if model is None:
-            return math.inf
-        error = fit_error(model, s, v, tc, uc)
+            return
+        window_error = sums.misfit(*squares(model, s, v, tc, uc))
+        error = sums.fit_error
         previous = self._identified[a]
         self._identified[a] = model
         settled = previous is not None and abs(model.lag_s - previous.lag_s) <= (
@@ -367,20 +402,67 @@ class ResponseEstimator:
         if enough and settled and inside and error <= CONFIDENT_FIT_ERROR:
             self._confident[a] = True
             self._misfits[a] = 0
-        elif error > 2.0 * CONFIDENT_FIT_ERROR:
+        elif window_error > 2.0 * CONFIDENT_FIT_ERROR:
             self._misfits[a] += 1
             if self._misfits[a] >= LOST_AFTER:
                 self._confident[a] = False
-        return error
+        else:
+            self._misfits[a] = 0
 
 
-def fit_error(model: AxisModel, s: np.ndarray, v: np.ndarray, tc: np.ndarray,
-              uc: np.ndarray) -> float:
-    """RMS of the model's velocity residual over the window, over the RMS of the velocity's
-    own variation there (0: the model is exact; 1: it explains nothing)."""
+def squares(model: AxisModel, s: np.ndarray, v: np.ndarray, tc: np.ndarray,
+            uc: np.ndarray) -> tuple[float, float]:
+    """The mean square of the model's velocity residual over a window, and of the velocity's
+    own variation there (at least ``(EXCITATION_MPS / 2)^2``: a window the vehicle barely
+    moved in is not judged on its noise alone)."""
     predicted = simulated(tc, uc, s, float(v[0]), model)
-    spread = float(np.sqrt(np.mean((v - v.mean()) ** 2)))
-    return float(np.sqrt(np.mean((v - predicted) ** 2))) / max(spread, 0.5 * EXCITATION_MPS)
+    spread = max(float(np.mean((v - v.mean()) ** 2)), (0.5 * EXCITATION_MPS) ** 2)
+    return float(np.mean((v - predicted) ** 2)), spread
+
+
+DRIFT_WINDOW_S = 0.3
+"""s over which the drift of the reported position from the reported velocity is averaged."""
+
+
+class Drift:
+    """How fast the reported position moves apart from the reported velocity (m/s, world
+    frame): over the last ``DRIFT_WINDOW_S``, the distance the position moved less the
+    velocity's integral, over the time. An estimator's position and velocity need not agree
+    (PX4 SIH's LOCAL_POSITION_NED: 0.15 m/s RMS over 0.25 s, up to 0.35 m/s; ArduCopter's
+    0.02; docs/method.md), and the ranges a guard keeps are measured from the position."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self._ring = _Ring(math.ceil(DRIFT_WINDOW_S * rate_hz) + 8, 6)
+        self._square_sum = 0.0
+        self._count = 0
+
+    def reading(self, t_s: float, p_world_m: np.ndarray, v_world_mps: np.ndarray) -> None:
+        """A reading at ``t_s``: position (m) and velocity (m/s), both world frame."""
+        self._ring.append(t_s, np.concatenate([np.asarray(p_world_m, float).reshape(3),
+                                               np.asarray(v_world_mps, float).reshape(3)]))
+        w = self.velocity(t_s)
+        if w is not None:
+            self._square_sum += float(w[:2] @ w[:2])
+            self._count += 1
+
+    @property
+    def rms_mps(self) -> float:
+        """The horizontal drift's RMS over every reading so far (m/s; NaN before one)."""
+        return math.sqrt(self._square_sum / self._count) if self._count else math.nan
+
+    def clear(self) -> None:
+        self._ring.clear()
+
+    def velocity(self, t_s: float) -> np.ndarray | None:
+        """The drift (m/s, 3) over the readings of the last ``DRIFT_WINDOW_S`` before
+        ``t_s``; None with fewer than 3 of them or spanning less than half the window."""
+        rows = self._ring.rows()
+        rows = rows[rows[:, 0] > t_s - DRIFT_WINDOW_S - 1e-9]
+        if rows.shape[0] < 3 or rows[-1, 0] - rows[0, 0] < 0.5 * DRIFT_WINDOW_S:
+            return None
+        t, p, v = rows[:, 0], rows[:, 1:4], rows[:, 4:]
+        flown = np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)[:, None], axis=0)
+        return (p[-1] - p[0] - flown) / (t[-1] - t[0])
 
 
 def changed(old: ResponseModel | None, new: ResponseModel, step_s: float) -> bool:

@@ -97,7 +97,7 @@ class SimVehicle(SensorAdapter, AutopilotAdapter):
             velocity_body=(float(v_body[0]), float(v_body[1]), float(v_body[2])),
             velocity_seq=self._polls,
             position_world=(float(shared[0]), float(shared[1]), float(shared[2])),
-            clearance_m=float(self.tracker.clearance_m),
+            yaw_world_rad=self.yaw_rad, clearance_m=float(self.tracker.clearance_m),
         )
 
     def stats(self) -> dict:

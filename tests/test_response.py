@@ -177,21 +177,35 @@ def test_without_excitation_the_prior_is_flown_and_said_once(
 
 
 def test_the_distance_in_flight_is_the_queued_commands_and_the_lags() -> None:
-    """After a long constant command u the vehicle still travels ``(L + tau) u`` (times the
-    margin once identified); with the command just set to zero, only what is queued."""
+    """After a long constant command u the vehicle still travels ``(L + tau) u``; with the
+    command just set to zero, what is queued and the lag's tail ``tau v``."""
     est = ResponseEstimator(RATE_HZ)
     for k in range(100):
         est.command(k * DT, np.array([0.5, 0.0, 0.0]))
     d = est.in_flight_m(100 * DT, np.array([0.5, 0.0, 0.0]))
     assert d[0] == pytest.approx(0.5 * PRIOR.lag_s, abs=1e-9) and d[1] == 0.0
     est.command(100 * DT, np.zeros(3))
-    d = est.in_flight_m(100 * DT + PRIOR.dead_time_s / 2, np.array([0.5, 0.0, 0.0]))
-    assert d[0] == pytest.approx(0.5 * PRIOR.dead_time_s / 2 + 0.5 * PRIOR.tau_s, abs=1e-9)
+    d = est.in_flight_m(100 * DT + PRIOR.dead_time_s / 2, np.array([0.4, 0.0, 0.0]))
+    assert d[0] == pytest.approx(0.5 * PRIOR.dead_time_s / 2 + 0.4 * PRIOR.tau_s, abs=1e-9)
     np.testing.assert_allclose(
-        command_integral(np.array([0.0, 1.0]), np.array([[1.0], [2.0]]), np.array([-1.0, 0.5,
-                                                                                   3.0]))[:, 0],
-        [0.0, 0.5, 5.0])
-    assert MARGIN > 1.0
+        command_integral(np.array([0.0, 1.0]), np.array([[1.0], [2.0]]),
+                         np.array([-1.0, 0.5, 3.0]))[:, 0], [0.0, 0.5, 5.0])
+
+
+def test_an_identified_model_is_flown_with_its_margin() -> None:
+    """Once identified, the distance in flight after a long constant command is
+    ``MARGIN (L + tau) gain u``."""
+    run = Flown(scenario(0.3, 0.2, World((), 2)))
+    run.fly(8.0, excitation)
+    assert run.node.response().confident
+    axis = run.node.response().axes[0]
+    assert axis.gain == pytest.approx(1.0, abs=0.01)
+    est = run.node._response
+    v = np.array([0.5, 0.0, 0.0])
+    for k in range(100):
+        est.command(run.clock.t + k * DT, v)
+    d = est.in_flight_m(run.clock.t + 100 * DT, v * axis.gain)
+    assert d[0] == pytest.approx(MARGIN * axis.lag_s * 0.5 * axis.gain, rel=1e-6)
 
 
 def test_shifted_ranges_shorten_by_what_the_displacement_closes() -> None:
