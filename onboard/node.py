@@ -370,6 +370,7 @@ class OnboardNode:
             "autopilot": {"kind": status.kind, "mode": status.mode, "armed": status.armed,
                           "alive": status.alive, "offboard": status.offboard,
                           "response": self.response().summary()
-                          | {"drift_rms_mps": _rounded(self._drift.rms_mps)}}
+                          | {"drift_rms_mps": _rounded(self._drift.rms_mps),
+                             "drift_jumps": self._drift.jumps}}
             | {k: v for a in self.adapters for k, v in a.stats().items()},
         }

@@ -39,6 +39,8 @@ DEAD_TIMES_S = np.arange(0.0, DEAD_TIME_MAX_S + 0.5 * DEAD_TIME_STEP_S, DEAD_TIM
 """The dead times tried (s)."""
 TAU_MIN_S, TAU_MAX_S = 0.005, 3.0
 GAIN_MIN, GAIN_MAX = 0.5, 2.0
+CONSERVE = 0.1
+"""A dead time whose residual is within this fraction of the least is as good as the best."""
 WINDOW_S = 4.0
 """s of velocity samples in one identification window."""
 FIT_EVERY_S = 0.5
@@ -158,6 +160,18 @@ class _Ring:
         self.count = 0
 
 
+GAP_S = 0.3
+"""s between two readings (or commands) beyond which what came before is not fitted across
+(the node or the link stalled: SIGSTOP, a starved machine)."""
+
+
+def _after_gap(ring: _Ring, t_s: float) -> bool:
+    """True when the ring's newest row is more than ``GAP_S`` before ``t_s``."""
+    if ring.count == 0:
+        return False
+    return t_s - ring.data[(ring.count - 1) % ring.data.shape[0], 0] > GAP_S
+
+
 def command_integral(t_cmd: np.ndarray, u_cmd: np.ndarray, at_s: np.ndarray) -> np.ndarray:
     """The running integral (m) of a command held from each of its times ``t_cmd`` (s, rising)
     to the next, values ``u_cmd`` (n, axes), at the times ``at_s`` (any shape; before the first
@@ -240,9 +254,11 @@ class _AxisSums:
         return math.sqrt(self.residual / self.spread) if self.spread > 0.0 else math.nan
 
     def estimate(self) -> AxisModel | None:
-        """The least-squares dead time (refined between grid points), with its gain and
-        time constant; None while no dead time of the grid gives a time constant and a gain
-        in their bounds."""
+        """The dead time (refined between grid points), with its gain and time constant:
+        of those whose residual is within ``CONSERVE`` of the least, the one with the largest
+        ``L + tau`` (a ramp's lag), since the data cannot tell them apart and the slower is
+        the safe one (on exact data, the least squares one); None while no dead time of the
+        grid gives a time constant and a gain in their bounds."""
         det = self.cc * self.vv - self.cv**2
         with np.errstate(divide="ignore", invalid="ignore"):
             gain = (self.vv * self.cy - self.cv * self.vy) / det
@@ -250,9 +266,12 @@ class _AxisSums:
         ok = (det > 1e-12 * np.maximum(self.cc * self.vv, 1e-300)) & (tau > 0.0) & (
             gain >= GAIN_MIN) & (gain <= GAIN_MAX)
         resid = np.where(ok, self.yy - self.cy * gain + self.vy * tau, np.inf)
-        k = int(np.argmin(resid))
-        if not math.isfinite(resid[k]):
+        best = float(np.min(resid))
+        if not math.isfinite(best):
             return None
+        # of the dead times the data cannot tell from the best, the slowest model
+        alike = resid <= best + CONSERVE * max(best, 0.0) + 1e-12
+        k = int(np.argmax(np.where(alike, DEAD_TIMES_S + tau, -np.inf)))
         dead = float(DEAD_TIMES_S[k])
         if 0 < k < DEAD_TIMES_S.size - 1 and np.all(np.isfinite(resid[k - 1 : k + 2])):
             r0, r1, r2 = resid[k - 1 : k + 2]
@@ -286,11 +305,16 @@ class ResponseEstimator:
         self.fits = 0
 
     def command(self, t_s: float, u_body: np.ndarray) -> None:
-        """The command sent at ``t_s`` (held until the next)."""
+        """The command sent at ``t_s`` (held until the next; after a gap of ``GAP_S`` the
+        history restarts, as after :meth:`pause`)."""
+        if _after_gap(self._commands, t_s):
+            self.pause()
         self._commands.append(t_s, np.asarray(u_body, dtype=float).reshape(3))
 
     def velocity(self, t_s: float, v_body: np.ndarray) -> None:
         """A new velocity reading at ``t_s`` (body, m/s); identifies when a window is due."""
+        if _after_gap(self._velocities, t_s):
+            self.pause()
         self._velocities.append(t_s, np.asarray(v_body, dtype=float)[:AXES])
         if t_s >= self._next_fit_s:
             self._next_fit_s = t_s + FIT_EVERY_S
@@ -306,11 +330,12 @@ class ResponseEstimator:
     def in_flight_m(self, t_s: float, v_body: np.ndarray,
                     drift_body: np.ndarray | None = None) -> np.ndarray:
         """The body-frame distance (m, 3) the vehicle will still travel after ``t_s`` if every
-        command from then on is zero: per axis ``gain int_{t-L}^{t} u + tau v`` under the
-        model flown (an identified one with its ``MARGIN``; the vertical axis under the
-        slower horizontal one's), plus ``(L + tau) w`` for a drift ``w`` (m/s) of the
-        reported position apart from the reported velocity, which no command moves and which
-        goes on, at worst, for as long as the vehicle takes to answer."""
+        command from then on is zero: per axis ``gain int_{t-L}^{t} u + tau v`` (a gain below
+        1 taken as 1) under the model flown (an identified one with its ``MARGIN``; the
+        vertical axis under the slower horizontal one's), plus ``(L + tau) w`` for a drift
+        ``w`` (m/s) of the reported position apart from the reported velocity, which no
+        command moves and which goes on, at worst, for as long as the vehicle takes to
+        answer."""
         model = self.model()
         axes = tuple(_margined(a) if c else a for a, c in zip(model.axes, self._confident,
                                                                strict=True))
@@ -324,7 +349,7 @@ class ResponseEstimator:
             t, u = rows[:, 0], rows[:, 1:]
             queued = command_integral(t, u, np.array([t_s]))[0] - np.diagonal(
                 command_integral(t, u, t_s - dead))
-            out += np.array([a.gain for a in per_axis]) * queued
+            out += np.array([max(a.gain, 1.0) for a in per_axis]) * queued
         return out
 
     def model(self) -> ResponseModel:
@@ -422,6 +447,11 @@ def squares(model: AxisModel, s: np.ndarray, v: np.ndarray, tc: np.ndarray,
 
 DRIFT_WINDOW_S = 0.3
 """s over which the drift of the reported position from the reported velocity is averaged."""
+DRIFT_MAX_MPS = 0.5
+"""The most drift believed (m/s); more is clipped to it."""
+JUMP_M = 0.1
+"""m the position may move beyond the velocity between two readings before it counts as a
+jump (an estimator reset), which restarts the drift's window."""
 
 
 class Drift:
@@ -435,15 +465,32 @@ class Drift:
         self._ring = _Ring(math.ceil(DRIFT_WINDOW_S * rate_hz) + 8, 6)
         self._square_sum = 0.0
         self._count = 0
+        self.jumps = 0
 
     def reading(self, t_s: float, p_world_m: np.ndarray, v_world_mps: np.ndarray) -> None:
-        """A reading at ``t_s``: position (m) and velocity (m/s), both world frame."""
-        self._ring.append(t_s, np.concatenate([np.asarray(p_world_m, float).reshape(3),
-                                               np.asarray(v_world_mps, float).reshape(3)]))
+        """A reading at ``t_s``: position (m) and velocity (m/s), both world frame (after a
+        gap of ``GAP_S``, the window restarts)."""
+        p, v = np.asarray(p_world_m, float).reshape(3), np.asarray(v_world_mps, float).reshape(3)
+        if _after_gap(self._ring, t_s) or self._jumped(t_s, p, v):
+            self.clear()
+        self._ring.append(t_s, np.concatenate([p, v]))
         w = self.velocity(t_s)
         if w is not None:
             self._square_sum += float(w[:2] @ w[:2])
             self._count += 1
+
+    def _jumped(self, t_s: float, p: np.ndarray, v: np.ndarray) -> bool:
+        """True (and counted) when the position moved ``JUMP_M`` further than the velocity
+        since the last reading: the estimator reset or re-anchored its position, a step
+        that does not go on (the ranges show it at once), not a drift."""
+        if self._ring.count == 0:
+            return False
+        last = self._ring.data[(self._ring.count - 1) % self._ring.data.shape[0]]
+        flown = 0.5 * (v + last[4:]) * (t_s - last[0])
+        if float(np.linalg.norm(p - last[1:4] - flown)) <= JUMP_M:
+            return False
+        self.jumps += 1
+        return True
 
     @property
     def rms_mps(self) -> float:
@@ -462,7 +509,9 @@ class Drift:
             return None
         t, p, v = rows[:, 0], rows[:, 1:4], rows[:, 4:]
         flown = np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)[:, None], axis=0)
-        return (p[-1] - p[0] - flown) / (t[-1] - t[0])
+        w = (p[-1] - p[0] - flown) / (t[-1] - t[0])
+        size = float(np.linalg.norm(w))
+        return w if size <= DRIFT_MAX_MPS else w * (DRIFT_MAX_MPS / size)
 
 
 def changed(old: ResponseModel | None, new: ResponseModel, step_s: float) -> bool:

@@ -204,8 +204,9 @@ def test_an_identified_model_is_flown_with_its_margin() -> None:
     v = np.array([0.5, 0.0, 0.0])
     for k in range(100):
         est.command(run.clock.t + k * DT, v)
-    d = est.in_flight_m(run.clock.t + 100 * DT, v * axis.gain)
-    assert d[0] == pytest.approx(MARGIN * axis.lag_s * 0.5 * axis.gain, rel=1e-6)
+    d = est.in_flight_m(run.clock.t + 100 * DT, v)
+    queued = MARGIN * axis.dead_time_s * 0.5 * max(axis.gain, 1.0)
+    assert d[0] == pytest.approx(queued + MARGIN * axis.tau_s * 0.5, rel=1e-6)
 
 
 def test_shifted_ranges_shorten_by_what_the_displacement_closes() -> None:

@@ -308,13 +308,13 @@ def test_the_node_flies_the_firmware_which_holds_without_the_master_and_takes_ov
         s = run.node_summary()
     assert not s["collision"]
     overshoot = D_SF - s["min_distance"]
-    assert -0.2 <= overshoot <= OVERSHOOT_M, s["min_distance"]
+    assert -0.2 <= overshoot <= OVERSHOOT_M, (s["min_distance"], s["autopilot"]["response"])
     assert s["autopilot"]["response"]["confident"], s["autopilot"]["response"]
     if kind == "ardupilot":
         assert s["autopilot"]["mavlink"]["obstacle_distance sent"] > 0
     print(f"\n{kind}: held {held_s:.2f} s after the master stopped; with the node stopped it "
           f"stopped {loss_s:.2f} s later; at rest {s['min_distance']:.3f} m from the wall "
-          f"(overshoot past d_sf {overshoot:.3f} m)")
+          f"(overshoot past d_sf {overshoot:.3f} m); response {s['autopilot']['response']}")
 
 
 def test_arducopter_proximity_stops_the_vehicle_before_the_fence(tmp_path: Path) -> None:
