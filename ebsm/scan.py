@@ -100,3 +100,60 @@ def shifted(scan: Scan, displacement_m: np.ndarray) -> Scan:
     with np.errstate(invalid="ignore"):
         shorter = np.where(np.isfinite(r), np.maximum(r - closing, 0.0), r)
     return Scan(scan.grid, shorter, scan.range_min_m, scan.range_max_m)
+
+
+def seen_from(scan: Scan, displacement_m: np.ndarray) -> Scan:
+    """The scan as the vehicle would see it from ``displacement_m`` (body frame, m) away:
+    every return point moved into the new view (its range and bearing from there, binned
+    onto the grid, the nearest per beam). A beam no point lands in takes the range
+    interpolated between the nearest beams that got one within ``SEEN_FILL_BEAMS`` on either
+    side of its row, else its own range shortened as :func:`shifted` does (free and unknown
+    beams stay as they were). Unlike :func:`shifted` it does not shorten the oblique beams of
+    a wall the move runs along (their points do not come closer), so a predicted slide along
+    a wall keeps ``d_sf`` rather than more. A planar scan is moved in its plane; a point that
+    comes closer than ``range_min`` reads ``-inf`` (REP 117)."""
+    d = np.asarray(displacement_m, dtype=float).reshape(3).copy()
+    bearings = scan.grid.bearings().reshape(-1, 3)
+    r = scan.ranges_m.reshape(-1)
+    if scan.grid.planar:
+        d[2] = 0.0
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(r) & (r >= scan.range_min_m) & (r >= 0.0)
+        fallback = np.where(valid, np.maximum(r - np.maximum(bearings @ d, 0.0), 0.0), r)
+    points = r[valid, None] * bearings[valid] - d
+    az, el = azimuth_elevation(points)
+    idx = scan.grid.beam_index(az, np.zeros_like(el) if scan.grid.planar else el)
+    landed = np.full(r.size, np.inf)
+    np.minimum.at(landed, idx[idx >= 0], np.linalg.norm(points, axis=1)[idx >= 0])
+    landed = _filled(landed.reshape(scan.grid.shape), valid.reshape(scan.grid.shape),
+                     scan.grid.full_circle).reshape(-1)
+    out = np.where(np.isfinite(landed), landed, fallback)
+    out = np.where(np.isfinite(landed) & (landed < scan.range_min_m), -np.inf, out)
+    return Scan(scan.grid, out.reshape(scan.grid.shape), scan.range_min_m, scan.range_max_m)
+
+
+SEEN_FILL_BEAMS = 5
+"""Beams a return may be missing over, in :func:`seen_from`, and still be interpolated."""
+
+
+def _filled(landed: np.ndarray, valid: np.ndarray, full_circle: bool) -> np.ndarray:
+    """``landed`` (rows, beams) with each beam that had a return of its own but got no
+    moved point interpolated along its row between the nearest that got one, when both lie
+    within ``SEEN_FILL_BEAMS`` (around the circle for a full one)."""
+    out = landed.copy()
+    beams = landed.shape[1]
+    for row in range(landed.shape[0]):
+        have = np.flatnonzero(np.isfinite(landed[row]))
+        want = np.flatnonzero(valid[row] & ~np.isfinite(landed[row]))
+        if have.size < 2 or want.size == 0:
+            continue
+        xs, ys = have, landed[row, have]
+        if full_circle:
+            xs = np.concatenate([have - beams, have, have + beams])
+            ys = np.tile(ys, 3)
+        k = np.searchsorted(xs, want)
+        ok = (k > 0) & (k < xs.size)
+        k = np.clip(k, 1, xs.size - 1)
+        near = ok & (want - xs[k - 1] <= SEEN_FILL_BEAMS) & (xs[k] - want <= SEEN_FILL_BEAMS)
+        out[row, want[near]] = np.interp(want[near], xs, ys)
+    return out

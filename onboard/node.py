@@ -31,7 +31,7 @@ from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, predicted, shifted, summarize
+from ebsm.scan import Scan, predicted, seen_from, summarize
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.frames import body_flu_to_enu, enu_to_body_flu
 from firmware_iface.realtime import TickStats, run_fixed_rate
@@ -246,7 +246,7 @@ class OnboardNode:
         """The scan the guard builds its boundary from (docs/method.md, "Lag").
 
         ``response_s = "auto"``: the ranges from where the vehicle will come to rest if every
-        command from now on is zero (``ebsm.scan.shifted`` by the identified model's distance
+        command from now on is zero (``ebsm.scan.seen_from`` the identified model's distance
         in flight, plus what the vehicle flew since the scan was taken), so that it stops at
         ``d_sf`` whatever its autopilot's lag. A number: the ranges predicted that far ahead
         at the vehicle's velocity (``ebsm.scan.predicted``; 0: the scan itself)."""
@@ -255,8 +255,8 @@ class OnboardNode:
         if lead == AUTO:
             v, drift = self._motion(now_s, status)
             path = v if drift is None else v + drift
-            return shifted(scan, self._response.in_flight_m(now_s, v, drift)
-                           + path * max(age_s, 0.0))
+            return seen_from(scan, self._response.in_flight_m(now_s, v, drift)
+                             + path * max(age_s, 0.0))
         if lead > 0.0 and velocity is not None:
             return predicted(scan, np.asarray(velocity), lead)
         return scan

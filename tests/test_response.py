@@ -23,7 +23,7 @@ from zenoh_util import link
 
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, shifted
+from ebsm.scan import Scan, seen_from, shifted
 from haptic.config import ConfigError, load_all
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
@@ -215,6 +215,35 @@ def test_shifted_ranges_shorten_by_what_the_displacement_closes() -> None:
     moved = shifted(scan, np.array([0.3, 0.2, 0.0]))
     np.testing.assert_allclose(moved.ranges_m, [[2.0, np.inf, 0.7, 2.8]])
     np.testing.assert_allclose(shifted(scan, np.array([2.0, 0.0, 0.0])).ranges_m[0, 2], 0.0)
+
+
+def test_seen_from_moves_the_return_points_into_the_new_view() -> None:
+    """A wall 2 m ahead, sampled at 1 degree: moving 0.5 m along it changes nothing a beam
+    sees beyond the sampling (where ``shifted`` shortens the oblique beams toward the move),
+    moving 0.3 m toward it brings every point 0.3 m nearer along the normal; a point obstacle
+    passed at 0.5 m is seen at its true new bearing and range; free beams stay free."""
+    grid = ScanGrid.from_fov(360.0, 360)
+    az = grid.azimuth_rad
+    with np.errstate(divide="ignore"):
+        wall = np.where(np.cos(az) > 0.2, 2.0 / np.cos(az), np.inf)
+    scan = Scan(grid, wall[None, :])
+    along = seen_from(scan, np.array([0.0, 0.5, 0.0])).ranges_m[0]
+    ahead = np.abs(az) < math.radians(60.0)
+    np.testing.assert_allclose(along[ahead] * np.cos(az[ahead]), 2.0, atol=0.03)
+    k45 = int(np.argmin(np.abs(az - math.radians(45.0))))
+    oblique = shifted(scan, np.array([0.0, 0.5, 0.0])).ranges_m[0, k45]
+    assert oblique == pytest.approx(wall[k45] - 0.5 * math.sin(az[k45]), abs=1e-9)
+    assert along[k45] == pytest.approx(wall[k45], abs=0.03)
+    toward = seen_from(scan, np.array([0.3, 0.0, 0.0])).ranges_m[0]
+    np.testing.assert_allclose(toward[ahead] * np.cos(az[ahead]), 1.7, atol=0.03)
+    assert np.all(np.isinf(toward[np.cos(az) < -0.5]))
+    point = Scan(grid, np.where(np.arange(360) == int(np.argmin(np.abs(az))), 2.0,
+                                np.inf)[None, :])
+    passed = seen_from(point, np.array([0.0, 0.5, 0.0])).ranges_m[0]
+    now = int(np.argmin(np.abs(az - math.atan2(-0.5, 2.0))))
+    assert passed[now] == pytest.approx(math.hypot(2.0, 0.5), abs=1e-9)
+    near = seen_from(Scan(grid, wall[None, :], range_min_m=0.5), np.array([1.8, 0.0, 0.0]))
+    assert np.isneginf(near.ranges_m[0, int(np.argmin(np.abs(az)))])
 
 
 # --- the guard with the identified response --------------------------------------------------
