@@ -108,10 +108,11 @@ def seen_from(scan: Scan, displacement_m: np.ndarray) -> Scan:
     onto the grid, the nearest per beam). A beam no point lands in takes the range
     interpolated between the nearest beams that got one within ``SEEN_FILL_BEAMS`` on either
     side of its row, else its own range shortened as :func:`shifted` does (free and unknown
-    beams stay as they were). Unlike :func:`shifted` it does not shorten the oblique beams of
-    a wall the move runs along (their points do not come closer), so a predicted slide along
-    a wall keeps ``d_sf`` rather than more. A planar scan is moved in its plane; a point that
-    comes closer than ``range_min`` reads ``-inf`` (REP 117)."""
+    beams stay as they were), and no beam reads farther than it does now (a prediction that
+    errs never loosens the boundary). Unlike :func:`shifted` it does not shorten the oblique
+    beams of a wall the move runs along (their points do not come closer), so a predicted
+    slide along a wall keeps ``d_sf`` rather than more. A planar scan is moved in its plane; a
+    point that comes closer than ``range_min`` reads ``-inf`` (REP 117)."""
     d = np.asarray(displacement_m, dtype=float).reshape(3).copy()
     bearings = scan.grid.bearings().reshape(-1, 3)
     r = scan.ranges_m.reshape(-1)
@@ -128,6 +129,8 @@ def seen_from(scan: Scan, displacement_m: np.ndarray) -> Scan:
     landed = _filled(landed.reshape(scan.grid.shape), valid.reshape(scan.grid.shape),
                      scan.grid.full_circle).reshape(-1)
     out = np.where(np.isfinite(landed), landed, fallback)
+    with np.errstate(invalid="ignore"):
+        out = np.where(valid & (out > r), r, out)  # never farther than the scan says now
     out = np.where(np.isfinite(landed) & (landed < scan.range_min_m), -np.inf, out)
     return Scan(scan.grid, out.reshape(scan.grid.shape), scan.range_min_m, scan.range_max_m)
 

@@ -96,11 +96,11 @@ def _margined(model: AxisModel) -> AxisModel:
 
 @dataclasses.dataclass(frozen=True)
 class ResponseModel:
-    """The response the guard flies (the identified one once confident, else the prior): the
-    larger dead time and time constant of the axes (s, what the node logs and reports), the
-    fit error (RMS residual over RMS excitation of the latest excited window, 0 = exact), the
-    excited velocity samples it was fitted on, whether it is confident (``False``: the prior),
-    and the per-axis models in use (x, y)."""
+    """The response the guard flies on every axis (the identified one once confident, else
+    the prior): dead time and time constant (s), the fit error (RMS residual over RMS
+    excitation of the recent excited windows, 0 = exact), the excited velocity samples it was
+    fitted on, whether it is confident (``False``: the prior), each horizontal axis' own
+    model (x, y), and the gain."""
 
     dead_time_s: float
     tau_s: float
@@ -108,6 +108,12 @@ class ResponseModel:
     samples: int
     confident: bool
     axes: tuple[AxisModel, ...]
+    gain: float = 1.0
+
+    @property
+    def flown(self) -> AxisModel:
+        """The one model the guard flies on every axis."""
+        return AxisModel(self.dead_time_s, self.tau_s, self.gain)
 
     @property
     def prior(self) -> bool:
@@ -117,6 +123,7 @@ class ResponseModel:
     def summary(self) -> dict[str, object]:
         """JSON-ready, as the node's summary carries it (``autopilot.response``)."""
         return {"dead_time_s": round(self.dead_time_s, 4), "tau_s": round(self.tau_s, 4),
+                "gain": round(self.gain, 4),
                 "fit_error": round(self.fit_error, 4) if math.isfinite(self.fit_error) else None,
                 "samples": self.samples,
                 "confident": self.confident, "prior": self.prior,
@@ -330,40 +337,43 @@ class ResponseEstimator:
     def in_flight_m(self, t_s: float, v_body: np.ndarray,
                     drift_body: np.ndarray | None = None) -> np.ndarray:
         """The body-frame distance (m, 3) the vehicle will still travel after ``t_s`` if every
-        command from then on is zero: per axis ``gain int_{t-L}^{t} u + tau v`` (a gain below
-        1 taken as 1) under the model flown (an identified one with its ``MARGIN``; the
-        vertical axis under the slower horizontal one's), plus ``(L + tau) w`` for a drift
-        ``w`` (m/s) of the reported position apart from the reported velocity, which no
-        command moves and which goes on, at worst, for as long as the vehicle takes to
-        answer."""
+        command from then on is zero, under the model flown (an identified one with its
+        ``MARGIN``, a gain below 1 taken as 1): ``gain int_{t-L}^{t} u + tau v``, plus
+        ``(L + tau) w`` for a drift ``w`` (m/s) of the reported position apart from the
+        reported velocity, which no command moves and which goes on, at worst, for as long
+        as the vehicle takes to answer."""
         model = self.model()
-        axes = tuple(_margined(a) if c else a for a, c in zip(model.axes, self._confident,
-                                                               strict=True))
-        per_axis = (*axes, max(axes, key=lambda a: a.lag_s))
-        dead = np.array([a.dead_time_s for a in per_axis])
-        out = np.array([a.tau_s for a in per_axis]) * np.asarray(v_body, dtype=float).reshape(3)
+        flown = model.flown
+        if model.confident:
+            flown = _margined(flown)
+        out = flown.tau_s * np.asarray(v_body, dtype=float).reshape(3)
         if drift_body is not None:
-            out += np.array([a.lag_s for a in per_axis]) * np.asarray(drift_body, float)
+            out += flown.lag_s * np.asarray(drift_body, dtype=float)
         rows = self._commands.rows()
         if rows.shape[0]:
             t, u = rows[:, 0], rows[:, 1:]
-            queued = command_integral(t, u, np.array([t_s]))[0] - np.diagonal(
-                command_integral(t, u, t_s - dead))
-            out += np.array([max(a.gain, 1.0) for a in per_axis]) * queued
+            at = np.array([t_s, t_s - flown.dead_time_s])
+            now, before = command_integral(t, u, at)
+            out += max(flown.gain, 1.0) * (now - before)
         return out
 
     def model(self) -> ResponseModel:
-        """The model the guard flies now."""
+        """The model the guard flies now: one for every axis (so that the predicted rest
+        point lies along the vehicle's motion, whatever axis it was identified on), the
+        slower of the confident axes' dead times, time constants and gains; the prior while
+        no axis is confident. ``axes`` keeps each horizontal axis' own (its prior until it is
+        confident)."""
+        confident = [m for m, c in zip(self._identified, self._confident, strict=True)
+                     if c and m is not None]
         axes = tuple(m if c and m is not None else self.prior
                      for m, c in zip(self._identified, self._confident, strict=True))
-        confident = any(self._confident)
-        used = [a for a, c in zip(axes, self._confident, strict=True) if c] or list(axes)
+        flown = AxisModel(max(a.dead_time_s for a in confident), max(a.tau_s for a in confident),
+                          max(a.gain for a in confident)) if confident else self.prior
         counted = [s for s, c in zip(self._sums, self._confident, strict=True)
                    if c or not confident]
         errors = [s.fit_error for s in counted if math.isfinite(s.fit_error)]
-        return ResponseModel(max(a.dead_time_s for a in used), max(a.tau_s for a in used),
-                             max(errors) if errors else math.nan,
-                             sum(s.samples for s in counted), confident, axes)
+        return ResponseModel(flown.dead_time_s, flown.tau_s, max(errors) if errors else math.nan,
+                             sum(s.samples for s in counted), bool(confident), axes, flown.gain)
 
     def _window(self, t_s: float) -> tuple[np.ndarray, ...]:
         """The latest window: reading times, velocities and distances moved since the first

@@ -194,11 +194,14 @@ def test_the_distance_in_flight_is_the_queued_commands_and_the_lags() -> None:
 
 def test_an_identified_model_is_flown_with_its_margin() -> None:
     """Once identified, the distance in flight after a long constant command is
-    ``MARGIN (L + tau) gain u``."""
+    ``MARGIN (L + tau) gain u``, with one model for every axis (the slower axis')."""
     run = Flown(scenario(0.3, 0.2, World((), 2)))
     run.fly(8.0, excitation)
     assert run.node.response().confident
-    axis = run.node.response().axes[0]
+    axis = run.node.response().flown
+    axes = run.node.response().axes
+    assert axis.dead_time_s == max(a.dead_time_s for a in axes)
+    assert axis.tau_s == max(a.tau_s for a in axes)
     assert axis.gain == pytest.approx(1.0, abs=0.01)
     est = run.node._response
     v = np.array([0.5, 0.0, 0.0])
