@@ -29,6 +29,7 @@ from bench import (
     loop_bench,
     micro,
     safety,
+    sitl_bench,
     zwidth,
 )
 from bench.timing import (
@@ -48,6 +49,8 @@ Summary = Callable[[dict], str]
 BENCHMARKS: dict[str, Benchmark] = {}
 SUMMARIES: dict[str, Summary] = {}
 NEEDS: dict[str, tuple[str, ...]] = {}
+ON_DEMAND: set[str] = set()
+"""Benchmarks run only when named (``--only``): too long for ``haptic bench`` and the CI."""
 EXTRA = "pip install -e '.[bench]'"
 
 
@@ -60,13 +63,16 @@ class MissingModuleError(ImportError, UserError):
 
 
 def register(name: str, fn: Benchmark, summary: Summary | None = None,
-             needs: tuple[str, ...] = ()) -> None:
-    """Add benchmark ``name``; ``summary`` turns its result into the one line logged for it and
-    ``needs`` names the optional modules (extra ``bench``) it imports."""
+             needs: tuple[str, ...] = (), on_demand: bool = False) -> None:
+    """Add benchmark ``name``; ``summary`` turns its result into the one line logged for it,
+    ``needs`` names the optional modules (extra ``bench``) it imports, and ``on_demand`` keeps
+    it out of the default selection (it runs only with ``--only name``)."""
     if name == "meta":
         raise ValueError('"meta" is reserved for the report header')
     BENCHMARKS[name] = fn
     NEEDS[name] = tuple(needs)
+    if on_demand:
+        ON_DEMAND.add(name)
     if summary is not None:
         SUMMARIES[name] = summary
 
@@ -125,12 +131,14 @@ register("link", link_bench.link_benchmark, link_bench.link_line)
 register("guard", guard_bench.guard_benchmark, guard_bench.guard_line)
 register("zwidth", zwidth.zwidth_benchmark, zwidth.zwidth_line)
 register("fleet", fleet_bench.fleet_benchmark, fleet_bench.fleet_line)
+register("sitl", sitl_bench.sitl_benchmark, sitl_bench.sitl_line, on_demand=True)
 
 
 def _selection(only: Iterable[str] | None) -> list[str]:
-    """The benchmark names to run, in registry order; ``ValueError`` for an unknown name."""
+    """The benchmark names to run, in registry order (all but the on-demand ones when
+    ``only`` is None); ``ValueError`` for an unknown name."""
     if only is None:
-        return list(BENCHMARKS)
+        return [n for n in BENCHMARKS if n not in ON_DEMAND]
     wanted = list(dict.fromkeys(only))
     unknown = [n for n in wanted if n not in BENCHMARKS]
     if unknown:
@@ -182,7 +190,8 @@ def run_benchmarks(
     *,
     tiny: bool = False,
 ) -> dict:
-    """Run the selected benchmarks (all by default) and return ``{name: result, "meta": ...}``.
+    """Run the selected benchmarks (all but the on-demand ones by default) and return
+    ``{name: result, "meta": ...}``.
 
     ``quick`` shortens every run (CI); ``tiny`` (tests) shrinks them further, to check the
     structure only. ``log`` receives one line per benchmark. Unknown names in ``only`` raise

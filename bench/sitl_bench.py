@@ -60,10 +60,8 @@ REST_MPS = 0.05
 REST_HOLD_S = 1.0
 MOVING_MPS = 0.1
 SETTLE_S = 10.0
-RUN_TIMEOUT_S = 60.0
+RUN_TIMEOUT_S = 45.0
 MASTER_HZ = 100.0
-TRACES = False
-"""Whether each row carries its trace (``--traces``)."""
 K_S = 0.05
 """m per m/s: the joystick scale the config checks (``k_s v_max`` within the default device's
 0.075 m workspace at v_max 1.0); the pilot here is a script."""
@@ -284,7 +282,7 @@ def _done(run: Run, trace: Trace, heading_rad: float, start_m: np.ndarray) -> bo
     return float((trace.p[-1] - start_m) @ f) > START_M + 1.0
 
 
-def fly(run: Run, gcs: Any, url: str, tmp: Path) -> dict[str, Any]:
+def fly(run: Run, gcs: Any, url: str, tmp: Path, traces: bool = False) -> dict[str, Any]:
     """One run on a hovering flight; its figures."""
     settle(gcs)
     start_m, heading = pose(gcs)
@@ -306,24 +304,26 @@ def fly(run: Run, gcs: Any, url: str, tmp: Path) -> dict[str, Any]:
         if not _done(run, trace, heading, start_m):
             error = f"not done within {RUN_TIMEOUT_S:.0f} s"
         summary = summary_of(proc, "the onboard node")
-    return figures(run, trace, summary, error)
+    return figures(run, trace, summary, error, traces)
 
 
 def attempt(run: Run, gcs: Any, url: str, tmp: Path, log: Callable[[str], None],
-            tries: int = 2) -> dict[str, Any]:
+            traces: bool = False, tries: int = 2) -> dict[str, Any]:
     """:func:`fly`, tried again when the node does not start (a loaded machine); a run that
     fails every time is a row with its error."""
     for k in range(tries):
         try:
-            return fly(run, gcs, url, tmp)
+            return fly(run, gcs, url, tmp, traces)
         except UserError as exc:
             log(f"{run}: {exc} (try {k + 1} of {tries})")
             error = str(exc)
     return figures(run, Trace(), {}, error)
 
 
-def figures(run: Run, trace: Trace, summary: dict[str, Any], error: str) -> dict[str, Any]:
-    """A run's row: closest approach, overshoot, time to rest, the identified model."""
+def figures(run: Run, trace: Trace, summary: dict[str, Any], error: str,
+            traces: bool = False) -> dict[str, Any]:
+    """A run's row: closest approach, overshoot, time to rest, the identified model (and the
+    trace, with ``traces``)."""
     start, rest = trace.moving_since(), trace.rest_since()
     closest = summary.get("min_distance")
     return {
@@ -333,13 +333,14 @@ def figures(run: Run, trace: Trace, summary: dict[str, Any], error: str) -> dict
         "overshoot_m": None if closest is None else D_SF - closest,
         "closest_gcs_m": min(trace.clearance) if trace.clearance else None,
         "closest_truth_m": min(trace.truth) if trace.truth else None,
-        "rest_s": None if start is None or rest is None else rest - start,
+        "rest_s": None if start is None or rest is None or run.scene == "point"
+        else rest - start,
         "max_speed_mps": summary.get("max_speed"),
         "response": summary.get("autopilot", {}).get("response"),
         "collision": summary.get("collision"),
         "error": error or summary.get("error", ""),
     } | ({"trace": trace.rows(), "target": [[round(x, 3) for x in r] for r in trace.target]}
-         if TRACES else {})
+         if traces else {})
 
 
 def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -366,15 +367,18 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def run_matrix(runs: list[Run], log: Callable[[str], None] = print,
-               sitl_path: str | None = None) -> dict[str, Any]:
-    """Fly ``runs`` (one SITL flight per firmware); rows, cells and the load beside them."""
+               sitl_path: str | None = None, traces: bool = False,
+               fly_speedup: float = 1.0) -> dict[str, Any]:
+    """Fly ``runs`` (one SITL flight per firmware; ArduCopter at ``fly_speedup``, which the
+    node, in real time, does not follow: only to show that it changes the result); rows,
+    cells and the load beside them."""
     from sim_device.sitl import find_autopilots, prepare_flight
 
     rows: list[dict[str, Any]] = []
     loads = [os.getloadavg()]
     for firmware in dict.fromkeys(r.firmware for r in runs):
         path = find_autopilots(sitl_path, firmware)
-        with prepare_flight(firmware, firmware=path) as flight, \
+        with prepare_flight(firmware, firmware=path, fly_speedup=fly_speedup) as flight, \
                 tempfile.TemporaryDirectory(prefix="haptic-sitl-bench-") as tmp:
             gcs = flight.gcs
             gcs.set_message_interval(32, 20.0)  # LOCAL_POSITION_NED
@@ -382,8 +386,10 @@ def run_matrix(runs: list[Run], log: Callable[[str], None] = print,
             gcs.set_message_interval(85, 20.0)  # POSITION_TARGET_LOCAL_NED (refused: none)
             gcs.request_truth(20.0)
             for run in (r for r in runs if r.firmware == firmware):
-                row = attempt(run, gcs, flight.node_url, Path(tmp), log)
-                row["load_1min"] = os.getloadavg()[0]
+                t0 = time.monotonic()
+                row = attempt(run, gcs, flight.node_url, Path(tmp), log, traces)
+                row |= {"load_1min": os.getloadavg()[0], "wall_s": time.monotonic() - t0,
+                        "speedup": fly_speedup if firmware == "ardupilot" else 1.0}
                 rows.append(row)
                 log(json.dumps(row))
         loads.append(os.getloadavg())
@@ -428,12 +434,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sitl", help="folder of the SITL firmware")
     parser.add_argument("--out", help="write the JSON report here")
     parser.add_argument("--traces", action="store_true", help="keep each run's trace")
+    parser.add_argument("--fly-speedup", type=float, default=1.0,
+                        help="ArduCopter's SIM_SPEEDUP in flight (the node runs in real time)")
     args = parser.parse_args(argv)
-    global TRACES
-    TRACES = args.traces
     runs = matrix(args.firmware or FIRMWARES, args.scene or SCENES, args.v_max or V_MAX,
                   args.setting or SETTINGS, args.runs)
-    report = run_matrix(runs, sitl_path=args.sitl)
+    report = run_matrix(runs, sitl_path=args.sitl, traces=args.traces,
+                        fly_speedup=args.fly_speedup)
     text = json.dumps(report, indent=1)
     if args.out:
         Path(args.out).write_text(text)

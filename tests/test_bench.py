@@ -305,3 +305,13 @@ def test_fleet_structure_through_a_router_and_nothing_left_running() -> None:
     left = [pid for pid in fleet_bench.descendants(os.getpid())
             if "haptic.cli" in fleet_bench._cmdline(pid)]
     assert not left
+
+
+def test_the_sitl_benchmark_runs_only_when_named() -> None:
+    """``haptic bench --only sitl`` (108 flights of real firmware): never in the default
+    selection, and a tiny run (tests) flies nothing."""
+    assert "sitl" in harness.BENCHMARKS and "sitl" in harness.ON_DEMAND
+    assert "sitl" not in harness._selection(None)
+    assert harness._selection(["sitl"]) == ["sitl"]
+    r = strict_json(run_benchmarks(quick=True, only=["sitl"], tiny=True))["sitl"]
+    assert r["skipped"].startswith("not run in tests")
