@@ -50,6 +50,7 @@ CDR_LE_HEADER = b"\x00\x01\x00\x00"
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 TWIST = "geometry_msgs/msg/Twist"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+ODOMETRY = "nav_msgs/msg/Odometry"
 CMD_VEL_TYPES = {"Twist": TWIST, "TwistStamped": TWIST_STAMPED}
 """``[ros2] cmd_vel_type`` -> the ROS type."""
 HUMBLE_HASH = "TypeHashNotSupported"
@@ -446,6 +447,58 @@ def decode_twist(payload: bytes | bytearray | memoryview, stamped: bool = False)
     lin = (float(t.linear.x), float(t.linear.y), float(t.linear.z))
     ang = (float(t.angular.x), float(t.angular.y), float(t.angular.z))
     return TwistMsg(lin, ang, stamp, frame)
+
+
+@dataclasses.dataclass(frozen=True)
+class OdometryMsg:
+    """A ``nav_msgs/msg/Odometry`` as plain values (REP 105): the pose in ``frame_id`` (the
+    odometry frame, ENU) and the twist in ``child_frame_id`` (the body, FLU), metres, m/s."""
+
+    stamp_ns: int
+    frame_id: str
+    child_frame_id: str
+    position_m: tuple[float, float, float]
+    orientation_xyzw: tuple[float, float, float, float]
+    linear_mps: tuple[float, float, float]
+    angular_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def yaw_rad(self) -> float:
+        """The heading about z of the orientation (rad, counterclockwise from x)."""
+        x, y, z, w = self.orientation_xyzw
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def encode_odometry(msg: OdometryMsg) -> bytes:
+    """The CDR payload of an Odometry (covariances zero: unknown)."""
+    types = typestore().types
+    px, py, pz = (float(c) for c in msg.position_m)
+    qx, qy, qz, qw = (float(c) for c in msg.orientation_xyzw)
+    pose = types["geometry_msgs/msg/PoseWithCovariance"](
+        pose=types["geometry_msgs/msg/Pose"](
+            position=types["geometry_msgs/msg/Point"](x=px, y=py, z=pz),
+            orientation=types["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)),
+        covariance=np.zeros(36))
+    twist = types["geometry_msgs/msg/TwistWithCovariance"](
+        twist=types[TWIST](linear=_vec3(types, msg.linear_mps),
+                           angular=_vec3(types, msg.angular_radps)),
+        covariance=np.zeros(36))
+    m = types[ODOMETRY](header=_header(msg.stamp_ns, msg.frame_id),
+                        child_frame_id=msg.child_frame_id, pose=pose, twist=twist)
+    return _cdr(m, ODOMETRY)
+
+
+def decode_odometry(payload: bytes | bytearray | memoryview) -> OdometryMsg:
+    """An Odometry from its CDR payload; WireError for anything unreadable or not finite."""
+    m = _uncdr(payload, ODOMETRY, "Odometry")
+    p, q, v = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist.linear
+    a = m.twist.twist.angular
+    values = tuple(float(c) for c in (p.x, p.y, p.z, q.x, q.y, q.z, q.w, v.x, v.y, v.z))
+    if not all(math.isfinite(c) for c in values):
+        raise WireError("Odometry not finite")
+    return OdometryMsg(_stamp_ns(m.header), str(m.header.frame_id), str(m.child_frame_id),
+                       values[0:3], values[3:7], values[7:10],
+                       (float(a.x), float(a.y), float(a.z)))
 
 
 # --- LaserScan -> our scan --------------------------------------------------------------------

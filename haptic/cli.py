@@ -231,7 +231,7 @@ def _cmd_ros2_sim(args: argparse.Namespace) -> int:
     try:
         options = RobotOptions(domain_id=r.domain_id, namespace=r.namespace,
                                scan_topic=r.scan_topic, cmd_vel_topic=r.cmd_vel_topic,
-                               cmd_vel_type=r.cmd_vel_type)
+                               cmd_vel_type=r.cmd_vel_type, odom_topic=r.odom_topic)
         summary = run_ros2_sim(vehicle_scenario(cfg), connect, listen, args.duration, options)
     except ValueError as exc:
         raise UserError(f"haptic ros2-sim: {exc}") from None

@@ -10,7 +10,9 @@ with no ROS install (SPEC §9 "ROS 2"; the wire is ``firmware_iface.rmw_zenoh``)
 - Autopilot: the guarded velocity as ``geometry_msgs/msg/Twist`` or ``TwistStamped`` on
   ``cmd_vel_topic`` at every :meth:`Ros2Vehicle.command`, body frame FLU (REP 103, which is
   ours), angular velocity zero, with the attachment (sequence number from 1, wall-clock source
-  timestamp, the publisher's gid).
+  timestamp, the publisher's gid); and ``nav_msgs/msg/Odometry`` on ``odom_topic`` in (REP 105:
+  the twist in the body frame, the pose in the odometry frame), the velocity the response
+  identification reads (``onboard.response``).
 - Graph: liveliness tokens for the node, the subscription and the publisher, so that
   ``ros2 node list`` and ``ros2 topic list`` see us.
 """
@@ -43,9 +45,13 @@ from onboard.ros2_params import Ros2Params
 
 SCAN_RING = 8
 """Samples the scan ring holds; more between two polls and the oldest are dropped."""
+ODOM_RING = 8
+"""Odometry samples held between two polls (the newest is read)."""
+ODOM_TIMEOUT_S = 0.5
+"""s, an Odometry older than this says nothing of the robot's velocity now."""
 MAX_TRACKED_PUBLISHERS = 64
 """Publisher gids whose sequence numbers are followed (a flood of forged gids stays bounded)."""
-NODE_ID, SUBSCRIPTION_ID, PUBLISHER_ID = 0, 1, 2
+NODE_ID, SUBSCRIPTION_ID, PUBLISHER_ID, ODOM_ID = 0, 1, 2, 3
 
 
 def zenoh_config(params: Ros2Params) -> zenoh.Config:
@@ -95,6 +101,12 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         self._now = clock()
         self._matched = False
         self._note = ""
+        self.odom_key = (rz.topic_key_any_hash(params.domain_id, params.odom_topic, rz.ODOMETRY,
+                                               params.namespace) if params.odom_topic else "")
+        self._odom_sub: Any = None
+        self._odom: rz.OdometryMsg | None = None
+        self._odom_s = -math.inf
+        self._odom_seq = -1
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -126,6 +138,12 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             self._entities.append(self._sub)
             tokens.append(rz.endpoint_token(node, SUBSCRIPTION_ID, rz.SUBSCRIPTION,
                                             p.scan_topic, rz.LASER_SCAN, rz.SENSOR_DATA_QOS))
+        if self.is_autopilot and self.odom_key:
+            self._odom_sub = session.declare_subscriber(self.odom_key,
+                                                        zenoh.handlers.RingChannel(ODOM_RING))
+            self._entities.append(self._odom_sub)
+            tokens.append(rz.endpoint_token(node, ODOM_ID, rz.SUBSCRIPTION, p.odom_topic,
+                                            rz.ODOMETRY, rz.DEFAULT_QOS))
         if self.is_autopilot:
             mp = rz.endpoint_token(node, PUBLISHER_ID, rz.PUBLISHER, p.cmd_vel_topic,
                                    self.cmd_type, rz.DEFAULT_QOS)
@@ -147,7 +165,7 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         for e in reversed(self._entities):
             with contextlib.suppress(Exception):
                 e.undeclare()
-        self._entities, self._sub, self._pub = [], None, None
+        self._entities, self._sub, self._pub, self._odom_sub = [], None, None, None
         session, self._session = self._session, None
         self._close_counted(session)
 
@@ -159,6 +177,8 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             return
         if self._pub is not None:
             self._matched = bool(self._pub.matching_status.matching)
+        if self._odom_sub is not None:
+            self._take_odometry(now_s)
         if self._sub is None:
             return
         newest: Scan | None = None
@@ -192,6 +212,23 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
         except rz.WireError as exc:
             count(self.rejected, str(exc))
             return None
+
+    def _take_odometry(self, now_s: float) -> None:
+        """The newest readable Odometry since the last poll (rejections counted by reason)."""
+        newest = None
+        taken = 0
+        while taken < ODOM_RING and (sample := self._odom_sub.try_recv()) is not None:
+            taken += 1
+            try:
+                rz.decode_attachment(None if sample.attachment is None
+                                     else sample.attachment.to_bytes())
+                newest = rz.decode_odometry(sample.payload.to_bytes())
+            except rz.WireError as exc:
+                count(self.rejected, f"odometry: {exc}")
+        if newest is not None:
+            self._odom, self._odom_s = newest, now_s
+            self._odom_seq += 1
+            count(self.counts, "odometry")
 
     def _follow(self, a: rz.Attachment) -> None:
         """Count the samples a publisher's sequence numbers say were lost (ring overflow or
@@ -254,8 +291,13 @@ class Ros2Vehicle(ReopeningAdapter, SensorAdapter, AutopilotAdapter):
             alive = self._scan is not None and self._now - self._scan_s < self.scan_timeout_s
         else:
             alive = self._matched
-        return AutopilotStatus(kind="ros2", alive=alive, mode=self.params.cmd_vel_type,
-                               armed=ARMED_UNKNOWN, offboard=self._matched, note=self._note)
+        odom = self._odom if self._now - self._odom_s < ODOM_TIMEOUT_S else None
+        return AutopilotStatus(
+            kind="ros2", alive=alive, mode=self.params.cmd_vel_type, armed=ARMED_UNKNOWN,
+            offboard=self._matched, note=self._note,
+            velocity_body=None if odom is None else odom.linear_mps, velocity_seq=self._odom_seq,
+            position_world=None if odom is None else odom.position_m,
+            yaw_world_rad=None if odom is None else odom.yaw_rad)
 
     def stats(self) -> dict[str, Any]:
         return {"ros2": dict(self.counts), "ros2_rejected": dict(self.rejected),

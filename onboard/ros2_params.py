@@ -28,6 +28,10 @@ def _topic(value: Any) -> str | None:
     return topic_problem(value)
 
 
+def _optional_topic(value: Any) -> str | None:
+    return None if value == "" else topic_problem(value)
+
+
 @dataclasses.dataclass(frozen=True)
 class Ros2Params:
     """The ROS 2 adapter: which zenoh router or peer it reaches, the ROS domain, its node, and
@@ -54,6 +58,11 @@ class Ros2Params:
     )
     cmd_vel_topic: str = param(
         "/cmd_vel", "the guarded velocity out, body frame FLU (REP 103)", _topic
+    )
+    odom_topic: str = param(
+        "/odom", "nav_msgs/msg/Odometry in: the robot's velocity (twist, body frame) and pose, "
+        'which the response identification reads (docs/method.md, Lag); "" = none',
+        _optional_topic,
     )
     cmd_vel_type: str = param(
         "Twist", 'message type on cmd_vel_topic: "Twist" | "TwistStamped"',

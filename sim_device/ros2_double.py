@@ -28,6 +28,7 @@ _TS = get_typestore(Stores.ROS2_JAZZY)
 _ATTACHMENT = struct.Struct("<qqB16s")
 _TYPES = {"Twist": "geometry_msgs/msg/Twist", "TwistStamped": "geometry_msgs/msg/TwistStamped"}
 _SCAN_TYPE = "sensor_msgs/msg/LaserScan"
+_ODOM_TYPE = "nav_msgs/msg/Odometry"
 _QOS_RELIABLE_10 = "::,10:,:,:,,"
 
 
@@ -86,7 +87,7 @@ class Ros2Double:
     def __init__(self, connect: str = "", listen: str = "", domain_id: int = 0,
                  namespace: str = "", node_name: str = "ros2_double", scan_topic: str = "/scan",
                  cmd_vel_topic: str = "/cmd_vel", cmd_vel_type: str = "Twist",
-                 frame_id: str = "laser", mode: str = "peer") -> None:
+                 frame_id: str = "laser", mode: str = "peer", odom_topic: str = "") -> None:
         if cmd_vel_type not in _TYPES:
             raise ValueError(f"cmd_vel_type must be Twist or TwistStamped, got {cmd_vel_type!r}")
         self.connect, self.listen, self.mode = connect, listen, mode
@@ -99,6 +100,12 @@ class Ros2Double:
         self.stamped = cmd_vel_type == "TwistStamped"
         self.frame_id = frame_id
         self.scan_key = _data_key(domain_id, self.scan_fq, _SCAN_TYPE)
+        self.odom_fq = _fq(namespace, odom_topic) if odom_topic else ""
+        self.odom_key = _data_key(domain_id, self.odom_fq, _ODOM_TYPE) if odom_topic else ""
+        self._odom_pub: Any = None
+        self._odom_gid = b""
+        self._odom_seq = 0
+        self.odometry_published = 0
         self.cmd_key = _data_key(domain_id, self.cmd_fq, self.cmd_type)
         self.tokens: list[str] = []
         self.scans_published = 0
@@ -150,6 +157,14 @@ class Ros2Double:
         self._matched.clear()
         listener = self._pub.declare_matching_listener(self._on_matching)
         self._entities = [self._pub, listener, s.declare_subscriber(self.cmd_key, self._on_cmd)]
+        if self.odom_key:
+            self.tokens.append(
+                f"{base}/3/MP/{node}/{self.odom_fq.replace('/', '%')}/{_dds(_ODOM_TYPE)}/"
+                f"{_TS.hash_rihs01(_ODOM_TYPE)}/{_QOS_RELIABLE_10}")
+            self._odom_gid = _gid(self.tokens[-1])
+            self._odom_pub = s.declare_publisher(self.odom_key,
+                                                 congestion_control=zenoh.CongestionControl.DROP)
+            self._entities.append(self._odom_pub)
         self._entities += [s.liveliness().declare_token(t) for t in self.tokens]
         return self
 
@@ -158,7 +173,7 @@ class Ros2Double:
         for e in reversed(self._entities):
             e.undeclare()
         self._entities = []
-        self._pub = None
+        self._pub = self._odom_pub = None
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -208,6 +223,38 @@ class Ros2Double:
         self.publish_raw(payload, _ATTACHMENT.pack(self._seq, time.time_ns(), 16, self._gid))
         self.scans_published += 1
         return self._seq
+
+    def publish_odometry(self, position_m: Sequence[float], yaw_rad: float,
+                         velocity_body_mps: Sequence[float], stamp_ns: int | None = None) -> int:
+        """Publish one Odometry (REP 105: pose in ``odom``, ENU; twist in ``base_link``, the
+        body frame FLU); returns its sequence number."""
+        if self._odom_pub is None:
+            raise RuntimeError("the double has no odometry topic")
+        now = time.time_ns() if stamp_ns is None else stamp_ns
+        t = _TS.types
+        px, py, pz = (float(c) for c in position_m)
+        vx, vy, vz = (float(c) for c in velocity_body_mps)
+        msg = t[_ODOM_TYPE](
+            header=t["std_msgs/msg/Header"](
+                stamp=t["builtin_interfaces/msg/Time"](sec=now // 10**9, nanosec=now % 10**9),
+                frame_id="odom"),
+            child_frame_id="base_link",
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](
+                    position=t["geometry_msgs/msg/Point"](x=px, y=py, z=pz),
+                    orientation=t["geometry_msgs/msg/Quaternion"](
+                        x=0.0, y=0.0, z=math.sin(0.5 * yaw_rad), w=math.cos(0.5 * yaw_rad))),
+                covariance=np.zeros(36)),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](
+                    linear=t["geometry_msgs/msg/Vector3"](x=vx, y=vy, z=vz),
+                    angular=t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)),
+                covariance=np.zeros(36)))
+        self._odom_seq += 1
+        self._odom_pub.put(bytes(_TS.serialize_cdr(msg, _ODOM_TYPE)), attachment=_ATTACHMENT.pack(
+            self._odom_seq, time.time_ns(), 16, self._odom_gid))
+        self.odometry_published += 1
+        return self._odom_seq
 
     def _on_matching(self, status: Any) -> None:
         if status.matching:

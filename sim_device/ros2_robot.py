@@ -24,8 +24,10 @@ step advances it by exactly ``1 / physics_hz``; a late loop runs its steps back 
 up, and one more than ``max_lag_s`` behind re-anchors its clock (counted). With
 ``world_from_first_twist`` the scene's clock (its obstacles' motion) starts when the first
 velocity command arrives, so that a scene plays out the same however long the node took to
-come up. Simplifications: a point vehicle at the scanner's centre, a fixed heading, no
-odometry or TF published.
+come up. ``nav_msgs/msg/Odometry`` goes out on the odometry topic (REP 105: the pose in
+``odom``, the twist in ``base_link``), what the onboard node identifies the robot's response
+from. Simplifications: a point vehicle at the scanner's centre, a fixed heading, no TF
+published.
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ class RobotOptions:
     (0: the scenario's ``[scanner] rate_hz``, or :data:`DEFAULT_SCAN_HZ` when that is 0; at most
     ``physics_hz``). ``cmd_vel_timeout_s``: an older command means stop. ``max_lag_s``: a loop
     further behind re-anchors. ``world_from_first_twist``: the scene's clock starts at the
-    first command, not at start.
+    first command, not at start. ``odom_topic``: ``nav_msgs/msg/Odometry`` out at ``odom_hz``
+    (of simulated time; "" = none), the pose and the body velocity the vehicle flies.
     """
 
     physics_hz: float = 250.0
@@ -82,9 +85,11 @@ class RobotOptions:
     cmd_vel_topic: str = "/cmd_vel"
     cmd_vel_type: str = "Twist"
     frame_id: str = "laser"
+    odom_topic: str = "/odom"
+    odom_hz: float = 50.0
 
     def __post_init__(self) -> None:
-        for name in ("physics_hz", "cmd_vel_timeout_s", "max_lag_s"):
+        for name in ("physics_hz", "cmd_vel_timeout_s", "max_lag_s", "odom_hz"):
             _positive(name, getattr(self, name))
         if not (math.isfinite(self.scan_hz) and 0.0 <= self.scan_hz <= self.physics_hz):
             raise ValueError(f"scan_hz must be in [0, physics_hz = {self.physics_hz}], got "
@@ -99,6 +104,8 @@ class RobotCounters:
 
     scans_published: int = 0
     scan_publish_errors: int = 0
+    odometry_published: int = 0
+    odometry_publish_errors: int = 0
     twists: int = 0
     twists_flown: int = 0
     twists_not_finite: int = 0
@@ -136,7 +143,7 @@ class Ros2Robot:
         self.connect, self.listen = connect, listen
         self.double = Ros2Double(connect, listen, opts.domain_id, opts.namespace, opts.node_name,
                                  opts.scan_topic, opts.cmd_vel_topic, opts.cmd_vel_type,
-                                 opts.frame_id)
+                                 opts.frame_id, odom_topic=opts.odom_topic)
         s = sc.scanner
         self.scanner = scenario_scanner(sc)
         az = self.scanner.grid.azimuth_rad
@@ -157,6 +164,7 @@ class Ros2Robot:
         self.pace = PaceCounters()
         self._world_t0: float | None = None if opts.world_from_first_twist else 0.0
         self._next_scan = 0
+        self._next_odom = 0
         self._twists_seen = 0
         self._twist: TwistReceived | None = None
         self._twist_s = -math.inf
@@ -244,6 +252,10 @@ class Ros2Robot:
         if self._next_scan / self.scan_hz <= t + 1e-9:
             self._next_scan = math.floor(t * self.scan_hz + 1e-9) + 1
             self._publish_scan(t)
+        odom_hz = min(self.options.odom_hz, self.options.physics_hz)
+        if self.options.odom_topic and self._next_odom / odom_hz <= t + 1e-9:
+            self._next_odom = math.floor(t * odom_hz + 1e-9) + 1
+            self._publish_odometry()
         with self._lock:
             before = self.vehicle.position_m
             self.vehicle.step(target, self.dt_s)
@@ -287,6 +299,17 @@ class Ros2Robot:
         if self.scenario.dims == 2:
             v[2] = 0.0  # a planar world: the vehicle stays in its plane
         return v
+
+    def _publish_odometry(self) -> None:
+        with self._lock:
+            position = self.vehicle.position_m.copy()
+            v_body = self._rot.T @ self.vehicle.velocity_mps
+        try:
+            self.double.publish_odometry(position, self.yaw_rad, v_body)
+        except Exception:  # zenoh.ZError: the session is closing or the link is down
+            self.counters.odometry_publish_errors += 1
+            return
+        self.counters.odometry_published += 1
 
     def _publish_scan(self, t: float) -> None:
         with self._lock:

@@ -10,6 +10,7 @@ can be waited on (the adapter's ring is polled) the tests poll with a deadline.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import math
 import struct
@@ -241,6 +242,20 @@ def test_round_trips_and_garbage() -> None:
         rz.decode_twist(rz.CDR_LE_HEADER + b"\x00" * 8)
 
 
+def test_odometry_round_trip_and_its_heading() -> None:
+    yaw = 0.7
+    q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    od = rz.OdometryMsg(1_700_000_000_000_000_001, "odom", "base_link", (1.0, -2.0, 3.0), q,
+                        (0.5, 0.1, 0.0), (0.0, 0.0, 0.2))
+    back = rz.decode_odometry(rz.encode_odometry(od))
+    assert back == od and back.yaw_rad == pytest.approx(yaw)
+    bad = rz.encode_odometry(dataclasses.replace(od, linear_mps=(math.nan, 0.0, 0.0)))
+    with pytest.raises(rz.WireError, match=r"^Odometry not finite$"):
+        rz.decode_odometry(bad)
+    with pytest.raises(rz.WireError, match=r"^Odometry CDR unreadable"):
+        rz.decode_odometry(rz.CDR_LE_HEADER + b"\x00" * 8)
+
+
 # --- LaserScan -> scan (REP 117) --------------------------------------------------------------
 
 
@@ -353,7 +368,7 @@ def _poll_until(adapter: Ros2Vehicle, cond: Callable[[], bool], timeout_s: float
 
 
 @contextlib.contextmanager
-def rig(cmd_vel_type: str = "Twist", via_router: bool = False
+def rig(cmd_vel_type: str = "Twist", via_router: bool = False, odom_topic: str = ""
         ) -> Iterator[tuple[Ros2Vehicle, Ros2Double]]:
     """The adapter listening as a peer with the double connected to it, or (``via_router``)
     the adapter a client of a zenoh router that the double (a peer) reaches too."""
@@ -369,7 +384,7 @@ def rig(cmd_vel_type: str = "Twist", via_router: bool = False
     else:
         params = Ros2Params(connect="", listen=endpoint(port), cmd_vel_type=cmd_vel_type)
     adapter = Ros2Vehicle(params, scan_timeout_s=0.5)
-    double = Ros2Double(connect=endpoint(port), cmd_vel_type=cmd_vel_type)
+    double = Ros2Double(connect=endpoint(port), cmd_vel_type=cmd_vel_type, odom_topic=odom_topic)
     try:
         adapter.open()
         assert adapter.session is not None, adapter.stats()
@@ -527,6 +542,32 @@ def test_the_node_flies_the_adapter_and_a_hovering_vehicle_backs_away() -> None:
         assert wait_for(lambda: (t := double.latest_twist) is not None
                         and t.linear_mps == tuple(v_cmd), 5.0)
         assert double.twist_count >= 1 and double.rejected == {}
+
+
+def test_odometry_in_is_the_autopilots_velocity_and_pose() -> None:
+    """The robot's Odometry (REP 105: twist in the body frame, pose in odom) is the status'
+    velocity (what the response identification reads), position and heading; a new sample
+    is a new velocity_seq; garbage is counted."""
+    with rig(odom_topic="/odom") as (adapter, double):
+        assert adapter.status().velocity_body is None
+        want = rz.topic_key(0, "/odom", rz.ODOMETRY)
+        assert double.odom_key == want and adapter.odom_key.startswith(want.rsplit("/", 1)[0])
+
+        def heard() -> bool:
+            double.publish_odometry((1.0, 2.0, 0.5), 0.3, (0.4, -0.1, 0.0))
+            return adapter.status().velocity_body is not None
+
+        assert _poll_until(adapter, heard)
+        status = adapter.status()
+        assert status.velocity_body == pytest.approx((0.4, -0.1, 0.0))
+        assert status.position_world == pytest.approx((1.0, 2.0, 0.5))
+        assert status.yaw_world_rad == pytest.approx(0.3)
+        seq = status.velocity_seq
+        double.publish_odometry((1.1, 2.0, 0.5), 0.3, (0.2, 0.0, 0.0))
+        assert _poll_until(adapter, lambda: adapter.status().velocity_seq > seq)
+        assert adapter.status().velocity_body == pytest.approx((0.2, 0.0, 0.0))
+        assert any("/3/MS/" in t and "nav_msgs::msg::dds_::Odometry_" in t
+                   for t in adapter.tokens)
 
 
 def test_the_adapter_retries_when_no_router_is_there() -> None:

@@ -485,6 +485,9 @@ def test_b_haptic_sim_flies_the_ros2_robot_double_to_d_sf(tmp_path: Path) -> Non
     double = autopilot["double"]
     assert double["twists_flown"] > 50 and double["scans_published"] > 50
     assert double["twists_rejected"] == {} and double["twists_lost"] == 0
-    assert double["world_started_s"] is not None
+    assert double["world_started_s"] is not None and double["odometry_published"] > 100
+    # the node read the robot's Odometry: its response identification had velocity samples
+    assert autopilot["ros2"]["odometry"] > 100 and autopilot["ros2_rejected"] == {}
+    assert autopilot["response"]["samples"] > 0, autopilot["response"]
     assert summary["guard"]["steps"]["modulated"] > 0
     assert summary["vehicle_link"]["setpoints"] > 0 and summary["link"]["control"] == "granted"
