@@ -4,7 +4,10 @@ At ``[onboard] rate_hz`` the node polls its adapters, builds the boundary from i
 scan, and sends the autopilot ``v_cmd = guard(v_in, boundary)`` (``ebsm.guard``): the master's
 latest accepted set point while fresh, else 0, so that a hovering vehicle still discharges away
 from an obstacle that closes in; a stale scan of its own gives zero velocity. The master is one
-link and one busy PC away; the node does not depend on it for safety.
+link and one busy PC away; the node does not depend on it for safety. It identifies its
+autopilot's velocity response from its own commands and the velocity reported
+(``onboard.response``) and, with ``[onboard] response_s = "auto"``, builds the boundary from
+where the vehicle would come to rest, so that a lagging autopilot still stops at ``d_sf``.
 
 Toward the master the node owns the zenoh side (SPEC §7): scan summaries out, set points in
 (``onboard.control``: control arbitration bound to the grant's key), state out (with the

@@ -2,26 +2,28 @@
 velocity the autopilot reports (SPEC §9 "Response", issue 29; docs/method.md, "Lag").
 
 The model, per horizontal body axis: the velocity follows the command after a dead time ``L``
-with a first-order lag ``tau``, ``tau v'(t) + v(t) = u(t - L)``. On the SITL logs of ArduCopter
-and PX4 a second-order form fitted about 5 % better (docs/method.md shows the residuals), not
-enough to carry a third parameter.
+with a first-order lag ``tau`` and a gain ``K``, ``tau v'(t) + v(t) = K u(t - L)``. On the SITL
+logs of ArduCopter and PX4 a second-order form fitted 1-9 % better (docs/method.md shows the
+residuals), not enough to carry another parameter.
 
 What the guard needs of it is :meth:`ResponseEstimator.in_flight_m`: how far the vehicle will
-still travel if every command from now on is zero, ``D = int_{t-L}^{t} u + tau v(t)`` (the
+still travel if every command from now on is zero, ``D = K int_{t-L}^{t} u + tau v(t)`` (the
 commands sent but not yet acting, and the lag's own travel; exact for the model). Building the
-boundary from the ranges that far ahead makes the vehicle's final position obey Lemma 1 (the
-virtual vehicle ``p + D`` tracks the command perfectly).
+boundary from the view at ``p + D`` makes the vehicle's rest point obey Lemma 1: the virtual
+vehicle ``p + D`` tracks the command perfectly.
 
 Identification (pure: times are passed in, no I/O, bounded work): the integrated model
-``tau v(s) + int v = C(s - L) + c`` (``C`` the running integral of the command, exact for a
-command held between steps) is linear in ``tau`` and ``c`` for each dead time on a grid, so
-every window of ``WINDOW_S`` in which the command moved at least ``EXCITATION_MPS`` adds its
-sums to running ones (forgetting ``FORGET`` per window); the dead time is the grid's least
-squares (refined between grid points), ``tau`` follows. A window costs ``O(grid x samples)``,
-at most one per ``FIT_EVERY_S``, whatever the rate. The model is *confident* once it has
-seen ``CONFIDENT_AFTER_S`` of excited data, explains the latest window within
-``CONFIDENT_FIT_ERROR`` and has settled (``L + tau`` within ``SETTLED`` of the window
-before); until then the guard flies the conservative :data:`PRIOR`.
+``int v = K C(s - L) - tau v + c`` (``C`` the running integral of the command, exact for a
+command held between steps) is linear in ``K``, ``tau`` and ``c`` for each dead time on a
+grid, so every window of ``WINDOW_S`` in which the command moved at least ``EXCITATION_MPS``
+adds its centred sums to running ones (forgetting ``FORGET`` per window). The dead time is,
+of those whose residual is within ``CONSERVE`` of the least, the slowest; the model is
+*confident* once it has seen ``CONFIDENT_AFTER_S`` of excited data, explains the recent
+windows within ``CONFIDENT_FIT_ERROR`` and has settled; until then the guard flies the
+conservative :data:`PRIOR`. A window costs ``O(grid x samples)``, at most one per
+``FIT_EVERY_S`` whatever the rate. :class:`Drift` measures how the reported position moves
+apart from the reported velocity (an estimator's inconsistency, which the guard treats as
+motion that goes on for the response time).
 """
 
 from __future__ import annotations
