@@ -135,6 +135,20 @@ def seen_from(scan: Scan, displacement_m: np.ndarray) -> Scan:
     return Scan(scan.grid, out.reshape(scan.grid.shape), scan.range_min_m, scan.range_max_m)
 
 
+def nearer(scan: Scan, margin_m: float) -> Scan:
+    """The scan with every measured range (finite, at least ``range_min``) ``margin_m``
+    shorter, never below 0 (one that comes below ``range_min`` reads ``-inf``, REP 117): a
+    margin kept from everything the scan sees."""
+    if margin_m <= 0.0:
+        return scan
+    r = scan.ranges_m
+    with np.errstate(invalid="ignore"):
+        measured = np.isfinite(r) & (r >= scan.range_min_m)
+        out = np.where(measured, np.maximum(r - margin_m, 0.0), r)
+        out = np.where(measured & (out < scan.range_min_m), -np.inf, out)
+    return Scan(scan.grid, out, scan.range_min_m, scan.range_max_m)
+
+
 SEEN_FILL_BEAMS = 5
 """Beams a return may be missing over, in :func:`seen_from`, and still be interpolated."""
 

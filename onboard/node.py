@@ -34,7 +34,7 @@ from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, predicted, seen_from, summarize
+from ebsm.scan import Scan, nearer, predicted, seen_from, summarize
 from firmware_iface import vehicle_messages as vm
 from firmware_iface.frames import body_flu_to_enu, enu_to_body_flu
 from firmware_iface.realtime import TickStats, run_fixed_rate
@@ -251,18 +251,26 @@ class OnboardNode:
         ``response_s = "auto"``: the ranges from where the vehicle will come to rest if every
         command from now on is zero (``ebsm.scan.seen_from`` the identified model's distance
         in flight, plus what the vehicle flew since the scan was taken), so that it stops at
-        ``d_sf`` whatever its autopilot's lag. A number: the ranges predicted that far ahead
+        ``d_sf`` whatever its autopilot's lag, less a margin for the estimator's drift
+        (:meth:`_drift_margin_m`). A number: the ranges predicted that far ahead
         at the vehicle's velocity (``ebsm.scan.predicted``; 0: the scan itself)."""
         lead = self.params.response_s
         velocity = status.velocity_body
         if lead == AUTO:
             v, drift = self._motion(now_s, status)
             path = v if drift is None else v + drift
-            return seen_from(scan, self._response.in_flight_m(now_s, v, drift)
+            rest = seen_from(scan, self._response.in_flight_m(now_s, v, drift)
                              + path * max(age_s, 0.0))
+            return nearer(rest, self._drift_margin_m())
         if lead > 0.0 and velocity is not None:
             return predicted(scan, np.asarray(velocity), lead)
         return scan
+
+    def _drift_margin_m(self) -> float:
+        """m kept from everything for the reported position's drift that the prediction does
+        not foresee: its RMS over the flight times the response time (``L + tau`` flown)."""
+        rms = self._drift.rms_mps
+        return self._response.flown().lag_s * rms if math.isfinite(rms) else 0.0
 
     def _motion(self, now_s: float, status: AutopilotStatus) -> tuple[np.ndarray,
                                                                        np.ndarray | None]:
@@ -374,6 +382,7 @@ class OnboardNode:
                           "alive": status.alive, "offboard": status.offboard,
                           "response": self.response().summary()
                           | {"drift_rms_mps": _rounded(self._drift.rms_mps),
-                             "drift_jumps": self._drift.jumps}}
+                             "drift_jumps": self._drift.jumps,
+                             "drift_margin_m": round(self._drift_margin_m(), 4)}}
             | {k: v for a in self.adapters for k, v in a.stats().items()},
         }

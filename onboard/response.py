@@ -344,10 +344,7 @@ class ResponseEstimator:
         ``(L + tau) w`` for a drift ``w`` (m/s) of the reported position apart from the
         reported velocity, which no command moves and which goes on, at worst, for as long
         as the vehicle takes to answer."""
-        model = self.model()
-        flown = model.flown
-        if model.confident:
-            flown = _margined(flown)
+        flown = self.flown()
         out = flown.tau_s * np.asarray(v_body, dtype=float).reshape(3)
         if drift_body is not None:
             out += flown.lag_s * np.asarray(drift_body, dtype=float)
@@ -358,6 +355,12 @@ class ResponseEstimator:
             now, before = command_integral(t, u, at)
             out += max(flown.gain, 1.0) * (now - before)
         return out
+
+    def flown(self) -> AxisModel:
+        """The model :meth:`in_flight_m` predicts with: :meth:`model`'s, with its ``MARGIN``
+        once identified."""
+        model = self.model()
+        return _margined(model.flown) if model.confident else model.flown
 
     def model(self) -> ResponseModel:
         """The model the guard flies now: one for every axis (so that the predicted rest

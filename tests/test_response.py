@@ -23,7 +23,7 @@ from zenoh_util import link
 
 from ebsm.geometry import ScanGrid
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, seen_from, shifted
+from ebsm.scan import Scan, nearer, seen_from, shifted
 from haptic.config import ConfigError, load_all
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
@@ -31,6 +31,7 @@ from onboard.response import (
     MARGIN,
     PRIOR,
     AxisModel,
+    Drift,
     ResponseEstimator,
     command_integral,
     simulated,
@@ -247,6 +248,29 @@ def test_seen_from_moves_the_return_points_into_the_new_view() -> None:
     assert passed[now] == pytest.approx(math.hypot(2.0, 0.5), abs=1e-9)
     near = seen_from(Scan(grid, wall[None, :], range_min_m=0.5), np.array([1.8, 0.0, 0.0]))
     assert np.isneginf(near.ranges_m[0, int(np.argmin(np.abs(az)))])
+
+
+def test_drift_is_the_position_moving_apart_from_the_velocity() -> None:
+    """A position that creeps at 0.2 m/s while the velocity says 0.5 m/s forward drifts
+    0.2 m/s (the estimator's inconsistency, PX4 SIH's); one that follows its velocity drifts
+    nothing; a step of 0.5 m is an estimator reset, not a drift; a gap restarts."""
+    drift = Drift(RATE_HZ)
+    for k in range(50):
+        t = k * DT
+        drift.reading(t, np.array([0.7 * t, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]))
+    np.testing.assert_allclose(drift.velocity(49 * DT), [0.2, 0.0, 0.0], atol=1e-9)
+    assert drift.rms_mps == pytest.approx(0.2, abs=1e-9) and drift.jumps == 0
+    clean = Drift(RATE_HZ)
+    for k in range(50):
+        t = k * DT
+        reset = 0.5 if k >= 30 else 0.0  # the estimator re-anchors its position once
+        clean.reading(t, np.array([0.5 * t + reset, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]))
+    assert clean.jumps == 1 and clean.rms_mps < 1e-6
+    clean.reading(49 * DT + 1.0, np.array([0.5, 0.0, 0.0]), np.zeros(3))
+    assert clean.velocity(49 * DT + 1.0) is None  # the window restarted after the gap
+    moved = nearer(Scan(ScanGrid.from_fov(360.0, 4), np.array([[2.0, np.inf, 0.15, np.nan]]),
+                        range_min_m=0.1), 0.1)
+    np.testing.assert_array_equal(moved.ranges_m, [[1.9, np.inf, -np.inf, np.nan]])
 
 
 # --- the guard with the identified response --------------------------------------------------
