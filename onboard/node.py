@@ -4,7 +4,10 @@ At ``[onboard] rate_hz`` the node polls its adapters, builds the boundary from i
 scan, and sends the autopilot ``v_cmd = guard(v_in, boundary)`` (``ebsm.guard``): the master's
 latest accepted set point while fresh, else 0, so that a hovering vehicle still discharges away
 from an obstacle that closes in; a stale scan of its own gives zero velocity. The master is one
-link and one busy PC away; the node does not depend on it for safety.
+link and one busy PC away; the node does not depend on it for safety. It identifies its
+autopilot's velocity response from its own commands and the velocity reported
+(``onboard.response``) and, with ``[onboard] response_s = "auto"``, builds the boundary from
+where the vehicle would come to rest, so that a lagging autopilot still stops at ``d_sf``.
 
 Toward the master the node owns the zenoh side (SPEC §7): scan summaries out, set points in
 (``onboard.control``: control arbitration bound to the grant's key), state out (with the
@@ -31,15 +34,22 @@ from ebsm.boundary import Boundary, build_boundary
 from ebsm.geometry import ScanGrid
 from ebsm.guard import NO_SETPOINT, SENSOR_STALE, STATUSES, GuardStep, guard
 from ebsm.params import EbsmParams
-from ebsm.scan import Scan, predicted, summarize
+from ebsm.scan import Scan, nearer, predicted, seen_from, summarize
 from firmware_iface import vehicle_messages as vm
+from firmware_iface.frames import body_flu_to_enu, enu_to_body_flu
 from firmware_iface.realtime import TickStats, run_fixed_rate
 from firmware_iface.zenoh_session import LinkParams, clock_id, open_session
-from onboard.adapters import Adapter, AutopilotAdapter, SensorAdapter
+from onboard.adapters import Adapter, AutopilotAdapter, AutopilotStatus, SensorAdapter
 from onboard.control import ControlArbiter
-from onboard.params import OnboardParams
+from onboard.params import AUTO, OnboardParams
+from onboard.response import Drift, ResponseEstimator, ResponseModel, changed
 
 ZERO3 = np.zeros(3)
+
+
+def _rounded(value: float) -> float | None:
+    """``value`` to 4 decimals for a JSON summary (None when not a number)."""
+    return round(value, 4) if math.isfinite(value) else None
 
 
 @dataclasses.dataclass
@@ -101,6 +111,10 @@ class OnboardNode:
         self._problems: set[str] = set()
         self._state_pub: Any = None
         self._clock_pub: Any = None
+        self._response = ResponseEstimator(onboard.rate_hz)
+        self._drift = Drift(onboard.rate_hz)
+        self._response_said: ResponseModel | None = None
+        self._velocity_seq = -1
 
     @property
     def adapters(self) -> list[Adapter]:
@@ -176,10 +190,12 @@ class OnboardNode:
         """One guard step at ``now_s`` (the node's clock) after ``dt_s`` of (simulated) time."""
         for adapter in self.adapters:
             adapter.poll(now_s, dt_s)
+        status = self.autopilot.status()
+        self._observe(status, now_s)
         reading = self.sensor.reading()
         if reading is not None and reading.seq != self._reading_seq:
             self._reading_seq = reading.seq
-            self._new_scan(reading.scan, now_s)
+            self._new_scan(reading.scan, now_s, status, reading.age_s)
         fresh = reading is not None and reading.age_s < self.ebsm.scan_timeout
         self._scan_age_s = math.nan if reading is None else float(reading.age_s)
         v_in = self.control.setpoint(now_s)
@@ -189,6 +205,7 @@ class OnboardNode:
         hint = () if self._last is None else self._last.active
         result = guard(v_in, self._boundary if fresh else None, hint)
         self.autopilot.command(result.v_cmd, now_s)
+        self._response.command(now_s, result.v_cmd)
         self._last = result
         self.counters.guard[result.status] += 1
         if self._steps % self._state_every == 0:
@@ -196,9 +213,36 @@ class OnboardNode:
         self._steps += 1
         return result
 
-    def _new_scan(self, scan: Scan, now_s: float) -> None:
+    def response(self) -> ResponseModel:
+        """The autopilot's velocity response as the node knows it now (``onboard.response``):
+        identified once confident, else the conservative prior (``confident`` False)."""
+        return self._response.model()
+
+    def _observe(self, status: AutopilotStatus, now_s: float) -> None:
+        """Feed the response identification a new velocity reading while the autopilot flies
+        our set points (a gap restarts its window), and log the model when it settles and
+        whenever it changes."""
+        flying = status.alive and status.offboard and not status.held
+        if not flying or status.velocity_body is None:
+            self._response.pause()
+            self._drift.clear()
+            return
+        if status.velocity_seq != self._velocity_seq:
+            self._velocity_seq = status.velocity_seq
+            v = np.asarray(status.velocity_body, dtype=float)
+            self._response.velocity(now_s, v)
+            if status.position_world is not None and status.yaw_world_rad is not None:
+                self._drift.reading(now_s, np.asarray(status.position_world, dtype=float),
+                                    np.array(body_flu_to_enu(tuple(v), status.yaw_world_rad)))
+        model = self._response.model()
+        if changed(self._response_said, model, 2.0 / self.params.rate_hz):
+            self._response_said = model
+            print(f"vehicle: {model.line()}", file=sys.stderr, flush=True)
+
+    def _new_scan(self, scan: Scan, now_s: float, status: AutopilotStatus,
+                  age_s: float) -> None:
         try:
-            self._boundary = build_boundary(self._ahead(scan), self.ebsm)
+            self._boundary = build_boundary(self._ahead(scan, now_s, status, age_s), self.ebsm)
         except Exception:
             self._boundary = None
             self.counters.boundary_failures += 1
@@ -210,12 +254,46 @@ class OnboardNode:
         self.counters.scans += 1
         self.autopilot.ranges_out(scan, now_s)
 
-    def _ahead(self, scan: Scan) -> Scan:
-        """The scan the guard builds its boundary from: the ranges predicted ``response_s``
-        ahead at the vehicle's velocity (``ebsm.scan.predicted``), when both are known."""
+    def _ahead(self, scan: Scan, now_s: float, status: AutopilotStatus, age_s: float) -> Scan:
+        """The scan the guard builds its boundary from (docs/method.md, "Lag").
+
+        ``response_s = "auto"``: the ranges from where the vehicle will come to rest if every
+        command from now on is zero (``ebsm.scan.seen_from`` the identified model's distance
+        in flight, plus what the vehicle flew since the scan was taken), so that it stops at
+        ``d_sf`` whatever its autopilot's lag, less a margin for the estimator's drift
+        (:meth:`_drift_margin_m`). A number: the ranges predicted that far ahead
+        at the vehicle's velocity (``ebsm.scan.predicted``; 0: the scan itself)."""
         lead = self.params.response_s
-        velocity = self.autopilot.status().velocity_body if lead > 0.0 else None
-        return scan if velocity is None else predicted(scan, np.asarray(velocity), lead)
+        velocity = status.velocity_body
+        if lead == AUTO:
+            v, drift = self._motion(now_s, status)
+            path = v if drift is None else v + drift
+            rest = seen_from(scan, self._response.in_flight_m(now_s, v, drift)
+                             + path * max(age_s, 0.0))
+            return nearer(rest, self._drift_margin_m())
+        if lead > 0.0 and velocity is not None:
+            return predicted(scan, np.asarray(velocity), lead)
+        return scan
+
+    def _drift_margin_m(self) -> float:
+        """m kept from everything for the reported position's drift that the prediction does
+        not foresee: its RMS over the flight times the response time (``L + tau`` flown)."""
+        rms = self._drift.rms_mps
+        return self._response.flown().lag_s * rms if math.isfinite(rms) else 0.0
+
+    def _motion(self, now_s: float, status: AutopilotStatus) -> tuple[np.ndarray,
+                                                                       np.ndarray | None]:
+        """The body velocity (m/s) the prediction starts from (the reported one, else the
+        last command), and the drift of the reported position apart from it
+        (``onboard.response.Drift``, body frame; None when unknown)."""
+        if status.velocity_body is None:
+            last = ZERO3.copy() if self._last is None else np.asarray(self._last.v_cmd, float)
+            return last, None
+        drift = self._drift.velocity(now_s)
+        v = np.asarray(status.velocity_body, dtype=float)
+        if drift is None or status.yaw_world_rad is None:
+            return v, None
+        return v, np.array(enu_to_body_flu(tuple(drift), status.yaw_world_rad))
 
     def _publish_state(self, result: GuardStep, now_s: float) -> None:
         status = self.autopilot.status()
@@ -244,6 +322,9 @@ class OnboardNode:
             flags |= vm.StateFlag.CONTROLLED
         if status.attitude_world is not None:
             flags |= vm.StateFlag.HAS_ATTITUDE
+        response = self._response.model()
+        if response.confident:
+            flags |= vm.StateFlag.RESPONSE_IDENTIFIED
         self._log_problems(status.problems + self._wire_problems())
         boundary = self._boundary
         nearest = math.inf if boundary is None else boundary.nearest_lambda_m
@@ -253,6 +334,7 @@ class OnboardNode:
             tuple(float(v) for v in result.v_cmd), float(nearest), result.status,
             status.kind, status.mode, status.armed,
             status.attitude_world or (1.0, 0.0, 0.0, 0.0), self._scan_age_s,
+            response.dead_time_s, response.tau_s, response.fit_error,
         )
         self._state_seq += 1
         if self._state_pub is not None:
@@ -333,6 +415,10 @@ class OnboardNode:
             "guard": {"steps": dict(c.guard), "rate_hz": self.stats.report().rate_hz,
                       "boundary_failures": c.boundary_failures},
             "autopilot": {"kind": status.kind, "mode": status.mode, "armed": status.armed,
-                          "alive": status.alive, "offboard": status.offboard}
+                          "alive": status.alive, "offboard": status.offboard,
+                          "response": self.response().summary()
+                          | {"drift_rms_mps": _rounded(self._drift.rms_mps),
+                             "drift_jumps": self._drift.jumps,
+                             "drift_margin_m": round(self._drift_margin_m(), 4)}}
             | {k: v for a in self.adapters for k, v in a.stats().items()},
         }

@@ -403,3 +403,11 @@ def test_network_grid_structure_and_the_rig_is_deterministic() -> None:
     keep = ("min_clearance_m", "felt_error_mm", "setpoints_lost", "wall_energy_mj_per_s")
     assert [{k: c[k] for k in keep} for c in again["cells"]] == [
         {k: c[k] for k in keep} for c in cells]
+def test_the_sitl_benchmark_runs_only_when_named() -> None:
+    """``haptic bench --only sitl`` (108 flights of real firmware): never in the default
+    selection, and a tiny run (tests) flies nothing."""
+    assert "sitl" in harness.BENCHMARKS and "sitl" in harness.ON_DEMAND
+    assert "sitl" not in harness._selection(None)
+    assert harness._selection(["sitl"]) == ["sitl"]
+    r = strict_json(run_benchmarks(quick=True, only=["sitl"], tiny=True))["sitl"]
+    assert r["skipped"].startswith("not run in tests")
