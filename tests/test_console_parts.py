@@ -49,6 +49,7 @@ from haptic.console.app import (
     banner,
     help_text,
     passivity_text,
+    response_line,
 )
 from haptic.console.draw import (
     SCAN_MARKS,
@@ -1297,6 +1298,20 @@ def test_the_banner_says_what_the_autopilot_does_not_send_and_the_fix(
     quiet = banner(typed({"snapshot": {"t": 0.0, "state": "ok", "gain": 1.0,
                                        "vehicle": {"autopilot": autopilot}}}))
     assert "AUTOPILOT" not in quiet.plain
+
+
+def test_the_health_panel_says_which_response_model_the_node_flies() -> None:
+    # the prior until the autopilot's lag is identified (issue 29), then the identified one
+    def vehicle(**fields: object) -> frame.Vehicle:
+        v = typed({"snapshot": {"t": 0.0, "vehicle": {"autopilot": "px4"} | fields}})
+        return v.snapshot.vehicle
+
+    prior = response_line(vehicle(response_dead_s=0.4, response_tau_s=0.7))
+    assert prior == "response: dead time 0.40 s, lag 0.70 s (the prior, until identified)"
+    known = response_line(vehicle(response_dead_s=0.25, response_tau_s=0.33, response_fit=0.05,
+                                  response_identified=True))
+    assert known == "response: dead time 0.25 s, lag 0.33 s (identified, fit 0.05)"
+    assert response_line(vehicle()) is None
 
 
 # --- haptic.console.app: the passivity observer and controller -----------------------------

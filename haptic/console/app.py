@@ -187,6 +187,18 @@ NO_VEHICLE_FLOWN = "FLYING NO VEHICLE"
 :func:`haptic.console.keys.none_flown_note`: the vehicles seen and how to pick one)."""
 
 
+def response_line(v: frame.Vehicle) -> str | None:
+    """The node's model of its autopilot's velocity response (docs/method.md, "Lag"): the
+    identified one, or the conservative prior it flies until then; None when the state
+    carries none."""
+    if v.response_tau_s is None:
+        return None
+    how = (f"identified, fit {_f(v.response_fit, '.2f')}" if v.response_identified
+           else "the prior, until identified")
+    return (f"response: dead time {_f(v.response_dead_s, '.2f')} s, lag "
+            f"{_f(v.response_tau_s, '.2f')} s ({how})")
+
+
 def _fleet_window(count: int, selected: int | None) -> range:
     """Which of ``count`` vehicles the panel lists: all of them, or :data:`FLEET_ROWS` about
     the one flown (index ``selected``; the first ones when none is)."""
@@ -596,6 +608,9 @@ class ConsoleApp(App[dict | None]):
             t.append(f"autopilot {v.autopilot} {v.autopilot_mode or '—'}  {armed}  "
                      f"{'flies our set points' if flying else 'NOT flying our set points'}"
                      "\n", OK if flying else WARN)
+        response = response_line(v)
+        if response is not None:
+            t.append(response + "\n", OK if v.response_identified else WARN)
         return t
 
     def _drain_messages(self) -> None:
