@@ -33,6 +33,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bench.timing import FULL, QUICK, TINY, size
+from firmware_iface.zenoh_session import DEFAULT_VEHICLE
 from haptic.config import load_all
 from haptic.processes import free_tcp_port
 from haptic.reproduce import scenario_path
@@ -92,9 +93,12 @@ def lemma2_bound_m(d_sf: float, speed: float, v_max: float, scan_hz: float) -> f
 @contextlib.contextmanager
 def master_console(files: list[str], connect: str, duration_s: float
                    ) -> Iterator[subprocess.Popen]:
-    """``haptic console --headless --json`` as a child process; ended and reaped."""
+    """``haptic console --headless --json`` as a child process flying the scenario's vehicle
+    (``--select``: the scenarios name none, and a master without one flies none); ended and
+    reaped."""
     args = [sys.executable, "-m", "haptic.cli", "console", "--headless", "--json",
-            "--duration", str(duration_s), "--connect", connect]
+            "--duration", str(duration_s), "--connect", connect,
+            "--select", f"0:{DEFAULT_VEHICLE}"]
     for f in files:
         args += ["--config", f]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -206,6 +210,7 @@ def guard_benchmark(quick: bool) -> dict:
                     "within_tolerance": abs(md - offline["min_distance"]) <= TOLERANCE_M,
                     "above_bound": md >= bound, "collision": summary["collision"],
                     "guard_steps": summary.get("guard", {}).get("steps", {}),
+                    "setpoints": summary.get("link", {}).get("setpoints", 0),
                 }
             out["scenes"].append(row)
     runs = [r for s in out["scenes"] for r in s["runs"].values()]

@@ -54,6 +54,7 @@ from firmware_iface.realtime import (
     run_fixed_rate,
 )
 from firmware_iface.transports import device_from_params
+from firmware_iface.zenoh_session import DEFAULT_VEHICLE
 from haptic.config import load_all
 from haptic.loop import BoundaryMailbox, HapticLoop
 from haptic.params import HapticParams
@@ -258,7 +259,8 @@ def _with_link(path: str, duration: float, console: bool, rt_priority: int = 0,
     cfg = load_all(files)
     cfg = dataclasses.replace(
         cfg, device=DeviceParams(transport="serial", url=path, master_watchdog_ms=20.0),
-        haptic=dataclasses.replace(cfg.haptic, rt_priority=rt_priority, wait=wait))
+        haptic=dataclasses.replace(cfg.haptic, rt_priority=rt_priority, wait=wait),
+        link=dataclasses.replace(cfg.link, vehicle=DEFAULT_VEHICLE))  # the vehicle-sim's
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     with contextlib.ExitStack() as stack:
         if console:  # started first and drawing, as when the console starts the master

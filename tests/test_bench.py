@@ -224,6 +224,7 @@ def test_guard_structure_through_the_whole_system() -> None:
         assert not run["collision"]
         assert run["min_m"] == pytest.approx(scene["offline_m"] + run["diff_m"])
         assert isinstance(run["within_tolerance"], bool) and isinstance(run["above_bound"], bool)
+        assert run["setpoints"] > 0  # the master flew the vehicle (not none)
     assert 0.0 < scene["lemma2_bound_m"] < scene["offline_m"]
     assert isinstance(g["all_within_tolerance"], bool)
 
@@ -361,6 +362,16 @@ def test_the_loop_benchs_bare_loop_runs_each_policy_it_can_have(
         assert set(r["period_error_us"]) == {"p50", "p99", "p999", "max"}
     if _unavailable("fifo") is None:
         assert bare_loop("fifo", 0.2)["scheduling"]["how"] == "direct"
+
+
+def test_the_loop_benchs_master_flies_the_vehicle_over_its_link(tmp_path: Path) -> None:
+    # the headline loop is measured with its link carrying scans and set points, as a flight
+    from bench.loop_bench import _with_link
+    from haptic.processes import joystick_process
+
+    with joystick_process([], str(tmp_path / "joystick")) as (path, _):
+        r = strict_json(_with_link(path, 3.0, console=False))
+    assert r["link"]["scans"] > 0 and r["link"]["setpoints"] > 0, r["link"]
 
 
 def test_wait_compares_every_wait_at_each_scheduling_and_ends_its_burner() -> None:
