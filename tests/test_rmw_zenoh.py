@@ -564,8 +564,11 @@ def test_odometry_in_is_the_autopilots_velocity_and_pose() -> None:
         assert status.yaw_world_rad == pytest.approx(0.3)
         seq = status.velocity_seq
         double.publish_odometry((1.1, 2.0, 0.5), 0.3, (0.2, 0.0, 0.0))
-        assert _poll_until(adapter, lambda: adapter.status().velocity_seq > seq)
-        assert adapter.status().velocity_body == pytest.approx((0.2, 0.0, 0.0))
+        # (the first sample may have been published more than once while the poll waited:
+        # its copies still in flight count as readings too, so wait for the new value)
+        assert _poll_until(adapter, lambda: adapter.status().velocity_body == pytest.approx(
+            (0.2, 0.0, 0.0)))
+        assert adapter.status().velocity_seq > seq
         assert any("/3/MS/" in t and "nav_msgs::msg::dds_::Odometry_" in t
                    for t in adapter.tokens)
 

@@ -45,6 +45,7 @@ v_max = 0.5
 autopilot = "mavlink"
 sensor = "ros2"
 setpoint_timeout_s = 1.5
+response_s = 0  # the guard on the scan as it is: the command it gives is computed here
 
 [mavlink]
 url = "udpout:127.0.0.1:{port}"
