@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="pseudo-terminal
 ROOT = Path(__file__).resolve().parents[1]
 DEVICES = ROOT / "examples" / "devices"
 SCENARIO = ROOT / "examples" / "scenarios" / "paper_static.toml"
-DURATION_S = 11.0
+DURATION_S = 13.0
 JOYSTICK = {"impedance": '[haptic]\nmode = "impedance"\n',
             "admittance": '[haptic]\nmode = "admittance"\n[joystick]\nforce_noise = 0.0\n'}
 

@@ -66,6 +66,7 @@ v_max = 0.5
 [onboard]
 autopilot = "ros2"
 setpoint_timeout_s = {setpoint_timeout_s}
+response_s = 0  # the guard on the scan as it is: the command it gives is computed here
 
 [ros2]
 connect = "{connect}"

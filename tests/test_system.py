@@ -167,8 +167,9 @@ def test_through_a_mavlink_autopilot_double_the_vehicle_stops_at_d_sf(
     tmp_path: Path, flavour: str
 ) -> None:
     # joystick, master, zenoh, haptic vehicle (MAVLink adapters, take_control) and the
-    # autopilot double on UDP: the node asks for OFFBOARD / GUIDED and flies it to d_sf
-    summary = _sim_json(scenario(tmp_path, "static", duration=6.0, x0=1.3), "--vehicle",
+    # autopilot double on UDP: the node asks for OFFBOARD / GUIDED and flies it to d_sf (the
+    # last centimetres at the pace of the response model flown: the prior's until identified)
+    summary = _sim_json(scenario(tmp_path, "static", duration=8.0, x0=1.3), "--vehicle",
                         flavour)
     assert not summary["collision"]
     assert summary["min_distance"] >= 0.8 - 0.03
