@@ -167,14 +167,19 @@ def test_through_a_mavlink_autopilot_double_the_vehicle_stops_at_d_sf(
     tmp_path: Path, flavour: str
 ) -> None:
     # joystick, master, zenoh, haptic vehicle (MAVLink adapters, take_control) and the
-    # autopilot double on UDP: the node asks for OFFBOARD / GUIDED and flies it to d_sf (the
-    # last centimetres at the pace of the response model flown: the prior's until identified)
+    # autopilot double on UDP: the node asks for OFFBOARD / GUIDED and flies it to d_sf. While
+    # the node still flies its conservative prior (the double's near-perfect tracking is not
+    # always identified within the run) the vehicle stops short and creeps in at the prior's
+    # pace (docs/method.md, Lag): then it may end up to 0.1 m short, never inside
     summary = _sim_json(scenario(tmp_path, "static", duration=8.0, x0=1.3), "--vehicle",
                         flavour)
     assert not summary["collision"]
     assert summary["min_distance"] >= 0.8 - 0.03
-    assert math.hypot(*summary["final_position"][:2]) == pytest.approx(0.8, abs=0.03)
     autopilot = summary["autopilot"]
+    response = autopilot["response"]
+    short = 0.03 + response["drift_margin_m"] + (0.0 if response["confident"] else 0.07)
+    final = math.hypot(*summary["final_position"][:2])
+    assert 0.8 - 0.03 <= final <= 0.8 + short, (final, response)
     assert autopilot["kind"] == flavour and autopilot["armed"] == 1
     assert autopilot["mode"] == ("OFFBOARD" if flavour == "px4" else "GUIDED")
     assert autopilot["mavlink"]["mode change accepted"] == 1
