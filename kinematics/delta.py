@@ -39,7 +39,9 @@ neglected), so the moving mass is ``platform + 3/2 forearm`` and each joint's in
 ``arm_inertia + forearm L^2 / 2``.
 
 The hot path (:meth:`DeltaLinkage.forward_jacobian`) is scalar math on plain floats: about
-a hundred float operations and six trig calls.
+a hundred float operations and six trig calls. Its compiled twin (``kinematics._kernel``, built
+by ``pip install`` where a C compiler is found) gives identical results, bit for bit, in a
+tenth of the time; an instance uses it when it is there.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from ebsm.kernel import compiled
 from ebsm.vec3 import Vec3
 from kinematics.linkage import (
     GRAVITY_MPS2,
@@ -159,6 +162,10 @@ derived workspace sphere is SPEC §2's 0.075 m for the omega (the inscribed sphe
 datasheet's cylinder would be 0.055 m), its centre again the height that maximises it.
 Masses and joint limits are estimates too."""
 
+KERNEL = compiled("kinematics._kernel")
+"""The compiled twin of :meth:`DeltaLinkage.forward_jacobian` (``kinematics/_kernel.c``, identical
+results), or None where it is not built or ``EBSM_KERNEL=python``."""
+
 PRESETS: dict[str, DeltaGeometry] = {"falcon-like": FALCON_LIKE, "omega-like": OMEGA_LIKE}
 """The delta geometry presets (``[device] linkage`` geometry)."""
 
@@ -188,6 +195,10 @@ class DeltaLinkage:
         self._v0_per_g = 0.0
         self._v0_per_g = self.potential_energy_j(self.centre_rad, 1.0)
         """J per m/s^2, the potential at the centre (it is linear in gravity)."""
+        if KERNEL is not None:  # the compiled twin of the hot path, where it is built
+            self.forward_jacobian = KERNEL.Delta(  # type: ignore[method-assign]
+                self._L, self._k, self._l2, self._h, *self._e, self._perm, self._sign,
+                self._refuse, self._singular).forward_jacobian
 
     # -- frames -----------------------------------------------------------------------------
 
@@ -243,7 +254,7 @@ class DeltaLinkage:
         c3x, c3y, c3z = s1y * s2z - s1z * s2y, s1z * s2x - s1x * s2z, s1x * s2y - s1y * s2x
         det = s1x * c1x + s1y * c1y + s1z * c1z
         if det == 0.0:
-            raise OutOfReach(f"joint angles {tuple(q_rad)!r} are a parallel singularity")
+            return self._singular(q_rad)
         m = -L / det
         k1 = m * (st1 * (s1x * e1x + s1y * e1y) + ct1 * s1z)
         k2 = m * (st2 * (s2x * e2x + s2y * e2y) + ct2 * s2z)
@@ -257,6 +268,10 @@ class DeltaLinkage:
         return ((sa * P[pa], sb * P[pb], sc * P[pc]),
                 ((sa * ra[0], sa * ra[1], sa * ra[2]), (sb * rb[0], sb * rb[1], sb * rb[2]),
                  (sc * rc[0], sc * rc[1], sc * rc[2])))
+
+    def _singular(self, q_rad: Vec3) -> tuple[Vec3, Mat3]:
+        """:class:`OutOfReach`: ``q_rad`` is a parallel singularity."""
+        raise OutOfReach(f"joint angles {tuple(q_rad)!r} are a parallel singularity")
 
     def _refuse(self, q_rad: Vec3) -> tuple[Vec3, Mat3]:
         """Why ``q_rad`` has no forward kinematics: ValueError when not finite, else
