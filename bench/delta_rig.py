@@ -34,7 +34,7 @@ import numpy as np
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
 from ebsm.vec3 import ZERO, Vec3
-from firmware_iface.can_protocol import Mode, Status
+from firmware_iface.can_protocol import MODE_FORCE, Mode, Status
 from firmware_iface.device import Device, DeviceHealth, DeviceState
 from firmware_iface.memory_link import MemoryLink
 from firmware_iface.params import PRESETS, DeviceParams, DeviceSpec
@@ -90,7 +90,7 @@ class KinematicWire(Device):
     def send(self, mode: Mode, values: Vec3) -> bool:
         """The joint torques of a force command (``J^T f``), then the command on the wire
         (whose double renders the Cartesian force itself)."""
-        if mode is Mode.FORCE:
+        if mode is MODE_FORCE:
             self.torques_nm = transpose_times(self._J, values)
         return super().send(mode, values)
 
@@ -138,7 +138,7 @@ class PhysicsPort:
 
     def send(self, mode: Mode, values: Vec3) -> bool:
         """``J^T f`` for a force command, nothing (motors off) for IDLE."""
-        if mode is Mode.FORCE:
+        if mode is MODE_FORCE:
             self.force_n = values
             self.torques_nm = transpose_times(self._J, values)
         else:

@@ -33,7 +33,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ebsm.vec3 import Vec3
-from firmware_iface.can_protocol import Mode, Status
+from firmware_iface.can_protocol import MODE_FORCE, MODE_POSITION, Mode, Status
 from firmware_iface.device import Device, DeviceHealth, DeviceState, Frame, FrameLink
 from firmware_iface.joints import ForceReading, ForceSensor, JointBus, JointMap, JointMode
 from firmware_iface.params import DeviceSpec
@@ -274,9 +274,9 @@ class JointDevice(Device):
             frames = self._setup + frames
             self._setup = []
         J = self.jacobian
-        if mode is Mode.FORCE and J is not None:
+        if mode is MODE_FORCE and J is not None:
             frames += bus.torque_frames(self._motor_torques(J, values))
-        elif mode is Mode.POSITION and J is not None:
+        elif mode is MODE_POSITION and J is not None:
             angles, feed = self._motor_angles(values)
             frames += bus.position_frames(angles, feed)
         else:

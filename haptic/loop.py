@@ -22,7 +22,7 @@ from typing import NamedTuple
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
 from ebsm.vec3 import ZERO, Vec3, norm, planar
-from firmware_iface.can_protocol import Mode, Status
+from firmware_iface.can_protocol import MODE_FORCE, Mode, Status
 from firmware_iface.device import Device, DeviceHealth, DeviceState
 from firmware_iface.realtime import (
     Grant,
@@ -68,6 +68,11 @@ class LoopState(enum.Enum):
     HANDOVER = "handover"
     """Another vehicle was selected: forces off and a zero set point until the stick is back at
     centre and the new vehicle's boundary has arrived (:meth:`HapticLoop.handover`)."""
+
+
+_OK, _STALE_SCAN = LoopState.OK, LoopState.STALE_SCAN
+"""The states every tick names, as module constants (an enum member looked up on its class
+costs about 130 ns on the 1 kHz path)."""
 
 
 def handover_note(vehicle: str | None, have_boundary: bool) -> str:
@@ -299,8 +304,7 @@ class HapticLoop:
         self._write(rendered)
         v_star = rendered.setpoint_mps if rendered.gain > 0.0 and fresh else ZERO
         return self._emit(now, v_star, rendered.v_ref_mps,
-                          LoopState.OK if fresh else LoopState.STALE_SCAN,
-                          rendered.modulation.modulated)
+                          _OK if fresh else _STALE_SCAN, rendered.modulation.modulated)
 
     def _stopped(self, state: DeviceState | None) -> LoopState | None:
         """What stops this tick with forces off: the e-stop (until a release finds the stick
@@ -334,7 +338,7 @@ class HapticLoop:
             self.counters.waiting_ticks += 1
         else:
             self.counters.stale_ticks += 1
-            if self.state is not LoopState.STALE_SCAN:
+            if self.state is not _STALE_SCAN:
                 self.counters.stale_events += 1
         return self.collapsed, False
 
@@ -346,7 +350,7 @@ class HapticLoop:
         c = self.counters
         if rendered.penetration_m > c.max_penetration_m:
             c.max_penetration_m = rendered.penetration_m
-        if mode is Mode.FORCE:
+        if mode is MODE_FORCE:
             f0, f1, f2 = command
             f = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
             if f > c.max_force_n:

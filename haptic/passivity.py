@@ -135,14 +135,33 @@ class PortObserver:
              engaged: bool, limit_n: float, stiffness_npm: float) -> Vec3:
         """One tick: book the hold interval over which the handle moved by ``moved_m`` (m, the
         renderer's own difference of its readings), at whose end the continuous rendering
-        asks for ``ideal_n`` (N), then give the force to send (N): the rendering's
-        ``command_n`` plus, in ``"control"`` and in contact, the damping that works off a
-        negative balance (:meth:`_damped`), the sum within ``limit_n``. The force sent is held
-        as the next interval's (zero while not ``engaged``: the motors are off)."""
+        asks for ``ideal_n`` (N), into both balances (restarted at a new contact, each capped
+        at ``CREDIT_CAP_J``), then give the force to send (N): the rendering's ``command_n``
+        plus, in ``"control"`` and in contact, the damping that works off a negative margin
+        balance (:meth:`_damped`), the sum within ``limit_n``. The force sent is held as the
+        next interval's (zero while not ``engaged``: the motors are off). The booking is
+        written out here, not called: this is the 1 kHz path."""
         c = self.counts
         c.ticks += 1
-        margin_j, dd = self._book(moved_m, ideal_n, contact)
         i0, i1, i2 = ideal_n
+        d0, d1, d2 = moved_m
+        dd = d0 * d0 + d1 * d1 + d2 * d2
+        h0, h1, h2 = self._held
+        created = (h0 - 0.5 * i0) * d0 + (h1 - 0.5 * i1) * d1 + (h2 - 0.5 * i2) * d2
+        if contact and not self._contact:
+            e = margin_j = 0.0
+        else:
+            e = c.energy_j + self.damper_credit * dd - created
+            margin_j = self._margin_j + self.margin_credit * dd - created
+            if e > CREDIT_CAP_J:
+                e = CREDIT_CAP_J
+            if margin_j > CREDIT_CAP_J:
+                margin_j = CREDIT_CAP_J
+            if e < c.min_energy_j:
+                c.min_energy_j = e
+        c.energy_j = e
+        self._margin_j = margin_j
+        self._contact = contact
         if not engaged:
             self._held = (-0.5 * i0, -0.5 * i1, -0.5 * i2)
             c.damping_nspm = 0.0
@@ -177,31 +196,6 @@ class PortObserver:
             c.wall_injected_j += work
         else:
             c.wall_withdrawn_j -= work
-
-    def _book(self, moved_m: Vec3, ideal_n: Vec3, contact: bool) -> tuple[float, float]:
-        """Book the interval that just ended into both balances (restarted at a new contact,
-        each capped at ``CREDIT_CAP_J``); the margin balance (J) and ``|dx|^2`` (m^2)."""
-        c = self.counts
-        i0, i1, i2 = ideal_n
-        d0, d1, d2 = moved_m
-        dd = d0 * d0 + d1 * d1 + d2 * d2
-        h0, h1, h2 = self._held
-        created = (h0 - 0.5 * i0) * d0 + (h1 - 0.5 * i1) * d1 + (h2 - 0.5 * i2) * d2
-        if contact and not self._contact:
-            e = m = 0.0
-        else:
-            e = c.energy_j + self.damper_credit * dd - created
-            m = self._margin_j + self.margin_credit * dd - created
-            if e > CREDIT_CAP_J:
-                e = CREDIT_CAP_J
-            if m > CREDIT_CAP_J:
-                m = CREDIT_CAP_J
-            if e < c.min_energy_j:
-                c.min_energy_j = e
-        c.energy_j = e
-        self._margin_j = m
-        self._contact = contact
-        return m, dd
 
     def _damped(self, command_n: Vec3, moved_m: Vec3, margin_j: float, dd: float,
                 limit_n: float, stiffness_npm: float) -> Vec3:

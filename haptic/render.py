@@ -21,7 +21,7 @@ from typing import NamedTuple
 from ebsm.boundary import Boundary
 from ebsm.modulation import Modulated, modulate_floats
 from ebsm.vec3 import ZERO, Vec3, clamp_norm, planar
-from firmware_iface.can_protocol import Mode
+from firmware_iface.can_protocol import MODE_FORCE, MODE_IDLE, MODE_POSITION, Mode
 from firmware_iface.params import DeviceSpec
 from haptic.engage import Engage
 from haptic.filters import LowPass, deadband, slew
@@ -30,7 +30,7 @@ from haptic.params import HapticParams
 from haptic.passivity import PortObserver
 
 VELOCITY_CUTOFF_HZ = 100.0
-_FORCE, _IDLE, _POSITION = Mode.FORCE, Mode.IDLE, Mode.POSITION
+_FORCE, _IDLE, _POSITION = MODE_FORCE, MODE_IDLE, MODE_POSITION
 
 
 class Gains(NamedTuple):
