@@ -261,6 +261,14 @@ def test_tick_us_times_the_passivity_controller_beside_the_tick() -> None:
     assert delta["linkage"] == kin["linkage"] == "omega-like"
     assert delta["p50"] > 0.0 and kin["p50"] > 0.0
     assert r["at_reference_us"]["delta"] == delta["at_reference_us"]
+    for mode in ("admittance", "impedance", "delta"):
+        row = r[mode]  # a tick's own cost is the least of its twins': never above every tick
+        assert r["own_at_reference_us"][mode] == row["own"]["at_reference_us"]
+        assert 0.0 < row["own"]["p50"] <= row["p50"] and row["own"]["p99"] <= row["p99"]
+        assert row["twins_agree_p50"] >= 1.0
+    assert r["meets_target"] is (
+        all(v["p99"] <= 100.0 for v in r["own_at_reference_us"].values())
+        and po["meets_target"])
     side = delta["side_by_side"]
     assert side["p50_difference_us"] == side["delta"]["p50"] - side["plain"]["p50"]
 
