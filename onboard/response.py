@@ -269,12 +269,13 @@ class _AxisSums:
         the safe one (on exact data, the least squares one); None while no dead time of the
         grid gives a time constant and a gain in their bounds."""
         det = self.cc * self.vv - self.cv**2
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            # a singular dead time gives inf or NaN here; ``ok`` masks it out of ``resid``
             gain = (self.vv * self.cy - self.cv * self.vy) / det
             tau = (self.cv * self.cy - self.cc * self.vy) / det
-        ok = (det > 1e-12 * np.maximum(self.cc * self.vv, 1e-300)) & (tau > 0.0) & (
-            gain >= GAIN_MIN) & (gain <= GAIN_MAX)
-        resid = np.where(ok, self.yy - self.cy * gain + self.vy * tau, np.inf)
+            ok = (det > 1e-12 * np.maximum(self.cc * self.vv, 1e-300)) & (tau > 0.0) & (
+                gain >= GAIN_MIN) & (gain <= GAIN_MAX)
+            resid = np.where(ok, self.yy - self.cy * gain + self.vy * tau, np.inf)
         best = float(np.min(resid))
         if not math.isfinite(best):
             return None
