@@ -355,6 +355,7 @@ class SitlProcess:
             if self.started_marker in text:
                 return True
             if self.process is not None and self.process.poll() is not None:
+                text = self._log_since_launch()  # all it printed: it may have said why last
                 if any(marker in text for marker in self.busy_markers):
                     self._reap()
                     return False

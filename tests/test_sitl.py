@@ -258,3 +258,43 @@ def test_px4_sitl_skips_a_locked_instance_and_retries_a_lost_race(
             assert process.instance != taken
             assert "already running" in process.log_path.read_text()
         assert not process.alive()
+
+
+class _RacedSitl(sitl.SitlProcess):
+    """A firmware that finds instance 0 taken and says so as it exits (PX4's lost race), and
+    starts on any other: a shell one-liner, so the retry is tested without real firmware."""
+
+    kind = "raced"
+    started_marker = "listening"
+    busy_markers = ("already running",)
+
+    def command(self) -> list[str]:
+        if self.instance == 0:
+            return ["sh", "-c", "echo 'server already running for instance 0'; exit 255"]
+        return ["sh", "-c", "echo listening; exec sleep 30"]
+
+    def instance_free(self, instance: int) -> bool:
+        return True
+
+
+def test_a_lost_race_is_retried_even_when_its_last_words_come_after_the_log_was_read(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The firmware may print why it stops and exit between one read of its log and the look
+    at whether it still runs: the log is read again once it has exited (under load this lost
+    race was taken for a crash)."""
+    real = sitl.SitlProcess._log_since_launch
+    reads: list[int] = []
+
+    def late(self: sitl.SitlProcess) -> str:
+        reads.append(self.instance)
+        if self.instance == 0 and reads.count(0) == 1:
+            assert self.process is not None
+            self.process.wait(timeout=10)  # it has exited, but this read came before its words
+            return ""
+        return real(self)
+
+    monkeypatch.setattr(sitl.SitlProcess, "_log_since_launch", late)
+    with _RacedSitl(firmware=tmp_path) as process:
+        assert process.instance == 1 and process.alive()
+    assert not process.alive()
+    assert reads.count(0) >= 2
