@@ -56,17 +56,3 @@ def _examples_independent_of_project_constants(
     monkeypatch.setattr(providers, "_get_local_constants", lambda: empty)
     yield
     cache.clear()  # and let the other tests rebuild theirs
-
-
-REAL_TIME_FLIGHTS = frozenset({"test_sitl.py", "test_sitl_flight.py", "test_joint_system.py"})
-"""Test files that fly real firmware, or a device of parts, against the clock for tens of
-seconds: one worker runs them, one after another, so that two never share the machine."""
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Each test file whole on one worker (``--dist loadgroup``, pyproject's ``addopts``): its
-    module fixtures stay one, and the :data:`REAL_TIME_FLIGHTS` files share a worker."""
-    for item in items:
-        name = item.path.name
-        group = "real-time-flights" if name in REAL_TIME_FLIGHTS else name
-        item.add_marker(pytest.mark.xdist_group(group))
