@@ -50,7 +50,8 @@ def _client(ep: str, **kw: object) -> LinkParams:
 
 
 def _exchanged(sender: LinkParams, receiver: LinkParams, key: str) -> list[bytes]:
-    """What ``receiver`` got of the puts ``sender`` made on ``key`` within 3 s."""
+    """What ``receiver`` got of the puts ``sender`` made on ``key`` within 3 s (one every 50
+    ms until the first arrives: on a loaded machine a second may be in flight by then)."""
     got: list[bytes] = []
     arrived = threading.Event()
 
@@ -104,7 +105,8 @@ def test_mutual_tls_holds_across_the_router(tmp_path: Path) -> None:
     key = Keys(PREFIX, "uav1").scan
     with router(tmp_path, ep, toml) as (_, first):
         assert "mutual TLS" in first
-        assert _exchanged(_client(ep, **member), _client(ep, **member), key) == [b"scan"]
+        got = _exchanged(_client(ep, **member), _client(ep, **member), key)
+        assert got and set(got) == {b"scan"}  # the sender puts until one arrives: maybe two
         # trusts the CA but has no certificate: as a client it cannot even open its session,
         # and as a peer it opens alone and hears nothing
         with pytest.raises(LinkError, match="Unable to connect"):
