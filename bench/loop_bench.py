@@ -433,16 +433,15 @@ def _interleaved_costs(mode: str, ticks: int, passivities: tuple[str, ...],
 
 def _row(mode: str, ticks: int, linkage: Linkage | None = None) -> dict:
     """One row of ``tick_us``: :data:`TWINS` identical rigs stepped in turn (the loop's own
-    passivity setting, ``linkage`` under the impedance rig when given), each tick set against
+    passivity setting, ``linkage`` under each rig when given), each tick set against
     its block's calibration. ``p50``/``p99`` and ``at_reference_us`` are every tick as timed
     (what a loop on this machine spends, its stalls included); ``own`` is each tick's own cost,
     the least of its twins (the work the tick does: a slow input is slow in every twin, a
     machine stall hits one), with its ``at_reference_us``; ``twins_agree_p50`` is the median
     ratio of a tick's slowest twin to its fastest."""
     cals: list[float] = []
-    passivity = "control" if linkage is not None else HapticParams().passivity
-    costs = _interleaved_costs(mode, ticks, (passivity,) * TWINS, calibrations=cals,
-                               linkages=(linkage,) * TWINS if linkage is not None else None)
+    costs = _interleaved_costs(mode, ticks, (HapticParams().passivity,) * TWINS,
+                               calibrations=cals, linkages=(linkage,) * TWINS)
     cal = np.asarray(cals)
     own = costs.min(axis=0)
     out = percentiles_us(costs.ravel(), (50, 99))
