@@ -543,6 +543,14 @@ class SlcanAdapter:
         self.pty.write(f"t{can_id:03X}{len(data)}{data.hex().upper()}\r".encode())
 
 
+def whole_state_arrived(dev: Device, counter: int, force_n: tuple[float, float, float]) -> bool:
+    """Poll; True once the state of ``counter`` has its own force too (both of the tick's frames
+    arrived: the position frame alone already gives a state of that counter)."""
+    state = dev.poll()
+    return (state is not None and state.counter == counter
+            and state.force_n == pytest.approx(force_n, abs=1e-3))
+
+
 def slcan_factory(path: str) -> Callable[[], CanLink]:
     """CanLinks on python-can's slcan interface at ``path``, without the 2 s open delay."""
     return lambda: CanLink("slcan", path, 1_000_000, {"sleep_after_open": 0})
@@ -558,9 +566,9 @@ def test_slcan_opens_frames_flow_and_garbage_is_counted(ptys: Callable[[], Pty])
         wait_for(lambda: adapter.service() or "O" in adapter.commands)
         assert adapter.commands[:2] == ["C", "S8"]
 
-        for can_id, data in state_frames(0):
+        for can_id, data in state_frames(0, force=(1.0, -2.0, 0.5)):
             adapter.frame(can_id, data)
-        wait_for(lambda: (s := dev.poll()) is not None and s.counter == 0)
+        wait_for(lambda: whole_state_arrived(dev, 0, (1.0, -2.0, 0.5)))
         assert dev.health.frames_ok == 2
 
         assert dev.send(cp.Mode.POSITION, (0.01, 0.0, 0.0))
@@ -572,9 +580,9 @@ def test_slcan_opens_frames_flow_and_garbage_is_counted(ptys: Callable[[], Pty])
         pty.write(b"t181\xff\xfe\r")
         pty.write(b"r1818\r")
         pty.write(b"T000001818" + bytes(8).hex().encode() + b"\r")
-        for can_id, data in state_frames(1):
+        for can_id, data in state_frames(1, force=(2.0, -1.0, 0.25)):
             adapter.frame(can_id, data)
-        wait_for(lambda: (s := dev.poll()) is not None and s.counter == 1)
+        wait_for(lambda: whole_state_arrived(dev, 1, (2.0, -1.0, 0.25)))
         assert link.bad_frames == 4
         assert dev.health.frames_bad == 4
         assert dev.health.connected and dev.health.frames_ok == 4
