@@ -7,9 +7,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import select
 import signal
 import subprocess
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -43,6 +45,25 @@ def router(tmp_path: Path, listen: str, toml: str = "") -> Iterator[tuple[subpro
         yield proc, first
     finally:
         interrupt_and_reap(proc, 10.0)
+
+
+def _stderr_until(proc: subprocess.Popen, needle: str, timeout_s: float) -> str:
+    """What ``proc`` wrote to stderr up to ``needle``, read from the descriptor itself (so that
+    ``communicate`` reads the rest): the clients' tables can forget a token before the router's
+    own callback has logged it."""
+    assert proc.stderr is not None
+    fd = proc.stderr.fileno()
+    got = b""
+    deadline = time.monotonic() + timeout_s
+    while needle.encode() not in got:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0 or not select.select([fd], [], [], remaining)[0]:
+            raise AssertionError(f"no {needle!r} within {timeout_s:g} s: {got.decode()[-2000:]}")
+        chunk = os.read(fd, 4096)
+        if not chunk:
+            raise AssertionError(f"stderr ended before {needle!r}: {got.decode()[-2000:]}")
+        got += chunk
+    return got.decode()
 
 
 def _client(ep: str, **kw: object) -> LinkParams:
@@ -86,9 +107,10 @@ def test_two_clients_meet_through_the_router_and_it_logs_the_fleet(tmp_path: Pat
                 assert wait_for(lambda: tokens() == [keys.alive("vehicle")], 3.0, poll_s=0.05)
                 token.undeclare()  # the router forgets it before its clients do
                 assert wait_for(lambda: tokens() == [], 3.0, poll_s=0.05)
+        logged = _stderr_until(proc, "haptic router: - uav7 vehicle", 3.0)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
-    assert "haptic router: + uav7 vehicle" in err and "haptic router: - uav7 vehicle" in err
+        out, rest = proc.communicate(timeout=10)
+    assert "haptic router: + uav7 vehicle" in logged + rest
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["listen"] == [ep] and summary["tls"] is False
     assert summary["seen"] == [keys.alive("vehicle")] and summary["alive"] == []

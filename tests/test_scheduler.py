@@ -169,8 +169,8 @@ def test_stop_ends_with_forces_off_and_a_zero_set_point() -> None:
         worker.join(timeout=2.0)
         assert not worker.is_alive()
         assert not np.any(loop.setpoint.v_star)
-        time.sleep(0.02)
-        assert joystick.firmware.mode is Mode.IDLE and not joystick.firmware.motors_on
+        assert wait_for(lambda: joystick.firmware.mode is Mode.IDLE
+                        and not joystick.firmware.motors_on, 2.0)
     finally:
         loop.device.close()
         joystick.stop()
