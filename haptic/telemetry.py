@@ -23,7 +23,7 @@ import functools
 import math
 import time
 import weakref
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -35,8 +35,10 @@ from firmware_iface import vehicle_messages as vm
 from firmware_iface.scheduling import Scheduling
 from haptic import frame
 from haptic.frame import Vec, num
-from haptic.loop import HapticLoop, LoopView
-from haptic.render import Rendered
+
+if TYPE_CHECKING:  # the loop's types only: a writer or a live view process needs no loop
+    from haptic.loop import HapticLoop, LoopView
+    from haptic.render import Rendered
 
 LATENCY_REFRESH_S = 1.0
 """The link's latency percentiles (a partition of its last 1024 samples) are taken at most this
