@@ -5,15 +5,16 @@
 fewer examples say so with their own ``@settings``.
 
 Hypothesis (>= 6.131) also mixes constants found in the project's own modules into what it
-draws, and which modules are loaded depends on which tests run (and their constants on every
-edit anywhere in the project). For the tests of the pure-math core listed in
-``_CORE_TEST_MODULES`` that pool is emptied, so that their examples depend on the test alone:
-``pytest tests/test_guarantees.py`` and ``pytest tests`` try exactly the same inputs.
+draws, and which modules are loaded depends on which tests ran before in the same process (and
+their constants on every edit anywhere in the project). That pool is emptied for every test,
+so that its examples depend on the test alone: ``pytest tests/test_guarantees.py``, ``pytest
+tests`` and a run on two workers (whichever files a worker was given) try the same inputs.
+
+The files of :data:`FLIGHTS` are marked ``flight``: the README's test command runs them on one
+worker after the rest has run on two (``-n 2 -m "not flight"``, then ``-m flight``).
 """
 
 from __future__ import annotations
-
-from collections.abc import Iterator
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -29,30 +30,30 @@ settings.register_profile(
 )
 settings.load_profile("ci")
 
-_CORE_TEST_MODULES = frozenset(
-    {"test_energy", "test_boundary", "test_projection", "test_modulation", "test_guarantees"}
-)
+FLIGHTS = frozenset({"test_sitl.py", "test_sitl_flight.py", "test_joint_system.py",
+                     "test_system.py", "test_fleet_system.py", "test_network_system.py",
+                     "test_ros2_system.py"})
+"""Test files that fly a vehicle through the whole system against the clock (real firmware,
+a device of parts, vehicles and masters as processes) and judge where it came to rest. Such a
+flight needs the machine's cores to itself: beside a CPU burner, two test workers made three
+loads on two cores, and device-of-parts flights came short of rest, PX4 left OFFBOARD."""
 
 
-@pytest.fixture(autouse=True)
-def _examples_independent_of_project_constants(
-    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
-) -> Iterator[None]:
-    """Empty hypothesis' pool of project constants while a core test runs (see above)."""
-    name = request.module.__name__.rsplit(".", 1)[-1]
+def pytest_configure(config: pytest.Config) -> None:
+    """Empty hypothesis' pool of project constants for the whole run (see above)."""
     try:
         from hypothesis.internal.conjecture import providers
         from hypothesis.internal.constants_ast import Constants
+    except ImportError:  # another hypothesis version: nothing to pin
+        return
+    empty = Constants()
+    if hasattr(providers, "_get_local_constants") and hasattr(providers, "CONSTANTS_CACHE"):
+        providers.CONSTANTS_CACHE.cache.clear()
+        providers._get_local_constants = lambda: empty
 
-        cache = providers.CONSTANTS_CACHE.cache
-        empty = Constants()
-    except (ImportError, AttributeError):  # another hypothesis version: nothing to pin
-        yield
-        return
-    if name not in _CORE_TEST_MODULES:
-        yield
-        return
-    cache.clear()  # drop pools built with the project's constants
-    monkeypatch.setattr(providers, "_get_local_constants", lambda: empty)
-    yield
-    cache.clear()  # and let the other tests rebuild theirs
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The tests of :data:`FLIGHTS` marked ``flight``."""
+    for item in items:
+        if item.path.name in FLIGHTS:
+            item.add_marker(pytest.mark.flight)
