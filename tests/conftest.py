@@ -44,12 +44,12 @@ def pytest_configure(config: pytest.Config) -> None:
     try:
         from hypothesis.internal.conjecture import providers
         from hypothesis.internal.constants_ast import Constants
-    except ImportError:  # another hypothesis version: nothing to pin
+
+        providers.CONSTANTS_CACHE.cache.clear()
+    except (ImportError, AttributeError):  # another hypothesis version: nothing to pin
         return
     empty = Constants()
-    if hasattr(providers, "_get_local_constants") and hasattr(providers, "CONSTANTS_CACHE"):
-        providers.CONSTANTS_CACHE.cache.clear()
-        providers._get_local_constants = lambda: empty
+    providers._get_local_constants = lambda: empty
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from zenoh_util import line_holding, stderr_until
 
 from bench.foxglove_client import SUBPROTOCOLS, FoxgloveClient
 from haptic.config import ConfigError, parse
@@ -368,30 +369,11 @@ def sim(port: int, duration_s: float) -> Iterator[subprocess.Popen]:
                 stream.close()
 
 
-def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> str:
-    """The first line of the child's stderr holding ``needle`` (the status line's carriage
-    returns split it too)."""
-    assert proc.stderr is not None
-    deadline = time.monotonic() + timeout_s
-    seen = []
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stderr], [], [], deadline - time.monotonic())
-        if not ready:
-            break
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen.append(line)
-        if needle in line:
-            return line
-    raise AssertionError(f"no {needle!r} within {timeout_s:g} s: {''.join(seen)[-2000:]}")
-
-
 def test_a_real_sim_serves_the_session_live_at_the_recordings_rate() -> None:
     port = free_tcp_port()
     topics = ["/setpoint", "/vehicle", "/scan", SCAN_TOPIC, SCENE_TOPIC, TF_TOPIC]
     with sim(port, 12.0) as proc:
-        line = wait_for_line(proc, "live view: open", 60.0)
+        line = line_holding(stderr_until(proc, "live view: open", 60.0), "live view: open")
         assert f"ws://127.0.0.1:{port}" in line and "layout.json" in line
         with FoxgloveClient(f"ws://127.0.0.1:{port}", open_timeout_s=WAIT_S) as client:
             adv = client.advertised(TOPICS, WAIT_S)

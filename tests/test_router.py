@@ -7,18 +7,24 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import select
 import signal
 import subprocess
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 from test_cli import haptic_command
-from zenoh_util import endpoint, free_port, link, make_certs, raw_session, wait_for
+from zenoh_util import (
+    endpoint,
+    free_port,
+    link,
+    make_certs,
+    raw_session,
+    stderr_until,
+    wait_for,
+)
 
 from firmware_iface.vehicle_messages import Keys
 from firmware_iface.zenoh_session import LinkError, LinkParams
@@ -45,25 +51,6 @@ def router(tmp_path: Path, listen: str, toml: str = "") -> Iterator[tuple[subpro
         yield proc, first
     finally:
         interrupt_and_reap(proc, 10.0)
-
-
-def _stderr_until(proc: subprocess.Popen, needle: str, timeout_s: float) -> str:
-    """What ``proc`` wrote to stderr up to ``needle``, read from the descriptor itself (so that
-    ``communicate`` reads the rest): the clients' tables can forget a token before the router's
-    own callback has logged it."""
-    assert proc.stderr is not None
-    fd = proc.stderr.fileno()
-    got = b""
-    deadline = time.monotonic() + timeout_s
-    while needle.encode() not in got:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0 or not select.select([fd], [], [], remaining)[0]:
-            raise AssertionError(f"no {needle!r} within {timeout_s:g} s: {got.decode()[-2000:]}")
-        chunk = os.read(fd, 4096)
-        if not chunk:
-            raise AssertionError(f"stderr ended before {needle!r}: {got.decode()[-2000:]}")
-        got += chunk
-    return got.decode()
 
 
 def _client(ep: str, **kw: object) -> LinkParams:
@@ -107,7 +94,7 @@ def test_two_clients_meet_through_the_router_and_it_logs_the_fleet(tmp_path: Pat
                 assert wait_for(lambda: tokens() == [keys.alive("vehicle")], 3.0, poll_s=0.05)
                 token.undeclare()  # the router forgets it before its clients do
                 assert wait_for(lambda: tokens() == [], 3.0, poll_s=0.05)
-        logged = _stderr_until(proc, "haptic router: - uav7 vehicle", 3.0)
+        logged = stderr_until(proc, "haptic router: - uav7 vehicle", 3.0)
         proc.send_signal(signal.SIGINT)
         out, rest = proc.communicate(timeout=10)
     assert "haptic router: + uav7 vehicle" in logged + rest

@@ -1,10 +1,14 @@
 """Zenoh on loopback for tests: free ports, link configs with scouting off, raw sessions,
-openssl-made certificates, waiting on conditions with a deadline, and runs in a thread."""
+openssl-made certificates, waiting on conditions (or on a child's stderr) with a deadline, and
+runs in a thread."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
+import re
+import select
 import socket
 import subprocess
 import threading
@@ -51,6 +55,31 @@ def wait_for(cond: Callable[[], object], timeout_s: float, poll_s: float = 0.005
         if time.monotonic() >= end:
             return False
         time.sleep(poll_s)
+
+
+def stderr_until(proc: subprocess.Popen, needle: str, timeout_s: float) -> str:
+    """What ``proc`` wrote to stderr up to the end of the first line holding ``needle``. Read
+    from the descriptor itself, so nothing waits unseen in the stream's buffer and
+    ``communicate`` later reads the rest."""
+    assert proc.stderr is not None
+    fd = proc.stderr.fileno()
+    got = b""
+    deadline = time.monotonic() + timeout_s
+    while (at := got.find(needle.encode())) < 0 or not re.search(b"[\r\n]", got[at:]):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0 or not select.select([fd], [], [], remaining)[0]:
+            raise AssertionError(f"no {needle!r} within {timeout_s:g} s: {got.decode()[-2000:]}")
+        chunk = os.read(fd, 4096)
+        if not chunk:
+            raise AssertionError(f"stderr ended before {needle!r}: {got.decode()[-2000:]}")
+        got += chunk
+    return got.decode()
+
+
+def line_holding(text: str, needle: str) -> str:
+    """The first line of ``text`` holding ``needle`` (a status line's carriage returns split
+    lines too)."""
+    return next(line for line in re.split("[\r\n]", text) if needle in line)
 
 
 def start_run(run: Callable[[], dict[str, Any]], name: str) -> tuple[threading.Thread, dict]:
