@@ -19,11 +19,13 @@ grid, so every window of ``WINDOW_S`` in which the command moved at least ``EXCI
 adds its centred sums to running ones (forgetting ``FORGET`` per window). The dead time is,
 of those whose residual is within ``CONSERVE`` of the least, the slowest; the model is
 *confident* once it has seen ``CONFIDENT_AFTER_S`` of excited data, explains the recent
-windows within ``CONFIDENT_FIT_ERROR`` and has settled; until then the guard flies the
-conservative :data:`PRIOR`. A window costs ``O(grid x samples)``, at most one per
-``FIT_EVERY_S`` whatever the rate. :class:`Drift` measures how the reported position moves
-apart from the reported velocity (an estimator's inconsistency, which the guard treats as
-motion that goes on for the response time).
+windows within ``CONFIDENT_FIT_ERROR`` and has settled; until then, and as soon as the
+recent windows are explained worse, the guard flies the conservative :data:`PRIOR`. A
+confident axis flies the slowest of its windows' models of the last ``HOLD_S``. A window
+costs ``O(grid x samples)``, at most one per ``FIT_EVERY_S`` whatever the rate.
+:class:`Drift` measures how the reported position moves apart from the reported velocity (an
+estimator's inconsistency, which the guard treats as motion that goes on for the response
+time).
 """
 
 from __future__ import annotations
@@ -59,6 +61,11 @@ SETTLED = 0.15
 CHANGED = 0.1
 """A confident model whose dead time or time constant moved by more than this fraction (and
 2 guard periods' worth) since it was last reported counts as changed (logged again)."""
+HOLD_S = 5.0
+"""s over which a confident axis flies the slowest of its windows' models (by ``L + tau``),
+not only the latest: from one window to the next the estimate scatters beyond ``MARGIN``
+(on PX4 SIH beside a CPU burner, ``L + tau`` fell from 0.6 to 0.2 s within 3 s of the ramp to
+d_sf, where the velocity showed 0.5-0.9 s), and the slower is the safe one."""
 LOST_AFTER = 3
 """Excited windows in a row that the model does not explain (fit error above twice
 ``CONFIDENT_FIT_ERROR``) before it loses its confidence and the prior is flown again."""
@@ -309,6 +316,7 @@ class ResponseEstimator:
         self._confident = [False] * AXES
         self._previous: list[AxisModel | None] = [None] * AXES
         self._misfits = [0] * AXES
+        self._recent: list[list[tuple[float, AxisModel]]] = [[] for _ in range(AXES)]
         self._next_fit_s = -math.inf
         self._counted_to_s = -math.inf
         self.windows = 0
@@ -369,10 +377,11 @@ class ResponseEstimator:
         slower of the confident axes' dead times, time constants and gains; the prior while
         no axis is confident. ``axes`` keeps each horizontal axis' own (its prior until it is
         confident)."""
-        confident = [m for m, c in zip(self._identified, self._confident, strict=True)
+        held = [self._held(a) for a in range(AXES)]
+        confident = [m for m, c in zip(held, self._confident, strict=True)
                      if c and m is not None]
         axes = tuple(m if c and m is not None else self.prior
-                     for m, c in zip(self._identified, self._confident, strict=True))
+                     for m, c in zip(held, self._confident, strict=True))
         flown = AxisModel(max(a.dead_time_s for a in confident), max(a.tau_s for a in confident),
                           max(a.gain for a in confident)) if confident else self.prior
         counted = [s for s, c in zip(self._sums, self._confident, strict=True)
@@ -380,6 +389,14 @@ class ResponseEstimator:
         errors = [s.fit_error for s in counted if math.isfinite(s.fit_error)]
         return ResponseModel(flown.dead_time_s, flown.tau_s, max(errors) if errors else math.nan,
                              sum(s.samples for s in counted), bool(confident), axes, flown.gain)
+
+    def _held(self, a: int) -> AxisModel | None:
+        """Axis ``a``'s model to fly: the slowest (by ``L + tau``) of those its windows gave
+        in the last ``HOLD_S`` while it was confident, else its latest (None before one)."""
+        recent = self._recent[a]
+        if not recent:
+            return self._identified[a]
+        return max((m for _, m in recent), key=lambda m: m.lag_s)
 
     def _window(self, t_s: float) -> tuple[np.ndarray, ...]:
         """The latest window: reading times, velocities and distances moved since the first
@@ -426,8 +443,9 @@ class ResponseEstimator:
                      uc: np.ndarray) -> None:
         """Re-estimate axis ``a`` after a new window, and judge its confidence: enough excited
         data, settled, the dead time inside the grid, and the recent windows explained
-        (``CONFIDENT_FIT_ERROR``); ``LOST_AFTER`` windows in a row explained far worse lose
-        it."""
+        (``CONFIDENT_FIT_ERROR``). It is lost as soon as the recent windows are explained worse
+        than that, or after ``LOST_AFTER`` windows in a row explained far worse (a changed
+        vehicle, whose sums still hold the old one's windows)."""
         sums = self._sums[a]
         model = sums.estimate()
         if model is None:
@@ -440,7 +458,10 @@ class ResponseEstimator:
             SETTLED * previous.lag_s + DEAD_TIME_STEP_S)
         enough = self._sums[a].excited_s >= CONFIDENT_AFTER_S
         inside = model.dead_time_s < DEAD_TIME_MAX_S - DEAD_TIME_STEP_S
-        if enough and settled and inside and error <= CONFIDENT_FIT_ERROR:
+        if not error <= CONFIDENT_FIT_ERROR:
+            self._confident[a] = False
+            self._misfits[a] = 0
+        elif enough and settled and inside:
             self._confident[a] = True
             self._misfits[a] = 0
         elif window_error > 2.0 * CONFIDENT_FIT_ERROR:
@@ -449,6 +470,12 @@ class ResponseEstimator:
                 self._confident[a] = False
         else:
             self._misfits[a] = 0
+        now_s = float(s[-1])
+        if self._confident[a]:
+            self._recent[a] = [(t, m) for t, m in self._recent[a] if t > now_s - HOLD_S]
+            self._recent[a].append((now_s, model))
+        else:
+            self._recent[a] = []
 
 
 def squares(model: AxisModel, s: np.ndarray, v: np.ndarray, tc: np.ndarray,
