@@ -393,10 +393,8 @@ class ResponseEstimator:
     def _held(self, a: int) -> AxisModel | None:
         """Axis ``a``'s model to fly: the slowest (by ``L + tau``) of those its windows gave
         in the last ``HOLD_S`` while it was confident, else its latest (None before one)."""
-        recent = self._recent[a]
-        if not recent:
-            return self._identified[a]
-        return max((m for _, m in recent), key=lambda m: m.lag_s)
+        return max((m for _, m in self._recent[a]), key=lambda m: m.lag_s,
+                   default=self._identified[a])
 
     def _window(self, t_s: float) -> tuple[np.ndarray, ...]:
         """The latest window: reading times, velocities and distances moved since the first
@@ -458,7 +456,7 @@ class ResponseEstimator:
             SETTLED * previous.lag_s + DEAD_TIME_STEP_S)
         enough = self._sums[a].excited_s >= CONFIDENT_AFTER_S
         inside = model.dead_time_s < DEAD_TIME_MAX_S - DEAD_TIME_STEP_S
-        if not error <= CONFIDENT_FIT_ERROR:
+        if not error <= CONFIDENT_FIT_ERROR:  # NaN too
             self._confident[a] = False
             self._misfits[a] = 0
         elif enough and settled and inside:

@@ -29,6 +29,7 @@ from haptic.config import ConfigError, load_all
 from onboard.node import OnboardNode
 from onboard.params import OnboardParams
 from onboard.response import (
+    CONFIDENT_FIT_ERROR,
     MARGIN,
     PRIOR,
     AxisModel,
@@ -354,6 +355,30 @@ def test_identification_on_the_real_firmwares_logs(kind: str) -> None:
     assert model.fit_error < 0.35
     flown = float(np.trapezoid(d["vx"][k:], d["t_s"][k:]))
     assert end >= flown - 0.01
+
+
+def test_px4_beside_a_cpu_burner_flies_no_model_faster_than_its_fit_to_the_wall() -> None:
+    """The node's own trace of a PX4 SIH flight to a wall beside a CPU burner (the SITL
+    hand-over flight; 50 Hz guard steps, its commands and the velocity PX4 reported), which
+    came to rest 0.05 m inside d_sf: there the flown ``L + tau`` fell to 0.2 s on the ramp to
+    the wall, where an output-error fit of the approach gives 0.5-0.9 s. Replayed, every
+    step flies a model whose recent fit is good, and in the last 4 s before the closest point
+    one no faster than 0.45 s (``HOLD_S``; docs/method.md, "The scatter")."""
+    d = np.genfromtxt(DATA / "px4_burner_approach.csv", delimiter=",", names=True)
+    closest = int(np.nanargmin(d["clearance_m"]))  # NaN before the first pose
+    est = ResponseEstimator(RATE_HZ)
+    near_wall = []
+    for i, row in enumerate(d):
+        if not row["flying"]:
+            est.pause()
+        elif row["new"]:
+            est.velocity(row["t_s"], np.array([row["vx"], row["vy"]]))
+        est.command(row["t_s"], np.array([row["ux"], row["uy"], 0.0]))
+        model = est.model()
+        assert not model.confident or model.fit_error <= CONFIDENT_FIT_ERROR, (row["t_s"], model)
+        if i < closest and row["t_s"] >= d["t_s"][closest] - 4.0 and abs(row["ux"]) > 0.05:
+            near_wall.append(est.flown().lag_s)
+    assert near_wall and min(near_wall) >= 0.45, min(near_wall)
 
 
 # --- the parameter -------------------------------------------------------------------------
