@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from test_emulator import SPEC, drive, emulator, stop_cleanly
+from test_emulator import SPEC, STOP_S, drive, emulator, stop_cleanly
 
 from firmware_iface.can_link import CanLink
 from firmware_iface.device import SERIOUS_FAULTS, Device, FrameLink
@@ -45,7 +45,7 @@ def faulty_device(transport: str, tmp_path: Path, *faults: str) -> Iterator[Devi
             yield device
         finally:
             device.close()
-        assert stop_cleanly(proc) < 1.0
+        assert stop_cleanly(proc) < STOP_S
 
 
 @pytest.mark.parametrize("transport", ["serial", "slcan"])
@@ -114,7 +114,7 @@ def test_device_monitor_json_reports_the_stats(
                        "master_watchdog_ms = 20.0\n")
         assert main(["device", "monitor", "--config", str(cfg), "--seconds", "1", "--json"]) == 0
         report = json.loads(capsys.readouterr().out)
-        assert stop_cleanly(proc) < 1.0
+        assert stop_cleanly(proc) < STOP_S
     for key in ("rate_hz", "frames_ok", "frames_bad", "faults", "reconnects", "last_state"):
         assert key in report
     assert report["rate_hz"] == pytest.approx(1000.0, rel=0.1)

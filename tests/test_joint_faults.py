@@ -24,7 +24,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from test_emulator import emulator, stop_cleanly
+from test_emulator import STOP_S, emulator, stop_cleanly
 
 from ebsm.boundary import Boundary
 from ebsm.params import EbsmParams
@@ -360,7 +360,7 @@ def test_across_processes_a_fault_is_seen_and_recovers_over_slcan(
             assert h.faults >= 1 and h.frames_bad == 0
         finally:
             device.close()
-        assert stop_cleanly(proc) < 1.0
+        assert stop_cleanly(proc) < STOP_S
 
 
 @pytestmark_linux
@@ -375,7 +375,7 @@ def test_device_monitor_json_shows_the_joints(tmp_path: Path,
                        "[device.can_options]\nsleep_after_open = 0\n")
         assert main(["device", "monitor", "--config", str(mon), "--seconds", "1", "--json"]) == 0
         report = json.loads(capsys.readouterr().out)
-        assert stop_cleanly(proc) < 1.0
+        assert stop_cleanly(proc) < STOP_S
     joints = report["joints"]
     assert [a["node_id"] for a in joints["axes"]] == [0, 1, 2]
     assert all(a["state"] == "IDLE" for a in joints["axes"])  # the monitor commands IDLE
